@@ -1,0 +1,1 @@
+"""The ``endo`` command-line tool: thin wiring over endocal and endotrain."""

@@ -1,0 +1,28 @@
+"""``endo``: camera pose recovery in tracked endoscopy.
+
+Stage one calibrates the endoscope and builds a synchronised, anchored dataset; stage two trains and evaluates a
+diffusion policy that predicts short-horizon camera motion. Commands import their heavy libraries when they run,
+so this help is instant.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+app = typer.Typer(
+    name="endo",
+    help=__doc__,
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Each module registers its own commands; order is the order of the pipeline in --help.
+for _name in ("calib", "simulate", "dataset", "train", "evaluate", "demo"):
+    importlib.import_module(f"cli.{_name}").register(app)
+
+
+if __name__ == "__main__":
+    app()

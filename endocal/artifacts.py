@@ -1,0 +1,99 @@
+"""Self-describing artifacts: atomic writes, SHA-256 of inputs, and the common header every JSON output carries."""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from endocal.errors import EndoError
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def header(schema: str, version: int, config: Mapping[str, Any] | None = None,
+           inputs: Mapping[str, str | os.PathLike] | None = None) -> dict[str, Any]:
+    """Common artifact header: schema name and version, tool version, config, and each input's SHA-256."""
+    from endocal import __version__
+
+    return {
+        "schema": schema,
+        "schema_version": version,
+        "created_by": f"endo {__version__}",
+        "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "config": dict(config or {}),
+        "inputs": {name: {"path": str(p), "sha256": sha256_file(p)} for name, p in (inputs or {}).items()},
+    }
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, force: bool = True) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block finishes without error.
+
+    With ``force=False`` an existing ``path`` is refused (nothing a user has is overwritten silently).
+    """
+    path = Path(path)
+    if path.exists() and not force:
+        raise EndoError(f"{path} exists; pass --force to overwrite it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_json(path: str | os.PathLike, data: Mapping[str, Any], force: bool = True) -> Path:
+    """Write ``data`` as indented JSON atomically (numpy arrays become lists)."""
+    with atomic_path(path, force=force) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    return Path(path)
+
+
+def read_json(path: str | os.PathLike, schema: str | None = None, max_version: int | None = None) -> dict[str, Any]:
+    """Read a JSON artifact, checking its schema name and that its version is one this code understands."""
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"{path} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise EndoError(f"{path} is not valid JSON ({err}); regenerate it") from None
+    if schema is not None and data.get("schema") != schema:
+        raise EndoError(f"{path} is a {data.get('schema')!r} file, expected {schema!r}")
+    if max_version is not None and int(data.get("schema_version", 0)) > max_version:
+        raise EndoError(
+            f"{path} has schema version {data.get('schema_version')}, this endo reads up to {max_version}; upgrade endo"
+        )
+    return data

@@ -1,0 +1,5 @@
+"""Tracker logs: one reader per format, all returning ``PoseStream`` objects (one per tool)."""
+
+from endocal.tracking.stream import PoseStream
+
+__all__ = ["PoseStream"]

@@ -1,0 +1,107 @@
+"""Round trips and known-answer checks for endocal.geometry (property tests with hypothesis)."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from endocal import geometry as g
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+rotvecs = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3).filter(
+    lambda v: 1e-6 < np.linalg.norm(v) < np.pi - 1e-3
+)
+translations = st.lists(finite, min_size=3, max_size=3)
+
+
+def random_transforms(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return g.from_rt(Rotation.random(n, random_state=seed).as_matrix(), rng.normal(0, 100, (n, 3)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(rotvecs, translations)
+def test_pose6d_round_trip(rotvec, t):
+    v = np.array(rotvec + t)
+    assert np.allclose(g.matrix_to_pose6d(g.pose6d_to_matrix(v)), v, atol=1e-9, rtol=0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(rotvecs, translations)
+def test_invert_and_compose(rotvec, t):
+    T = g.pose6d_to_matrix(np.array(rotvec + t))
+    assert np.allclose(g.compose(T, g.invert(T)), np.eye(4), atol=1e-9)
+    assert np.allclose(g.invert(g.invert(T)), T, atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(rotvecs)
+def test_quaternion_round_trip_is_scalar_first(rotvec):
+    R = g.rotvec_to_matrix(np.array(rotvec))
+    q = g.matrix_to_quat(R)
+    assert q[0] >= 0
+    assert np.isclose(np.cos(np.linalg.norm(rotvec) / 2), q[0], atol=1e-9)
+    assert np.allclose(g.quat_to_matrix(q), R, atol=1e-9)
+    assert np.allclose(g.quat_to_matrix(3.0 * q), R, atol=1e-9)  # renormalised on load
+
+
+def test_quaternion_zero_or_nan_is_refused():
+    for bad in ([0, 0, 0, 0], [np.nan, 0, 0, 1]):
+        try:
+            g.quat_to_matrix(np.array(bad, float))
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad} accepted as a rotation")
+
+
+def test_geodesic_angle_known_values():
+    for angle in (0.0, 1e-8, 0.3, np.pi / 2, np.pi - 1e-7):
+        R = g.rotvec_to_matrix(np.array([0.0, 0.0, angle]))
+        assert abs(g.geodesic_angle(R) - angle) < 1e-9
+    T = random_transforms(5)
+    assert np.allclose(g.geodesic_angle(T, T), 0.0, atol=1e-9)
+
+
+def test_steps_and_anchor_round_trip():
+    T_tracker_camera = random_transforms(12, seed=3)
+    T_anchor_camera = g.anchor(T_tracker_camera)
+    assert np.allclose(T_anchor_camera[0], np.eye(4), atol=1e-12)
+    steps = g.steps_from_poses(T_anchor_camera)
+    assert np.allclose(g.poses_from_steps(np.eye(4), steps), T_anchor_camera, atol=1e-9)
+
+
+def test_apply_matches_matrix_product():
+    T = random_transforms(1)[0]
+    p = np.random.default_rng(1).normal(size=(7, 3))
+    ph = np.c_[p, np.ones(7)] @ T.T
+    assert np.allclose(g.apply(T, p), ph[:, :3], atol=1e-12)
+
+
+def test_umeyama_recovers_known_sim3_exactly():
+    rng = np.random.default_rng(7)
+    src = rng.normal(0, 50, (40, 3))
+    R = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+    truth = g.Sim3(2.37, R, np.array([10.0, -4.0, 250.0]))
+    est = g.umeyama(src, truth.apply_points(src))
+    assert abs(est.scale - truth.scale) < 1e-9
+    assert np.allclose(est.R, truth.R, atol=1e-9)
+    assert np.allclose(est.t, truth.t, atol=1e-9)
+    se3 = g.umeyama(src, g.Sim3(1.0, R, truth.t).apply_points(src), with_scale=False)
+    assert se3.scale == 1.0 and np.allclose(se3.R, R, atol=1e-9)
+
+
+def test_umeyama_refuses_collinear_points():
+    line = np.outer(np.arange(10.0), [1.0, 2.0, 3.0])
+    try:
+        g.umeyama(line, line + 1)
+    except ValueError as err:
+        assert "collinear" in str(err)
+    else:
+        raise AssertionError("collinear points accepted")
+
+
+def test_is_rigid_rejects_left_handed():
+    T = np.eye(4)
+    T[0, 0] = -1
+    assert not g.is_rigid(T)
+    assert g.is_rigid(random_transforms(4))
