@@ -1,7 +1,14 @@
-"""Placeholder: this command group is being written."""
+"""``endo calib``: intrinsic and hand-eye calibration."""
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the ``endo`` app."""
+    """Add the ``calib`` command group to the ``endo`` app."""
+    from cli import calib_handeye, calib_intrinsics
+
+    calib = typer.Typer(help="Calibrate the endoscope: intrinsics from a checkerboard, hand-eye and clock offset.",
+                        no_args_is_help=True)
+    calib_intrinsics.register(calib)
+    calib_handeye.register(calib)
+    app.add_typer(calib, name="calib")

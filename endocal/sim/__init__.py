@@ -1,0 +1,1 @@
+"""Synthetic tracked-endoscopy sessions with exact ground truth (``endo simulate``)."""
