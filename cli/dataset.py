@@ -1,7 +1,92 @@
-"""Placeholder: this command group is being written."""
+"""``endo build-dataset`` and ``endo dataset validate|info``: the anchored HDF5 dataset of a session."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cli.common import console, handle_errors, progress, table
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the ``endo`` app."""
+    """Add ``build-dataset`` and the ``dataset`` group (``validate``, ``info``) to the ``endo`` app."""
+    app.command("build-dataset")(build_dataset_cmd)
+    group = typer.Typer(help="Inspect a built dataset: validate it against its manifest, summarise its splits.",
+                        no_args_is_help=True)
+    group.command("validate")(validate_cmd)
+    group.command("info")(info_cmd)
+    app.add_typer(group, name="dataset")
+
+
+@handle_errors
+def build_dataset_cmd(
+    session: Path = typer.Argument(..., help="session.toml (docs/artifacts.md)"),
+    camera: Path = typer.Option(..., "--camera", help="camera.json from endo calib intrinsics"),
+    handeye: Path = typer.Option(..., "--handeye", help="handeye.json from endo calib handeye"),
+    out: Path = typer.Option(..., "--out", help="dataset folder (created; re-running resumes it)"),
+    size: int = typer.Option(160, "--size", help="output image side in pixels"),
+    horizon: int = typer.Option(8, "--horizon", help="action horizon k for windows and stats"),
+    workers: int = typer.Option(1, "--workers", help="sequences built in parallel (processes)"),
+    max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across"),
+    force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
+) -> None:
+    """Decode, synchronise, undistort and anchor every sequence of a session into HDF5 shards + manifest.json."""
+    from endocal.dataset.build import BuildConfig, build_dataset
+
+    config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, workers=workers, force=force,
+                         skip_bad=skip_bad)
+    with progress() as bar:
+        overall = bar.add_task("all frames", total=0)
+        tasks: dict[str, tuple[int, int]] = {}
+
+        def report(sequence: str, done: int, total: int) -> None:
+            if sequence not in tasks:
+                tasks[sequence] = (bar.add_task(sequence, total=total), 0)
+                bar.update(overall, total=bar.tasks[overall].total + total)
+            task, before = tasks[sequence]
+            bar.update(task, completed=done, total=max(total, done))
+            tasks[sequence] = (task, done)
+            bar.update(overall, advance=done - before)
+
+        result = build_dataset(session, camera, handeye, out, config, progress=report)
+    rows = [(s.sequence, s.split, s.status, s.frames, s.valid, f"{100.0 * s.valid / max(s.frames, 1):.1f}",
+             s.windows, f"{s.seconds:.1f}") for s in result.sequences]
+    console.print(table(f"dataset {out} ({result.seconds:.1f} s)",
+                        ["sequence", "split", "status", "frames", "valid", "valid %", "windows", "s"], rows))
+    for seq, problem in result.skipped:
+        console.print(f"[yellow]skipped[/] {seq}: {problem}")
+    console.print(f"manifest: {result.manifest}")
+
+
+@handle_errors
+def validate_cmd(dataset: Path = typer.Argument(..., help="dataset folder with manifest.json")) -> None:
+    """Check schema, shapes, hashes, anchoring and train-only stats of a built dataset; exit 1 on any problem."""
+    from endocal.dataset.validate import validate_dataset
+
+    report = validate_dataset(dataset)
+    console.print(table(f"validate {dataset}", ["check", "passed"], sorted(report.checks.items())))
+    for problem in report.problems:
+        console.print(f"[red]problem:[/] {problem}")
+    if not report.ok:
+        raise typer.Exit(1)
+    console.print("[green]dataset is valid[/]")
+
+
+@handle_errors
+def info_cmd(
+    dataset: Path = typer.Argument(..., help="dataset folder with manifest.json"),
+    contact_sheet: Path | None = typer.Option(None, "--contact-sheet", help="also write a PNG grid of frames"),
+) -> None:
+    """Per-split table: sequences, frames, valid %, windows, texture and brightness ranges."""
+    from endocal.dataset.info import contact_sheet as write_sheet
+    from endocal.dataset.info import dataset_info
+
+    rows = [(i.split, i.sequences, i.frames, f"{i.valid_percent:.1f}", i.windows,
+             f"{i.texture_range[0]:.1f}-{i.texture_range[1]:.1f}",
+             f"{i.brightness_range[0]:.1f}-{i.brightness_range[1]:.1f}") for i in dataset_info(dataset)]
+    console.print(table(f"dataset {dataset}", ["split", "sequences", "frames", "valid %", "windows", "texture",
+                                               "brightness"], rows))
+    if contact_sheet is not None:
+        console.print(f"contact sheet: {write_sheet(dataset, contact_sheet)}")

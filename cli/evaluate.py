@@ -1,7 +1,88 @@
-"""Placeholder: this command group is being written."""
+"""``endo eval``: score a policy, external trajectories, the SfM baseline and the sanity rows on a dataset split."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+
+from cli.common import console, handle_errors, table
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``endo`` app."""
+    app.command("eval")(eval_command)
+
+
+@handle_errors
+def eval_command(
+    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
+    out: Path = typer.Option(..., "--out", help="report folder (tables .md/.csv/.json/.tex, plots, windows.csv)"),
+    policy: list[Path] = typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
+    baseline: list[str] = typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])"),
+    trajectories: list[Path] = typer.Option([], "--trajectories",
+                                            help="folder of <sequence>.txt (TUM) or <sequence>/sparse/N (COLMAP/"
+                                                 "GLOMAP) trajectories; repeatable, one method per folder"),
+    split: str = typer.Option("test", help="dataset split to evaluate"),
+    w: int = typer.Option(8, "--w", help="window length in steps (paper: 8)"),
+    stride: int = typer.Option(1, help="stride between window starts"),
+    steps: int = typer.Option(10, help="DDIM inference steps of the policy"),
+    seed: int = typer.Option(0, help="sampling seed of the policy"),
+    batch: int = typer.Option(64, help="windows per policy batch"),
+    rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
+    match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
+    mapper: str = typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
+    plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
+) -> None:
+    """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
+    from endocal.errors import EndoError
+    from endotrain.evaluate import EvalConfig, evaluate
+    from endotrain.report import check_output_dir, write_report
+
+    if match not in ("auto", "time", "index"):
+        raise EndoError(f"--match {match!r} is not one of auto, time, index")
+    if mapper not in ("global", "incremental"):
+        raise EndoError(f"--mapper {mapper!r} is not one of global, incremental")
+    check_output_dir(out, force)
+    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch, rollout=rollout,
+                     match=match, sfm_mapper=mapper)
+    with console.status("evaluating") as status:
+        result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
+                          workdir=out, progress=lambda msg: status.update(msg))
+    summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
+
+    rows = [(m["name"], f"{m['trans_mm']['mean']:.3f} ± {m['trans_mm']['std']:.3f}",
+             f"{m['rot_deg']['mean']:.3f} ± {m['rot_deg']['std']:.3f}", f"{m['coverage_pct']:.1f}", m["windows"])
+            for m in summary["methods"]]
+    console.print(table(f"Window RPE, w={w}, split {split} ({len(result.sequences)} sequences)",
+                        ["method", "trans (mm)", "rot (deg)", "coverage %", "windows"], rows))
+    rows2 = []
+    for m in summary["methods"]:
+        t, i = m["bins"]["texture"]["trans_mm"], m["bins"]["illum"]["trans_mm"]
+        rows2.append((m["name"], f"{t['low']['mean']:.3f}", f"{t['high']['mean']:.3f}", f"{t['delta']:.3f}",
+                      f"{i['low']['mean']:.3f}", f"{i['high']['mean']:.3f}", f"{i['delta']:.3f}"))
+    console.print(table("Translation RPE (mm) by bin (bottom / top 25% of all windows)",
+                        ["method", "tex low", "tex high", "|Δ|", "illum low", "illum high", "|Δ|"], rows2))
+    extra = []
+    for m in summary["methods"]:
+        if "confidence" in m and m["kind"] == "policy":
+            extra.append(f"{m['name']}: Spearman(window disagreement, error) = "
+                         f"{m['confidence']['spearman_disagreement_vs_error']:.3f} over {m['confidence']['frames']} "
+                         "frames")
+        if m.get("rollout"):
+            r = {k: m["rollout"].get(k, float("nan")) for k in ("ate_sim3_mm", "ate_se3_mm", "drift_per_100mm")}
+            extra.append(f"{m['name']} rollout: ATE Sim(3) {r['ate_sim3_mm']:.3f} mm, SE(3) {r['ate_se3_mm']:.3f} mm, "
+                         f"drift {r['drift_per_100mm']:.2f} mm per 100 mm")
+        if m["kind"] in ("trajectory", "sfm"):
+            scales = [ps["sim3_scale"] for ps in m["per_sequence"].values() if "sim3_scale" in ps]
+            if scales:
+                extra.append(f"{m['name']}: Sim(3) scale per sequence " + ", ".join(f"{s:.4g}" for s in scales))
+        if "runtime_s" in m and m["kind"] == "sfm":
+            extra.append(f"{m['name']}: {m['runtime_s']:.1f} s in all, "
+                         f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence")
+        extra += [f"[yellow]{m['name']}: {n}[/]" for n in m["notes"]]
+    extra += [f"[yellow]{n}[/]" for n in summary["notes"]]
+    for line in extra:
+        console.print(line)
+    console.print(f"report written to {out}")

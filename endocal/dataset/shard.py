@@ -1,7 +1,13 @@
-"""One sequence's HDF5 shard: the on-disk layout of DESIGN.md ("Dataset on disk"), written atomically."""
+"""One sequence's HDF5 shard: the on-disk layout of DESIGN.md ("Dataset on disk"), written atomically.
+
+``write_shard`` writes a whole in-memory ``SequenceData``; ``ShardWriter`` streams frames into the shard so a long
+sequence never has to fit in memory; ``ShardWindows`` reads training windows (two images and the poses) from one open
+shard.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +19,17 @@ from endocal.artifacts import atomic_path
 from endocal.errors import EndoError
 
 SHARD_SCHEMA_VERSION = 1
+
+
+def pose6d_of(pose: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The stored 6D ``[rotvec, t]`` (float32) of anchored poses ``(N, 4, 4)``; NaN where not valid."""
+    from endocal.geometry import matrix_to_pose6d
+
+    valid = np.asarray(valid, dtype=bool)
+    out = np.full((len(pose), 6), np.nan, dtype=np.float32)
+    if valid.any():
+        out[valid] = matrix_to_pose6d(pose[valid]).astype(np.float32)
+    return out
 
 
 @dataclass
@@ -30,49 +47,136 @@ class SequenceData:
 
     @property
     def pose6d(self) -> np.ndarray:
-        from endocal.geometry import matrix_to_pose6d
-
-        out = np.full((len(self.pose), 6), np.nan, dtype=np.float32)
-        if self.valid.any():
-            out[self.valid] = matrix_to_pose6d(self.pose[self.valid]).astype(np.float32)
-        return out
+        return pose6d_of(self.pose, self.valid)
 
     def __len__(self) -> int:
         return int(self.time.shape[0])
 
 
-def write_shard(path: str | os.PathLike, seq: SequenceData, compression: str | None = "lzf") -> Path:
-    """Write ``seq`` to ``path`` under a temporary name and rename when complete (a crash leaves no shard)."""
-    import h5py
+def _attr_value(value: Any) -> Any:
+    # HDF5 attributes hold no None; an absent optional value is stored as "".
+    return "" if value is None else value
 
-    n, s = seq.images.shape[0], seq.images.shape[1]
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.create_dataset("images", data=seq.images, chunks=(1, s, s, 3), compression=compression)
-        f.create_dataset("mask", data=seq.mask.astype(bool))
-        f.create_dataset("time", data=seq.time.astype(np.float64))
-        f.create_dataset("pose", data=seq.pose.astype(np.float64))
-        f.create_dataset("pose6d", data=seq.pose6d)
-        f.create_dataset("valid", data=seq.valid.astype(bool))
-        f.create_dataset("texture", data=seq.texture.astype(np.float32))
-        f.create_dataset("brightness", data=seq.brightness.astype(np.float32))
+
+class ShardWriter:
+    """Stream one sequence into a shard: ``append`` frames as they are decoded, then ``finish`` with the per-frame
+    arrays. The file lives under a temporary name until the ``with`` block ends without error (then it is renamed),
+    so an interrupted build never leaves a file that looks finished.
+    """
+
+    def __init__(self, path: str | os.PathLike, size: int, compression: str | None = "lzf", block: int = 64) -> None:
+        self.path = Path(path)
+        self.size = int(size)
+        self.compression = compression
+        self.block = int(block)
+        self._buffer: list[np.ndarray] = []
+        self._count = 0
+        self._finished = False
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> ShardWriter:
+        import h5py
+
+        tmp = self._stack.enter_context(atomic_path(self.path))
+        self._file = self._stack.enter_context(h5py.File(tmp, "w"))
+        s = self.size
+        self._images = self._file.create_dataset("images", shape=(0, s, s, 3), maxshape=(None, s, s, 3),
+                                                 dtype=np.uint8, chunks=(1, s, s, 3), compression=self.compression)
+        return self
+
+    def append(self, image_rgb: np.ndarray) -> None:
+        """Add the next frame, (S, S, 3) uint8 RGB."""
+        if image_rgb.shape != (self.size, self.size, 3):
+            raise ValueError(f"frame of shape {image_rgb.shape}, expected {(self.size, self.size, 3)}")
+        self._buffer.append(image_rgb)
+        if len(self._buffer) >= self.block:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._buffer:
+            return
+        n = len(self._buffer)
+        self._images.resize(self._count + n, axis=0)
+        self._images[self._count:self._count + n] = np.stack(self._buffer)
+        self._count += n
+        self._buffer = []
+
+    def finish(self, mask: np.ndarray, time: np.ndarray, pose: np.ndarray, valid: np.ndarray, texture: np.ndarray,
+               brightness: np.ndarray, attrs: dict[str, Any] | None = None) -> None:
+        """Write the per-frame arrays (one row per appended frame) and the attributes."""
+        self._flush()
+        n = self._count
+        for name, arr in (("time", time), ("pose", pose), ("valid", valid), ("texture", texture),
+                          ("brightness", brightness)):
+            if len(arr) != n:
+                raise ValueError(f"{name} has {len(arr)} rows for {n} frames")
+        f = self._file
+        f.create_dataset("mask", data=np.asarray(mask, dtype=bool))
+        f.create_dataset("time", data=np.asarray(time, dtype=np.float64))
+        f.create_dataset("pose", data=np.asarray(pose, dtype=np.float64))
+        f.create_dataset("pose6d", data=pose6d_of(np.asarray(pose, dtype=np.float64), valid))
+        f.create_dataset("valid", data=np.asarray(valid, dtype=bool))
+        f.create_dataset("texture", data=np.asarray(texture, dtype=np.float32))
+        f.create_dataset("brightness", data=np.asarray(brightness, dtype=np.float32))
         f.attrs["schema_version"] = SHARD_SCHEMA_VERSION
         f.attrs["frames"] = n
-        for key, value in seq.attrs.items():
-            f.attrs[key] = value
+        for key, value in (attrs or {}).items():
+            f.attrs[key] = _attr_value(value)
+        self._finished = True
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
+        if exc_type is None and not self._finished:
+            exc_type, exc = RuntimeError, RuntimeError("ShardWriter closed without finish(); the shard is discarded")
+            self._stack.__exit__(exc_type, exc, None)
+            raise exc
+        return bool(self._stack.__exit__(exc_type, exc, tb))
+
+
+def write_shard(path: str | os.PathLike, seq: SequenceData, compression: str | None = "lzf") -> Path:
+    """Write ``seq`` to ``path`` under a temporary name and rename when complete (a crash leaves no shard)."""
+    with ShardWriter(path, seq.images.shape[1], compression=compression) as writer:
+        for image in seq.images:
+            writer.append(image)
+        writer.finish(seq.mask, seq.time, seq.pose, seq.valid, seq.texture, seq.brightness, seq.attrs)
     return Path(path)
+
+
+def _open(path: Path) -> Any:
+    import h5py
+
+    if not path.is_file():
+        raise EndoError(f"shard {path} does not exist; rebuild the dataset with endo build-dataset")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise EndoError(f"shard {path} is not readable HDF5 ({err}); rebuild it with endo build-dataset") from None
+    version = int(f.attrs.get("schema_version", 0))
+    if version > SHARD_SCHEMA_VERSION:
+        f.close()
+        raise EndoError(f"shard {path} has schema version {version}; this endo reads up to {SHARD_SCHEMA_VERSION}")
+    return f
+
+
+def read_shard_attrs(path: str | os.PathLike) -> dict[str, Any]:
+    """The attributes of a shard (no arrays read)."""
+    with _open(Path(path)) as f:
+        return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+
+
+def read_shard_arrays(path: str | os.PathLike, names: tuple[str, ...] = ("pose", "pose6d", "valid")
+                      ) -> dict[str, np.ndarray]:
+    """Selected datasets of a shard, as stored (e.g. the float32 ``pose6d`` the stats are computed from)."""
+    with _open(Path(path)) as f:
+        missing = [n for n in names if n not in f]
+        if missing:
+            raise EndoError(f"shard {path} lacks {', '.join(missing)}; rebuild it with endo build-dataset")
+        return {n: f[n][()] for n in names}
 
 
 def read_shard(path: str | os.PathLike, images: bool = True) -> SequenceData:
     """Read a whole shard into memory (``images=False`` skips the pixels, for metadata-only passes)."""
-    import h5py
-
     path = Path(path)
-    if not path.is_file():
-        raise EndoError(f"shard {path} does not exist; rebuild the dataset with endo build-dataset")
-    with h5py.File(path, "r") as f:
-        version = int(f.attrs.get("schema_version", 0))
-        if version > SHARD_SCHEMA_VERSION:
-            raise EndoError(f"shard {path} has schema version {version}; this endo reads up to {SHARD_SCHEMA_VERSION}")
+    with _open(path) as f:
         n = int(f["time"].shape[0])
         s = int(f["mask"].shape[0])
         return SequenceData(
@@ -95,3 +199,50 @@ def window_starts(valid: np.ndarray, k: int, stride: int = 1) -> np.ndarray:
     all_valid = np.convolve(valid.astype(np.int64), np.ones(k + 1, dtype=np.int64), mode="valid") == k + 1
     starts = np.arange(0, len(all_valid), stride)
     return starts[all_valid[starts]].astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Window:
+    """One training window at t: source and target images, the anchored state and the k step actions (6D)."""
+
+    t: int
+    image_t: np.ndarray  # (S, S, 3) uint8 RGB
+    image_tk: np.ndarray  # (S, S, 3) uint8 RGB
+    state6d: np.ndarray  # (6,) float32, pose6d[t]
+    actions6d: np.ndarray  # (k, 6) float64, 6D of inv(pose[i-1]) @ pose[i], i = t+1..t+k
+
+
+class ShardWindows:
+    """Random access to the training windows of one shard, reading only the two images a window needs.
+
+    The per-frame arrays are loaded once; images are read one chunk (one frame) each from the open file.
+    """
+
+    def __init__(self, path: str | os.PathLike, k: int, stride: int = 1) -> None:
+        self.path = Path(path)
+        self.k = int(k)
+        self._file = _open(self.path)
+        self.pose = self._file["pose"][()]
+        self.pose6d = self._file["pose6d"][()]
+        self.valid = self._file["valid"][()]
+        self.starts = window_starts(self.valid, self.k, stride)
+        self._images = self._file["images"]
+
+    def __len__(self) -> int:
+        return int(len(self.starts))
+
+    def __getitem__(self, i: int) -> Window:
+        from endocal.geometry import matrix_to_pose6d, steps_from_poses
+
+        t = int(self.starts[i])
+        steps = steps_from_poses(self.pose[t:t + self.k + 1])
+        return Window(t, self._images[t], self._images[t + self.k], self.pose6d[t], matrix_to_pose6d(steps))
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> ShardWindows:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

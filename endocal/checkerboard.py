@@ -1,0 +1,278 @@
+"""Checkerboard: board geometry, corner detection in images and videos, and selection of calibration views.
+
+A board is described by its INNER corners, ``cols x rows`` (OpenCV's ``patternSize``), and its square side in mm.
+The board frame has its origin at the first inner corner, x along the ``cols`` direction, y along ``rows``, z out of
+the board (so z = 0 on it); ``BoardSpec.object_points`` lists corners row by row, in the order
+``findChessboardCornersSB`` returns them: corner 0 is the one whose outer diagonal square is white (see
+``endocal.sim.board_render``). When ``cols + rows`` is odd that fixes the order; otherwise the board is symmetric
+under a half turn and the order is only known up to it (harmless for intrinsics).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from endocal.camera import FovCircle
+from endocal.errors import EndoError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A checkerboard of ``cols`` x ``rows`` inner corners with squares of ``square_mm`` millimetres."""
+
+    cols: int
+    rows: int
+    square_mm: float
+
+    def __post_init__(self) -> None:
+        if self.cols < 2 or self.rows < 2:
+            raise EndoError(f"board {self.cols}x{self.rows} needs at least 2x2 inner corners")
+        if not self.square_mm > 0:
+            raise EndoError(f"board square size must be positive, got {self.square_mm} mm")
+
+    @classmethod
+    def parse(cls, text: str, square_mm: float) -> BoardSpec:
+        """A board from an inner-corner size string such as ``"9x6"`` (cols x rows)."""
+        m = re.fullmatch(r"\s*(\d+)\s*[xX*]\s*(\d+)\s*", text)
+        if not m:
+            raise EndoError(f"board size {text!r} not understood; give inner corners as COLSxROWS, e.g. 9x6")
+        return cls(int(m.group(1)), int(m.group(2)), float(square_mm))
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """OpenCV's ``patternSize`` (inner corners per row, per column)."""
+        return (self.cols, self.rows)
+
+    @property
+    def n_corners(self) -> int:
+        return self.cols * self.rows
+
+    def object_points(self) -> np.ndarray:
+        """Corner positions (cols*rows, 3) float64 in the board frame (mm, z = 0), row by row along x."""
+        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+        return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], 1)
+
+    def to_dict(self) -> dict[str, float]:
+        return {"cols": self.cols, "rows": self.rows, "square_mm": self.square_mm}
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The board's inner corners found in one frame: ``corners`` (N, 2) float32 pixels in ``object_points`` order."""
+
+    index: int
+    time_s: float
+    corners: np.ndarray
+    sharpness: float
+    name: str = ""
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def _orient(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Corners in ``object_points`` order: reverse them when corner 0's outer diagonal square is the dark one."""
+    import cv2
+
+    if (board.cols + board.rows) % 2 == 0:
+        return corners
+    c = corners.reshape(board.rows, board.cols, 2)
+    first = c[0, 0] - 0.5 * (c[0, 1] - c[0, 0]) - 0.5 * (c[1, 0] - c[0, 0])
+    last = c[-1, -1] + 0.5 * (c[-1, -1] - c[-1, -2]) + 0.5 * (c[-1, -1] - c[-2, -1])
+    img = gray.astype(np.float32)
+    level_first = float(cv2.getRectSubPix(img, (3, 3), tuple(map(float, first))).mean())
+    level_last = float(cv2.getRectSubPix(img, (3, 3), tuple(map(float, last))).mean())
+    return corners if level_first >= level_last else corners[::-1].copy()
+
+
+def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = None) -> np.ndarray | None:
+    """Sub-pixel inner corners (N, 2) float32 of ``board`` in a BGR or grey image, or None if not found whole.
+
+    ``findChessboardCornersSB`` (Duda & Frese 2018, localised to sub-pixel accuracy) runs first; the classic
+    ``findChessboardCorners`` + ``cornerSubPix`` is the fallback. A detection with any corner outside ``fov`` is
+    rejected (corners on the blurred rim of an endoscope image are unreliable).
+    """
+    import cv2
+
+    gray = _gray(image)
+    found, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
+                                                 flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
+    if not found:
+        found, corners = cv2.findChessboardCorners(
+            gray, board.pattern_size,
+            flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK)
+        if not found:
+            return None
+        c = corners.reshape(board.rows, board.cols, 2)
+        spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(),
+                      np.linalg.norm(np.diff(c, axis=1), axis=2).min())
+        # The search window must stay inside one square, or the refinement jumps to a neighbouring corner.
+        half = int(np.clip(0.4 * spacing, 2, 11))
+        corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3))
+        corners = _orient(gray, corners.reshape(-1, 2), board)
+    corners = np.asarray(corners, dtype=np.float32).reshape(-1, 2)
+    if corners.shape[0] != board.n_corners:
+        return None
+    if fov is not None and np.any(np.hypot(corners[:, 0] - fov.cx, corners[:, 1] - fov.cy) > fov.radius):
+        return None
+    return corners
+
+
+def corner_sharpness(image: np.ndarray, corners: np.ndarray) -> float:
+    """Variance of the Laplacian over the corners' bounding box (Pech-Pacheco et al. 2000): higher is sharper."""
+    import cv2
+
+    gray = _gray(image)
+    h, w = gray.shape
+    x0, y0 = np.floor(corners.min(0)).astype(int)
+    x1, y1 = np.ceil(corners.max(0)).astype(int)
+    roi = gray[max(y0, 0) : min(y1 + 1, h), max(x0, 0) : min(x1 + 1, w)]
+    if roi.size < 9:
+        return 0.0
+    return float(cv2.Laplacian(roi, cv2.CV_64F).var())
+
+
+def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: BoardSpec, fov: FovCircle | None,
+                    progress_callback: Callable[[int], None] | None = None, every: int = 1) -> list[Detection]:
+    """Detect the board in every ``every``-th frame of a ``VideoReader``; ``progress_callback(index)`` per frame."""
+    if every < 1:
+        raise EndoError(f"--every must be at least 1, got {every}")
+    detections = []
+    for index, time_s, frame in reader:
+        if index % every == 0:
+            corners = detect_corners(frame, board, fov)
+            if corners is not None:
+                detections.append(Detection(index, float(time_s), corners, corner_sharpness(frame, corners)))
+        if progress_callback is not None:
+            progress_callback(index)
+    return detections
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files of a folder, sorted by name."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise EndoError(f"{folder} is not a folder of images")
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise EndoError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+    return paths
+
+
+def read_image(path: Path) -> np.ndarray:
+    """A BGR image from disk (EndoError if it cannot be read)."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise EndoError(f"cannot read image {path}; is it a PNG/JPEG/TIFF?")
+    return image
+
+
+def detect_in_images(paths: Sequence[Path], board: BoardSpec, fov: FovCircle | None,
+                     progress_callback: Callable[[int], None] | None = None) -> tuple[list[Detection], tuple[int, int]]:
+    """Detect the board in image files (all the same size); returns the detections and the image size (w, h)."""
+    detections = []
+    size = None
+    for index, path in enumerate(paths):
+        image = read_image(path)
+        if size is None:
+            size = (image.shape[1], image.shape[0])
+        elif (image.shape[1], image.shape[0]) != size:
+            raise EndoError(f"{path.name} is {image.shape[1]}x{image.shape[0]}, the others {size[0]}x{size[1]}")
+        corners = detect_corners(image, board, fov)
+        if corners is not None:
+            detections.append(Detection(index, float("nan"), corners, corner_sharpness(image, corners), path.name))
+        if progress_callback is not None:
+            progress_callback(index)
+    if size is None:
+        raise EndoError("no images given")
+    return detections, size
+
+
+def board_normal_from_corners(board: BoardSpec, corners: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Approximate unit board normal (3,) in the camera frame, from the plane homography and a nominal K.
+
+    Zhang (2000), section 3.1: with H = K [r1 r2 t], r1 x r2 is the normal. The nominal K (focal = image width,
+    centre = image centre) is only used to rank views by orientation, not for calibration.
+    """
+    import cv2
+
+    w, h = image_size
+    K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1.0]])
+    H, _ = cv2.findHomography(board.object_points()[:, :2], corners.astype(np.float64), 0)
+    if H is None:
+        return np.array([0.0, 0.0, 1.0])
+    B = np.linalg.solve(K, H)
+    r1 = B[:, 0] / np.linalg.norm(B[:, 0])
+    r2 = B[:, 1] / np.linalg.norm(B[:, 1])
+    n = np.cross(r1, r2)
+    n /= np.linalg.norm(n)
+    return n if n[2] >= 0 else -n
+
+
+def select_views(detections: Sequence[Detection], image_size: tuple[int, int], max_views: int = 40,
+                 board: BoardSpec | None = None, grid: tuple[int, int] = (8, 6),
+                 min_relative_sharpness: float = 0.3, duplicate_px: float | None = None) -> list[int]:
+    """Indices (into ``detections``) of at most ``max_views`` views worth calibrating with; deterministic.
+
+    1. Sharp: drop views whose Laplacian variance is below ``min_relative_sharpness`` x the median (motion blur).
+    2. Not duplicated: a view whose mean corner distance to a sharper kept view is under ``duplicate_px``
+       (default 1% of the image diagonal) is the same view again.
+    3. Spread: greedily add the view that covers most still-empty cells of a ``grid`` over the image, plus the most
+       new board orientation (angle of its normal to the nearest chosen one, in units of 20 degrees), with the
+       sharpness as tie-break. The result is sorted by frame order.
+    """
+    if not detections:
+        return []
+    w, h = image_size
+    sharp = np.array([d.sharpness for d in detections])
+    keep = np.flatnonzero(sharp >= min_relative_sharpness * np.median(sharp))
+    threshold = duplicate_px if duplicate_px is not None else 0.01 * float(np.hypot(w, h))
+    order = keep[np.lexsort((keep, -sharp[keep]))]
+    all_corners = np.stack([d.corners for d in detections]).astype(np.float64)
+    unique: list[int] = []
+    for i in order:
+        distance = np.linalg.norm(all_corners[unique] - all_corners[i], axis=2).mean(axis=1)
+        if not np.any(distance < threshold):
+            unique.append(int(i))
+    if len(unique) <= max_views:
+        return sorted(unique)
+    gx, gy = grid
+    cells = []
+    for i in unique:
+        c = detections[i].corners
+        ix = np.clip((c[:, 0] / w * gx).astype(int), 0, gx - 1)
+        iy = np.clip((c[:, 1] / h * gy).astype(int), 0, gy - 1)
+        cells.append(set((iy * gx + ix).tolist()))
+    if board is None:
+        normals = np.tile([0.0, 0.0, 1.0], (len(unique), 1))
+    else:
+        normals = np.array([board_normal_from_corners(board, detections[i].corners, image_size) for i in unique])
+    sharp_u = sharp[unique] / sharp[unique].max()
+    chosen = [0]
+    covered = set(cells[0])
+    min_angle = np.arccos(np.clip(normals @ normals[0], -1, 1))
+    while len(chosen) < max_views:
+        best, best_score = -1, -np.inf
+        for k in range(len(unique)):
+            if k in chosen:
+                continue
+            score = len(cells[k] - covered) / (gx * gy) + min(min_angle[k] / np.deg2rad(20.0), 1.0) + 1e-3 * sharp_u[k]
+            if score > best_score:
+                best, best_score = k, score
+        chosen.append(best)
+        covered |= cells[best]
+        min_angle = np.minimum(min_angle, np.arccos(np.clip(normals @ normals[best], -1, 1)))
+    return sorted(unique[k] for k in chosen)

@@ -1,0 +1,523 @@
+"""``endo build-dataset``: a session's videos and tracker logs into anchored, undistorted HDF5 shards + manifest.json.
+
+Per sequence (DESIGN.md, "Dataset on disk"):
+
+1. decode frames with their capture-clock times (the sidecar ``frame,time`` CSV when the manifest names one, else
+   container times);
+2. tracker time = capture time + ``time_offset_s`` (handeye.json); marker poses are interpolated at those times
+   within contiguous OK segments only (``endocal.sync.interpolate_poses``: never across gaps, never extrapolated),
+   relative to the reference tool when the entry names one;
+3. ``T_tracker_camera = T_tracker_marker @ T_marker_camera``, anchored to the first valid frame:
+   ``T_anchor_camera(t) = inv(T_tracker_camera(t0)) @ T_tracker_camera(t)``; frames without a pose keep
+   ``valid=False`` and a NaN pose;
+4. each frame is undistorted straight to the S x S output with maps computed once per camera
+   (``endocal.camera.undistort_maps``), masked to the field of view and stored RGB; texture and brightness
+   (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask.
+
+Bad input policy: every problem of the session (missing files, unknown tools, no tracking overlap, empty split,
+camera size mismatch) is collected before anything is built and reported in one EndoError. By default the whole
+build is refused; with ``skip_bad`` broken sequences are left out (and listed) while the rest is built, unless a
+split would end up empty. Finished shards are never touched by a refused build.
+
+Resumable: a shard stores the SHA-256 of its inputs (video, frame times, tracker log, camera.json, handeye.json)
+and of the build config; a shard whose key matches is kept. manifest.json is written last.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import threading
+import time as time_mod
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from endocal.artifacts import header, read_json, sha256_file, write_json
+from endocal.camera import CameraModel, UndistortMaps, undistort_maps
+from endocal.dataset.manifest import SPLITS, SequenceEntry, Session, format_problems, load_session
+from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_arrays, read_shard_attrs, window_starts
+from endocal.dataset.stats import dataset_stats
+from endocal.errors import EndoError
+from endocal.geometry import anchor
+
+DATASET_SCHEMA = "endo.dataset"
+DATASET_SCHEMA_VERSION = 1
+HANDEYE_SCHEMA = "endo.handeye"
+COMPRESSIONS = (None, "lzf", "gzip")
+SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
+
+# (sequence id, frames done, frames total); total is a hint when the video has no frame-times file.
+ProgressFn = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Options of one build. ``size``, ``max_gap_s`` and ``compression`` shape the shards; ``horizon`` the stats."""
+
+    size: int = 160
+    horizon: int = 8
+    max_gap_s: float = 0.05
+    workers: int = 1
+    force: bool = False
+    skip_bad: bool = False
+    compression: str | None = None
+
+    def shard_key_config(self) -> dict[str, Any]:
+        """The part of the config a shard's content depends on (its change forces a rebuild)."""
+        return {"size": self.size, "max_gap_s": self.max_gap_s, "compression": self.compression,
+                "shard_schema_version": SHARD_SCHEMA_VERSION}
+
+
+@dataclass(frozen=True)
+class HandEye:
+    """What build-dataset uses of handeye.json."""
+
+    T_marker_camera: np.ndarray
+    time_offset_s: float
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> HandEye:
+        doc = read_json(path, HANDEYE_SCHEMA, 1)
+        try:
+            T = np.asarray(doc["T_marker_camera"], dtype=np.float64)
+            offset = float(doc.get("time_offset_s", 0.0))
+        except (KeyError, TypeError, ValueError):
+            raise EndoError(f"{path} lacks a 4x4 T_marker_camera; rerun endo calib handeye") from None
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise EndoError(f"{path}: T_marker_camera must be a finite 4x4 matrix; rerun endo calib handeye")
+        return cls(T, offset)
+
+
+@dataclass
+class SequenceSummary:
+    """What happened to one sequence: built or kept (unchanged inputs), and its counts."""
+
+    sequence: str
+    specimen: str
+    split: str
+    status: str  # "built" | "kept"
+    frames: int
+    valid: int
+    windows: int
+    seconds: float = 0.0
+
+
+@dataclass
+class BuildResult:
+    """The manifest written, one summary per sequence, and the broken entries left out (with ``skip_bad``)."""
+
+    manifest: Path
+    sequences: list[SequenceSummary]
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+# ---- per-sequence computation (arrays in, arrays out) -----------------------------------------------------------
+
+
+def camera_poses(T_tracker_marker: np.ndarray, valid: np.ndarray, T_marker_camera: np.ndarray) -> np.ndarray:
+    """Anchored camera poses ``T_anchor_camera`` (N, 4, 4) from interpolated marker poses; NaN where not valid.
+
+    ``T_tracker_camera = T_tracker_marker @ T_marker_camera`` (eye-in-hand), anchored to the first valid frame.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    out = np.full((len(valid), 4, 4), np.nan)
+    if valid.any():
+        T_tracker_camera = np.asarray(T_tracker_marker, dtype=np.float64)[valid] @ T_marker_camera
+        out[valid] = anchor(T_tracker_camera, 0)
+    return out
+
+
+@dataclass(frozen=True)
+class FrameProcessor:
+    """Undistort, mask and score one frame with remap tables computed once per camera.
+
+    The tables are ``endocal.camera.undistort_maps``'s, with the pixels outside the FOV mask pointed outside the
+    source image (so the remap itself writes 0 there: no per-frame masking pass) and converted once to OpenCV's
+    fixed-point form (1/32 px), which remaps about twice as fast as float tables.
+    """
+
+    map1: np.ndarray
+    map2: np.ndarray
+    mask: np.ndarray
+
+    @classmethod
+    def from_maps(cls, maps: UndistortMaps) -> FrameProcessor:
+        import cv2
+
+        map_x = np.where(maps.mask, maps.map_x, -16.0).astype(np.float32)
+        map_y = np.where(maps.mask, maps.map_y, -16.0).astype(np.float32)
+        map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+        return cls(map1, map2, maps.mask.copy())
+
+    def __call__(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """The undistorted, masked RGB image and its texture and brightness (``endocal.scores`` over the mask)."""
+        import cv2
+
+        from endocal.scores import brightness_score, texture_score
+
+        undistorted = cv2.remap(frame_bgr, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        # Grey as endocal.scores defines it (BT.601 on BGR), computed once for both scores.
+        gray = undistorted.astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
+        return (cv2.cvtColor(undistorted, cv2.COLOR_BGR2RGB), texture_score(gray, self.mask),
+                brightness_score(gray, self.mask))
+
+
+def _prefetched(frames: Iterator[Any], depth: int = 32) -> Iterator[Any]:
+    """Iterate ``frames`` from a background thread (OpenCV decodes without the GIL), so decoding one frame
+    overlaps processing and writing the previous ones."""
+    items: queue_mod.Queue = queue_mod.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def produce() -> None:
+        try:
+            for item in frames:
+                while not stop.is_set():
+                    try:
+                        items.put(item, timeout=0.1)
+                        break
+                    except queue_mod.Full:
+                        continue
+                if stop.is_set():
+                    return
+            items.put(end)
+        except BaseException as err:  # handed to the consumer, which re-raises it
+            items.put(err)
+
+    thread = threading.Thread(target=produce, daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = items.get()
+            if item is end:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+def _tracker_stream(entry: SequenceEntry) -> Any:
+    from endocal.tracking import read_tracker
+
+    streams = read_tracker(entry.tracker, tool=entry.tool, reference_tool=entry.reference_tool)
+    return next(iter(streams.values()))
+
+
+def _interpolate(stream: Any, tracker_times: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    from endocal.sync import interpolate_poses
+
+    T_tracker_marker, valid = interpolate_poses(stream, tracker_times, max_gap_s=max_gap_s)
+    return np.asarray(T_tracker_marker, dtype=np.float64), np.asarray(valid, dtype=bool)
+
+
+@dataclass(frozen=True)
+class _Job:
+    entry: SequenceEntry
+    split: str
+    shard: Path
+    processor: FrameProcessor
+    handeye: HandEye
+    config: BuildConfig
+    attrs: dict[str, Any]
+
+
+def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
+    """Decode, pose and write one sequence's shard (atomically)."""
+    from endocal.video import VideoReader
+
+    start = time_mod.perf_counter()
+    entry, size = job.entry, job.config.size
+    stream = _tracker_stream(entry)
+    reader = VideoReader(entry.video, entry.frame_times)
+    total = _frame_count_hint(entry)
+    times, textures, brightness = [], [], []
+    report(0, total)
+    with ShardWriter(job.shard, size, compression=job.config.compression) as writer:
+        for index, time_s, frame in _prefetched(iter(reader)):
+            rgb, texture, bright = job.processor(frame)
+            writer.append(rgb)
+            times.append(time_s)
+            textures.append(texture)
+            brightness.append(bright)
+            if index % 16 == 15:
+                report(index + 1, total)
+        time_arr = np.asarray(times, dtype=np.float64)
+        T_tracker_marker, valid = _interpolate(stream, time_arr + job.handeye.time_offset_s, job.config.max_gap_s)
+        pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
+        anchor_index = int(np.argmax(valid)) if valid.any() else -1
+        fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else reader.fps
+        attrs = dict(job.attrs, fps=fps, anchor_index=anchor_index, valid_frames=int(valid.sum()))
+        writer.finish(job.processor.mask, time_arr, pose, valid, np.asarray(textures), np.asarray(brightness), attrs)
+    report(len(times), len(times))
+    return SequenceSummary(entry.id, entry.specimen, job.split, "built", len(times), int(valid.sum()),
+                           int(len(window_starts(valid, job.config.horizon))), time_mod.perf_counter() - start)
+
+
+def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
+    """Process-pool entry point: each worker opens its own files and reports progress through a queue."""
+    return _build_sequence(job, lambda done, total: progress_queue.put((job.entry.id, done, total)))
+
+
+# ---- checks: every problem of the session in one pass -----------------------------------------------------------
+
+
+def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None,
+                   max_gap_s: float) -> list[str]:
+    """Problems of one sequence that need its files: video opens at the camera's size, tracker log readable with the
+    tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video)."""
+    from endocal.video import VideoReader
+
+    problems: list[str] = []
+    reader = None
+    try:
+        reader = VideoReader(entry.video, entry.frame_times)
+    except EndoError as err:
+        problems.append(str(err))
+    if reader is not None and camera is not None and reader.size != camera.image_size:
+        problems.append(f"video is {reader.size[0]}x{reader.size[1]} but camera.json is for "
+                        f"{camera.width}x{camera.height}; calibrate this endoscope/resolution")
+    stream = None
+    try:
+        stream = _tracker_stream(entry)
+    except EndoError as err:
+        problems.append(str(err))
+    if reader is not None and stream is not None and handeye is not None:
+        if entry.frame_times is not None:
+            from endocal.video import read_frame_times
+
+            capture_times = read_frame_times(entry.frame_times)[1]
+        else:
+            # Container times start at 0; without decoding, the frame-count hint and fps bound them.
+            n = max(reader.frame_count_hint, 1)
+            capture_times = np.arange(n) / (reader.fps if reader.fps > 0 else 30.0)
+        tracker_times = capture_times + handeye.time_offset_s
+        _, valid = _interpolate(stream, tracker_times, max_gap_s)
+        if not valid.any():
+            span = (f"{stream.times[0]:.3f}..{stream.times[-1]:.3f} s" if len(stream) else "empty")
+            problems.append(f"no tracking overlap: frames at tracker time {tracker_times[0]:.3f}.."
+                            f"{tracker_times[-1]:.3f} s, log covers {span}; check the frame times and time offset")
+    return problems
+
+
+def _frame_count_hint(entry: SequenceEntry) -> int:
+    """Frames in a sequence: the sidecar's row count, else the container's (over-reporting) frame count."""
+    from endocal.video import VideoReader, read_frame_times
+
+    if entry.frame_times is not None:
+        return len(read_frame_times(entry.frame_times)[0])
+    return max(VideoReader(entry.video).frame_count_hint, 1)
+
+
+def _shard_path(out_dir: Path, entry: SequenceEntry) -> Path:
+    return out_dir / "shards" / entry.specimen / f"{entry.id}.h5"
+
+
+def _input_hashes(entry: SequenceEntry, camera_path: Path, handeye_path: Path) -> dict[str, str]:
+    hashes = {"video": sha256_file(entry.video), "tracker": sha256_file(entry.tracker),
+              "camera": sha256_file(camera_path), "handeye": sha256_file(handeye_path)}
+    if entry.frame_times is not None:
+        hashes["frame_times"] = sha256_file(entry.frame_times)
+    return hashes
+
+
+def _build_key(hashes: dict[str, str], entry: SequenceEntry, config: BuildConfig) -> str:
+    described = {k: v for k, v in entry.to_dict().items() if k not in ("video", "tracker", "frame_times")}
+    text = json.dumps({"inputs": hashes, "entry": described, "config": config.shard_key_config()}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _shard_is_current(path: Path, key: str) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        return read_shard_attrs(path).get("build_key") == key
+    except EndoError:
+        return False
+
+
+def _prepare_out_dir(out_dir: Path, force: bool) -> None:
+    """Refuse to write into a folder that holds something other than an endo dataset (unless ``force``)."""
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise EndoError(f"{out_dir} exists and is not a folder; choose another --out")
+    manifest = out_dir / "manifest.json"
+    if manifest.is_file():
+        read_json(manifest, DATASET_SCHEMA)
+        return
+    others = [p.name for p in out_dir.iterdir() if p.name != "shards"]
+    if others and not force:
+        raise EndoError(f"{out_dir} is not empty and holds no endo dataset ({', '.join(sorted(others)[:3])}...); "
+                        "choose an empty --out or pass --force")
+
+
+def _remove_stale_temporaries(out_dir: Path) -> None:
+    """Delete shard temporaries (``.<name>.h5.*.part``) a killed build left behind."""
+    shards = out_dir / "shards"
+    if shards.is_dir():
+        for tmp in shards.glob("*/.*.h5.*.part"):
+            tmp.unlink()
+
+
+def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tuple[list[SequenceSummary],
+                                                                                    list[tuple[str, str]]]:
+    """Build every job (in this process for one worker, else in a process pool); collect failures, never stop."""
+    done: list[SequenceSummary] = []
+    failed: list[tuple[str, str]] = []
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            report = (lambda d, t, sid=job.entry.id: progress(sid, d, t)) if progress else (lambda d, t: None)
+            try:
+                done.append(_build_sequence(job, report))
+            except EndoError as err:
+                failed.append((job.entry.id, str(err)))
+        return done, failed
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        progress_queue = manager.Queue()
+        futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
+        pending = set(futures)
+        while pending:
+            finished, pending = cf.wait(pending, timeout=0.1)
+            while True:
+                try:
+                    sid, d, t = progress_queue.get_nowait()
+                except queue_mod.Empty:
+                    break
+                if progress:
+                    progress(sid, d, t)
+            for future in finished:
+                try:
+                    done.append(future.result())
+                except EndoError as err:
+                    failed.append((futures[future].entry.id, str(err)))
+    return done, failed
+
+
+def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLike, handeye_path: str | os.PathLike,
+                  out_dir: str | os.PathLike, config: BuildConfig | None = None,
+                  progress: ProgressFn | None = None) -> BuildResult:
+    """Build (or finish, or update) the dataset in ``out_dir`` from a session; returns what was done.
+
+    See the module docstring for the per-frame computation, the bad-input policy and resumability.
+    """
+    config = config or BuildConfig()
+    if config.size < 8 or config.horizon < 1 or config.max_gap_s <= 0:
+        raise EndoError("--size must be >= 8, --horizon >= 1 and the gap threshold > 0")
+    if config.compression not in COMPRESSIONS:
+        raise EndoError(f"unknown compression {config.compression!r}; use none, lzf or gzip")
+    start = time_mod.perf_counter()
+    camera_path, handeye_path, out_dir = Path(camera_path), Path(handeye_path), Path(out_dir)
+    session = load_session(session_path, strict=False)
+    global_problems: list[tuple[str, str]] = [p for p in session.problems if not p[0]]
+    entry_problems: list[tuple[str, str]] = [p for p in session.problems if p[0]]
+    camera = handeye = None
+    try:
+        camera = CameraModel.load(camera_path)
+    except EndoError as err:
+        global_problems.append(("", f"camera: {err}"))
+    try:
+        handeye = HandEye.load(handeye_path)
+    except EndoError as err:
+        global_problems.append(("", f"hand-eye: {err}"))
+    good: list[SequenceEntry] = []
+    for entry in session.sequences:
+        problems = check_sequence(entry, camera, handeye, config.max_gap_s)
+        entry_problems += [(entry.id, p) for p in problems]
+        if not problems:
+            good.append(entry)
+    if global_problems or (entry_problems and not config.skip_bad):
+        raise EndoError(format_problems(session.path, global_problems + entry_problems))
+    usable = Session(session.path, session.name, session.split, good, session.calibration)
+    empty = [name for name in SPLITS if not usable.sequences_in(name)]
+    if empty:
+        raise EndoError(format_problems(session.path, entry_problems + [
+            ("", f"split {name!r} has no usable sequence left") for name in empty]))
+    assert camera is not None and handeye is not None
+
+    _prepare_out_dir(out_dir, config.force)
+    _remove_stale_temporaries(out_dir)
+    processor = FrameProcessor.from_maps(undistort_maps(camera, config.size))
+    jobs, kept = [], []
+    for entry in good:
+        shard = _shard_path(out_dir, entry)
+        hashes = _input_hashes(entry, camera_path, handeye_path)
+        key = _build_key(hashes, entry, config)
+        split = usable.split_of(entry.specimen) or ""
+        if not config.force and _shard_is_current(shard, key):
+            kept.append((entry, split, shard))
+            continue
+        attrs = {"sequence": entry.id, "specimen": entry.specimen, "split": split, "side": entry.side,
+                 "phase": entry.phase, "tool": entry.tool, "reference_tool": entry.reference_tool or "",
+                 "size": config.size, "time_offset_s": handeye.time_offset_s, "max_gap_s": config.max_gap_s,
+                 "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
+        jobs.append(_Job(entry, split, shard, processor, handeye, config, attrs))
+    if progress:
+        for job in jobs:
+            progress(job.entry.id, 0, _frame_count_hint(job.entry))
+    summaries, failed = _run_jobs(jobs, config.workers, progress)
+    if failed:
+        raise EndoError(format_problems(session.path, failed, what="build of session"))
+    for entry, split, shard in kept:
+        valid = read_shard_arrays(shard, ("valid",))["valid"]
+        summaries.append(SequenceSummary(entry.id, entry.specimen, split, "kept", len(valid), int(valid.sum()),
+                                         int(len(window_starts(valid, config.horizon)))))
+        if progress:
+            progress(entry.id, len(valid), len(valid))
+    order = {e.id: i for i, e in enumerate(good)}
+    summaries.sort(key=lambda s: order[s.sequence])
+    manifest = write_manifest(out_dir, usable, camera_path, handeye_path, camera, handeye, config, session_path)
+    return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start)
+
+
+def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_path: Path, camera: CameraModel,
+                   handeye: HandEye, config: BuildConfig, session_path: str | os.PathLike) -> Path:
+    """Write manifest.json (atomically, last): header, splits, horizon, train-only stats, shards, camera, hand-eye.
+
+    Stats are computed from the shards as written (read back), exactly as ``validate_dataset`` recomputes them.
+    """
+    shards, train = [], []
+    for entry in session.sequences:
+        path = _shard_path(out_dir, entry)
+        arrays = read_shard_arrays(path)
+        valid = arrays["valid"]
+        split = session.split_of(entry.specimen)
+        if split == "train":
+            train.append((arrays["pose"], arrays["pose6d"], valid))
+        shards.append({"path": path.relative_to(out_dir).as_posix(), "sequence": entry.id,
+                       "specimen": entry.specimen, "split": split, "side": entry.side, "phase": entry.phase,
+                       "frames": len(valid), "valid_frames": int(valid.sum()),
+                       "windows": int(len(window_starts(valid, config.horizon))), "sha256": sha256_file(path)})
+    stats = dataset_stats(train, config.horizon)
+    if stats["state"]["count"] == 0:
+        raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "
+                        "lower --horizon or check the tracking of the train sequences")
+    cfg = {k: v for k, v in asdict(config).items() if k not in ("workers", "force", "skip_bad")}
+    doc = header(DATASET_SCHEMA, DATASET_SCHEMA_VERSION, cfg,
+                 {"session": session_path, "camera": camera_path, "handeye": handeye_path})
+    doc.update({
+        "name": session.name,
+        "splits": {name: [e.id for e in session.sequences_in(name)] for name in SPLITS},
+        "specimen_split": session.split,
+        "horizon": config.horizon,
+        "size": config.size,
+        "stats": stats,
+        "shards": shards,
+        "camera": camera.to_dict(),
+        "handeye": {"T_marker_camera": handeye.T_marker_camera.tolist(), "time_offset_s": handeye.time_offset_s,
+                    "path": str(handeye_path), "sha256": sha256_file(handeye_path)},
+        "scores": SCORES_NOTE,
+    })
+    return write_json(out_dir / "manifest.json", doc)

@@ -1,0 +1,94 @@
+"""``endo dataset info``: per-split summary of a built dataset, and an optional contact sheet of its frames."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from endocal.dataset.manifest import SPLITS
+from endocal.dataset.shard import read_shard_arrays, window_starts
+from endocal.dataset.validate import load_manifest
+
+
+@dataclass
+class SplitInfo:
+    """Counts and score ranges of one split (texture and brightness over its valid frames)."""
+
+    split: str
+    sequences: int
+    frames: int
+    valid_frames: int
+    windows: int
+    texture_range: tuple[float, float]
+    brightness_range: tuple[float, float]
+
+    @property
+    def valid_percent(self) -> float:
+        return 100.0 * self.valid_frames / self.frames if self.frames else 0.0
+
+
+def _range(values: list[np.ndarray]) -> tuple[float, float]:
+    joined = np.concatenate(values) if values else np.zeros(0)
+    joined = joined[np.isfinite(joined)]
+    return (float(joined.min()), float(joined.max())) if joined.size else (float("nan"), float("nan"))
+
+
+def dataset_info(dataset_dir: str | os.PathLike) -> list[SplitInfo]:
+    """One ``SplitInfo`` per split (train, val, test) from the manifest and the shards' per-frame arrays."""
+    root = Path(dataset_dir)
+    doc = load_manifest(root)
+    horizon = int(doc["horizon"])
+    by_sequence = {item["sequence"]: item for item in doc["shards"]}
+    out = []
+    for name in SPLITS:
+        frames = valid_frames = windows = 0
+        textures, brightness = [], []
+        for seq in doc["splits"].get(name, []):
+            arrays = read_shard_arrays(root / by_sequence[seq]["path"], ("valid", "texture", "brightness"))
+            valid = arrays["valid"]
+            frames += len(valid)
+            valid_frames += int(valid.sum())
+            windows += int(len(window_starts(valid, horizon)))
+            textures.append(arrays["texture"][valid])
+            brightness.append(arrays["brightness"][valid])
+        out.append(SplitInfo(name, len(doc["splits"].get(name, [])), frames, valid_frames, windows,
+                             _range(textures), _range(brightness)))
+    return out
+
+
+def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_sequence: int = 6) -> Path:
+    """Write a PNG grid: one row per sequence, ``per_sequence`` evenly spaced frames (invalid frames tinted red)."""
+    import cv2
+    import h5py
+
+    from endocal.artifacts import atomic_path
+
+    root = Path(dataset_dir)
+    doc = load_manifest(root)
+    rows = []
+    for item in doc["shards"]:
+        with h5py.File(root / item["path"], "r") as f:
+            n = f["images"].shape[0]
+            picks = np.unique(np.linspace(0, n - 1, per_sequence).round().astype(int))
+            valid = f["valid"][()]
+            tiles = []
+            for i in picks:
+                tile = f["images"][i][..., ::-1].copy()
+                if not valid[i]:
+                    tile[..., 2] = np.maximum(tile[..., 2], 160)
+                tiles.append(tile)
+            tiles += [np.zeros_like(tiles[0])] * (per_sequence - len(tiles))
+        row = np.concatenate(tiles, axis=1)
+        label = np.zeros((20, row.shape[1], 3), np.uint8)
+        cv2.putText(label, f"{item['sequence']} ({item.get('split', '')})", (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+        rows.append(np.concatenate([label, row], axis=0))
+    sheet = np.concatenate(rows, axis=0)
+    png = Path(png)
+    with atomic_path(png) as tmp:
+        _, data = cv2.imencode(".png", sheet)
+        tmp.write_bytes(data.tobytes())
+    return png

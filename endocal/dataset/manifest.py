@@ -1,0 +1,184 @@
+"""The session manifest ``session.toml`` (docs/artifacts.md, "Session"): parsing and per-entry validation.
+
+Every problem found is collected, not raised one at a time, so a user fixes a broken manifest in one pass.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from endocal.errors import EndoError
+
+SESSION_SCHEMA_VERSION = 1
+SPLITS = ("train", "val", "test")
+SIDES = ("left", "right")
+PHASES = ("pre", "intra", "post")
+
+
+@dataclass(frozen=True)
+class SequenceEntry:
+    """One ``[[sequence]]`` of a session: paths are absolute (resolved against the TOML's folder)."""
+
+    id: str
+    specimen: str
+    video: Path
+    tracker: Path
+    tool: str
+    frame_times: Path | None = None
+    reference_tool: str | None = None
+    side: str = ""
+    phase: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "specimen": self.specimen, "video": str(self.video), "tracker": str(self.tracker),
+                "tool": self.tool, "frame_times": None if self.frame_times is None else str(self.frame_times),
+                "reference_tool": self.reference_tool, "side": self.side, "phase": self.phase}
+
+
+@dataclass
+class Session:
+    """A parsed session: name, specimen split, sequences, the raw calibration table, and every problem found.
+
+    ``problems`` holds ``(sequence id or "", message)`` pairs; an entry named there is broken and is not in
+    ``sequences``.
+    """
+
+    path: Path
+    name: str
+    split: dict[str, list[str]]
+    sequences: list[SequenceEntry]
+    calibration: dict[str, Any] = field(default_factory=dict)
+    problems: list[tuple[str, str]] = field(default_factory=list)
+
+    def split_of(self, specimen: str) -> str | None:
+        """The split ("train" | "val" | "test") a specimen belongs to, or None."""
+        for name, specimens in self.split.items():
+            if specimen in specimens:
+                return name
+        return None
+
+    def sequences_in(self, split: str) -> list[SequenceEntry]:
+        """The (valid) sequences whose specimen is in ``split``, in manifest order."""
+        return [s for s in self.sequences if self.split_of(s.specimen) == split]
+
+    def raise_problems(self, what: str = "session") -> None:
+        """Raise one EndoError listing every problem (one per line), if there are any."""
+        if self.problems:
+            raise EndoError(format_problems(self.path, self.problems, what))
+
+
+def format_problems(path: Path | str, problems: list[tuple[str, str]], what: str = "session") -> str:
+    """The message of the one EndoError that reports all problems of a session, one per line."""
+    lines = [f"{what} {path}: {len(problems)} problem(s); fix them (or pass --skip-bad to leave broken sequences out):"]
+    lines += [f"  - {seq + ': ' if seq else ''}{msg}" for seq, msg in problems]
+    return "\n".join(lines)
+
+
+def _str(entry: dict[str, Any], key: str, problems: list[str], required: bool = True) -> str:
+    value = entry.get(key, "")
+    if not isinstance(value, str):
+        problems.append(f"'{key}' must be a string, got {value!r}")
+        return ""
+    if required and not value.strip():
+        problems.append(f"'{key}' is missing")
+    return value.strip()
+
+
+def _file(root: Path, rel: str, key: str, problems: list[str]) -> Path:
+    path = (root / rel).resolve() if rel else root
+    if rel and not path.is_file():
+        problems.append(f"{key} {path} does not exist")
+    return path
+
+
+def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
+    """Parse and check a ``session.toml``: every sequence entry, the split, and that the files named exist.
+
+    With ``strict`` a session with any problem raises one EndoError listing them all; otherwise the problems are
+    returned in ``Session.problems`` and broken entries are left out of ``Session.sequences``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"session manifest {path} does not exist; write one (docs/artifacts.md) or run endo simulate")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise EndoError(f"{path} is not valid TOML ({err}); fix the syntax") from None
+    version = doc.get("schema_version", SESSION_SCHEMA_VERSION)
+    if not isinstance(version, int) or version > SESSION_SCHEMA_VERSION:
+        raise EndoError(f"{path} has schema_version {version!r}; this endo reads up to {SESSION_SCHEMA_VERSION}")
+    root = path.parent.resolve()
+    problems: list[tuple[str, str]] = []
+
+    raw_split = doc.get("split", {})
+    split: dict[str, list[str]] = {}
+    for name in SPLITS:
+        specimens = raw_split.get(name, []) if isinstance(raw_split, dict) else []
+        if not isinstance(specimens, list) or not all(isinstance(s, str) for s in specimens):
+            problems.append(("", f"[split] {name} must be a list of specimen names"))
+            specimens = []
+        split[name] = list(specimens)
+    for name in raw_split if isinstance(raw_split, dict) else []:
+        if name not in SPLITS:
+            problems.append(("", f"[split] has an unknown split {name!r}; use {', '.join(SPLITS)}"))
+    owner: dict[str, str] = {}
+    for name in SPLITS:
+        for specimen in split[name]:
+            if specimen in owner:
+                problems.append(("", f"specimen {specimen!r} is in both split {owner[specimen]} and {name}"))
+            owner.setdefault(specimen, name)
+
+    raw_sequences = doc.get("sequence", [])
+    if not isinstance(raw_sequences, list) or not raw_sequences:
+        problems.append(("", "no [[sequence]] entries; add one per recorded video"))
+        raw_sequences = []
+    sequences: list[SequenceEntry] = []
+    seen: set[str] = set()
+    for number, entry in enumerate(raw_sequences, start=1):
+        errs: list[str] = []
+        seq_id = entry.get("id") if isinstance(entry, dict) else None
+        label = seq_id if isinstance(seq_id, str) and seq_id.strip() else f"[[sequence]] #{number}"
+        if not isinstance(entry, dict):
+            problems.append((label, "is not a table"))
+            continue
+        seq_id = _str(entry, "id", errs)
+        if seq_id in seen:
+            errs.append("id is used by another sequence; ids must be unique")
+        seen.add(seq_id)
+        specimen = _str(entry, "specimen", errs)
+        if specimen and specimen not in owner:
+            errs.append(f"specimen {specimen!r} is in no split; add it to [split] train, val or test")
+        video = _file(root, _str(entry, "video", errs), "video", errs)
+        tracker = _file(root, _str(entry, "tracker", errs), "tracker log", errs)
+        frame_times_rel = _str(entry, "frame_times", errs, required=False)
+        frame_times = _file(root, frame_times_rel, "frame times", errs) if frame_times_rel else None
+        tool = _str(entry, "tool", errs)
+        reference_tool = _str(entry, "reference_tool", errs, required=False) or None
+        side = _str(entry, "side", errs, required=False)
+        if side and side not in SIDES:
+            errs.append(f"side {side!r} is not one of {', '.join(SIDES)}")
+        phase = _str(entry, "phase", errs, required=False)
+        if phase and phase not in PHASES:
+            errs.append(f"phase {phase!r} is not one of {', '.join(PHASES)}")
+        if errs:
+            problems += [(label, e) for e in errs]
+            continue
+        sequences.append(SequenceEntry(seq_id, specimen, video, tracker, tool, frame_times, reference_tool, side,
+                                       phase))
+
+    # A split is empty when no entry at all names one of its specimens (broken entries still count here: their
+    # own problems are reported above).
+    named = {e.get("specimen") for e in raw_sequences if isinstance(e, dict)}
+    for name in SPLITS:
+        if not any(s in named for s in split[name]):
+            problems.append(("", f"split {name!r} has no sequences; list a specimen that has recordings"))
+
+    session = Session(path=path, name=str(doc.get("name", path.stem)), split=split, sequences=sequences,
+                      calibration=dict(doc.get("calibration", {})), problems=problems)
+    if strict:
+        session.raise_problems()
+    return session

@@ -1,0 +1,132 @@
+"""``endo dataset validate``: check a built dataset against its manifest (schema, shapes, hashes, stats, anchors)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from endocal.artifacts import read_json, sha256_file
+from endocal.dataset.build import DATASET_SCHEMA, DATASET_SCHEMA_VERSION
+from endocal.dataset.manifest import SPLITS
+from endocal.dataset.shard import pose6d_of, read_shard_arrays, window_starts
+from endocal.dataset.stats import dataset_stats, stats_equal
+from endocal.errors import EndoError
+
+REQUIRED_KEYS = ("splits", "horizon", "stats", "shards", "camera", "handeye")
+PER_FRAME = ("time", "pose", "pose6d", "valid", "texture", "brightness")
+
+
+@dataclass
+class ValidationReport:
+    """Per-check outcome: ``checks`` maps a check's name to the number of items it passed; ``problems`` lists
+    failures (empty when the dataset is valid)."""
+
+    path: Path
+    checks: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def passed(self, name: str) -> None:
+        self.checks[name] = self.checks.get(name, 0) + 1
+
+
+def load_manifest(dataset_dir: str | os.PathLike) -> dict[str, Any]:
+    """Read ``manifest.json`` of a dataset folder (schema ``endo.dataset``) and check its top-level keys."""
+    path = Path(dataset_dir) / "manifest.json"
+    if not path.is_file():
+        raise EndoError(f"{dataset_dir} has no manifest.json; build it with endo build-dataset")
+    doc = read_json(path, DATASET_SCHEMA, DATASET_SCHEMA_VERSION)
+    missing = [k for k in REQUIRED_KEYS if k not in doc]
+    if missing:
+        raise EndoError(f"{path} lacks {', '.join(missing)}; rebuild the dataset with endo build-dataset")
+    return doc
+
+
+def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], size: int, horizon: int
+                 ) -> dict[str, np.ndarray] | None:
+    import h5py
+
+    path = root / item["path"]
+    name = item.get("sequence", item["path"])
+    if not path.is_file():
+        report.problems.append(f"{name}: shard {path} is missing")
+        return None
+    if sha256_file(path) != item.get("sha256"):
+        report.problems.append(f"{name}: SHA-256 of {path} differs from the manifest (changed after the build)")
+    else:
+        report.passed("hash")
+    with h5py.File(path, "r") as f:
+        absent = [k for k in ("images", "mask", *PER_FRAME) if k not in f]
+        if absent:
+            report.problems.append(f"{name}: shard lacks {', '.join(absent)}")
+            return None
+        n = f["time"].shape[0]
+        expected = {"images": ((n, size, size, 3), np.uint8), "mask": ((size, size), np.bool_),
+                    "time": ((n,), np.float64), "pose": ((n, 4, 4), np.float64), "pose6d": ((n, 6), np.float32),
+                    "valid": ((n,), np.bool_), "texture": ((n,), np.float32), "brightness": ((n,), np.float32)}
+        bad = [f"{k} {f[k].shape} {f[k].dtype} (expected {shape} {np.dtype(dtype)})"
+               for k, (shape, dtype) in expected.items() if f[k].shape != shape or f[k].dtype != dtype]
+        if bad:
+            report.problems.append(f"{name}: " + "; ".join(bad))
+            return None
+    report.passed("shape")
+    arrays = read_shard_arrays(path, PER_FRAME)
+    valid, pose = arrays["valid"], arrays["pose"]
+    if n != item.get("frames"):
+        report.problems.append(f"{name}: {n} frames in the shard, {item.get('frames')} in the manifest")
+    if int(len(window_starts(valid, horizon))) != item.get("windows", -1):
+        report.problems.append(f"{name}: window count differs from the manifest")
+    if np.any(np.isfinite(pose[~valid])) or not np.all(np.isfinite(pose[valid])):
+        report.problems.append(f"{name}: poses must be finite exactly where valid (NaN elsewhere)")
+    elif valid.any():
+        first = int(np.argmax(valid))
+        if np.abs(pose[first] - np.eye(4)).max() > 1e-9:
+            report.problems.append(f"{name}: first valid pose (frame {first}) is not the identity (not anchored)")
+        else:
+            report.passed("anchor")
+        if not np.array_equal(pose6d_of(pose, valid), arrays["pose6d"], equal_nan=True):
+            report.problems.append(f"{name}: pose6d does not match pose")
+    return arrays
+
+
+def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
+    """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame and window counts,
+    NaN exactly at invalid frames, identity at the first valid frame (anchoring), pose6d == 6D(pose), every
+    sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's."""
+    root = Path(dataset_dir)
+    doc = load_manifest(root)
+    report = ValidationReport(root)
+    horizon, size = int(doc["horizon"]), int(doc.get("size", 0))
+    splits = doc["splits"]
+    owner: dict[str, str] = {}
+    for name in SPLITS:
+        if not splits.get(name):
+            report.problems.append(f"split {name!r} is empty")
+        for seq in splits.get(name, []):
+            if seq in owner:
+                report.problems.append(f"sequence {seq} is in split {owner[seq]} and {name}")
+            owner[seq] = name
+    listed = {item.get("sequence") for item in doc["shards"]}
+    for seq in sorted(set(owner) - listed):
+        report.problems.append(f"sequence {seq} is in a split but has no shard")
+    train = []
+    for item in doc["shards"]:
+        if item.get("sequence") not in owner:
+            report.problems.append(f"shard {item.get('path')} belongs to no split")
+        arrays = _check_shard(report, root, item, size, horizon)
+        if arrays is not None and owner.get(item.get("sequence")) == "train":
+            train.append((arrays["pose"], arrays["pose6d"], arrays["valid"]))
+    recomputed = dataset_stats(train, horizon)
+    if stats_equal(recomputed, doc["stats"]):
+        report.passed("stats")
+    else:
+        report.problems.append("stats recomputed from the train shards differ from manifest.json "
+                               "(a non-train sequence leaked in, or a shard changed); rebuild with --force")
+    return report

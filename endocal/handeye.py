@@ -1,0 +1,428 @@
+"""Hand-eye calibration of a tracked endoscope: ``T_marker_camera`` from paired marker and board poses.
+
+Two problem forms (OpenCV 5 ``cv2.calibrateHandEye`` / ``cv2.calibrateRobotWorldHandEye``):
+
+* AX = XB: ``T_base_marker_i @ X @ T_camera_board_i`` is the same board pose for every i, X = ``T_marker_camera``.
+  Tsai & Lenz 1989, Park & Martin 1994, Horaud & Dornaika 1995, Andreff et al. 1999, Daniilidis 1999.
+* AX = ZB: solve X and the board pose Z = ``T_base_board`` together (Shah 2013, Li et al. 2010).
+
+OpenCV's frames map onto ours as gripper2base = ``T_base_marker``, target2cam = ``T_camera_board``, cam2gripper =
+``T_marker_camera``; world2cam = ``T_camera_board``, base2gripper = ``inv(T_base_marker)``, base2world =
+``inv(T_base_board)``, gripper2cam = ``inv(T_marker_camera)``. The base is the tracker, or the board's own marker
+when the board is tracked (then ``T_base_marker = inv(T_tracker_boardmarker) @ T_tracker_marker``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from endocal import geometry
+from endocal.artifacts import header, read_json, write_json
+from endocal.errors import EndoError
+
+HANDEYE_SCHEMA = "endo.handeye"
+HANDEYE_SCHEMA_VERSION = 1
+AXXB_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
+AXZB_METHODS = ("shah", "li")
+METHODS = AXXB_METHODS + AXZB_METHODS
+
+# Motion needed for a determined hand-eye (Tsai & Lenz 1989: at least two motions with non-parallel rotation axes).
+MIN_ROTATION_DEG = 5.0
+MIN_AXIS_SPREAD = 0.1
+DUPLICATE_ROT_DEG = 0.2
+DUPLICATE_TRANS_FRAC = 0.002
+SCREW_FLOOR_DEG = 0.5
+# A method whose X differs from the chosen one by more than this is flagged as disagreeing.
+DISAGREE_ROT_DEG = 1.0
+DISAGREE_TRANS_FRAC = 0.01
+
+MOTION_ADVICE = ("record the board from several viewpoints, tilting the endoscope by 15-30 degrees about at least two "
+                 "different axes (not only spinning about its shaft) and pausing at each pose")
+
+
+@dataclass
+class HandEyeResult:
+    """A hand-eye calibration and the evidence for it (handeye.json, docs/artifacts.md).
+
+    ``T_tracker_board`` is set for a fixed board, ``T_boardmarker_board`` for a tracked board. ``methods`` maps each
+    method run to its agreement with the chosen one (``rot_deg``, ``trans_mm``) and its own residuals; ``flagged``
+    lists dropped pairs with reasons; ``residuals`` holds per-pair rotation (deg) / translation (mm) errors of the
+    predicted board pose in the camera and, when corners were used, reprojection RMS (px).
+    """
+
+    T_marker_camera: np.ndarray
+    T_tracker_board: np.ndarray | None
+    T_boardmarker_board: np.ndarray | None
+    method: str
+    methods: dict[str, dict[str, Any]]
+    inliers: list[int]
+    flagged: list[dict[str, Any]]
+    residuals: dict[str, Any]
+    time_offset_s: float = 0.0
+    time_offset_std_s: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The artifact body (without the header)."""
+        return {
+            "T_marker_camera": self.T_marker_camera,
+            "T_tracker_board": self.T_tracker_board,
+            "T_boardmarker_board": self.T_boardmarker_board,
+            "time_offset_s": float(self.time_offset_s),
+            "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
+            "method": self.method,
+            "methods": self.methods,
+            "inliers": [int(i) for i in self.inliers],
+            "flagged": self.flagged,
+            "residuals": self.residuals,
+            "extra": self.extra,
+        }
+
+    def save(self, path: str | os.PathLike, config: dict[str, Any] | None = None,
+             inputs: dict[str, str | os.PathLike] | None = None, force: bool = True) -> Path:
+        """Write handeye.json atomically (schema ``endo.handeye`` v1)."""
+        doc = header(HANDEYE_SCHEMA, HANDEYE_SCHEMA_VERSION, config, inputs)
+        doc.update(self.to_dict())
+        return write_json(path, doc, force=force)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> HandEyeResult:
+        """Read a handeye.json written by ``save``."""
+        doc = read_json(path, HANDEYE_SCHEMA, HANDEYE_SCHEMA_VERSION)
+
+        def matrix(key: str) -> np.ndarray | None:
+            return None if doc.get(key) is None else np.asarray(doc[key], dtype=np.float64)
+
+        T_marker_camera = matrix("T_marker_camera")
+        if T_marker_camera is None or T_marker_camera.shape != (4, 4) or not geometry.is_rigid(T_marker_camera, 1e-6):
+            raise EndoError(f"{path}: T_marker_camera is missing or not a rigid 4x4; rerun endo calib handeye")
+        std = doc.get("time_offset_std_s")
+        return cls(T_marker_camera, matrix("T_tracker_board"), matrix("T_boardmarker_board"), doc.get("method", ""),
+                   doc.get("methods", {}), list(doc.get("inliers", [])), list(doc.get("flagged", [])),
+                   doc.get("residuals", {}), float(doc.get("time_offset_s", 0.0)),
+                   None if std is None else float(std), doc.get("extra", {}))
+
+
+def _cv_flag(method: str) -> int:
+    import cv2
+
+    flags = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK, "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+             "andreff": cv2.CALIB_HAND_EYE_ANDREFF, "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
+             "shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+    return flags[method]
+
+
+def mean_pose(T: np.ndarray) -> np.ndarray:
+    """Chordal L2 mean rotation (Hartley et al., IJCV 2013) and arithmetic mean translation of ``(N, 4, 4)``."""
+    R = Rotation.from_matrix(T[:, :3, :3]).mean().as_matrix()
+    return geometry.from_rt(R, T[:, :3, 3].mean(0))
+
+
+def solve_method(method: str, T_base_marker: np.ndarray, T_camera_board: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One OpenCV solver: ``(T_marker_camera, T_base_board)``; AX = XB methods get Z as the mean board pose."""
+    import cv2
+
+    if method in AXXB_METHODS:
+        R, t = cv2.calibrateHandEye(list(T_base_marker[:, :3, :3]), list(T_base_marker[:, :3, 3]),
+                                    list(T_camera_board[:, :3, :3]), list(T_camera_board[:, :3, 3]),
+                                    method=_cv_flag(method))
+        T_marker_camera = geometry.from_rt(R, np.ravel(t))
+        T_base_board = mean_pose(T_base_marker @ T_marker_camera @ T_camera_board)
+        return T_marker_camera, T_base_board
+    if method in AXZB_METHODS:
+        T_marker_base = geometry.invert(T_base_marker)
+        R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+            [R.copy() for R in T_camera_board[:, :3, :3]], [t.reshape(3, 1) for t in T_camera_board[:, :3, 3]],
+            [R.copy() for R in T_marker_base[:, :3, :3]], [t.reshape(3, 1) for t in T_marker_base[:, :3, 3]],
+            method=_cv_flag(method))
+        T_board_base = geometry.from_rt(R_b2w, np.ravel(t_b2w))
+        T_camera_marker = geometry.from_rt(R_g2c, np.ravel(t_g2c))
+        return geometry.invert(T_camera_marker), geometry.invert(T_board_base)
+    raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+
+
+def pose_residuals(T_base_marker: np.ndarray, T_camera_board: np.ndarray, T_marker_camera: np.ndarray,
+                   T_base_board: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair: rotation (rad) and translation (mm) error of the predicted board pose in the camera.
+
+    Prediction ``inv(X) @ inv(T_base_marker_i) @ Z`` against the measured ``T_camera_board_i``.
+    """
+    predicted = geometry.invert(T_marker_camera) @ geometry.invert(T_base_marker) @ T_base_board
+    rot = geometry.geodesic_angle(predicted, T_camera_board)
+    trans = np.linalg.norm(predicted[:, :3, 3] - T_camera_board[:, :3, 3], axis=1)
+    return rot, trans
+
+
+def _score(rot: np.ndarray, trans: np.ndarray, depth: float) -> float:
+    """RMS of a unit-free residual: rotation (rad) plus translation over the scene depth (rad-equivalent)."""
+    return float(np.sqrt(np.mean(rot**2 + (trans / depth) ** 2)))
+
+
+def motion_check(T_base_marker: np.ndarray) -> None:
+    """Refuse motion that cannot determine a hand-eye: too little rotation or rotation about one axis only."""
+    rotvecs = geometry.matrix_to_rotvec(geometry.relative(T_base_marker[0], T_base_marker)[:, :3, :3])
+    pairwise = geometry.matrix_to_rotvec(geometry.relative(T_base_marker[:, None], T_base_marker[None])[..., :3, :3])
+    angles = np.linalg.norm(pairwise, axis=-1)
+    if np.degrees(angles.max()) < MIN_ROTATION_DEG:
+        raise EndoError(f"the marker rotates at most {np.degrees(angles.max()):.2f} deg between poses; "
+                        f"hand-eye needs more than {MIN_ROTATION_DEG:.0f} deg: {MOTION_ADVICE}")
+    s = np.linalg.svd(np.concatenate([rotvecs, pairwise.reshape(-1, 3)]), compute_uv=False)
+    if s[1] < MIN_AXIS_SPREAD * s[0]:
+        raise EndoError("every motion rotates about nearly one axis (second axis spread "
+                        f"{s[1] / s[0]:.3f} < {MIN_AXIS_SPREAD}); the hand-eye is not determined: {MOTION_ADVICE}")
+
+
+def find_duplicates(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)`` (j < i kept) whose marker and camera poses both barely differ: they add no motion."""
+    kept: list[int] = []
+    duplicates = []
+    for i in range(T_base_marker.shape[0]):
+        match = None
+        for j in kept:
+            dG = geometry.relative(T_base_marker[j], T_base_marker[i])
+            dC = geometry.relative(T_camera_board[j], T_camera_board[i])
+            small = (np.degrees(geometry.geodesic_angle(dG)) < DUPLICATE_ROT_DEG
+                     and np.degrees(geometry.geodesic_angle(dC)) < DUPLICATE_ROT_DEG
+                     and np.linalg.norm(dC[:3, 3]) < DUPLICATE_TRANS_FRAC * depth)
+            if small:
+                match = j
+                break
+        if match is None:
+            kept.append(i)
+        else:
+            duplicates.append((i, match))
+    return duplicates
+
+
+def screw_scores(T_base_marker: np.ndarray, T_camera_board: np.ndarray) -> np.ndarray:
+    """Per pose: median over the others of |angle(A_ij) - angle(B_ij)| (rad), the screw-angle invariant.
+
+    With A_ij = inv(G_j) G_i and B_ij = C_j inv(C_i), AX = XB implies equal rotation angles whatever X is
+    (Chen 1991), so a pose whose motions disagree with everyone else's is an outlier before any solve.
+    """
+    A = geometry.relative(T_base_marker[None], T_base_marker[:, None])
+    B = T_camera_board[None] @ geometry.invert(T_camera_board)[:, None]
+    mismatch = np.abs(geometry.geodesic_angle(A) - geometry.geodesic_angle(B))
+    n = mismatch.shape[0]
+    off = ~np.eye(n, dtype=bool)
+    return np.array([np.median(mismatch[i, off[i]]) for i in range(n)])
+
+
+def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float, rng: np.random.Generator,
+            n_samples: int = 150) -> np.ndarray:
+    """Least-median-of-squares consensus (Rousseeuw 1984) over random 3-pose Park solves: inlier mask."""
+    n = T_base_marker.shape[0]
+    best_err, best_med = None, np.inf
+    for _ in range(n_samples):
+        pick = rng.choice(n, 3, replace=False)
+        try:
+            X, Z = solve_method("park", T_base_marker[pick], T_camera_board[pick])
+        except Exception:  # noqa: BLE001 - a degenerate minimal sample is simply skipped
+            continue
+        if not np.all(np.isfinite(X)):
+            continue
+        rot, trans = pose_residuals(T_base_marker, T_camera_board, X, Z)
+        err = np.sqrt(rot**2 + (trans / depth) ** 2)
+        med = float(np.median(err))
+        if med < best_med:
+            best_med, best_err = med, err
+    if best_err is None:
+        return np.ones(n, bool)
+    # 5 robust sigmas: clean poses stay in, gross errors go.
+    return best_err <= max(5.0 * 1.4826 * best_med, np.radians(0.2))
+
+
+def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, method: str = "auto",
+                  T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True,
+                  seed: int = 0) -> HandEyeResult:
+    """Hand-eye ``T_marker_camera`` from N paired poses (marker in tracker, board in camera).
+
+    ``method="auto"`` runs every OpenCV method and keeps the one with the smallest board-pose consistency residual
+    (rotation plus translation over scene depth, RMS over the inliers), flagging methods that disagree with it.
+    Before solving: near-duplicate pairs are dropped, motion is checked (EndoError with advice when degenerate), and
+    with ``robust`` outliers are flagged by the screw-angle invariant and by a LMedS consensus of minimal solves.
+    With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
+    ``T_boardmarker_board``.
+    """
+    T_tracker_marker = np.asarray(T_tracker_marker, dtype=np.float64)
+    T_camera_board = np.asarray(T_camera_board, dtype=np.float64)
+    if T_tracker_marker.ndim != 3 or T_tracker_marker.shape[1:] != (4, 4) or T_camera_board.shape != \
+            T_tracker_marker.shape:
+        raise EndoError(f"hand-eye needs two (N, 4, 4) pose stacks of equal length, got {T_tracker_marker.shape} "
+                        f"and {T_camera_board.shape}")
+    T_base_marker = T_tracker_marker
+    if T_tracker_boardmarker is not None:
+        T_tracker_boardmarker = np.asarray(T_tracker_boardmarker, dtype=np.float64)
+        if T_tracker_boardmarker.shape != T_tracker_marker.shape:
+            raise EndoError(f"{T_tracker_boardmarker.shape[0]} board-marker poses for {T_tracker_marker.shape[0]} "
+                            "marker poses; give one per pair")
+        T_base_marker = geometry.relative(T_tracker_boardmarker, T_tracker_marker)
+    for name, T in (("marker", T_base_marker), ("board", T_camera_board)):
+        if not np.all(np.isfinite(T)) or not geometry.is_rigid(T, 1e-4):
+            raise EndoError(f"the {name} poses are not all finite rigid transforms; check the input files")
+    if method != "auto" and method not in METHODS:
+        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+    n = T_base_marker.shape[0]
+    if n < 3:
+        raise EndoError(f"hand-eye needs at least 3 pose pairs (2 motions), got {n}: {MOTION_ADVICE}")
+    depth = float(np.median(np.linalg.norm(T_camera_board[:, :3, 3], axis=1)))
+    if not depth > 0:
+        raise EndoError("the board is at the camera centre in every view; check the board poses")
+    flagged: list[dict[str, Any]] = []
+    keep = np.ones(n, bool)
+    for i, j in find_duplicates(T_base_marker, T_camera_board, depth):
+        keep[i] = False
+        flagged.append({"index": i, "reason": f"near-duplicate of pair {j} (no new motion)"})
+    motion_check(T_base_marker[keep])
+    if robust and np.count_nonzero(keep) >= 5:
+        idx = np.flatnonzero(keep)
+        scores = screw_scores(T_base_marker[idx], T_camera_board[idx])
+        limit = max(4.0 * float(np.median(scores)), np.radians(SCREW_FLOOR_DEG))
+        for k in np.flatnonzero(scores > limit):
+            keep[idx[k]] = False
+            flagged.append({"index": int(idx[k]), "reason": f"screw-angle mismatch {np.degrees(scores[k]):.2f} deg "
+                            f"> {np.degrees(limit):.2f} deg (inconsistent with the other motions)"})
+        idx = np.flatnonzero(keep)
+        if idx.size >= 6:
+            consensus = _ransac(T_base_marker[idx], T_camera_board[idx], depth, np.random.default_rng(seed))
+            for k in np.flatnonzero(~consensus):
+                keep[idx[k]] = False
+                flagged.append({"index": int(idx[k]), "reason": "outside the RANSAC consensus of minimal solves"})
+    inliers = np.flatnonzero(keep)
+    if inliers.size < 3:
+        raise EndoError(f"only {inliers.size} consistent pose pairs remain; {MOTION_ADVICE}")
+    G, C = T_base_marker[inliers], T_camera_board[inliers]
+    solutions: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+    for name in (METHODS if method == "auto" else (method,)):
+        try:
+            X, Z = solve_method(name, G, C)
+        except Exception as err:  # noqa: BLE001 - OpenCV raises cv2.error on data a method cannot handle
+            flagged.append({"method": name, "reason": f"solver failed: {err}"})
+            continue
+        if not (np.all(np.isfinite(X)) and geometry.is_rigid(X, 1e-6)):
+            flagged.append({"method": name, "reason": "solver returned a non-rigid result"})
+            continue
+        rot, trans = pose_residuals(G, C, X, Z)
+        solutions[name] = (X, Z, _score(rot, trans, depth))
+    if not solutions:
+        raise EndoError(f"every hand-eye method failed on these poses; {MOTION_ADVICE}")
+    chosen = min(solutions, key=lambda k: solutions[k][2])
+    X, Z, _ = solutions[chosen]
+    methods: dict[str, dict[str, Any]] = {}
+    for name, (X_m, Z_m, score) in solutions.items():
+        rot, trans = pose_residuals(G, C, X_m, Z_m)
+        d_rot = float(np.degrees(geometry.geodesic_angle(X, X_m)))
+        d_trans = float(np.linalg.norm(X[:3, 3] - X_m[:3, 3]))
+        methods[name] = {"rot_deg": d_rot, "trans_mm": d_trans, "residual_rot_deg": float(np.degrees(
+            np.sqrt(np.mean(rot**2)))), "residual_trans_mm": float(np.sqrt(np.mean(trans**2))), "score": score,
+            "disagrees": bool(d_rot > DISAGREE_ROT_DEG or d_trans > DISAGREE_TRANS_FRAC * depth),
+            "T_marker_camera": X_m}
+    rot, trans = pose_residuals(T_base_marker, T_camera_board, X, Z)
+    residuals = {"rotation_deg": np.degrees(rot), "translation_mm": trans, "reprojection_px": None,
+                 "rms_rotation_deg": float(np.degrees(np.sqrt(np.mean(rot[inliers] ** 2)))),
+                 "rms_translation_mm": float(np.sqrt(np.mean(trans[inliers] ** 2)))}
+    tracked = T_tracker_boardmarker is not None
+    return HandEyeResult(X, None if tracked else Z, Z if tracked else None, chosen, methods, inliers.tolist(),
+                         flagged, residuals)
+
+
+def read_pose_lines(path: str | os.PathLike) -> np.ndarray:
+    """Poses (N, 4, 4) from a text file with one transform per line: 16 numbers (row-major 4x4) or 12 (3x4).
+
+    Blank lines and lines starting with ``#`` are skipped; commas and whitespace both separate numbers.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"pose file {path} does not exist")
+    poses = []
+    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        try:
+            values = np.array([float(v) for v in text.replace(",", " ").split()])
+        except ValueError:
+            raise EndoError(f"{path}:{line_no}: expected 12 or 16 numbers, got {text[:60]!r}") from None
+        if values.size == 12:
+            values = np.concatenate([values, [0.0, 0.0, 0.0, 1.0]])
+        if values.size != 16:
+            raise EndoError(f"{path}:{line_no}: expected 12 or 16 numbers (one 3x4 or 4x4 per line), got {values.size}")
+        poses.append(values.reshape(4, 4))
+    if not poses:
+        raise EndoError(f"{path} holds no poses; write one 4x4 (16 numbers, row-major) per line")
+    return np.stack(poses)
+
+
+def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera) -> np.ndarray:
+    """``T_camera_board`` (N,4,4) per frame from checkerboard corners (N,K,2) by PnP.
+
+    IPPE (Collins & Bartoli 2014, exact for planar targets) then Levenberg-Marquardt refinement on reprojection
+    error; a fisheye camera's corners are undistorted to normalised coordinates first.
+    """
+    import cv2
+
+    obj = np.asarray(object_points, dtype=np.float64)
+    out = np.empty((len(image_points), 4, 4))
+    for i, uv in enumerate(image_points):
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+        if camera.model == "fisheye":
+            uv = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist)
+            K, dist = np.eye(3), np.zeros(5)
+        else:
+            K, dist = camera.K, camera.dist
+        found, rvec, tvec = cv2.solvePnP(obj, uv, K, dist, flags=cv2.SOLVEPNP_IPPE)
+        if not found:
+            raise EndoError(f"PnP failed on detection {i}; check the board size (--board) and the camera model")
+        rvec, tvec = cv2.solvePnPRefineLM(obj, uv, K, dist, rvec, tvec)
+        out[i] = geometry.from_rt(geometry.rotvec_to_matrix(rvec.ravel()), tvec.ravel())
+    return out
+
+
+def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
+                              camera, stream, offset_range_s: float = 2.0, method: str = "auto",
+                              max_pairs: int = 80, max_refine_frames: int = 400):
+    """Hand-eye and clock offset from a checkerboard video's corners and the endoscope marker's tracker stream.
+
+    1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
+    (``endocal.sync.coarse_offset``). 3. ``solve_handeye`` on up to ``max_pairs`` evenly spread frames with the marker
+    pose interpolated at frame time + offset. 4. Joint least-squares refinement of offset, ``T_marker_camera`` and
+    ``T_tracker_board`` on reprojection error (``endocal.sync.refine_offset_handeye``). Returns the ``HandEyeResult``
+    (frame indices in ``inliers`` / ``flagged`` refer to the detections) and the coarse correlation curve.
+    """
+    from endocal import sync
+
+    frame_times = np.asarray(frame_times, dtype=np.float64)
+    image_points = np.asarray(image_points, dtype=np.float64)
+    if frame_times.size < 10:
+        raise EndoError(f"the board was found in only {frame_times.size} frames; at least 10 are needed: "
+                        f"{MOTION_ADVICE}")
+    T_camera_board = board_poses_pnp(image_points, object_points, camera)
+    coarse = sync.coarse_offset(frame_times, T_camera_board[:, :3, :3], stream, search_s=offset_range_s)
+    T_tracker_marker, valid = sync.interpolate_poses(stream, frame_times + coarse.offset_s)
+    idx = np.flatnonzero(valid)
+    if idx.size < 3:
+        raise EndoError("fewer than 3 frames have a tracked marker pose; check --tool and that the marker was visible")
+    pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
+    linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
+    refine = np.unique(np.linspace(0, frame_times.size - 1, min(max_refine_frames, frame_times.size))
+                       .round().astype(int))
+    joint = sync.refine_offset_handeye(stream, frame_times[refine], image_points[refine], object_points, camera,
+                                       coarse.offset_s, linear.T_marker_camera, linear.T_tracker_board)
+    flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
+    residuals = dict(linear.residuals)
+    residuals["pairs"] = pick.tolist()
+    residuals["reprojection_px"] = joint.reprojection_rms_px
+    residuals["reprojection_frames"] = refine[joint.frames_used].tolist()
+    residuals["rms_reprojection_px"] = joint.rms_px
+    result = HandEyeResult(joint.T_marker_camera, joint.T_base_board, None, linear.method, linear.methods,
+                           pick[linear.inliers].tolist(), flagged, residuals, joint.time_offset_s,
+                           joint.time_offset_std_s,
+                           {"coarse_offset_s": coarse.offset_s, "coarse_peak": coarse.peak, "refined": True,
+                            "linear_T_marker_camera": linear.T_marker_camera})
+    return result, coarse

@@ -1,0 +1,202 @@
+"""Smooth, handheld-like camera trajectories with exact poses at any time.
+
+Every degree of freedom is a cubic B-spline whose coefficients are random control values on a uniform knot grid:
+a cubic B-spline is C2 and stays inside the convex hull of its control values, so bounds on the controls are
+bounds on the motion (no overshoot), four equal controls give an exact pause, and a jump between neighbours is a
+quick move. Orientation is built from smooth vectors (look-at), so the rotation is C2 as well.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import BSpline, CubicSpline
+
+from endocal import geometry
+from endocal.sim.scene import SAMPLE_STEP_MM, Scene, Tube
+
+PoseFunction = Callable[[np.ndarray], np.ndarray]
+
+
+def bspline_curve(control: np.ndarray, duration_s: float) -> BSpline:
+    """Uniform cubic B-spline over ``[0, duration_s]`` through the given control values ``(n, ...)``, n >= 2.
+
+    The knot vector is clamped and the first and last controls are tripled, so the curve starts and ends at rest
+    (zero velocity and acceleration): holding the end pose before and after stays C2.
+    """
+    control = np.asarray(control, dtype=np.float64)
+    control = np.concatenate([control[:1], control[:1], control, control[-1:], control[-1:]])
+    n = len(control)
+    inner = np.linspace(0.0, duration_s, n - 2)
+    knots = np.concatenate([[0.0] * 3, inner, [duration_s] * 3])
+    return BSpline(knots, control, 3, extrapolate=False)
+
+
+def _evaluate(spline: BSpline, t: np.ndarray, duration_s: float) -> np.ndarray:
+    return spline(np.clip(t, 0.0, duration_s))
+
+
+def look_rotation(forward: np.ndarray, up_hint: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) whose camera z axis is ``forward`` and whose x axis is ``up_hint`` made orthogonal."""
+    z = forward / np.linalg.norm(forward, axis=-1, keepdims=True)
+    x = up_hint - np.sum(up_hint * z, axis=-1, keepdims=True) * z
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class CenterlineSpline:
+    """C2 interpolation of a tube's centerline point and normal along arc length (cubic splines on 1 mm samples)."""
+
+    points: CubicSpline
+    normals: CubicSpline
+    length_mm: float
+
+    @classmethod
+    def of(cls, tube: Tube) -> CenterlineSpline:
+        step = max(1, int(round(1.0 / SAMPLE_STEP_MM)))
+        idx = np.arange(0, len(tube.points), step)
+        s = idx * SAMPLE_STEP_MM
+        return cls(CubicSpline(s, tube.points[idx]), CubicSpline(s, tube.normals[idx]), float(s[-1]))
+
+    def frame(self, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Point, unit tangent, unit normal, binormal at arc lengths ``s_mm`` (each (..., 3))."""
+        p = self.points(s_mm)
+        t = self.points(s_mm, 1)
+        t /= np.linalg.norm(t, axis=-1, keepdims=True)
+        n = self.normals(s_mm)
+        n -= np.sum(n * t, axis=-1, keepdims=True) * t
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        return p, t, n, np.cross(t, n)
+
+
+@dataclass(frozen=True)
+class PassageMotion:
+    """An endoscope moving through a scene's main passage: ``pose(t) -> T_world_camera`` for t in [0, duration]."""
+
+    centerline: CenterlineSpline
+    arc: BSpline
+    lateral: BSpline
+    look: BSpline
+    roll: BSpline
+    duration_s: float
+
+    def pose(self, t: np.ndarray) -> np.ndarray:
+        """Camera poses ``T_world_camera`` (N, 4, 4) at times ``t`` (s from the start of the motion)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        s = _evaluate(self.arc, t, self.duration_s)
+        p, tangent, n, b = self.centerline.frame(s)
+        lat = _evaluate(self.lateral, t, self.duration_s)
+        look = _evaluate(self.look, t, self.duration_s)
+        roll = _evaluate(self.roll, t, self.duration_s)[:, None]
+        position = p + lat[:, :1] * n + lat[:, 1:2] * b
+        forward = tangent + look[:, :1] * n + look[:, 1:2] * b
+        R = look_rotation(forward, np.cos(roll) * n + np.sin(roll) * b)
+        return geometry.from_rt(R, position)
+
+
+def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot_s: float = 0.45,
+                   clearance_mm: float = 1.0) -> PassageMotion:
+    """A random handheld motion along ``scene.main``: mostly advancing/withdrawing, with turns, rolls, pauses and
+    occasional quick moves; the camera centre keeps ``clearance_mm`` from the wall at every instant (checked)."""
+    tube = scene.main
+    centerline = CenterlineSpline.of(tube)
+    n = max(6, int(round(duration_s / knot_s)) + 3)
+    s_lo, s_hi = 4.0, centerline.length_mm - 14.0
+    arc = np.empty(n)
+    arc[0] = rng.uniform(s_lo, s_lo + 0.3 * (s_hi - s_lo))
+    quick = np.zeros(n, bool)
+    direction = 1.0
+    i = 1
+    while i < n:
+        mode = rng.choice(["move", "pause", "quick"], p=[0.72, 0.18, 0.10])
+        if mode == "pause":
+            k = min(n - i, 4)
+            arc[i:i + k] = arc[i - 1]
+            i += k
+            continue
+        if rng.random() < 0.2:
+            direction = -direction
+        speed = rng.uniform(10.0, 22.0) if mode == "quick" else rng.uniform(1.5, 6.0)
+        step = direction * speed * knot_s
+        nxt = arc[i - 1] + step
+        if not s_lo <= nxt <= s_hi:
+            direction = -direction
+            nxt = arc[i - 1] - step
+        arc[i] = np.clip(nxt, s_lo, s_hi)
+        quick[i] = mode == "quick"
+        i += 1
+    s_grid = np.linspace(s_lo, s_hi + 10.0, 400)
+    narrowest = float(np.min(tube.radius_at(s_grid)))
+    look = np.clip(rng.normal(0, 0.25, (n, 2)), -0.55, 0.55)
+    look[quick] = np.clip(look[quick] * 2.5, -0.8, 0.8)
+    roll = np.cumsum(rng.normal(0, 0.18, n)) + rng.uniform(0, 2 * np.pi)
+    roll[quick] += rng.normal(0, 0.5, int(quick.sum()))
+    for scale in (0.45, 0.3, 0.15, 0.0):
+        lateral = rng.uniform(-1, 1, (n, 2)) * scale * narrowest
+        motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),
+                               bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s)
+        centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
+        if np.min(scene.sample_field(centres)) > clearance_mm:
+            return motion
+    raise RuntimeError("the passage is too narrow for the camera; this scene cannot be used")
+
+
+@dataclass(frozen=True)
+class BoardMotion:
+    """A calibration wiggle over a checkerboard: ``pose(t) -> T_board_camera``.
+
+    The camera sits on a spherical cap above the board (distance, tilt and azimuth splines), looks at a moving
+    point near the board centre, and rolls; tilts about varied axes and rolls give the rotation diversity that
+    hand-eye calibration and time-offset estimation need.
+    """
+
+    distance: BSpline
+    tilt_azimuth: BSpline
+    target: BSpline
+    roll: BSpline
+    centre: np.ndarray
+    duration_s: float
+
+    def pose(self, t: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        d = _evaluate(self.distance, t, self.duration_s)[:, None]
+        ta = _evaluate(self.tilt_azimuth, t, self.duration_s)
+        tilt, azimuth = ta[:, :1], ta[:, 1:2]
+        target = self.centre + np.concatenate([_evaluate(self.target, t, self.duration_s),
+                                               np.zeros((len(t), 1))], 1)
+        position = self.centre + d * np.concatenate([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth),
+                                                     np.cos(tilt)], 1)
+        roll = _evaluate(self.roll, t, self.duration_s)[:, None]
+        up = np.concatenate([np.cos(roll), np.sin(roll), np.zeros_like(roll)], 1)
+        return geometry.from_rt(look_rotation(target - position, up), position)
+
+
+def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray, board_extent_mm: np.ndarray,
+                 distance_mm: tuple[float, float], knot_s: float = 0.7, max_tilt_deg: float = 50.0) -> BoardMotion:
+    """A random calibration wiggle (see ``BoardMotion``) between the given distances from the board centre."""
+    n = max(6, int(round(duration_s / knot_s)) + 3)
+    distance = rng.uniform(*distance_mm, n)
+    tilt = np.deg2rad(rng.uniform(5.0, max_tilt_deg, n))
+    azimuth = np.cumsum(rng.uniform(0.6, 1.6, n) * rng.choice([-1, 1], n)) + rng.uniform(0, 2 * np.pi)
+    target = rng.uniform(-0.45, 0.45, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
+    roll = np.cumsum(rng.normal(0, 0.5, n)) + rng.uniform(0, 2 * np.pi)
+    return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
+                       bspline_curve(target, duration_s), bspline_curve(roll, duration_s),
+                       np.asarray(centre, dtype=np.float64), duration_s)
+
+
+def image_motion_px(camera_K: np.ndarray, T_world_camera_a: np.ndarray, T_world_camera_b: np.ndarray,
+                    depth_mm: float) -> tuple[float, float]:
+    """Image-plane displacement (du, dv) of the point ``depth_mm`` ahead of the image centre between two poses
+    (pinhole approximation, used only to size motion blur)."""
+    point_a = np.array([0.0, 0.0, depth_mm])
+    point_world = geometry.apply(T_world_camera_a, point_a)
+    point_b = geometry.apply(geometry.invert(T_world_camera_b), point_world)
+    if point_b[2] <= 1e-3:
+        return (0.0, 0.0)
+    f = 0.5 * (camera_K[0, 0] + camera_K[1, 1])
+    return (float(f * point_b[0] / point_b[2]), float(f * point_b[1] / point_b[2]))

@@ -1,0 +1,191 @@
+"""Pure-NumPy endoscope renderer: sphere tracing a voxelised scene through a distorted lens, then shading.
+
+Speed comes from three choices: (1) the lens rays are unprojected once per camera (``CameraModel.unproject``, the
+exact inverse of OpenCV's model); (2) geometry is smooth, so rays are traced on a grid ``geometry_stride`` times
+coarser and the hit distance is upsampled, then refined with two full-resolution field steps (which also fixes
+silhouettes); (3) colour is a triplanar look-up into precomputed atlases with ``cv2.remap``.
+
+Image formation: a point light at the camera (irradiance ~ cos(incidence) / depth^2), Blinn-Phong specular
+highlights (with the light at the eye the half vector is the view ray), vignetting (cos^4 of the ray angle), a
+partial auto-exposure, optical blur, optional motion blur along the image-centre flow, shot and read noise, 8-bit
+quantisation, and black outside the circular field of view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from endocal.camera import CameraModel
+from endocal.sim.scene import Scene
+
+MAX_DEPTH_MM = 120.0
+RICH_THRESHOLD = 0.5
+
+
+@dataclass
+class Frame:
+    """One rendered frame: BGR uint8 image, per-pixel richness in [0, 1] (0 outside the FOV), depth (mm, 0 outside)."""
+
+    image: np.ndarray
+    richness: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def rich_label(self) -> np.ndarray:
+        """Boolean per-pixel label: the wall seen here carries rich texture."""
+        return self.richness >= RICH_THRESHOLD
+
+
+class EndoscopeRenderer:
+    """Renders a ``Scene`` through ``camera``; build once per camera, call ``render`` per frame."""
+
+    def __init__(self, camera: CameraModel, geometry_stride: int = 3) -> None:
+        import cv2
+
+        self.camera = camera
+        w, h = camera.width, camera.height
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        rays = camera.unproject(np.stack([u.ravel(), v.ravel()], 1)).reshape(h, w, 3)
+        fov = camera.fov
+        self.in_fov = fov.mask(w, h) if fov is not None else np.ones((h, w), bool)
+        self.rays = rays.astype(np.float32)
+        cos_angle = np.clip(rays[..., 2], 0.05, 1.0)
+        self.vignette = (cos_angle**3).astype(np.float32)
+        self.stride = int(geometry_stride)
+        s = self.stride
+        self._lo_u = np.arange(0, w + s - 1, s).clip(max=w - 1)
+        self._lo_v = np.arange(0, h + s - 1, s).clip(max=h - 1)
+        self.rays_lo = self.rays[np.ix_(self._lo_v, self._lo_u)].reshape(-1, 3)
+        # Remap tables from full-resolution pixels into the coarse grid (exact: coarse sample j sits at pixel j*s).
+        self._map_x = np.broadcast_to((np.arange(w, dtype=np.float32) / s)[None, :], (h, w)).copy()
+        self._map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / s)[:, None], (h, w)).copy()
+        self._cv2 = cv2
+        self.exposure = 1.0
+
+    def trace(self, scene: Scene, origin: np.ndarray, dirs: np.ndarray, iterations: int = 40) -> np.ndarray:
+        """Sphere-trace rays ``origin + t * dirs`` (world frame) to the wall; returns t (mm), capped at MAX_DEPTH_MM."""
+        t = np.full(len(dirs), 0.05, np.float32)
+        active = np.arange(len(dirs))
+        o = origin.astype(np.float32)
+        for _ in range(iterations):
+            p = o + t[active, None] * dirs[active]
+            f = scene.sample_field(p)
+            # 0.8 of the field value: f over-estimates the distance where the radius changes quickly along s.
+            t[active] += np.maximum(0.8 * f, 0.02)
+            keep = (f > 0.02) & (t[active] < MAX_DEPTH_MM)
+            active = active[keep]
+            if active.size == 0:
+                break
+        return np.minimum(t, MAX_DEPTH_MM)
+
+    def render(self, scene: Scene, T_world_camera: np.ndarray, rng: np.random.Generator | None = None, *,
+               light: float = 1.0, noise: bool = True, blur_px: tuple[float, float] = (0.0, 0.0),
+               auto_exposure: float = 0.6, refine_steps: int = 1) -> Frame:
+        """Render the view of a camera at pose ``T_world_camera`` (4x4, mm) in ``scene``.
+
+        ``light`` scales the lamp power, ``blur_px`` is the image-plane motion (du, dv) during the exposure (motion
+        blur), ``auto_exposure`` in [0, 1] how much of a brightness change the camera's exposure control cancels
+        (it adapts smoothly from frame to frame, so a renderer instance belongs to one video); ``refine_steps``
+        full-resolution field steps after upsampling the coarse depth.
+        """
+        cv2 = self._cv2
+        R = T_world_camera[:3, :3].astype(np.float32)
+        origin = T_world_camera[:3, 3].astype(np.float64)
+        h, w = self.camera.height, self.camera.width
+        dirs_lo = self.rays_lo @ R.T
+        t_lo = self.trace(scene, origin, dirs_lo)
+        attr_lo = scene.sample_attributes(origin.astype(np.float32) + t_lo[:, None] * dirs_lo)
+        shape_lo = (len(self._lo_v), len(self._lo_u))
+        # Upsample depth, normal and richness together: one remap of a 5-channel coarse image.
+        coarse = np.concatenate([t_lo[:, None], attr_lo], 1).reshape(*shape_lo, 5)
+        fine = cv2.remap(coarse, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mask = self.in_fov
+        fine = fine[mask]
+        dirs = self.rays[mask] @ R.T
+        o = origin.astype(np.float32)
+        t = fine[:, 0]
+        for _ in range(refine_steps):
+            # A field step at full resolution pulls interpolated depths onto the wall (matters at silhouettes).
+            t = np.clip(t + scene.sample_field(o + t[:, None] * dirs), 0.05, MAX_DEPTH_MM)
+        p = o + t[:, None] * dirs
+        normal = fine[:, 1:4]  # f grows into free space, so its gradient is the wall normal facing the camera
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-9
+        richness = np.clip(fine[:, 4], 0, 1)
+        albedo = self._albedo(scene, p, normal, richness)
+        cos_inc = np.clip(-np.sum(normal * dirs, axis=1), 0.0, 1.0)
+        far = t >= MAX_DEPTH_MM - 1e-3
+        # Radiometry in arbitrary units: 100 mm^2 puts a wall 10 mm away at about mid-grey before exposure.
+        falloff = (100.0 * light / np.maximum(t, 1.0) ** 2)[:, None]
+        diffuse = albedo * (cos_inc[:, None] * falloff)
+        specular = 0.9 * (cos_inc**60)[:, None] * falloff
+        radiance = (diffuse + specular) * self.vignette[mask][:, None]
+        radiance[far] = 0.0
+        mean = float(np.mean(radiance))
+        target = (0.28 / max(mean, 1e-4)) ** auto_exposure
+        self.exposure = float(np.clip(0.7 * self.exposure + 0.3 * target, 0.05, 20.0))
+        image = np.zeros((h, w, 3), np.float32)
+        image[mask] = radiance * self.exposure
+        image = cv2.GaussianBlur(image, (0, 0), 0.6)
+        blur = float(np.hypot(*blur_px))
+        if blur > 1.0:
+            image = _motion_blur(image, blur_px)
+        if noise:
+            rng = rng if rng is not None else np.random.default_rng()
+            # Shot noise (variance ~ signal) plus read noise, in units of the 0..1 linear range.
+            image = image + rng.standard_normal(image.shape, dtype=np.float32) * np.sqrt(
+                0.00004 * np.maximum(image, 0) + 0.000004)
+        image = np.clip(image, 0, 1) ** (1 / 2.2)
+        out = np.rint(image * 255).astype(np.uint8)
+        out[~mask] = 0
+        rich_img = np.zeros((h, w), np.float32)
+        rich_img[mask] = richness
+        depth_img = np.zeros((h, w), np.float32)
+        depth_img[mask] = t
+        return Frame(out, rich_img, depth_img)
+
+    def _albedo(self, scene: Scene, p: np.ndarray, normal: np.ndarray, richness: np.ndarray) -> np.ndarray:
+        """BGR albedo (N, 3) from triplanar atlases: detail and vessels scaled by richness."""
+        cv2 = self._cv2
+        weights = np.abs(normal) ** 4
+        weights /= weights.sum(1, keepdims=True)
+        coords = (p / np.float32(scene.atlas_mm)).astype(np.float32)
+        detail = np.zeros(len(p), np.float32)
+        vessel = np.zeros(len(p), np.float32)
+        size = scene.atlases.shape[1]
+        n = len(p)
+        # cv2.remap wants 2-D maps narrower than 32767: lay the N look-ups out as rows of 1024.
+        rows = -(-n // 1024)
+        for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
+            mx = np.zeros(rows * 1024, np.float32)
+            my = np.zeros(rows * 1024, np.float32)
+            mx[:n] = np.mod(coords[:, a], size)
+            my[:n] = np.mod(coords[:, b], size)
+            mx, my = mx.reshape(rows, 1024), my.reshape(rows, 1024)
+            d = cv2.remap(scene.atlases[axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
+            v = cv2.remap(scene.vessels[axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
+            detail += weights[:, axis] * d
+            vessel += weights[:, axis] * v
+        rich = richness[:, None]
+        base = scene.albedo_bgr[None, :]
+        # Smooth regions keep only a faint low-contrast mottling; rich regions get spots, grain and vessels.
+        shade = 1.0 + (0.03 + 0.32 * rich) * detail[:, None]
+        vessel_tint = np.array([0.55, 0.35, 0.75], np.float32)[None, :]
+        albedo = base * shade * (1.0 - 0.6 * rich * vessel[:, None] * (1.0 - vessel_tint))
+        return np.clip(albedo, 0.02, 1.0)
+
+
+def _motion_blur(image: np.ndarray, blur_px: tuple[float, float]) -> np.ndarray:
+    """Box blur along the image-plane motion (du, dv) in pixels: a line kernel, as a rolling-free global shutter."""
+    import cv2
+
+    du, dv = blur_px
+    length = float(np.hypot(du, dv))
+    size = int(np.ceil(length)) | 1
+    kernel = np.zeros((size, size), np.float32)
+    c = size // 2
+    for a in np.linspace(-0.5, 0.5, 4 * size):
+        kernel[int(round(c + a * dv)), int(round(c + a * du))] += 1.0
+    kernel /= kernel.sum()
+    return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)

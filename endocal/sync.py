@@ -1,0 +1,236 @@
+"""Time synchronisation: pose interpolation inside OK segments and tracker-to-video clock offset estimation.
+
+Clock model (DESIGN.md): tracker time = capture (video) time + offset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from endocal import geometry
+from endocal.errors import EndoError
+from endocal.tracking.stream import PoseStream
+
+DEFAULT_MAX_GAP_S = 0.05
+
+
+def ok_segments(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> list[np.ndarray]:
+    """Index arrays of the contiguous runs of OK samples: split at every non-OK sample and every gap > max_gap_s."""
+    idx = np.flatnonzero(stream.ok)
+    if idx.size == 0:
+        return []
+    breaks = (np.diff(idx) > 1) | (np.diff(stream.times[idx]) > max_gap_s)
+    return np.split(idx, np.flatnonzero(breaks) + 1)
+
+
+class PoseInterpolator:
+    """Pose interpolation inside the OK segments of one stream; splines are built once and evaluated many times.
+
+    Each query is answered only inside one contiguous OK segment (never across a non-OK sample or a gap longer than
+    ``max_gap_s``, never extrapolated beyond the segment's first/last sample); other queries come back invalid with
+    NaN poses. ``method="spline"`` uses a C2 rotation spline (scipy ``RotationSpline``, cubic in the rotation vector,
+    Kim, Kim & Shin, SIGGRAPH 1995) and a natural cubic spline in translation; ``"linear"`` is slerp + lerp. Segments
+    of two samples fall back to slerp + lerp; a single-sample segment answers only a query at exactly its time.
+    """
+
+    def __init__(self, stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S, method: str = "spline") -> None:
+        if method not in ("spline", "linear"):
+            raise EndoError(f"interpolation method must be 'spline' or 'linear', got {method!r}")
+        self.segments = []
+        for seg in ok_segments(stream, max_gap_s):
+            t_seg = stream.times[seg]
+            T_seg = stream.T_tracker_tool[seg]
+            rotations = Rotation.from_matrix(T_seg[:, :3, :3])
+            if method == "spline" and seg.size >= 3:
+                fn = (RotationSpline(t_seg, rotations), CubicSpline(t_seg, T_seg[:, :3, 3], axis=0, bc_type="natural"))
+            else:
+                fn = (rotations, T_seg[:, :3, 3])
+            self.segments.append((t_seg, fn))
+        self.starts = np.array([s[0][0] for s in self.segments])
+        self.ends = np.array([s[0][-1] for s in self.segments])
+
+    def __call__(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(T_tracker_tool (M,4,4), valid (M,))`` at ``times`` (tracker clock)."""
+        times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        T_out = np.full((times.size, 4, 4), np.nan)
+        valid = np.zeros(times.size, bool)
+        if not self.segments:
+            return T_out, valid
+        k = np.clip(np.searchsorted(self.starts, times, side="right") - 1, 0, len(self.segments) - 1)
+        inside = np.isfinite(times) & (times >= self.starts[k]) & (times <= self.ends[k])
+        for seg_index in np.unique(k[inside]):
+            sel = inside & (k == seg_index)
+            q = times[sel]
+            t_seg, (rot_fn, trans_fn) = self.segments[seg_index]
+            if t_seg.size == 1:
+                T_out[sel] = geometry.from_rt(rot_fn.as_matrix()[0], trans_fn[0])
+            elif isinstance(rot_fn, RotationSpline):
+                T_out[sel] = geometry.from_rt(rot_fn(q).as_matrix(), trans_fn(q))
+            else:
+                T_out[sel] = geometry.from_rt(*_slerp_lerp(t_seg, rot_fn, trans_fn, q))
+            valid[sel] = True
+        return T_out, valid
+
+
+def interpolate_poses(stream: PoseStream, times: np.ndarray, max_gap_s: float = DEFAULT_MAX_GAP_S,
+                      method: str = "spline") -> tuple[np.ndarray, np.ndarray]:
+    """Tool poses at ``times`` (tracker clock): ``(T_tracker_tool (M,4,4), valid (M,))``; see ``PoseInterpolator``."""
+    return PoseInterpolator(stream, max_gap_s, method)(times)
+
+
+def _slerp_lerp(t_seg: np.ndarray, rotations: Rotation, translations: np.ndarray,
+                q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise slerp of rotations and linear interpolation of translations at query times ``q``."""
+    k = np.clip(np.searchsorted(t_seg, q, side="right") - 1, 0, t_seg.size - 2)
+    u = (q - t_seg[k]) / (t_seg[k + 1] - t_seg[k])
+    delta = (rotations[k].inv() * rotations[k + 1]).as_rotvec()
+    R_q = (rotations[k] * Rotation.from_rotvec(delta * u[:, None])).as_matrix()
+    t_q = translations[k] + u[:, None] * (translations[k + 1] - translations[k])
+    return R_q, t_q
+
+
+@dataclass
+class CoarseOffset:
+    """Result of the angular-speed cross-correlation: offset (s), peak correlation and the whole curve."""
+
+    offset_s: float
+    peak: float
+    lags_s: np.ndarray
+    correlation: np.ndarray
+
+
+def angular_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Angular-speed magnitude (rad/s) between consecutive rotations ``(N,3,3)`` at the mid times.
+
+    Pairs further apart than ``max_dt_s`` (a missing frame) or with a non-finite rotation are dropped. The magnitude
+    is the same for two rigidly joined frames (camera and marker), which is what makes it usable before hand-eye.
+    """
+    dt = np.diff(times)
+    angle = geometry.geodesic_angle(R[:-1], R[1:])
+    keep = (dt > 0) & (dt <= max_dt_s) & np.isfinite(angle)
+    return 0.5 * (times[:-1] + times[1:])[keep], angle[keep] / dt[keep]
+
+
+def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: PoseStream,
+                  search_s: float = 2.0, step_s: float = 0.001, max_gap_s: float = DEFAULT_MAX_GAP_S) -> CoarseOffset:
+    """Clock offset (tracker = capture + offset) by cross-correlating angular-speed magnitudes.
+
+    Camera angular speed comes from consecutive board poses (PnP) at ``frame_times``; the marker's from the tracker
+    poses interpolated at the same frame-pair spacing, on a fine grid, so both are finite differences over the same
+    interval. The normalised cross-correlation is evaluated every ``step_s`` over ``+-search_s`` and the peak refined by
+    a parabola through its neighbours. EndoError when the motion is too small or too uniform to correlate.
+    """
+    frame_times = np.asarray(frame_times, dtype=np.float64)
+    frame_dt = float(np.median(np.diff(frame_times)))
+    t_cam, w_cam = angular_speed(frame_times, R_camera_board, 1.5 * frame_dt)
+    if t_cam.size < 10 or np.degrees(np.std(w_cam)) < 5.0:
+        raise EndoError("the camera's rotation speed hardly varies (or too few consecutive board detections) for "
+                        "time synchronisation; record brisk back-and-forth tilts of the endoscope (30-90 deg/s) with "
+                        "pauses, keeping the whole board in view")
+    interpolator = PoseInterpolator(stream, max_gap_s)
+    grid = np.arange(t_cam[0] - search_s - frame_dt, t_cam[-1] + search_s + frame_dt, step_s)
+    T_a, ok_a = interpolator(grid - 0.5 * frame_dt)
+    T_b, ok_b = interpolator(grid + 0.5 * frame_dt)
+    w_grid = np.full(grid.size, np.nan)
+    both = ok_a & ok_b
+    w_grid[both] = geometry.geodesic_angle(T_a[both], T_b[both]) / frame_dt
+    lags = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
+    correlation = np.full(lags.size, np.nan)
+    for i, lag in enumerate(lags):
+        w_trk = np.interp(t_cam + lag, grid, w_grid, left=np.nan, right=np.nan)
+        ok = np.isfinite(w_trk)
+        if np.count_nonzero(ok) < max(10, t_cam.size // 3):
+            continue
+        a = w_cam[ok] - w_cam[ok].mean()
+        b = w_trk[ok] - w_trk[ok].mean()
+        denom = np.sqrt(np.sum(a * a) * np.sum(b * b))
+        correlation[i] = np.sum(a * b) / denom if denom > 0 else np.nan
+    if not np.any(np.isfinite(correlation)):
+        raise EndoError("the tracker log does not overlap the video within the offset search range; check the clocks "
+                        f"or widen --offset-range (now {search_s} s)")
+    k = int(np.nanargmax(correlation))
+    offset = float(lags[k])
+    if 0 < k < lags.size - 1 and np.all(np.isfinite(correlation[k - 1:k + 2])):
+        c0, c1, c2 = correlation[k - 1:k + 2]
+        curvature = c0 - 2 * c1 + c2
+        if curvature < 0:
+            offset += float(0.5 * (c0 - c2) / curvature * step_s)
+    peak = float(correlation[k])
+    if peak < 0.3:
+        raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that --tool is "
+                        "the endoscope's marker and that the log covers the video, and record brisker rotations")
+    return CoarseOffset(offset, peak, lags, correlation)
+
+
+@dataclass
+class JointRefinement:
+    """Result of the joint least-squares refinement of offset, hand-eye and board pose on reprojection error."""
+
+    time_offset_s: float
+    time_offset_std_s: float
+    T_marker_camera: np.ndarray
+    T_base_board: np.ndarray
+    frames_used: np.ndarray
+    reprojection_rms_px: np.ndarray
+    rms_px: float
+
+
+def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, image_points: np.ndarray,
+                          object_points: np.ndarray, camera, offset0: float, T_marker_camera0: np.ndarray,
+                          T_base_board0: np.ndarray, max_gap_s: float = DEFAULT_MAX_GAP_S,
+                          margin_s: float = 0.05) -> JointRefinement:
+    """Refine offset, ``T_marker_camera`` and ``T_tracker_board`` together on checkerboard reprojection error.
+
+    Minimises sum_i sum_k || project(inv(X) inv(T_tracker_marker(t_i + offset)) Z p_k) - u_ik ||^2 with
+    ``scipy.optimize.least_squares`` (trust region reflective, Huber loss at 1 px), the marker pose interpolated
+    inside its OK segments. Only frames whose interpolated pose is valid over ``offset0 +- margin_s`` take part, so the
+    residual set stays fixed. Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
+    ``image_points`` is (N, K, 2) for N frames; ``camera`` an ``endocal.camera.CameraModel``.
+    """
+    from scipy.optimize import least_squares
+
+    frame_times = np.asarray(frame_times, dtype=np.float64)
+    image_points = np.asarray(image_points, dtype=np.float64)
+    interpolator = PoseInterpolator(stream, max_gap_s)
+    usable = np.ones(frame_times.size, bool)
+    for shift in (-margin_s, 0.0, margin_s):
+        usable &= interpolator(frame_times + offset0 + shift)[1]
+    if np.count_nonzero(usable) < 3:
+        raise EndoError("fewer than 3 video frames have a tracked marker pose near them; check the offset range, "
+                        "the tool name and that the marker was visible while the board was filmed")
+    t_used, uv = frame_times[usable], image_points[usable]
+    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
+
+    def unpack(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return float(x[0]), geometry.pose6d_to_matrix(x[1:7]), geometry.pose6d_to_matrix(x[7:13])
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        offset, X, Z = unpack(x)
+        T_tracker_marker, ok = interpolator(t_used + offset)
+        T_tracker_marker[~ok] = np.eye(4)
+        T_camera_board = geometry.invert(X) @ geometry.invert(T_tracker_marker) @ Z
+        p_camera = np.einsum("nij,kj->nki", T_camera_board[:, :3, :], obj_h)
+        r = camera.project(p_camera) - uv
+        r[~ok] = 0.0
+        return r.ravel()
+
+    x0 = np.concatenate([[offset0], geometry.matrix_to_pose6d(T_marker_camera0),
+                         geometry.matrix_to_pose6d(T_base_board0)])
+    scale = np.concatenate([[1e-3], np.full(3, 1e-3), np.full(3, 0.1), np.full(3, 1e-3), np.full(3, 0.1)])
+    sol = least_squares(residual, x0, x_scale=scale, loss="huber", f_scale=1.0, method="trf")
+    offset, X, Z = unpack(sol.x)
+    r = sol.fun.reshape(t_used.size, -1, 2)
+    dof = max(sol.fun.size - sol.x.size, 1)
+    sigma2 = float(np.sum(sol.fun**2) / dof)
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2
+        offset_std = float(np.sqrt(max(cov[0, 0], 0.0)))
+    except np.linalg.LinAlgError:
+        offset_std = float("nan")
+    per_frame = np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))
+    return JointRefinement(offset, offset_std, X, Z, np.flatnonzero(usable), per_frame,
+                           float(np.sqrt(np.mean(np.sum(r**2, axis=2)))))

@@ -1,0 +1,124 @@
+"""Shared sample checks for every tracker reader: status words, invalid values, quaternions, ordering, units."""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import numpy as np
+
+from endocal import geometry
+from endocal.errors import EndoError
+from endocal.tracking.stream import PoseStream
+
+# NDI writes -3.697314E28 into every pose field of a missing tool; anything below this is that sentinel.
+NDI_INVALID = -3.697314e28
+NDI_INVALID_BELOW = -3e28
+
+# Status words (normalised: lower case, no spaces / underscores / hyphens) that mean "this pose is valid".
+OK_STATUSES = frozenset({"ok", "valid", "enabled", "tracked"})
+_STATUS_ALIASES = {"poov": "partiallyoutofvolume", "oov": "outofvolume"}
+
+
+def normalise_status(status: str) -> str:
+    """Status string in canonical form: case-, space-, underscore- and hyphen-insensitive, aliases expanded."""
+    key = re.sub(r"[\s_\-]+", "", str(status)).lower()
+    return _STATUS_ALIASES.get(key, key)
+
+
+def status_is_ok(status: str) -> bool:
+    """True when a file's status string means the pose is valid."""
+    return normalise_status(status) in OK_STATUSES
+
+
+def poses_from_quat(q_wxyz: np.ndarray, t: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Transforms (N,4,4) from scalar-first quaternions and translations where ``ok``; NaN elsewhere.
+
+    Zero, non-finite or NDI-invalid quaternions and translations turn the sample missing (a zero quaternion is a
+    missing tool in several loggers, never the identity). Returns the transforms and the updated ``ok``.
+    """
+    q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1, 4)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    ok = np.asarray(ok, dtype=bool).copy()
+    values = np.concatenate([q, t], axis=1)
+    ok &= np.all(np.isfinite(values), axis=1) & np.all(values > NDI_INVALID_BELOW, axis=1)
+    ok &= np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1) > 1e-6
+    T = np.full((q.shape[0], 4, 4), np.nan)
+    if np.any(ok):
+        T[ok] = geometry.from_rt(geometry.quat_to_matrix(q[ok]), t[ok])
+    return T, ok
+
+
+def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate 4x4 samples given as matrices: non-finite / NDI-invalid ones become missing; reflections refused.
+
+    Rotation blocks are re-orthonormalised (files round them). A left-handed block (det < 0) means the file uses a
+    different convention: raise ``EndoError`` rather than guess.
+    """
+    T = np.array(T, dtype=np.float64, copy=True).reshape(-1, 4, 4)
+    ok = np.asarray(ok, dtype=bool).copy()
+    flat = T.reshape(-1, 16)
+    ok &= np.all(np.isfinite(flat), axis=1) & np.all(flat > NDI_INVALID_BELOW, axis=1)
+    R = T[ok, :3, :3]
+    if R.shape[0]:
+        det = np.linalg.det(R)
+        bad = det < 0
+        if np.any(bad):
+            first = int(np.flatnonzero(ok)[np.flatnonzero(bad)[0]])
+            raise EndoError(f"{source}: sample {first} has a left-handed rotation (det {det[bad][0]:.3f}); "
+                            "check the matrix layout (row- vs column-major) and the file's axis convention")
+        degenerate = np.abs(det) < 1e-6
+        U, _, Vt = np.linalg.svd(R)
+        T[ok, :3, :3] = U @ Vt
+        idx = np.flatnonzero(ok)[degenerate]
+        ok[idx] = False
+    T[~ok] = np.nan
+    return T, ok
+
+
+def finish_stream(tool: str, times: np.ndarray, T: np.ndarray, ok: np.ndarray, status: np.ndarray,
+                  rms: np.ndarray, frame: np.ndarray, meta: dict, source: str) -> PoseStream:
+    """Build a ``PoseStream``: sorted by time, duplicate frames / times dropped (first kept), units sanity-checked.
+
+    Duplicate frame numbers come from polling faster than the tracker updates (scikit-surgerynditracker); they carry
+    no new measurement. A warning with the evidence is issued when positions look like metres.
+    """
+    times = np.asarray(times, dtype=np.float64)
+    order = np.argsort(times, kind="stable")
+    stream = PoseStream(tool, times[order], np.asarray(T)[order], np.asarray(ok, bool)[order],
+                        np.asarray(status, dtype=object)[order], np.asarray(rms, np.float64)[order],
+                        np.asarray(frame, np.int64)[order], dict(meta))
+    keep = np.isfinite(stream.times)
+    if len(stream) > 1:
+        keep[1:] &= np.diff(stream.times) > 0
+        has_frame = stream.frame >= 0
+        dup_frame = np.zeros(len(stream), bool)
+        dup_frame[1:] = has_frame[1:] & (stream.frame[1:] == stream.frame[:-1])
+        keep &= ~dup_frame
+    n_dup = int(np.count_nonzero(~keep))
+    if n_dup:
+        stream = stream.select(keep)
+        stream.meta["duplicates_dropped"] = n_dup
+    warn_if_metres(stream, source)
+    return stream
+
+
+def warn_if_metres(stream: PoseStream, source: str) -> None:
+    """Warn when every position is under 5 in magnitude yet the tool moves: the file is probably in metres."""
+    t = stream.T_tracker_tool[stream.ok, :3, 3]
+    if t.shape[0] < 2:
+        return
+    extent = float(np.max(np.abs(t)))
+    motion = float(np.max(np.ptp(t, axis=0)))
+    if extent < 5.0 and motion > 1e-3:
+        msg = (f"{source}: tool {stream.tool!r} positions are all within +-{extent:.3g} (motion range {motion:.3g}); "
+               "they look like metres, endo expects millimetres")
+        stream.meta["units_warning"] = msg
+        warnings.warn(msg, stacklevel=3)
+
+
+def short_tool_name(label: str) -> str:
+    """Short tool name from an NDI label: ``"Port 0x01: Endoscope s/n:3E4C880C"`` -> ``"Endoscope"``."""
+    name = re.sub(r"^\s*port\s*[^:]*:\s*", "", label, flags=re.IGNORECASE)
+    name = re.sub(r"\s*s/n\s*:.*$", "", name, flags=re.IGNORECASE)
+    return name.strip() or label.strip()

@@ -1,0 +1,130 @@
+"""NDI Combined API (CAPI) sample-application CSV and its lab forks.
+
+Standard layout: header ``#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers,
+State,Tx,Ty,Tz``; each row is the tool count then one block per tool (``{State,Tx,Ty,Tz} x Markers`` closing it).
+Fork layout (data/ndi_aurora_custom_csv): a preamble, a header ``Sample:,Hour,Minutes,Seconds,ms,Xa,Ya,Za,qoa,qxa,qya,
+qza,Xb,...`` (tools a..d, position before a scalar-first quaternion), missing tools written as all zeros and a truncated
+last row.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from endocal.errors import EndoError
+from endocal.tracking.checks import finish_stream, poses_from_quat, status_is_ok
+from endocal.tracking.stream import PoseStream
+
+DEFAULT_RATE_HZ = 60.0
+_N_BLOCK = 5 + 7 + 2  # ToolInfo, Frame#, PortHandle, Face#, TransformStatus, pose, Error, Markers
+
+
+def _split(line: str) -> list[str]:
+    fields = [f.strip() for f in line.split(",")]
+    while fields and fields[-1] == "":
+        fields.pop()
+    return fields
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ) -> dict[str, PoseStream]:
+    """Read a CAPI-style CSV (standard or the split-time fork) into one ``PoseStream`` per tool.
+
+    Standard files are timed by ``Frame# / rate_hz``; the fork by its time of day (hour, minute, second, ms). Zero
+    quaternions, non-OK statuses and incomplete (truncated) rows are missing samples, counted in
+    ``meta['truncated_rows']`` with a warning.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"{path} does not exist")
+    lines = path.read_text(errors="replace").splitlines()
+    for i, line in enumerate(lines):
+        head = _split(line)
+        if head and head[0].lower().startswith("sample"):
+            return _read_fork(path, head, lines[i + 1:])
+        if head and head[0].lower().startswith("#tools"):
+            return _read_standard(path, lines[i + 1:], rate_hz)
+    raise EndoError(f"{path}: no CAPI header ('#Tools,...' or 'Sample:,Hour,...') found; pass fmt= for this file")
+
+
+def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseStream]:
+    cols = {name.lower(): k for k, name in enumerate(head)}
+    suffixes = [m.group(1) for name in head if (m := re.fullmatch(r"X(\w+)", name))]
+    needed = {s: [cols[f"{c}{s}".lower()] for c in ("X", "Y", "Z", "qo", "qx", "qy", "qz")] for s in suffixes}
+    rows = [_split(line) for line in lines if line.strip()]
+    truncated = [k for k, r in enumerate(rows) if len(r) < len(head)]
+    if truncated:
+        warnings.warn(f"{path}: {len(truncated)} truncated row(s) read as missing samples", stacklevel=3)
+    times = np.array([3600 * _number(r[1]) + 60 * _number(r[2]) + _number(r[3]) + _number(r[4]) / 1000.0
+                      if len(r) >= 5 else np.nan for r in rows])
+    frame = np.array([int(_number(r[0])) if r and np.isfinite(_number(r[0])) else -1 for r in rows], np.int64)
+    keep = np.isfinite(times)
+    streams = {}
+    for suffix, idx in needed.items():
+        # The last field of a truncated row may itself be cut short: only blocks ending before it are whole.
+        whole = np.array([len(r) == len(head) or max(idx) < len(r) - 1 for r in rows])
+        values = np.array([[_number(r[k]) if w else np.nan for k in idx] for r, w in zip(rows, whole, strict=True)])
+        T, ok = poses_from_quat(values[:, 3:7], values[:, 0:3], whole.copy())
+        status = np.where(ok, "OK", np.where(whole, "Missing", "Truncated")).astype(object)
+        name = f"tool_{suffix}"
+        meta = {"label": name, "format": "ndi_capi_fork", "source": str(path), "truncated_rows": len(truncated),
+                "time_source": "time_of_day"}
+        streams[name] = finish_stream(name, times[keep], T[keep], ok[keep], status[keep],
+                                      np.full(int(keep.sum()), np.nan), frame[keep], meta, str(path))
+    return streams
+
+
+def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, PoseStream]:
+    samples: dict[str, list[dict]] = {}
+    truncated = 0
+    for line in lines:
+        fields = _split(line)
+        if not fields or not np.isfinite(_number(fields[0])):
+            continue
+        pos, frame_of_row = 1, None
+        seen = set()
+        for _ in range(int(_number(fields[0]))):
+            if pos + _N_BLOCK > len(fields):
+                truncated += 1
+                break
+            block = fields[pos:pos + _N_BLOCK]
+            n_markers = _number(block[-1])
+            end = pos + _N_BLOCK + 4 * int(n_markers if np.isfinite(n_markers) else 0)
+            if not np.isfinite(n_markers) or end > len(fields):
+                truncated += 1
+                break
+            label, frame = block[0] or block[2], _number(block[1])
+            frame_of_row = frame if frame_of_row is None else frame_of_row
+            samples.setdefault(label, []).append({"frame": frame, "state": block[4],
+                                                  "values": [_number(v) for v in block[5:13]]})
+            seen.add(label)
+            pos = end
+        for label in samples.keys() - seen:
+            if frame_of_row is not None:
+                samples[label].append({"frame": frame_of_row, "state": "Missing", "values": [np.nan] * 8})
+    if not samples:
+        raise EndoError(f"{path}: no CAPI tool blocks found under the '#Tools' header")
+    if truncated:
+        warnings.warn(f"{path}: dropped {truncated} incomplete tool block(s)", stacklevel=3)
+    streams = {}
+    for label, rows in samples.items():
+        frame = np.array([r["frame"] for r in rows])
+        values = np.array([r["values"] for r in rows])
+        status = np.array([r["state"] for r in rows], dtype=object)
+        T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], np.array([status_is_ok(s) for s in status]))
+        meta = {"label": label, "format": "ndi_capi", "source": str(path), "truncated_blocks": truncated,
+                "time_source": "frame"}
+        streams[label] = finish_stream(label, frame / float(rate_hz), T, ok, status,
+                                       np.where(ok, values[:, 7], np.nan), frame.astype(np.int64), meta, str(path))
+    return streams

@@ -1,0 +1,187 @@
+"""NDI Track / ToolBox "Track" CSV export (Polaris, Vega): reader and writer.
+
+Row layout (FORMATS.md): column 0 is the number of tool blocks in the row, then per tool
+``<label>, Frame, Time [sec] (optional), Face, State, Q0, Qx, Qy, Qz, Tx, Ty, Tz, Error, Markers,
+{State, Tx, Ty, Tz} x Markers``. Q0 is the scalar part; positions are mm. A missing tool carries State ``Missing`` and
+NDI's invalid value ``-3.697314E28`` in every pose field.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from endocal import geometry
+from endocal.artifacts import atomic_path
+from endocal.errors import EndoError
+from endocal.tracking.checks import (
+    NDI_INVALID,
+    finish_stream,
+    poses_from_quat,
+    short_tool_name,
+    status_is_ok,
+)
+from endocal.tracking.stream import PoseStream
+
+DEFAULT_RATE_HZ = 60.0
+
+# Write precision. A quaternion component to 1e-9 bounds the rotation error at ~1e-7 deg and a position to 1e-6 mm,
+# so a noise-free round trip reproduces poses far inside 1e-3 mm / 1e-4 deg; times keep 1e-7 s (epoch seconds too).
+_Q_FMT = "{:.9f}"
+_T_FMT = "{:.6f}"
+_TIME_FMT = "{:.7f}"
+_ERR_FMT = "{:.4f}"
+_N_POSE = 7
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def tool_label(stream: PoseStream, port: int) -> str:
+    """NDI-style label for a stream: its ``meta['label']`` if it has one, else ``"Port 0x01: <tool> s/n:<crc32>"``."""
+    if stream.meta.get("label"):
+        return str(stream.meta["label"])
+    serial = zlib.crc32(stream.tool.encode()) & 0xFFFFFFFF
+    return f"Port 0x{port:02X}: {stream.tool} s/n:{serial:08X}"
+
+
+def write_ndi_track_csv(path: str | os.PathLike, streams: list[PoseStream], with_time: bool = True,
+                        rate_hz: float = DEFAULT_RATE_HZ, force: bool = True) -> Path:
+    """Write ``streams`` as one NDI Track CSV (atomically); samples sharing a time share a row.
+
+    Frame numbers are the streams' own (``frame >= 0``) or ``round(time * rate_hz)``; without the Time column the
+    reader recovers time as ``frame / rate_hz``, so pass the same rate to both. A tool with no sample at a row's time
+    is left out of that row (fewer tool blocks, as NDI does when a tool is not visible).
+    """
+    if not streams:
+        raise EndoError("write_ndi_track_csv needs at least one PoseStream")
+    labels = [tool_label(s, i + 1) for i, s in enumerate(streams)]
+    rows: dict[int, list[list[str]]] = {}
+    for stream, label in zip(streams, labels, strict=True):
+        frames = np.where(stream.frame >= 0, stream.frame, np.round(stream.times * rate_hz)).astype(np.int64)
+        quats = np.full((len(stream), 4), np.nan)
+        if stream.n_ok:
+            quats[stream.ok] = geometry.matrix_to_quat(stream.T_tracker_tool[stream.ok, :3, :3])
+        for i in range(len(stream)):
+            key = int(round(stream.times[i] * 1e7))
+            block = [label, str(int(frames[i]))]
+            if with_time:
+                block.append(_TIME_FMT.format(stream.times[i]))
+            if stream.ok[i]:
+                pose = [_Q_FMT.format(v) for v in quats[i]] + [_T_FMT.format(v) for v in stream.T_tracker_tool[i, :3, 3]]
+                rms = stream.rms[i]
+                block += ["1", "OK", *pose, _ERR_FMT.format(rms if np.isfinite(rms) else 0.0), "0"]
+            else:
+                status = str(stream.status[i]) if stream.status[i] and not status_is_ok(stream.status[i]) else "Missing"
+                block += ["0", status, *([f"{NDI_INVALID:.6E}"] * _N_POSE), _ERR_FMT.format(0.0), "0"]
+            rows.setdefault(key, []).append(block)
+    block_header = ["Tool", "Frame"] + (["Time [sec]"] if with_time else []) + [
+        "Face", "State", "Q0", "Qx", "Qy", "Qz", "Tx", "Ty", "Tz", "Error", "Markers"]
+    lines = [",".join(["#Tools"] + block_header * len(streams))]
+    for key in sorted(rows):
+        lines.append(",".join([str(len(rows[key]))] + [field for block in rows[key] for field in block]))
+    with atomic_path(path, force=force) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return Path(path)
+
+
+def _parse_block(fields: list[str], pos: int, has_time: bool | None) -> tuple[dict | None, int]:
+    """Parse one tool block starting at ``fields[pos]``; returns (block or None if incomplete, next position)."""
+    if has_time is None:
+        # Without a header: State (a word) sits at +3 without the Time column, Face (a number) with it.
+        has_time = pos + 3 < len(fields) and _is_number(fields[pos + 3])
+    state_at = pos + (4 if has_time else 3)
+    pose_end = state_at + 1 + _N_POSE + 2
+    if pose_end > len(fields) or not _is_number(fields[pos + 1]) or not _is_number(fields[pose_end - 1]):
+        return None, len(fields)
+    try:
+        n_markers = int(float(fields[pose_end - 1]))
+        values = [float(v) for v in fields[state_at + 1:pose_end - 1]]
+        frame = int(float(fields[pos + 1]))
+        time = float(fields[pos + 2]) if has_time else np.nan
+    except ValueError:
+        return None, len(fields)
+    end = pose_end + 4 * n_markers
+    if end > len(fields):
+        return None, len(fields)
+    return {"label": fields[pos].strip(), "frame": frame, "time": time, "state": fields[state_at].strip(),
+            "q": values[0:4], "t": values[4:7], "rms": values[7]}, end
+
+
+def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ) -> dict[str, PoseStream]:
+    """Read an NDI Track CSV into one ``PoseStream`` per tool, keyed by short tool name (``meta['label']`` = full).
+
+    Times come from the Time column when present, else ``frame / rate_hz``. A tool absent from a row gets a missing
+    sample at that row's frame. Incomplete (truncated) blocks are dropped and counted in ``meta['dropped_blocks']``
+    with a warning; samples are missing whenever the state is not OK or any value is NDI-invalid / zero-quaternion.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"{path} does not exist")
+    lines = path.read_text(errors="replace").splitlines()
+    has_time: bool | None = None
+    blocks: list[tuple[int, dict]] = []
+    dropped: list[int] = []
+    for line_no, line in enumerate(lines, start=1):
+        fields = [f.strip() for f in line.split(",")]
+        while fields and fields[-1] == "":
+            fields.pop()
+        if not fields:
+            continue
+        if not _is_number(fields[0]):
+            if any(f.lower().startswith("time") for f in fields):
+                has_time = True
+            elif any(f.lower() == "face" for f in fields):
+                has_time = False
+            continue
+        n_tools = int(float(fields[0]))
+        pos, found = 1, 0
+        while found < n_tools:
+            block, pos = _parse_block(fields, pos, has_time)
+            if block is None:
+                dropped.append(line_no)
+                break
+            blocks.append((line_no, block))
+            found += 1
+    if not blocks:
+        raise EndoError(f"{path}: no NDI Track tool blocks found; is this an NDI Track CSV export?")
+    if dropped:
+        warnings.warn(f"{path}: dropped {len(dropped)} incomplete tool block(s) (lines {dropped[:5]}...)",
+                      stacklevel=2)
+    labels = list(dict.fromkeys(b["label"] for _, b in blocks))
+    by_row: dict[int, dict[str, dict]] = {}
+    for line_no, block in blocks:
+        by_row.setdefault(line_no, {})[block["label"]] = block
+    streams: dict[str, PoseStream] = {}
+    for label in labels:
+        samples = []
+        for row in by_row.values():
+            if label in row:
+                samples.append(row[label])
+            else:
+                other = next(iter(row.values()))
+                samples.append({"label": label, "frame": other["frame"], "time": other["time"], "state": "Missing",
+                                "q": [np.nan] * 4, "t": [np.nan] * 3, "rms": np.nan})
+        frame = np.array([s["frame"] for s in samples], np.int64)
+        times = np.array([s["time"] for s in samples], np.float64)
+        has_time_values = not np.all(np.isnan(times))
+        if not has_time_values:
+            times = frame / float(rate_hz)
+        status = np.array([s["state"] for s in samples], dtype=object)
+        ok = np.array([status_is_ok(s) for s in status])
+        T, ok = poses_from_quat(np.array([s["q"] for s in samples]), np.array([s["t"] for s in samples]), ok)
+        rms = np.array([s["rms"] if o else np.nan for s, o in zip(samples, ok, strict=True)])
+        name = short_tool_name(label)
+        meta = {"label": label, "format": "ndi_track", "source": str(path), "dropped_blocks": len(dropped),
+                "dropped_lines": dropped, "time_source": "time_column" if has_time_values else "frame"}
+        streams[name] = finish_stream(name, times, T, ok, status, rms, frame, meta, str(path))
+    return streams

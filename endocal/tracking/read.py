@@ -1,0 +1,120 @@
+"""``read_tracker``: one entry point for every tracker log format, with tool selection and a reference tool."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from endocal import geometry
+from endocal.errors import EndoError
+from endocal.tracking.stream import PoseStream
+
+FORMATS = ("ndi_track", "ndi_capi", "plus", "csv", "tum")
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """Guess a tracker log's format from its name and first lines (see FORMATS.md)."""
+    path = Path(path)
+    name = path.name.lower()
+    if name.endswith((".mha", ".mhd", ".nrrd")):
+        return "plus"
+    with open(path, errors="replace") as f:
+        head = [f.readline() for _ in range(12)]
+    text = "".join(head)
+    lowered = text.lower()
+    if "seq_frame" in lowered or lowered.startswith("objecttype"):
+        return "plus"
+    if "transformstatus" in lowered or "porthandle" in lowered or "sample:" in lowered or "test date" in lowered:
+        return "ndi_capi"
+    if "port 0x" in lowered or ("q0" in lowered and "face" in lowered):
+        return "ndi_track"
+    if name.endswith(".tum") or all(len(line.split()) == 8 for line in head if line.strip()
+                                     and not line.startswith("#")):
+        return "tum"
+    raise EndoError(f"{path}: cannot tell the tracker log format; pass fmt= one of {', '.join(FORMATS)}")
+
+
+def _read_format(path: Path, fmt: str, **options) -> dict[str, PoseStream]:
+    if fmt == "ndi_track":
+        from endocal.tracking.ndi_track import read_ndi_track_csv
+
+        return read_ndi_track_csv(path, **options)
+    if fmt == "ndi_capi":
+        from endocal.tracking.ndi_capi import read_ndi_capi_csv
+
+        return read_ndi_capi_csv(path, **options)
+    if fmt == "plus":
+        from endocal.tracking.plus import read_plus_sequence
+
+        return read_plus_sequence(path, **options)
+    if fmt in ("csv", "tum"):
+        from endocal.tracking.generic import read_generic_csv
+
+        if fmt == "tum":
+            options.setdefault("columns", "t tx ty tz qx qy qz qw")
+        return read_generic_csv(path, **options)
+    raise EndoError(f"unknown tracker format {fmt!r}; use one of {', '.join(FORMATS)} or auto")
+
+
+def find_tool(streams: dict[str, PoseStream], tool: str, path: str | os.PathLike) -> PoseStream:
+    """The stream named ``tool`` (short name or full label, case-insensitive); EndoError listing the tools found."""
+    wanted = tool.strip().lower()
+    for name, stream in streams.items():
+        if wanted in (name.lower(), str(stream.meta.get("label", "")).strip().lower()):
+            return stream
+    raise EndoError(f"{path}: no tool {tool!r}; tools found: {', '.join(streams) or 'none'}")
+
+
+def relative_to_reference(stream: PoseStream, reference: PoseStream) -> PoseStream:
+    """Poses of ``stream`` in the reference tool's frame: ``T_ref_tool = inv(T_tracker_ref) @ T_tracker_tool``.
+
+    Samples are matched by frame number where both carry one, else by time (within 1 us); a sample is OK only where
+    both tools are OK at the same frame.
+    """
+    use_frames = np.all(stream.frame >= 0) and np.all(reference.frame >= 0)
+    if use_frames:
+        keys_tool, keys_ref = stream.frame, reference.frame
+    else:
+        keys_tool = np.round(stream.times * 1e6).astype(np.int64)
+        keys_ref = np.round(reference.times * 1e6).astype(np.int64)
+    index = {int(k): i for i, k in enumerate(keys_ref)}
+    match = np.array([index.get(int(k), -1) for k in keys_tool])
+    has = match >= 0
+    ok = stream.ok & has
+    ok[has] &= reference.ok[match[has]]
+    T = np.full_like(stream.T_tracker_tool, np.nan)
+    if np.any(ok):
+        T[ok] = geometry.relative(reference.T_tracker_tool[match[ok]], stream.T_tracker_tool[ok])
+    status = stream.status.copy()
+    status[stream.ok & ~ok] = "ReferenceMissing"
+    meta = dict(stream.meta, reference_tool=reference.tool, matched_by="frame" if use_frames else "time")
+    return PoseStream(stream.tool, stream.times.copy(), T, ok, status, stream.rms.copy(), stream.frame.copy(), meta)
+
+
+def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = None,
+                 reference_tool: str | None = None, **options) -> dict[str, PoseStream]:
+    """Read a tracker log into ``{tool name: PoseStream}``.
+
+    ``fmt`` is ``auto`` (detected from name and content) or one of ``FORMATS``; ``options`` go to the format's reader
+    (e.g. ``rate_hz`` for NDI Track without a Time column, ``columns`` for generic CSV). With ``tool`` only that tool
+    is returned; with ``reference_tool`` every other tool's poses are relative to it (and the reference is dropped).
+    Raises EndoError for an unknown tool (listing those found) or a tool without any OK sample.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"tracker log {path} does not exist")
+    streams = _read_format(path, detect_format(path) if fmt == "auto" else fmt, **options)
+    if reference_tool:
+        reference = find_tool(streams, reference_tool, path)
+        if reference.n_ok == 0:
+            raise EndoError(f"{path}: reference tool {reference.tool!r} has no OK sample; check it was visible")
+        streams = {name: relative_to_reference(s, reference) for name, s in streams.items() if s is not reference}
+    if tool:
+        selected = find_tool(streams, tool, path)
+        streams = {selected.tool: selected}
+    for name, stream in streams.items():
+        if stream.n_ok == 0 and (tool or len(streams) == 1):
+            raise EndoError(f"{path}: tool {name!r} has no OK sample in {len(stream)}; was it visible to the tracker?")
+    return streams

@@ -1,0 +1,185 @@
+"""Video frames with timestamps: a reader that yields ``(index, time_s, frame_bgr)`` and an atomic mp4 writer.
+
+Frame times come from a sidecar ``frame,time`` CSV written by the capture program (capture clock), or else from the
+container: OpenCV's ``CAP_PROP_POS_MSEC`` read after each ``read()``, never ``index / fps`` (which drifts on
+variable-frame-rate files). ``CAP_PROP_FRAME_COUNT`` over-reports on real files, so it is only a hint.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from endocal.errors import EndoError
+
+FRAME_TIMES_HEADER = "frame,time"
+
+
+def frame_times_path(video_path: str | os.PathLike) -> Path:
+    """The sidecar CSV that belongs to a video: ``<video stem>.frames.csv`` beside it."""
+    video_path = Path(video_path)
+    return video_path.with_name(f"{video_path.stem}.frames.csv")
+
+
+def read_frame_times(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a sidecar ``frame,time`` CSV: frame indices (int64) and capture-clock times in seconds (float64)."""
+    csv_path = Path(csv_path)
+    if not csv_path.is_file():
+        raise EndoError(f"frame-times file {csv_path} does not exist; give the sidecar written by the capture program")
+    lines = [ln.strip() for ln in csv_path.read_text().splitlines() if ln.strip()]
+    if not lines or lines[0].replace(" ", "").lower() != FRAME_TIMES_HEADER:
+        raise EndoError(f"{csv_path} must start with the header line '{FRAME_TIMES_HEADER}'")
+    frames, times = [], []
+    for lineno, line in enumerate(lines[1:], start=2):
+        parts = line.split(",")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            frames.append(int(parts[0]))
+            times.append(float(parts[1]))
+        except ValueError:
+            raise EndoError(f"{csv_path}:{lineno}: expected 'frame,time' (integer, seconds), got {line!r}") from None
+    frames_arr = np.asarray(frames, dtype=np.int64)
+    times_arr = np.asarray(times, dtype=np.float64)
+    if frames_arr.size and (np.any(np.diff(frames_arr) <= 0) or np.any(~np.isfinite(times_arr))):
+        raise EndoError(f"{csv_path}: frame indices must increase and times must be finite numbers")
+    return frames_arr, times_arr
+
+
+def write_frame_times(csv_path: str | os.PathLike, frames: np.ndarray, times: np.ndarray) -> Path:
+    """Write a sidecar ``frame,time`` CSV atomically (times with microsecond-and-better precision)."""
+    from endocal.artifacts import atomic_path
+
+    frames = np.asarray(frames, dtype=np.int64).ravel()
+    times = np.asarray(times, dtype=np.float64).ravel()
+    if frames.shape != times.shape:
+        raise EndoError(f"{len(frames)} frame indices but {len(times)} times; give one time per frame")
+    with atomic_path(csv_path) as tmp:
+        body = "".join(f"{f},{t:.9f}\n" for f, t in zip(frames.tolist(), times.tolist(), strict=True))
+        tmp.write_text(FRAME_TIMES_HEADER + "\n" + body)
+    return Path(csv_path)
+
+
+class VideoReader:
+    """Sequential reader of a video file yielding ``(index, time_s, frame_bgr)``.
+
+    ``frame_times`` is a sidecar CSV path (or ``(frames, times)`` arrays): its times replace the container's, and its
+    row count is the length. Without it the length is found by decoding the file once, on first ``len()``.
+    """
+
+    def __init__(self, path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None) -> None:
+        import cv2
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise EndoError(f"video {self.path} does not exist")
+        cap = cv2.VideoCapture(str(self.path))
+        ok = cap.isOpened()
+        if ok:
+            ok, _ = cap.read()
+        if not ok:
+            cap.release()
+            raise EndoError(f"cannot open video {self.path} (not a video, or a codec OpenCV lacks); "
+                            "re-encode it as mp4")
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS))
+        self.size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        self.frame_count_hint = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        cap.release()
+        self._times: np.ndarray | None = None
+        if frame_times is not None:
+            frames, times = (read_frame_times(frame_times) if isinstance(frame_times, str | os.PathLike)
+                             else (np.asarray(frame_times[0]), np.asarray(frame_times[1], dtype=np.float64)))
+            if frames.size and not np.array_equal(frames, np.arange(len(frames))):
+                raise EndoError(f"frame-times for {self.path.name} must list frames 0, 1, 2, ... without gaps")
+            self._times = times
+        self._count: int | None = None if self._times is None else len(self._times)
+
+    def __len__(self) -> int:
+        if self._count is None:
+            self._count = sum(1 for _ in self._decode())
+        return self._count
+
+    def _decode(self) -> Iterator[tuple[float, np.ndarray]]:
+        import cv2
+
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    return
+                yield cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, frame
+        finally:
+            cap.release()
+
+    def __iter__(self) -> Iterator[tuple[int, float, np.ndarray]]:
+        n = 0
+        for index, (container_time_s, frame) in enumerate(self._decode()):
+            if self._times is not None:
+                if index >= len(self._times):
+                    raise EndoError(f"{self.path.name} has more frames than its frame-times file ({len(self._times)})")
+                yield index, float(self._times[index]), frame
+            else:
+                yield index, container_time_s, frame
+            n = index + 1
+        if self._times is not None and n < len(self._times):
+            raise EndoError(f"{self.path.name} has {n} frames but its frame-times file lists {len(self._times)}")
+        self._count = n
+
+
+def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float,
+                frame_times: np.ndarray | None = None, force: bool = True) -> Path:
+    """Write BGR uint8 frames to an mp4 (fourcc ``mp4v``) atomically; with ``frame_times`` also the sidecar CSV.
+
+    The sidecar ``<stem>.frames.csv`` holds one capture-clock time per written frame. Returns the video path.
+    """
+    import cv2
+
+    path = Path(path)
+    if path.exists() and not force:
+        raise EndoError(f"{path} exists; pass --force to overwrite it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".part.mp4", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    writer = None
+    count = 0
+    try:
+        for frame in frames:
+            frame = np.ascontiguousarray(frame, dtype=np.uint8)
+            if frame.ndim == 2:
+                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+            if writer is None:
+                h, w = frame.shape[:2]
+                writer = cv2.VideoWriter(str(tmp_path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                if not writer.isOpened():
+                    raise EndoError(f"cannot write video {path}; check the folder is writable")
+                size = (w, h)
+            elif (frame.shape[1], frame.shape[0]) != size:
+                raise EndoError(f"frame {count} is {frame.shape[1]}x{frame.shape[0]}, expected {size[0]}x{size[1]}")
+            writer.write(frame)
+            count += 1
+        if writer is None:
+            raise EndoError(f"no frames to write to {path}")
+        writer.release()
+        writer = None
+        if frame_times is not None:
+            times = np.asarray(frame_times, dtype=np.float64).ravel()
+            if len(times) != count:
+                raise EndoError(f"{count} frames written but {len(times)} frame times given")
+            write_frame_times(frame_times_path(path), np.arange(count), times)
+        # mkstemp creates the file private (0600); give the video the permissions a normal file would get.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
+        os.replace(tmp_path, path)
+    finally:
+        if writer is not None:
+            writer.release()
+        if tmp_path.exists():
+            tmp_path.unlink()
+    return path

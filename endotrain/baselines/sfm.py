@@ -1,0 +1,119 @@
+"""The SfM (SIFT) baseline of the paper, run for real with pycolmap: SIFT extraction, sequential matching and
+global mapping (GLOMAP, ``pycolmap.global_mapping``; Pan et al., ECCV 2024), incremental mapping as a fallback.
+
+It runs on a sequence's undistorted, FOV-masked shard frames with the dataset's known pinhole intrinsics held
+fixed. pycolmap is the optional extra ``endo[baselines]``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from endotrain.baselines.trajectory import Trajectory, read_colmap_trajectory
+
+MISSING_NOTE = "pycolmap is not installed, so the SfM baseline is skipped; pip install 'endo[baselines]' to run it"
+
+
+def pycolmap_missing() -> str | None:
+    """None when pycolmap imports, else the one-line note to show instead of the SfM rows."""
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:
+        return MISSING_NOTE
+    return None
+
+
+@dataclass
+class SfMResult:
+    """One sequence's SfM run: the segmented trajectory (one segment per sub-model), mapper used and runtime."""
+
+    trajectory: Trajectory
+    mapper: str
+    runtime_s: float
+    models: int
+
+
+def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, frames: np.ndarray | None = None,
+            workdir: str | os.PathLike | None = None, mapper: str = "global", overlap: int = 10,
+            num_threads: int = -1) -> SfMResult:
+    """Reconstruct one sequence with pycolmap and return its registered camera poses.
+
+    ``images`` (N, S, S, 3) uint8 RGB, ``mask`` (S, S) bool FOV, ``K`` the 3x3 pinhole matrix of the undistorted
+    images (OpenCV pixel centres; COLMAP's are offset by half a pixel). ``frames`` selects which frames to use
+    (default all). Models are written under ``workdir/sparse/N`` (binary) and read back with the project's own
+    reader, so what is scored is exactly what a user would import.
+    """
+    import cv2
+    import pycolmap
+
+    frames = np.arange(len(images)) if frames is None else np.asarray(frames, dtype=np.int64)
+    own_tmp = workdir is None
+    root = Path(tempfile.mkdtemp(prefix=f"endo-sfm-{sequence}-")) if own_tmp else Path(workdir)
+    image_dir = root / "images"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    for i in frames:
+        cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
+    mask_path = root / "mask.png"
+    cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
+    database = root / "database.db"
+    if database.exists():
+        database.unlink()
+    start = time.perf_counter()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2] + 0.5},{K[1, 2] + 0.5}"
+    reader.camera_mask_path = str(mask_path)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = num_threads
+    extraction.use_gpu = False
+    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = overlap
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = False
+    pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    sparse = root / "sparse"
+    sparse.mkdir(exist_ok=True)
+    used = mapper
+    if mapper == "global" and hasattr(pycolmap, "global_mapping"):
+        options = pycolmap.GlobalPipelineOptions()
+        options.num_threads = num_threads
+        options.random_seed = 0
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_principal_point = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+        options.mapper.global_positioning.use_gpu = False
+        models = pycolmap.global_mapping(database, image_dir, sparse, options)
+    else:
+        used = "incremental"
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = num_threads
+        options.random_seed = 0
+        options.ba_refine_focal_length = False
+        options.ba_refine_principal_point = False
+        options.ba_refine_extra_params = False
+        models = pycolmap.incremental_mapping(database, image_dir, sparse, options)
+    runtime = time.perf_counter() - start
+    # Rewrite every model as binary in sparse/N in a fixed order (largest first), whatever the mapper wrote.
+    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    out = root / "models"
+    for n, rec in enumerate(ordered):
+        (out / str(n)).mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(out / str(n)))
+    if ordered:
+        traj = read_colmap_trajectory(out, sequence, len(images))
+    else:
+        traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
+    if own_tmp:
+        import shutil
+
+        shutil.rmtree(root, ignore_errors=True)
+    return SfMResult(traj, used, runtime, len(ordered))

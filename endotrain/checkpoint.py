@@ -1,0 +1,43 @@
+"""Policy checkpoints: one ``torch.save`` dict of plain types, readable with ``torch.load(weights_only=True)``.
+
+Layout (format ``endo.policy`` v1): ``config`` (Config.to_dict), ``normaliser`` (Normaliser.to_dict),
+``dataset_image_size``, ``model`` (state dict), ``optimizer`` (state dict), ``epoch`` (epochs completed),
+``best`` {``trans_mm``, ``rot_rad``, ``epoch``}, ``torch_rng`` (uint8 tensor). Written to a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from endocal.artifacts import atomic_path
+from endocal.errors import EndoError
+
+CHECKPOINT_FORMAT = "endo.policy"
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` (plain dicts/lists/numbers/tensors) atomically with the format tag added."""
+    with atomic_path(path) as tmp:
+        torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` and check its format tag."""
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback
+        raise EndoError(f"{path} is not a readable endo checkpoint ({type(err).__name__}); retrain or re-copy it") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise EndoError(f"{path} is not an endo policy checkpoint")
+    if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
+        raise EndoError(f"{path} has checkpoint version {ckpt['version']}; this endo reads up to {CHECKPOINT_VERSION}")
+    return ckpt

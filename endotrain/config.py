@@ -1,0 +1,155 @@
+"""Configuration of the diffusion motion policy and its training: dataclasses, the ``paper`` and ``tiny`` presets.
+
+``paper`` is the recipe of the paper's "Experimental Setup" (160x160 images, k = 8, AdamW 0.95/0.999, lr 1e-4,
+wd 1e-6, batch 32, 20 epochs, DDIM with 100 cosine steps and x0-prediction) with the architecture of DESIGN.md
+("The policy"). ``tiny`` keeps every component but narrows the widths and shrinks the images so that it trains on a
+laptop CPU in about two minutes. Overrides come from a TOML file with ``[model]``, ``[diffusion]`` and ``[train]``
+tables whose keys are the field names below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from endocal.errors import EndoError
+
+
+@dataclass
+class ModelConfig:
+    """Architecture: pair encoder, state encoder, gated fusion, 1-D conditional U-Net (DESIGN.md "The policy")."""
+
+    image_size: int = 160  # images are resized to this square size before the encoder
+    horizon: int = 8  # k step actions predicted per window
+    stem_widths: tuple[int, int] = (64, 128)  # per-image stem: 7x7/2 conv 3->w0, 3x3/2 conv w0->w1, 2 blocks at w1
+    joint_width: int = 512  # joint stage: 2 blocks at 2*w1 (the concatenated pair), 3x3/2 conv -> this, 2 blocks
+    visual_dim: int = 512  # length of the visual feature v
+    state_branch_dim: int = 128  # each of the rotation and translation branches; s has 2x this length
+    down_dims: tuple[int, ...] = (256, 512)  # U-Net level widths (Diffusion Policy's ConditionalUnet1D)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128  # sinusoidal diffusion-step embedding
+
+
+@dataclass
+class DiffusionConfig:
+    """DDIM over normalised actions (Song et al. 2021, eta = 0) with the paper's 100-step cosine schedule."""
+
+    train_steps: int = 100
+    inference_steps: int = 10
+    spacing: str = "leading"  # "leading" (diffusers' default, t = 90, 80, ..., 0) or "trailing" (99, 89, ..., 9)
+    clip_sample: bool = True  # clip x0 to [-1, 1]; requires min-max normalisation
+
+
+@dataclass
+class TrainConfig:
+    """Optimiser, schedule, augmentation and validation settings."""
+
+    epochs: int = 20
+    batch_size: int = 32
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    normalisation: str = "minmax"  # "minmax" to [-1, 1] or "zscore" (only with clip_sample = false)
+    state_noise_rot_deg: float = 1.0  # std of the zero-mean Gaussian SE(3) noise on the input state, per axis
+    state_noise_trans_mm: float = 1.0
+    window_stride: int = 1  # stride of the training windows
+    val_stride: int = 1  # stride of the validation windows
+    val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all
+    val_seed: int = 0  # fixed seed of the validation sampler, so epochs are compared on the same noise
+    num_workers: int = 2
+    cache_images: bool = False  # hold every (resized) image of the split in RAM
+    amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    seed: int = 0
+
+
+@dataclass
+class Config:
+    """Everything that defines a run; saved resolved as ``config.json`` and inside every checkpoint."""
+
+    preset: str = "paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (tuples become lists) for JSON and ``torch.load(weights_only=True)``."""
+        return _plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``EndoError``."""
+        cfg = cls(preset=str(data.get("preset", "paper")))
+        for section in ("model", "diffusion", "train"):
+            _apply(getattr(cfg, section), data.get(section, {}), section)
+        return cfg
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _apply(section: Any, values: dict[str, Any], name: str) -> None:
+    known = {f.name: f for f in dataclasses.fields(section)}
+    for key, value in values.items():
+        if key not in known:
+            raise EndoError(f"unknown setting [{name}] {key}; known: {', '.join(sorted(known))}")
+        current = getattr(section, key)
+        setattr(section, key, tuple(value) if isinstance(current, tuple) else type(current)(value))
+
+
+def preset(name: str) -> Config:
+    """The named preset: ``paper`` (full architecture at 160x160) or ``tiny`` (narrow, 48x48, CPU-sized)."""
+    if name == "paper":
+        return Config(preset="paper")
+    if name == "tiny":
+        return Config(
+            preset="tiny",
+            model=ModelConfig(image_size=48, stem_widths=(16, 32), joint_width=128, visual_dim=128,
+                              state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32),
+            train=TrainConfig(epochs=12, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
+                              cache_images=True, val_max_windows=256),
+        )
+    raise EndoError(f"unknown preset {name!r}; use paper or tiny")
+
+
+def load_config(preset_name: str, overrides: str | os.PathLike | None = None) -> Config:
+    """The preset with the TOML file's ``[model]``, ``[diffusion]`` and ``[train]`` values applied on top."""
+    cfg = preset(preset_name)
+    if overrides is not None:
+        path = Path(overrides)
+        if not path.is_file():
+            raise EndoError(f"config overrides {path} do not exist")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise EndoError(f"{path} is not valid TOML ({err})") from None
+        for section, values in data.items():
+            if section not in ("model", "diffusion", "train") or not isinstance(values, dict):
+                raise EndoError(f"{path}: unknown table [{section}]; use [model], [diffusion] or [train]")
+            _apply(getattr(cfg, section), values, section)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Reject combinations that cannot work, with the setting to change."""
+    if cfg.diffusion.spacing not in ("leading", "trailing"):
+        raise EndoError(f"[diffusion] spacing = {cfg.diffusion.spacing!r}; use 'leading' or 'trailing'")
+    if cfg.train.normalisation not in ("minmax", "zscore"):
+        raise EndoError(f"[train] normalisation = {cfg.train.normalisation!r}; use 'minmax' or 'zscore'")
+    if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:
+        raise EndoError("z-score normalisation with clip_sample = true would clip real actions; set clip_sample = false")
+    widths = (*cfg.model.stem_widths, cfg.model.joint_width, *cfg.model.down_dims)
+    if any(w % cfg.model.n_groups for w in widths):
+        raise EndoError(f"every width {widths} must be a multiple of n_groups = {cfg.model.n_groups}")
+    if cfg.model.horizon % 2 ** (len(cfg.model.down_dims) - 1):
+        raise EndoError(f"horizon {cfg.model.horizon} must be divisible by 2^(levels-1) of down_dims")

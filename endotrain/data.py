@@ -1,0 +1,216 @@
+"""Training windows over dataset shards, the normaliser saved with every model, and the SE(3) state noise.
+
+A window at ``t`` (docs/artifacts.md, "dataset/"): frames ``t..t+k`` all valid; inputs ``I_t``, ``I_{t+k}`` and the
+state ``pose6d[t]``; targets the k step actions ``6D(inv(pose[i-1]) @ pose[i])``, ``i = t+1..t+k``. Images stay uint8
+until the batch is on the device. Each DataLoader worker opens its own h5py handles on first use (an HDF5 handle must
+not cross a fork).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from endocal.artifacts import read_json
+from endocal.dataset.shard import read_shard, window_starts
+from endocal.errors import EndoError
+from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, steps_from_poses
+
+DATASET_SCHEMA = "endo.dataset"
+DATASET_SCHEMA_VERSION = 1
+
+
+def load_manifest(root: str | os.PathLike) -> dict[str, Any]:
+    """Read ``root/manifest.json`` and check its schema (``endo.dataset`` v1) and the fields training needs."""
+    path = Path(root) / "manifest.json"
+    if not path.is_file():
+        raise EndoError(f"{root} is not a dataset (no manifest.json); build one with endo build-dataset")
+    manifest = read_json(path, schema=DATASET_SCHEMA, max_version=DATASET_SCHEMA_VERSION)
+    for key in ("splits", "stats", "shards", "horizon"):
+        if key not in manifest:
+            raise EndoError(f"{path} has no {key!r}; rebuild the dataset with endo build-dataset")
+    return manifest
+
+
+def resize_images(images: np.ndarray, size: int) -> np.ndarray:
+    """Resize uint8 images (..., S, S, 3) to (..., size, size, 3) with area averaging (no-op at the same size)."""
+    if images.shape[-2] == size:
+        return images
+    import cv2
+
+    flat = images.reshape((-1,) + images.shape[-3:])
+    out = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in flat])
+    return out.reshape(images.shape[:-3] + (size, size, 3))
+
+
+def images_to_tensor(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, S, S, 3) RGB on the device -> float (B, 3, S, S) in [-1, 1]."""
+    return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+
+
+@dataclass(frozen=True)
+class TrainingNoise:
+    """Per-sample randomness of a training window, drawn from ``rng([seed, epoch, index])``.
+
+    Deriving it from the window index (not from a stream) makes a sample's noise independent of batch composition,
+    DataLoader workers and the number of DDP processes, and makes a resumed epoch identical to an uninterrupted one.
+    """
+
+    rot_sigma_rad: float  # zero-mean Gaussian rotation-vector perturbation of the state, per axis
+    trans_sigma_mm: float  # zero-mean Gaussian translation perturbation of the state, per axis
+    train_steps: int  # diffusion timesteps are drawn uniformly from 0..train_steps-1
+    seed: int
+
+
+def perturb_state(state6d: np.ndarray, rng: np.random.Generator, rot_sigma_rad: float,
+                  trans_sigma_mm: float) -> np.ndarray:
+    """Zero-mean Gaussian SE(3) noise on a pose: ``T @ exp([dr, dt])`` with ``dr ~ N(0, sr^2 I)``, ``dt ~ N(0, st^2 I)``.
+
+    The perturbation is applied in the camera frame (right-multiplied), the same frame as the step actions.
+    """
+    delta = np.concatenate([rng.normal(0.0, rot_sigma_rad, 3), rng.normal(0.0, trans_sigma_mm, 3)])
+    return matrix_to_pose6d(pose6d_to_matrix(state6d) @ pose6d_to_matrix(delta))
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """All valid windows of one split. Items are dicts of tensors: ``img_t``, ``img_tk`` uint8 (S, S, 3),
+    ``state`` (6,) float32, ``action`` (k, 6) float32, ``index``; with ``noise`` also ``t`` (int64) and ``eps``
+    (k, 6) float32 and a perturbed ``state``.
+    """
+
+    def __init__(self, root: str | os.PathLike, split: str, horizon: int, image_size: int, stride: int = 1,
+                 cache: bool = False, noise: TrainingNoise | None = None) -> None:
+        self.root = Path(root)
+        manifest = load_manifest(self.root)
+        if split not in manifest["splits"]:
+            raise EndoError(f"{self.root}/manifest.json has no {split!r} split")
+        self.horizon = horizon
+        self.image_size = image_size
+        self.noise = noise
+        self.epoch = 0
+        wanted = set(manifest["splits"][split])
+        self.shard_paths: list[Path] = []
+        self.sequences: list[str] = []
+        seq_index, starts, states, actions = [], [], [], []
+        for entry in manifest["shards"]:
+            if entry["sequence"] not in wanted:
+                continue
+            seq = read_shard(self.root / entry["path"], images=False)
+            t0 = window_starts(seq.valid, horizon, stride)
+            if len(t0) == 0:
+                continue
+            steps6d = np.zeros((len(seq), 6))
+            ok = seq.valid[1:] & seq.valid[:-1]
+            steps6d[1:][ok] = matrix_to_pose6d(steps_from_poses(seq.pose)[ok])
+            self.shard_paths.append(self.root / entry["path"])
+            self.sequences.append(entry["sequence"])
+            seq_index.append(np.full(len(t0), len(self.shard_paths) - 1))
+            starts.append(t0)
+            states.append(matrix_to_pose6d(seq.pose[t0]))
+            actions.append(steps6d[t0[:, None] + np.arange(1, horizon + 1)[None]])
+        if not starts:
+            raise EndoError(f"split {split!r} of {self.root} has no window of {horizon + 1} valid frames; "
+                            "check the dataset's valid flags or use a shorter horizon")
+        self.seq_index = np.concatenate(seq_index)
+        self.starts = np.concatenate(starts)
+        self.states = np.concatenate(states)  # float64: the noise is composed in float64, cast on output
+        self.actions = np.concatenate(actions).astype(np.float32)
+        self._files: dict[int, Any] = {}
+        self._pid = -1
+        self._cache: list[np.ndarray] | None = None
+        if cache:
+            self._cache = [resize_images(read_shard(p).images, image_size) for p in self.shard_paths]
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose per-sample noise is drawn (call before creating the epoch's iterator)."""
+        self.epoch = epoch
+
+    def _frames(self, seq: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._cache is not None:
+            images = self._cache[seq]
+            return images[t], images[t + self.horizon]
+        if self._pid != os.getpid():  # first use in this process (main or a freshly forked worker)
+            import h5py
+
+            self._files = {}
+            self._pid = os.getpid()
+            self._h5py = h5py
+        if seq not in self._files:
+            self._files[seq] = self._h5py.File(self.shard_paths[seq], "r")
+        images = self._files[seq]["images"]
+        both = np.stack([images[t], images[t + self.horizon]])
+        both = resize_images(both, self.image_size)
+        return both[0], both[1]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        seq, t = int(self.seq_index[index]), int(self.starts[index])
+        img_t, img_tk = self._frames(seq, t)
+        state = self.states[index]
+        item = {"img_t": torch.from_numpy(np.ascontiguousarray(img_t)),
+                "img_tk": torch.from_numpy(np.ascontiguousarray(img_tk)),
+                "action": torch.from_numpy(self.actions[index]), "index": torch.tensor(index)}
+        if self.noise is not None:
+            rng = np.random.default_rng([self.noise.seed, self.epoch, index])
+            state = perturb_state(state, rng, self.noise.rot_sigma_rad, self.noise.trans_sigma_mm)
+            item["t"] = torch.tensor(int(rng.integers(0, self.noise.train_steps)))
+            item["eps"] = torch.from_numpy(rng.standard_normal((self.horizon, 6)).astype(np.float32))
+        item["state"] = torch.from_numpy(np.asarray(state, dtype=np.float32))
+        return item
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_files"], state["_pid"] = {}, -1  # h5py handles never cross a process boundary
+        state.pop("_h5py", None)
+        return state
+
+
+class Normaliser:
+    """Per-dimension normalisation of states and actions from the manifest's train-window statistics.
+
+    ``minmax`` maps [min, max] to [-1, 1] (what x0 clipping assumes); ``zscore`` maps mean/std to 0/1. A dimension
+    whose range (or std) is below 1e-6 is only centred. Saved inside every checkpoint as plain lists.
+    """
+
+    def __init__(self, stats: dict[str, dict[str, Any]], mode: str = "minmax") -> None:
+        if mode not in ("minmax", "zscore"):
+            raise EndoError(f"normalisation {mode!r} is unknown; use minmax or zscore")
+        self.mode = mode
+        self.stats = {key: {s: [float(v) for v in stats[key][s]] for s in ("min", "max", "mean", "std")}
+                      for key in ("state", "action")}
+        for key in ("state", "action"):
+            if any(len(v) != 6 for v in self.stats[key].values()):
+                raise EndoError(f"dataset stats for {key!r} must have 6 values each; rebuild the dataset")
+
+    def _affine(self, key: str, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        s = self.stats[key]
+        if self.mode == "minmax":
+            lo, hi = torch.tensor(s["min"], dtype=torch.float64), torch.tensor(s["max"], dtype=torch.float64)
+            center, half = (hi + lo) / 2, (hi - lo) / 2
+        else:
+            center, half = torch.tensor(s["mean"], dtype=torch.float64), torch.tensor(s["std"], dtype=torch.float64)
+        return center.to(like.device, like.dtype), half.to(like.device, like.dtype)
+
+    def normalise(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        """Physical units (mm, rad) -> normalised, for ``key`` in ``state``, ``action`` (last axis of length 6)."""
+        center, half = self._affine(key, x)
+        return (x - center) / torch.where(half < 1e-6, torch.ones_like(half), half)
+
+    def denormalise(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        """Normalised -> physical units; a dimension that is constant in training stays at that constant."""
+        center, half = self._affine(key, x)
+        return x * torch.where(half < 1e-6, torch.zeros_like(half), half) + center
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mode": self.mode, "stats": self.stats}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Normaliser:
+        return cls(data["stats"], data["mode"])

@@ -1,0 +1,422 @@
+"""``endo eval``: the paper's evaluation protocol (DESIGN.md, "Evaluation protocol") over a dataset split.
+
+Every method is scored on the same candidate windows: starts t (stride s) whose frames t..t+K are all tracked,
+K = max(dataset horizon, w). A window predictor (the policy under the ORACLE state, the sanity rows) predicts the
+k step actions at t from (I_t, I_{t+k}, T_t); its relative motion over w steps is the product of the first w
+(paper, eq. 1). External trajectories and the SfM baseline are Sim(3)-aligned per sequence (per sub-model) and a
+window is scored only when all its frames t..t+w are registered in one model. Coverage is the share of tracked
+frames that receive an estimate. Texture and illumination bins are the bottom and top 25% of the scores of ALL
+candidate windows of the split (one global distribution, shared by every method).
+
+Beyond the paper: an autoregressive rollout (the predictor's own estimate is the next state; ATE and drift) and the
+disagreement of overlapping windows as a per-frame confidence, with its Spearman correlation to the actual error.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from endocal.artifacts import read_json
+from endocal.dataset.shard import SequenceData, read_shard, window_starts
+from endocal.errors import EndoError
+from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, steps_from_poses
+from endotrain import metrics
+from endotrain.baselines import sanity
+from endotrain.baselines.trajectory import AlignedTrajectory, Trajectory, align_trajectory, discover, load_trajectory
+
+
+class Predictor(Protocol):
+    """What ``endotrain.policy.Policy`` offers and every window predictor here follows."""
+
+    horizon: int
+
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
+                seed: int = 0) -> np.ndarray: ...
+
+
+@dataclass
+class EvalConfig:
+    """Options of one evaluation (the ``endo eval`` flags)."""
+
+    split: str = "test"
+    w: int = 8
+    stride: int = 1
+    steps: int = 10
+    seed: int = 0
+    batch: int = 64
+    rollout: bool = False
+    match: str = "auto"
+    sfm_mapper: str = "global"
+
+
+@dataclass
+class MethodResult:
+    """Per-window errors and per-sequence coverage of one method, plus what else was measured for it."""
+
+    name: str
+    kind: str  # policy | sanity | trajectory | sfm
+    sequence: list[str] = field(default_factory=list)
+    start: list[np.ndarray] = field(default_factory=list)
+    trans_mm: list[np.ndarray] = field(default_factory=list)
+    rot_rad: list[np.ndarray] = field(default_factory=list)
+    covered: dict[str, tuple[int, int]] = field(default_factory=dict)
+    scale: dict[str, float] = field(default_factory=dict)
+    runtime_s: dict[str, float] = field(default_factory=dict)
+    rollout: dict[str, dict[str, float]] = field(default_factory=dict)
+    confidence: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (2, N) disagreement, error
+    trajectory: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (N, 4, 4) estimate, NaN where missing
+    notes: list[str] = field(default_factory=list)
+
+    def add(self, seq: str, starts: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> None:
+        self.sequence += [seq] * len(starts)
+        self.start.append(np.asarray(starts, np.int64))
+        self.trans_mm.append(np.asarray(trans, np.float64))
+        self.rot_rad.append(np.asarray(rot, np.float64))
+
+    def windows(self) -> dict[str, np.ndarray]:
+        """All scored windows: sequence, start, trans_mm, rot_deg."""
+        def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
+            return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)
+
+        return {"sequence": np.asarray(self.sequence, dtype=object), "start": cat(self.start, np.int64),
+                "trans_mm": cat(self.trans_mm, np.float64), "rot_deg": np.rad2deg(cat(self.rot_rad, np.float64))}
+
+    def coverage_pct(self, sequences: Sequence[str] | None = None) -> float:
+        keys = list(self.covered) if sequences is None else [s for s in sequences if s in self.covered]
+        hit = sum(self.covered[s][0] for s in keys)
+        total = sum(self.covered[s][1] for s in keys)
+        return 100.0 * hit / total if total else float("nan")
+
+
+@dataclass
+class EvaluationResult:
+    """Everything ``endo eval`` measured: per-method results, the window scores and the global bins."""
+
+    config: EvalConfig
+    dataset: str
+    sequences: list[str]
+    methods: list[MethodResult]
+    scores: dict[str, dict[str, np.ndarray]]  # seq -> {start, texture, illum}
+    bins: dict[str, metrics.QuartileBins]
+    truth: dict[str, np.ndarray]  # seq -> (N, 4, 4) anchored truth (for plots)
+    notes: list[str] = field(default_factory=list)
+
+    def window_scores(self, method: MethodResult) -> dict[str, np.ndarray]:
+        """Texture and illumination score of each of a method's scored windows."""
+        win = method.windows()
+        tex = np.zeros(len(win["start"]))
+        ill = np.zeros(len(win["start"]))
+        for seq in self.sequences:
+            sel = win["sequence"] == seq
+            if not sel.any():
+                continue
+            sc = self.scores[seq]
+            pos = np.searchsorted(sc["start"], win["start"][sel])
+            tex[sel], ill[sel] = sc["texture"][pos], sc["illum"][pos]
+        return {"texture": tex, "illum": ill}
+
+
+def load_manifest(dataset: str | os.PathLike) -> dict[str, Any]:
+    """The dataset's manifest.json (schema ``endo.dataset``)."""
+    path = Path(dataset) / "manifest.json"
+    if not path.is_file():
+        raise EndoError(f"{dataset} has no manifest.json; point endo eval at a folder made by endo build-dataset")
+    return read_json(path)
+
+
+def split_shards(manifest: dict[str, Any], dataset: Path, split: str) -> dict[str, Path]:
+    """Shard path of each sequence of ``split``, in manifest order."""
+    ids = manifest.get("splits", {}).get(split)
+    if ids is None:
+        raise EndoError(f"the dataset has no split {split!r}; use one of {', '.join(manifest.get('splits', {}))}")
+    if not ids:
+        raise EndoError(f"split {split!r} of the dataset is empty; evaluate another split with --split")
+    by_seq = {s["sequence"]: dataset / s["path"] for s in manifest.get("shards", [])}
+    missing = [i for i in ids if i not in by_seq]
+    if missing:
+        raise EndoError(f"manifest.json lists no shard for {', '.join(missing)}; rebuild the dataset")
+    return {i: by_seq[i] for i in ids}
+
+
+def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
+    """Pinhole matrix of the shard images: ``camera_undistorted.K`` if the manifest stores it, else derived from
+    the source camera exactly as build-dataset made the images (``endocal.camera.undistort_maps``)."""
+    from endocal.camera import CameraModel, undistort_maps
+
+    if "camera_undistorted" in manifest:
+        return np.asarray(manifest["camera_undistorted"]["K"], dtype=np.float64)
+    cam = manifest.get("camera")
+    if not cam:
+        raise EndoError("manifest.json has no camera; rebuild the dataset so the SfM baseline knows the intrinsics")
+    cam = cam.get("camera", cam)
+    return undistort_maps(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K_out
+
+
+def true_steps6d(pose: np.ndarray, starts: np.ndarray, w: int) -> np.ndarray:
+    """True step actions (B, w, 6) of the windows at ``starts``."""
+    return np.stack([matrix_to_pose6d(steps_from_poses(pose[t:t + w + 1])) for t in starts]).reshape(-1, w, 6)
+
+
+def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:
+    """Predicted step actions (B, k, 6) for the windows at ``starts`` under the oracle state, in batches."""
+    k = predictor.horizon
+    pose6d = seq.pose6d
+    out = []
+    for b in range(0, len(starts), cfg.batch):
+        t = starts[b:b + cfg.batch]
+        pred = predictor.predict(seq.images[t], seq.images[t + k], pose6d[t], steps=cfg.steps, seed=cfg.seed)
+        out.append(np.asarray(pred, dtype=np.float64).reshape(len(t), k, 6))
+    return np.concatenate(out) if out else np.zeros((0, k, 6))
+
+
+def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, float]]:
+    """Autoregressive rollout over each tracked run: the state at t is the predictor's OWN estimate, it predicts
+    k steps, the estimate at t + k becomes the next state. Starts from the true pose at each run's first frame.
+
+    Returns the estimate (N, 4, 4; NaN where none) and ATE (Sim(3) and SE(3)) and drift over the longest run.
+    """
+    k = predictor.horizon
+    n = len(seq)
+    est = np.full((n, 4, 4), np.nan)
+    valid = seq.valid.astype(bool)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(np.int8), [0]])))
+    runs = [(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a > k]
+    best: tuple[int, int] | None = None
+    for a, b in runs:
+        est[a] = seq.pose[a]
+        t = a
+        while t + k < b:
+            state = matrix_to_pose6d(est[t])[None].astype(np.float32)
+            pred = np.asarray(predictor.predict(seq.images[t:t + 1], seq.images[t + k:t + k + 1], state,
+                                                steps=cfg.steps, seed=cfg.seed), dtype=np.float64).reshape(k, 6)
+            T = est[t]
+            for i, dT in enumerate(pose6d_to_matrix(pred), start=1):
+                T = T @ dT
+                est[t + i] = T
+            t += k
+        if best is None or t - a > best[1] - best[0]:
+            best = (a, t + 1)
+    if best is None or best[1] - best[0] < 3:
+        return est, {}
+    sl = slice(*best)
+    stats: dict[str, float] = {"frames": float(best[1] - best[0])}
+    for label, with_scale in (("sim3", True), ("se3", False)):
+        try:
+            ate = metrics.absolute_trajectory_error(est[sl], seq.pose[sl], with_scale=with_scale)
+        except ValueError:
+            continue
+        stats[f"ate_{label}_mm"] = ate.ate_rmse_mm
+        stats["drift_per_100mm"] = ate.drift_per_100mm
+        stats["path_mm"] = ate.path_length_mm
+    return est, stats
+
+
+def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, seq: SequenceData,
+                       candidates: np.ndarray, cfg: EvalConfig) -> None:
+    """Score one window predictor on one sequence (oracle state), and its confidence and rollout if asked."""
+    k = predictor.horizon
+    starts = np.intersect1d(candidates, window_starts(seq.valid, k))
+    n = len(seq)
+    tic = time.perf_counter()
+    pred = predict_windows(predictor, seq, starts, cfg)
+    result.runtime_s[seq_id] = time.perf_counter() - tic
+    if len(starts):
+        trans, rot = metrics.window_rpe(pred, true_steps6d(seq.pose, starts, cfg.w), cfg.w)
+    else:
+        trans = rot = np.zeros(0)
+    result.add(seq_id, starts, trans, rot)
+    result.covered[seq_id] = (int(np.count_nonzero(metrics.frames_of_windows(starts, cfg.w, n) & seq.valid)),
+                              int(seq.valid.sum()))
+    est = np.full((n, 4, 4), np.nan)
+    if len(starts):
+        # Each frame's estimate for plots: the window that starts w frames earlier (oracle state at its start).
+        est[starts + cfg.w] = seq.pose[starts] @ metrics.chain_steps(pred, cfg.w)
+        dis, err = metrics.window_disagreement(seq.pose[starts], pred, starts, seq.pose, n)
+        result.confidence[seq_id] = np.stack([dis, err])
+    result.trajectory[seq_id] = est
+    if cfg.rollout:
+        _, stats = rollout(predictor, seq, cfg)
+        if stats:
+            result.rollout[seq_id] = stats
+
+
+def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: str, seq: SequenceData,
+                        candidates: np.ndarray, cfg: EvalConfig) -> AlignedTrajectory | None:
+    """Score one external (or SfM) trajectory on one sequence after per-model Sim(3) alignment to the truth."""
+    valid = seq.valid.astype(bool)
+    if traj is None or len(traj.frames) == 0:
+        result.covered[seq_id] = (0, int(valid.sum()))
+        result.add(seq_id, np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+        result.notes.append(f"{seq_id}: no registered frames; scored as not covered")
+        return None
+    aligned = align_trajectory(traj, seq.pose, valid)
+    result.notes += aligned.notes
+    starts = np.concatenate([metrics.scorable_starts(candidates, aligned.segment == s, cfg.w)
+                             for s in aligned.alignments] or [np.zeros(0, np.int64)])
+    starts = np.sort(starts)
+    if len(starts):
+        trans, rot = metrics.trajectory_window_rpe(aligned.T_anchor_camera, seq.pose, starts, cfg.w)
+    else:
+        trans = rot = np.zeros(0)
+    result.add(seq_id, starts, trans, rot)
+    result.covered[seq_id] = (int(np.count_nonzero(aligned.estimated & valid)), int(valid.sum()))
+    if aligned.alignments:
+        largest = max(aligned.alignments, key=lambda s: int(np.count_nonzero(aligned.segment == s)))
+        result.scale[seq_id] = aligned.alignments[largest].scale
+    result.trajectory[seq_id] = aligned.T_anchor_camera
+    return aligned
+
+
+def load_policy(path: str | os.PathLike) -> Predictor:
+    """A trained policy checkpoint through ``endotrain.policy.Policy.load``."""
+    try:
+        from endotrain.policy import Policy
+    except ImportError as err:
+        raise EndoError(f"cannot load policies: endotrain.policy is unavailable ({err})") from None
+    if not Path(path).is_file():
+        raise EndoError(f"checkpoint {path} does not exist")
+    return Policy.load(path)
+
+
+def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
+             predictors: Mapping[str, Predictor] | None = None, policies: Sequence[str | os.PathLike] = (),
+             trajectories: Sequence[str | os.PathLike] = (), baselines: Sequence[str] = (),
+             workdir: str | os.PathLike | None = None,
+             progress: Callable[[str], None] | None = None) -> EvaluationResult:
+    """Evaluate every method on one split of a dataset (see the module docstring for the protocol).
+
+    ``predictors`` are ready window predictors (name -> object), ``policies`` checkpoint paths, ``trajectories``
+    folders of external trajectories (``<sequence>.txt`` TUM or ``<sequence>/sparse/N``), ``baselines`` names of
+    baselines to run (``sfm-sift``); SfM models are written under ``workdir/sfm/<sequence>``. A method that cannot
+    run (bad checkpoint, horizon < w, pycolmap missing) is reported in ``notes`` and the others still run.
+    """
+    cfg = cfg or EvalConfig()
+    say = progress or (lambda _msg: None)
+    if cfg.w < 1 or cfg.stride < 1:
+        raise EndoError(f"--w ({cfg.w}) and --stride ({cfg.stride}) must be at least 1")
+    dataset = Path(dataset)
+    manifest = load_manifest(dataset)
+    shards = split_shards(manifest, dataset, cfg.split)
+    horizon = int(manifest.get("horizon", cfg.w))
+    K_windows = max(horizon, cfg.w)
+    notes: list[str] = []
+
+    window_predictors: list[tuple[MethodResult, Predictor]] = []
+    for name, pred in (predictors or {}).items():
+        window_predictors.append((MethodResult(name, "policy"), pred))
+    for path in policies:
+        try:
+            pred = load_policy(path)
+        except EndoError as err:
+            notes.append(f"policy {path}: {err}; skipped")
+            continue
+        except Exception as err:  # a corrupt checkpoint must not stop the other methods
+            notes.append(f"policy {path}: could not be loaded ({type(err).__name__}: {err}); skipped")
+            continue
+        window_predictors.append((MethodResult(f"Policy ({Path(path).stem})", "policy"), pred))
+    kept = []
+    for res, pred in window_predictors:
+        if int(pred.horizon) < cfg.w:
+            notes.append(f"{res.name}: horizon k={pred.horizon} is shorter than the window w={cfg.w}; skipped "
+                         f"(evaluate with --w {pred.horizon} or use a checkpoint with k >= {cfg.w})")
+        else:
+            kept.append((res, pred))
+    window_predictors = kept
+
+    train_steps = []
+    action_stats = manifest.get("stats", {}).get("action")
+    if not (action_stats and action_stats.get("mean") is not None):
+        for seq_id in manifest.get("splits", {}).get("train", []):
+            tr = read_shard(split_shards(manifest, dataset, "train")[seq_id], images=False)
+            ok = tr.valid[:-1] & tr.valid[1:]
+            train_steps.append(matrix_to_pose6d(steps_from_poses(tr.pose))[ok] if len(tr) > 1 else np.zeros((0, 6)))
+    mean_step = sanity.mean_train_step(action_stats, train_steps)
+    sanity_rows = [(MethodResult(sanity.IdentityPredictor.name, "sanity"), sanity.IdentityPredictor(K_windows)),
+                   (MethodResult(sanity.ConstantMotionPredictor.name, "sanity"),
+                    sanity.ConstantMotionPredictor(K_windows, mean_step))]
+
+    external: list[tuple[MethodResult, dict[str, Path]]] = []
+    for folder in trajectories:
+        found = discover(folder)
+        res = MethodResult(Path(folder).name, "trajectory")
+        for seq_id in sorted(set(found) - set(shards)):
+            where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
+                "not in the dataset"
+            res.notes.append(f"trajectory {found[seq_id]}: sequence {seq_id!r} is {where}; ignored")
+        if not set(found) & set(shards):
+            notes.append(f"trajectories {folder}: none names a sequence of split {cfg.split!r} "
+                         f"({', '.join(shards)}); name files <sequence id>.txt or folders <sequence id>/sparse/N")
+        external.append((res, found))
+
+    sfm_res: MethodResult | None = None
+    K_sfm = None
+    for name in baselines:
+        if name != "sfm-sift":
+            raise EndoError(f"unknown baseline {name!r}; the available baseline is sfm-sift")
+        from endotrain.baselines.sfm import pycolmap_missing
+
+        missing = pycolmap_missing()
+        if missing:
+            notes.append(missing)
+        else:
+            sfm_res = MethodResult("SfM (SIFT)", "sfm")
+            K_sfm = undistorted_K(manifest)
+
+    # First pass: candidate windows and their scores over the whole split (the global bin distribution).
+    scores: dict[str, dict[str, np.ndarray]] = {}
+    candidates: dict[str, np.ndarray] = {}
+    for seq_id, path in shards.items():
+        meta = read_shard(path, images=False)
+        cand = window_starts(meta.valid, K_windows, cfg.stride)
+        tex, ill = metrics.window_scores(meta.texture, meta.brightness, cand, cfg.w)
+        candidates[seq_id] = cand
+        scores[seq_id] = {"start": cand, "texture": tex, "illum": ill}
+    all_tex = np.concatenate([s["texture"] for s in scores.values()])
+    all_ill = np.concatenate([s["illum"] for s in scores.values()])
+    bins = {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
+
+    truth: dict[str, np.ndarray] = {}
+    for seq_id, path in shards.items():
+        say(f"evaluating {seq_id}")
+        seq = read_shard(path)
+        truth[seq_id] = seq.pose
+        cand = candidates[seq_id]
+        for res, pred in window_predictors + sanity_rows:
+            evaluate_predictor(res, pred, seq_id, seq, cand, cfg)
+        for res, found in external:
+            traj = None
+            if seq_id in found:
+                try:
+                    traj = load_trajectory(found[seq_id], seq_id, seq.time, cfg.match)
+                except EndoError as err:
+                    res.notes.append(f"{seq_id}: {err}")
+            evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
+        if sfm_res is not None:
+            from endotrain.baselines.sfm import run_sfm
+
+            say(f"SfM on {seq_id}")
+            work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
+            frames = np.flatnonzero(seq.valid)
+            try:
+                out = run_sfm(seq.images, seq.mask, K_sfm, seq_id, frames=frames, workdir=work,
+                              mapper=cfg.sfm_mapper)
+                sfm_res.runtime_s[seq_id] = out.runtime_s
+                evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
+                if out.mapper != cfg.sfm_mapper:
+                    sfm_res.notes.append(f"{seq_id}: mapper {out.mapper} used")
+            except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
+                sfm_res.notes.append(f"{seq_id}: SfM failed ({type(err).__name__}: {err}); scored as not covered")
+                evaluate_trajectory(sfm_res, None, seq_id, seq, cand, cfg)
+
+    methods = [r for r, _ in window_predictors] + [r for r, _ in external]
+    methods += [sfm_res] if sfm_res is not None else []
+    methods += [r for r, _ in sanity_rows]
+    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes)
+

@@ -1,0 +1,89 @@
+"""The trained motion policy as a NumPy-in, NumPy-out predictor (the evaluation code's entry point).
+
+``Policy.load(path).predict(img_t, img_tk, state6d)`` returns the k denormalised step actions ``dT_{t+1..t+k}`` in
+6D ``[rotvec (rad), t (mm)]`` (docs/artifacts.md, "Checkpoints").
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+import torch
+
+from endotrain.config import Config
+from endotrain.data import Normaliser, images_to_tensor, resize_images
+from endotrain.diffusion import DDIM
+from endotrain.model import MotionPolicyNet
+
+
+class Policy:
+    """A policy network with its normaliser and sampler, in evaluation mode on one device."""
+
+    def __init__(self, model: MotionPolicyNet, normaliser: Normaliser, config: Config,
+                 device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.normaliser = normaliser
+        self.config = config
+        self.ddim = DDIM(config.diffusion.train_steps, config.diffusion.spacing, config.diffusion.clip_sample)
+
+    @property
+    def horizon(self) -> int:
+        """k, the number of step actions per prediction."""
+        return self.config.model.horizon
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> Policy:
+        """Load ``best.pt`` / ``last.pt`` written by ``endo train`` (``torch.load(weights_only=True)``)."""
+        from endotrain.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(path)
+        config = Config.from_dict(ckpt["config"])
+        model = MotionPolicyNet(config.model)
+        model.load_state_dict(ckpt["model"])
+        return cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
+
+    @torch.no_grad()
+    def sample_normalised(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor, steps: int,
+                          seed: int) -> torch.Tensor:
+        """DDIM sample of normalised actions (B, k, 6) from uint8 images (B, S, S, 3) at the model size and
+        normalised states (B, 6), all on the device.
+
+        Every window starts from the same noise ``randn(k, 6)`` of ``seed``, so a window's prediction depends only on
+        its own inputs and the seed, never on the other windows in its batch.
+        """
+        cond = self.model.condition(images_to_tensor(img_t), images_to_tensor(img_tk), state)
+        generator = torch.Generator().manual_seed(seed)
+        noise = torch.randn((1, self.horizon, 6), generator=generator).to(self.device).expand(len(state), -1, -1)
+        return self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
+
+    @torch.no_grad()
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10, seed: int = 0,
+                batch_size: int = 256) -> np.ndarray:
+        """Step actions (B, k, 6) in mm/rad for uint8 RGB images (B, S, S, 3) at the dataset size and states (B, 6).
+
+        Images are resized to the model's size as in training; ``steps`` DDIM steps; ``seed`` fixes the noise.
+        """
+        img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
+        state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
+        if img_t.dtype != np.uint8 or img_t.ndim != 4 or img_t.shape != img_tk.shape or len(img_t) != len(state6d):
+            raise ValueError("predict expects uint8 images (B, S, S, 3) twice and states (B, 6) with the same B")
+        size = self.config.model.image_size
+        out = []
+        for lo in range(0, len(state6d), batch_size):
+            hi = lo + batch_size
+            a = torch.from_numpy(resize_images(img_t[lo:hi], size)).to(self.device)
+            b = torch.from_numpy(resize_images(img_tk[lo:hi], size)).to(self.device)
+            s = self.normaliser.normalise("state", torch.from_numpy(state6d[lo:hi]).to(self.device))
+            actions = self.sample_normalised(a, b, s, steps, seed)
+            out.append(self.normaliser.denormalise("action", actions.double()).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros((0, self.horizon, 6))
+
+    def describe(self) -> dict[str, Any]:
+        """Small summary for reports: preset, horizon, image size, parameter count."""
+        from endotrain.model import count_parameters
+
+        return {"preset": self.config.preset, "horizon": self.horizon, "image_size": self.config.model.image_size,
+                "parameters": count_parameters(self.model)}

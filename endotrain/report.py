@@ -1,0 +1,325 @@
+"""The evaluation report: the paper's Table 1 (window RPE, coverage, per sequence) and Table 2 (texture and
+illumination bins) as Markdown, CSV, JSON and LaTeX (booktabs), per-window errors, and plots.
+
+``summarize`` turns an ``EvaluationResult`` into plain numbers once; every writer formats that summary.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from endocal.artifacts import atomic_path, header, write_json
+from endocal.errors import EndoError
+from endotrain import metrics
+from endotrain.evaluate import EvaluationResult, MethodResult
+
+REPORT_SCHEMA = "endo.eval"
+REPORT_SCHEMA_VERSION = 1
+
+
+def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]:
+    win = m.windows()
+    sc = result.window_scores(m)
+    per_seq = {}
+    for seq in result.sequences:
+        sel = win["sequence"] == seq
+        per_seq[seq] = {"trans_mm": metrics.summarize(win["trans_mm"][sel]).to_dict(),
+                        "rot_deg": metrics.summarize(win["rot_deg"][sel]).to_dict(),
+                        "coverage_pct": m.coverage_pct([seq]), "windows": int(sel.sum())}
+        if seq in m.scale:
+            per_seq[seq]["sim3_scale"] = m.scale[seq]
+        if seq in m.runtime_s:
+            per_seq[seq]["runtime_s"] = m.runtime_s[seq]
+        if seq in m.rollout:
+            per_seq[seq]["rollout"] = m.rollout[seq]
+    bins = {}
+    for score in ("texture", "illum"):
+        bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], sc[score], result.bins[score]).to_dict(),
+                       "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict()}
+    out: dict[str, Any] = {
+        "name": m.name, "kind": m.kind,
+        "trans_mm": metrics.summarize(win["trans_mm"]).to_dict(),
+        "rot_deg": metrics.summarize(win["rot_deg"]).to_dict(),
+        "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
+        "per_sequence": per_seq, "bins": bins, "notes": list(m.notes),
+    }
+    if m.runtime_s:
+        total = sum(m.runtime_s.values())
+        out["runtime_s"] = total
+        if m.kind in ("policy", "sanity") and total > 0:
+            out["windows_per_s"] = len(win["start"]) / total
+    if m.confidence:
+        dis = np.concatenate([c[0] for c in m.confidence.values()])
+        err = np.concatenate([c[1] for c in m.confidence.values()])
+        out["confidence"] = {"spearman_disagreement_vs_error": metrics.spearman(dis, err),
+                             "frames": int(np.count_nonzero(np.isfinite(dis) & np.isfinite(err)))}
+    if m.rollout:
+        keys = sorted({k for r in m.rollout.values() for k in r})
+        out["rollout"] = {k: float(np.mean([r[k] for r in m.rollout.values() if k in r])) for k in keys}
+    return out
+
+
+def summarize(result: EvaluationResult) -> dict[str, Any]:
+    """All numbers of the report as plain JSON-able values (the content of report.json)."""
+    cfg = result.config
+    doc = header(REPORT_SCHEMA, REPORT_SCHEMA_VERSION, config=vars(cfg))
+    doc.update({
+        "dataset": result.dataset, "split": cfg.split, "w": cfg.w, "stride": cfg.stride,
+        "sequences": result.sequences,
+        "candidate_windows": {s: int(len(v["start"])) for s, v in result.scores.items()},
+        "bins": {k: {"low_max": b.low_max, "high_min": b.high_min,
+                     "definition": "bottom / top 25% of all candidate windows of the split"}
+                 for k, b in result.bins.items()},
+        "scores": {"texture": "mean Sobel magnitude of the source image I_t (paper eq. 2a)",
+                   "illum": "|brightness[t+w] - brightness[t]| (paper eq. 2b)"},
+        "methods": [_method_summary(result, m) for m in result.methods],
+        "notes": list(result.notes),
+    })
+    return doc
+
+
+def _pm(s: dict[str, Any], digits: int = 2) -> str:
+    if not s["n"]:
+        return "n/a"
+    return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}"
+
+
+def _num(x: float, digits: int = 2) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def table1_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Table 1: per method overall translation and rotation (mean ± std), coverage, windows, and per sequence
+    mean translation / rotation."""
+    seqs = summary["sequences"]
+    cols = ["Method", "Trans. (mm)", "Rot. (deg)", "Cov. (%)", "Windows"] + [f"{s} (mm / deg)" for s in seqs]
+    rows = []
+    for m in summary["methods"]:
+        row = [m["name"], _pm(m["trans_mm"]), _pm(m["rot_deg"]), _num(m["coverage_pct"], 1), str(m["windows"])]
+        for s in seqs:
+            ps = m["per_sequence"][s]
+            row.append(f"{_num(ps['trans_mm']['mean'])} / {_num(ps['rot_deg']['mean'])}")
+        rows.append(row)
+    return cols, rows
+
+
+def table2_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Table 2: translation RPE (mm, mean ± std) in the low and high texture / illumination-change bins, |Δ|."""
+    cols = ["Method", "Texture low", "Texture high", "Texture |Δ|", "ΔIllum. low", "ΔIllum. high", "ΔIllum. |Δ|"]
+    rows = []
+    for m in summary["methods"]:
+        row = [m["name"]]
+        for score in ("texture", "illum"):
+            b = m["bins"][score]["trans_mm"]
+            row += [_pm(b["low"]), _pm(b["high"]), _num(b["delta"])]
+        rows.append(row)
+    return cols, rows
+
+
+def markdown(cols: list[str], rows: list[list[str]]) -> str:
+    """A GitHub-flavoured Markdown table."""
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] * len(cols)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def latex(cols: list[str], rows: list[list[str]], caption: str, label: str) -> str:
+    """A booktabs LaTeX table (``\\usepackage{booktabs}``)."""
+    def esc(s: str) -> str:
+        s = s.replace("\\", "\\textbackslash{}")
+        for a, b in (("&", "\\&"), ("%", "\\%"), ("_", "\\_"), ("#", "\\#")):
+            s = s.replace(a, b)
+        return s.replace("±", "$\\pm$").replace("|Δ|", "$|\\Delta|$").replace("Δ", "$\\Delta$")
+
+    spec = "l" + "c" * (len(cols) - 1)
+    out = ["\\begin{table}[h]", "  \\centering", f"  \\caption{{{esc(caption)}}}", f"  \\label{{{label}}}",
+           f"  \\begin{{tabular}}{{{spec}}}", "  \\toprule", "  " + " & ".join(esc(c) for c in cols) + " \\\\",
+           "  \\midrule"]
+    out += ["  " + " & ".join(esc(c) for c in r) + " \\\\" for r in rows]
+    out += ["  \\bottomrule", "  \\end{tabular}", "\\end{table}"]
+    return "\n".join(out) + "\n"
+
+
+def csv_text(cols: list[str], rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(cols)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def table1_csv(summary: dict[str, Any]) -> str:
+    """Table 1 in long form with plain numbers: one row per method and sequence ("all" for the whole split)."""
+    cols = ["method", "sequence", "trans_mm_mean", "trans_mm_std", "rot_deg_mean", "rot_deg_std", "coverage_pct",
+            "windows", "sim3_scale", "runtime_s"]
+    rows = []
+    for m in summary["methods"]:
+        rows.append([m["name"], "all", m["trans_mm"]["mean"], m["trans_mm"]["std"], m["rot_deg"]["mean"],
+                     m["rot_deg"]["std"], m["coverage_pct"], m["windows"], "", m.get("runtime_s", "")])
+        for s, ps in m["per_sequence"].items():
+            rows.append([m["name"], s, ps["trans_mm"]["mean"], ps["trans_mm"]["std"], ps["rot_deg"]["mean"],
+                         ps["rot_deg"]["std"], ps["coverage_pct"], ps["windows"], ps.get("sim3_scale", ""),
+                         ps.get("runtime_s", "")])
+    return csv_text(cols, rows)
+
+
+def table2_csv(summary: dict[str, Any]) -> str:
+    """Table 2 in long form: method, score, error kind, low/high mean, std, n, |delta|."""
+    cols = ["method", "score", "error", "low_mean", "low_std", "low_n", "high_mean", "high_std", "high_n", "delta"]
+    rows = []
+    for m in summary["methods"]:
+        for score, by_err in m["bins"].items():
+            for err, b in by_err.items():
+                rows.append([m["name"], score, err, b["low"]["mean"], b["low"]["std"], b["low"]["n"],
+                             b["high"]["mean"], b["high"]["std"], b["high"]["n"], b["delta"]])
+    return csv_text(cols, rows)
+
+
+def windows_csv(result: EvaluationResult) -> str:
+    """Every scored window of every method: method, sequence, start, translation (mm), rotation (deg), scores."""
+    cols = ["method", "sequence", "start", "trans_mm", "rot_deg", "texture", "illum"]
+    rows = []
+    for m in result.methods:
+        win = m.windows()
+        sc = result.window_scores(m)
+        for i in range(len(win["start"])):
+            rows.append([m.name, win["sequence"][i], int(win["start"][i]), f"{win['trans_mm'][i]:.6g}",
+                         f"{win['rot_deg'][i]:.6g}", f"{sc['texture'][i]:.6g}", f"{sc['illum'][i]:.6g}"])
+    return csv_text(cols, rows)
+
+
+def _write_text(path: Path, text: str, force: bool) -> None:
+    with atomic_path(path, force=force) as tmp:
+        tmp.write_text(text)
+
+
+def plot_errors(result: EvaluationResult, path: Path) -> None:
+    """Box plots of translation and rotation RPE per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 * len(result.methods) + 2.5))
+    names = [m.name for m in result.methods]
+    for ax, key, unit in ((axes[0], "trans_mm", "translation RPE (mm)"), (axes[1], "rot_deg", "rotation RPE (deg)")):
+        data = [m.windows()[key] if len(m.windows()[key]) else np.array([np.nan]) for m in result.methods]
+        ax.boxplot(data, vert=False, showfliers=True, flierprops={"markersize": 2})
+        ax.set_yticks(range(1, len(names) + 1), names if ax is axes[0] else [""] * len(names))
+        ax.set_xlabel(unit)
+        ax.set_xscale("symlog", linthresh=0.1)
+    fig.suptitle(f"Window RPE, w = {result.config.w}, split {result.config.split}")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def plot_bins(result: EvaluationResult, path: Path) -> None:
+    """Translation RPE of each method in the low and high bin of each score (mean ± std bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(result.methods) + 2.5), sharey=True)
+    y = np.arange(len(result.methods))
+    for ax, score, title in ((axes[0], "texture", "texture"), (axes[1], "illum", "illumination change")):
+        for offset, which, colour in ((-0.18, "low", "tab:blue"), (0.18, "high", "tab:orange")):
+            means, stds = [], []
+            for m in result.methods:
+                win = m.windows()
+                sel = getattr(result.bins[score], which)(result.window_scores(m)[score])
+                s = metrics.summarize(win["trans_mm"][sel])
+                means.append(s.mean)
+                stds.append(s.std)
+            ax.barh(y + offset, means, height=0.34, xerr=stds, color=colour, label=f"{which} 25%", alpha=0.8)
+        ax.set_yticks(y, [m.name for m in result.methods])
+        ax.set_xlabel("translation RPE (mm)")
+        ax.set_title(title)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectory(result: EvaluationResult, sequence: str, path: Path) -> None:
+    """Truth and every method's estimate of one sequence: top view (x-z) and each position axis over frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    truth = result.truth[sequence][:, :3, 3]
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4))
+    axes[0].plot(truth[:, 0], truth[:, 2], "k-", lw=2, label="truth")
+    for a, axis in enumerate("xyz"):
+        axes[a + 1].plot(truth[:, a], "k-", lw=2, label="truth")
+        axes[a + 1].set_title(f"{axis} (mm)")
+        axes[a + 1].set_xlabel("frame")
+    for m in result.methods:
+        est = m.trajectory.get(sequence)
+        if est is None or not np.isfinite(est[:, 0, 3]).any():
+            continue
+        p = est[:, :3, 3]
+        axes[0].plot(p[:, 0], p[:, 2], ".", ms=3, label=m.name)
+        for a in range(3):
+            axes[a + 1].plot(p[:, a], ".", ms=3)
+    axes[0].set_xlabel("x (mm)")
+    axes[0].set_ylabel("z (mm)")
+    axes[0].set_title(f"{sequence}: top view")
+    axes[0].axis("equal")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Predicted vs true positions (window predictors: pose at t+w from the oracle state at t; "
+                 "trajectories: after Sim(3) alignment)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def check_output_dir(out: str | os.PathLike, force: bool) -> None:
+    """Refuse to write into a folder that already holds a report unless ``force`` (checked before evaluating)."""
+    out = Path(out)
+    if out.is_file():
+        raise EndoError(f"--out {out} is a file; give a folder for the report")
+    if out.exists() and (out / "report.json").exists() and not force:
+        raise EndoError(f"{out} already holds a report; pass --force to overwrite it or choose another --out")
+
+
+def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool = False,
+                 plot_sequence: str | None = None) -> dict[str, Any]:
+    """Write every report file under ``out`` and return the summary. Refuses an existing report without force."""
+    out = Path(out)
+    check_output_dir(out, force)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(result)
+    write_json(out / "report.json", summary)
+    c1, r1 = table1_rows(summary)
+    c2, r2 = table2_rows(summary)
+    w = result.config.w
+    _write_text(out / "table1.md", markdown(c1, r1), True)
+    _write_text(out / "table2.md", markdown(c2, r2), True)
+    _write_text(out / "table1.csv", table1_csv(summary), True)
+    _write_text(out / "table2.csv", table2_csv(summary), True)
+    _write_text(out / "table1.tex", latex(c1, r1, f"Window-based RPE at w={w} on split {result.config.split}: "
+                                                  "mean ± std translation (mm), rotation (deg), pose coverage (%).",
+                                          "tab:rpe_traj"), True)
+    _write_text(out / "table2.tex", latex(c2, r2, f"Robustness at w={w}: windows globally stratified into low "
+                                                  "(bottom 25%) and high (top 25%) bins; translation RPE in mm.",
+                                          "tab:robust_all"), True)
+    _write_text(out / "windows.csv", windows_csv(result), True)
+    plot_errors(result, out / "errors_by_method.png")
+    plot_bins(result, out / "errors_by_bin.png")
+    seq = plot_sequence or max(result.sequences, key=lambda s: len(result.truth[s]))
+    if seq not in result.truth:
+        raise EndoError(f"--plot-sequence {seq!r} is not in split {result.config.split!r}")
+    plot_trajectory(result, seq, out / f"trajectory_{seq}.png")
+    return summary

@@ -1,0 +1,319 @@
+"""Training of the diffusion motion policy (the paper's "Experimental Setup"; DESIGN.md "The policy").
+
+x0-prediction objective: for a window with normalised actions x0, draw t and eps, corrupt to x_t (endotrain.diffusion)
+and minimise ``||f(x_t, t, I_t, I_{t+k}, s~) - x0||^2`` with ``s~`` the state under zero-mean Gaussian SE(3) noise.
+After every epoch the policy is sampled (DDIM, fixed seed) on the validation split; the checkpoint with the lowest
+mean translation RPE over k steps becomes ``best.pt``. All randomness of an epoch is a function of (seed, epoch, window
+index), so CPU runs are reproducible, a resumed run continues exactly, and N DDP processes follow the 1-process curve.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, DistributedSampler, Subset
+
+from endocal.artifacts import atomic_path, header, write_json
+from endocal.dataset.shard import read_shard
+from endocal.errors import EndoError
+from endotrain import distributed
+from endotrain.checkpoint import load_checkpoint, save_checkpoint
+from endotrain.config import Config, validate
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor, load_manifest
+from endotrain.diffusion import DDIM
+from endotrain.metrics import window_rpe
+from endotrain.model import MotionPolicyNet, count_parameters
+from endotrain.policy import Policy
+
+METRICS_COLUMNS = ("epoch", "train_loss", "val_trans_mm", "val_rot_deg", "mean_motion_trans_mm", "mean_motion_rot_deg",
+                   "samples_per_s", "epoch_s")
+
+
+@dataclass
+class TrainResult:
+    """Summary of a finished run (rank 0's view)."""
+
+    run_dir: Path
+    epochs: int
+    parameters: int
+    samples_per_s: float
+    best_epoch: int
+    best_trans_mm: float
+    best_rot_deg: float
+    mean_motion_trans_mm: float
+    mean_motion_rot_deg: float
+    train_windows: int
+    val_windows: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    step_losses: list[float] = field(default_factory=list)
+
+
+@dataclass
+class Callbacks:
+    """Hooks for a progress display: ``on_step(epoch, step, steps_per_epoch, loss)``, ``on_epoch(row)``."""
+
+    on_step: Callable[[int, int, int, float], None] | None = None
+    on_epoch: Callable[[dict[str, float]], None] | None = None
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` -> cuda when available, else cpu; ``cuda`` where there is none is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise EndoError("--device cuda was asked but torch sees no CUDA device; use --device cpu or auto")
+    if device not in ("cpu", "cuda"):
+        raise EndoError(f"--device {device!r} is unknown; use auto, cuda or cpu")
+    return torch.device(device)
+
+
+def validation_rpe(policy: Policy, dataset: WindowDataset | Subset, steps: int, seed: int,
+                   state_permutation: np.ndarray | None = None, batch_size: int = 256) -> tuple[float, float]:
+    """Mean window RPE (mm, rad) over k steps of the policy's DDIM samples on ``dataset`` (oracle state).
+
+    ``state_permutation`` feeds window i the state of window ``perm[i]`` (the "is the state used?" ablation).
+    """
+    trans, rot = [], []
+    states = None
+    if state_permutation is not None:
+        states = torch.stack([dataset[int(j)]["state"] for j in state_permutation])
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    offset = 0
+    for batch in loader:
+        state = batch["state"] if states is None else states[offset:offset + len(batch["state"])]
+        offset += len(state)
+        s = policy.normaliser.normalise("state", state.to(policy.device))
+        pred = policy.sample_normalised(batch["img_t"].to(policy.device), batch["img_tk"].to(policy.device), s,
+                                        steps, seed)
+        pred = policy.normaliser.denormalise("action", pred.double()).cpu().numpy()
+        t_mm, r_rad = window_rpe(pred, batch["action"].numpy(), policy.horizon)
+        trans.append(t_mm)
+        rot.append(r_rad)
+    return float(np.concatenate(trans).mean()), float(np.concatenate(rot).mean())
+
+
+def mean_motion_rpe(dataset: WindowDataset | Subset, normaliser: Normaliser, horizon: int) -> tuple[float, float]:
+    """Window RPE (mm, rad) of the constant predictor that repeats the train-set mean step action k times."""
+    base = dataset.dataset if isinstance(dataset, Subset) else dataset
+    idx = np.asarray(dataset.indices) if isinstance(dataset, Subset) else np.arange(len(dataset))
+    true = base.actions[idx]
+    pred = np.tile(np.asarray(normaliser.stats["action"]["mean"]), (len(idx), horizon, 1))
+    t_mm, r_rad = window_rpe(pred, true, horizon)
+    return float(t_mm.mean()), float(r_rad.mean())
+
+
+def _evenly(n: int, k: int) -> list[int]:
+    if k <= 0 or k >= n:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
+    if resume:
+        if not (run_dir / "last.pt").is_file():
+            raise EndoError(f"--resume: {run_dir}/last.pt does not exist; start the run without --resume")
+        return
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not force:
+            raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _write_metrics(run_dir: Path, history: list[dict[str, float]]) -> None:
+    with atomic_path(run_dir / "metrics.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=METRICS_COLUMNS)
+        writer.writeheader()
+        writer.writerows(history)
+
+
+def _write_steps(run_dir: Path, rows: list[tuple[int, int, float]]) -> None:
+    with atomic_path(run_dir / "steps.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(("epoch", "step", "loss"))
+        writer.writerows(rows)
+
+
+def _tensorboard(run_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional; metrics.csv always has the same numbers
+        return None
+    return SummaryWriter(str(run_dir))
+
+
+def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",
+          resume: bool = False, force: bool = False, callbacks: Callbacks | None = None,
+          stop_after_steps: int | None = None) -> TrainResult:
+    """Train the policy on ``dataset_dir`` into ``run_dir`` (config.json, metrics.csv, steps.csv, last.pt, best.pt).
+
+    Joins a DDP group when started by ``torchrun`` (or :func:`train_ddp`). ``stop_after_steps`` ends the run after
+    that many optimiser steps in total without writing anything more (used to simulate a killed run in tests).
+    """
+    callbacks = callbacks or Callbacks()
+    dev = resolve_device(device)
+    info = distributed.init(dev.type)
+    if dev.type == "cuda":
+        dev = torch.device("cuda", info.local_rank)
+        torch.cuda.set_device(dev)
+    run_dir = Path(run_dir)
+    manifest = load_manifest(dataset_dir)
+    cfg.model.horizon = int(manifest["horizon"])
+    validate(cfg)
+    if cfg.train.batch_size % info.world:
+        raise EndoError(f"batch size {cfg.train.batch_size} is not divisible by {info.world} processes")
+    if info.is_main:
+        _prepare_run_dir(run_dir, resume, force)
+    distributed.barrier()
+
+    k = cfg.model.horizon
+    normaliser = Normaliser(manifest["stats"], cfg.train.normalisation)
+    noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
+                          cfg.diffusion.train_steps, cfg.train.seed)
+    train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
+                             cfg.train.cache_images, noise)
+    val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images)
+    val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
+    dataset_image_size = int(read_shard(train_ds.shard_paths[0], images=False).mask.shape[0])
+
+    torch.manual_seed(cfg.train.seed)
+    net = MotionPolicyNet(cfg.model).to(dev)
+    optimiser = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
+                                  weight_decay=cfg.train.weight_decay)
+    start_epoch, history, step_rows = 0, [], []
+    best = {"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1}
+    if resume:
+        ckpt = load_checkpoint(run_dir / "last.pt", map_location=dev)
+        if ckpt["config"]["model"] != cfg.to_dict()["model"]:
+            raise EndoError(f"{run_dir}/last.pt was trained with another architecture (preset "
+                            f"{ckpt['config']['preset']!r}); resume with the same --preset/--config or use --force")
+        net.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimizer"])
+        start_epoch, history, best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
+        step_rows = [tuple(r) for r in ckpt["steps"]]
+        torch.set_rng_state(ckpt["torch_rng"])
+    if info.is_main:
+        write_json(run_dir / "config.json", header("endo.train", 1, cfg.to_dict(),
+                                                   {"manifest": Path(dataset_dir) / "manifest.json"}))
+    model: torch.nn.Module = net
+    if info.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+    ddim = DDIM(cfg.diffusion.train_steps, cfg.diffusion.spacing, cfg.diffusion.clip_sample)
+    policy = Policy(net, normaliser, cfg, dev)
+    mm_trans, mm_rot = mean_motion_rpe(val_ds, normaliser, k)
+    sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
+                                 seed=cfg.train.seed)
+    local_batch = cfg.train.batch_size // info.world
+    steps_per_epoch = math.ceil(len(sampler) / local_batch)
+    amp = dev.type == "cuda" and cfg.train.amp
+    writer = _tensorboard(run_dir) if info.is_main else None
+    total_steps, seen, train_time = start_epoch * steps_per_epoch, 0, 0.0
+    for epoch in range(start_epoch, cfg.train.epochs):
+        sampler.set_epoch(epoch)
+        train_ds.set_epoch(epoch)
+        loader = DataLoader(train_ds, batch_size=local_batch, sampler=sampler, num_workers=cfg.train.num_workers,
+                            pin_memory=dev.type == "cuda")
+        net.train()
+        t0 = time.perf_counter()
+        loss_sum, loss_n, epoch_seen = 0.0, 0, 0
+        for step, batch in enumerate(loader):
+            if stop_after_steps is not None and total_steps >= stop_after_steps:
+                distributed.shutdown()
+                return _result(run_dir, cfg, net, history, best, mm_trans, mm_rot, train_ds, val_ds, step_rows,
+                               seen / max(train_time, 1e-9))
+            batch = {key: v.to(dev, non_blocking=True) for key, v in batch.items()}
+            x0 = normaliser.normalise("action", batch["action"])
+            x_t = ddim.add_noise(x0, batch["eps"], batch["t"])
+            state = normaliser.normalise("state", batch["state"])
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+                pred = model(x_t, batch["t"], images_to_tensor(batch["img_t"]), images_to_tensor(batch["img_tk"]),
+                             state)
+            loss = torch.nn.functional.mse_loss(pred.float(), x0)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            n = len(x0)
+            global_loss = distributed.all_mean(float(loss.detach()) * n, n, dev)
+            loss_sum, loss_n = loss_sum + global_loss, loss_n + 1
+            epoch_seen += n * info.world
+            total_steps += 1
+            step_rows.append((epoch, step, global_loss))
+            if info.is_main and callbacks.on_step:
+                callbacks.on_step(epoch, step, steps_per_epoch, global_loss)
+        epoch_time = time.perf_counter() - t0
+        seen, train_time = seen + epoch_seen, train_time + epoch_time
+        if info.is_main:
+            net.eval()
+            v_trans, v_rot = validation_rpe(policy, val_ds, cfg.diffusion.inference_steps, cfg.train.val_seed)
+            row = {"epoch": epoch + 1, "train_loss": loss_sum / max(loss_n, 1), "val_trans_mm": v_trans,
+                   "val_rot_deg": math.degrees(v_rot), "mean_motion_trans_mm": mm_trans,
+                   "mean_motion_rot_deg": math.degrees(mm_rot), "samples_per_s": epoch_seen / epoch_time,
+                   "epoch_s": epoch_time}
+            history.append(row)
+            payload = {"config": cfg.to_dict(), "normaliser": normaliser.to_dict(),
+                       "dataset_image_size": dataset_image_size, "model": net.state_dict(),
+                       "optimizer": optimiser.state_dict(), "epoch": epoch + 1, "history": history,
+                       "steps": [list(r) for r in step_rows], "torch_rng": torch.get_rng_state(),
+                       "windows": [len(train_ds), len(val_ds)]}
+            if v_trans < best["trans_mm"]:
+                best = {"trans_mm": v_trans, "rot_rad": v_rot, "epoch": epoch + 1}
+                save_checkpoint(run_dir / "best.pt", {**payload, "best": best})
+            save_checkpoint(run_dir / "last.pt", {**payload, "best": best})
+            _write_metrics(run_dir, history)
+            _write_steps(run_dir, step_rows)
+            if writer is not None:
+                for key, value in row.items():
+                    writer.add_scalar(key, value, epoch + 1)
+                writer.flush()
+            if callbacks.on_epoch:
+                callbacks.on_epoch(row)
+        distributed.barrier()
+    if writer is not None:
+        writer.close()
+    distributed.shutdown()
+    return _result(run_dir, cfg, net, history, best, mm_trans, mm_rot, train_ds, val_ds, step_rows,
+                   seen / max(train_time, 1e-9))
+
+
+def _result(run_dir: Path, cfg: Config, net: MotionPolicyNet, history: list[dict[str, float]],
+            best: dict[str, float], mm_trans: float, mm_rot: float, train_ds: WindowDataset, val_ds: Subset,
+            step_rows: list[tuple[int, int, float]], samples_per_s: float) -> TrainResult:
+    return TrainResult(run_dir=run_dir, epochs=len(history), parameters=count_parameters(net),
+                       samples_per_s=samples_per_s, best_epoch=int(best["epoch"]), best_trans_mm=float(best["trans_mm"]),
+                       best_rot_deg=math.degrees(best["rot_rad"]), mean_motion_trans_mm=mm_trans,
+                       mean_motion_rot_deg=math.degrees(mm_rot), train_windows=len(train_ds), val_windows=len(val_ds),
+                       history=history, step_losses=[r[2] for r in step_rows])
+
+
+def _ddp_worker(dataset_dir: str, run_dir: str, cfg_dict: dict[str, Any], device: str, resume: bool,
+                force: bool) -> None:
+    train(dataset_dir, run_dir, Config.from_dict(cfg_dict), device, resume, force)
+
+
+def train_ddp(nproc: int, dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config,
+              device: str = "auto", resume: bool = False, force: bool = False) -> TrainResult:
+    """Train with ``nproc`` local DDP processes (gloo on CPU, nccl on CUDA) and summarise from ``last.pt``."""
+    distributed.spawn(nproc, _ddp_worker, str(dataset_dir), str(run_dir), cfg.to_dict(), device, resume, force)
+    ckpt = load_checkpoint(Path(run_dir) / "last.pt")
+    history, best = list(ckpt["history"]), dict(ckpt["best"])
+    total_seen = sum(r["samples_per_s"] * r["epoch_s"] for r in history)
+    last = history[-1] if history else {}
+    n_params = sum(v.numel() for v in ckpt["model"].values())
+    return TrainResult(run_dir=Path(run_dir), epochs=len(history), parameters=n_params,
+                       samples_per_s=total_seen / max(sum(r["epoch_s"] for r in history), 1e-9),
+                       best_epoch=int(best["epoch"]), best_trans_mm=float(best["trans_mm"]),
+                       best_rot_deg=math.degrees(best["rot_rad"]),
+                       mean_motion_trans_mm=float(last.get("mean_motion_trans_mm", math.nan)),
+                       mean_motion_rot_deg=float(last.get("mean_motion_rot_deg", math.nan)),
+                       train_windows=int(ckpt["windows"][0]), val_windows=int(ckpt["windows"][1]), history=history, step_losses=[r[2] for r in ckpt["steps"]])

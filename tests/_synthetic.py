@@ -1,0 +1,114 @@
+"""A small synthetic dataset in the on-disk layout of DESIGN.md ("Dataset on disk"), for the training tests.
+
+Each camera looks straight down at a periodic random texture (orthographic view); its in-plane translation and roll
+move the image exactly as the pose does, so the image pair reveals the in-plane motion. The motion along the optical
+axis is invisible in the images but is a function of the state (``dz = 0.8 tanh(x / 8)`` mm per frame, x the
+anchored lateral position), so a policy needs both inputs to predict the full step actions.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endocal.artifacts import header, sha256_file, write_json
+from endocal.dataset.shard import SequenceData, window_starts, write_shard
+from endocal.geometry import from_rt, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
+
+PX_PER_MM = 2.0  # image scale at the dataset size of 64 px
+
+
+def _texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """Periodic band-limited colour noise (filtered in Fourier space, so it tiles with BORDER_WRAP)."""
+    f = np.fft.fftfreq(size)
+    radius = np.hypot(f[:, None], f[None, :])
+    filt = np.exp(-(radius / 0.04) ** 2)
+    chans = [np.real(np.fft.ifft2(np.fft.fft2(rng.standard_normal((size, size))) * filt)) for _ in range(3)]
+    tex = np.stack(chans, -1)
+    tex = (tex - tex.mean()) / tex.std()
+    return np.clip(128 + 50 * tex, 0, 255).astype(np.uint8)
+
+
+def _trajectory(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Anchored poses (n, 4, 4): smooth random in-plane velocity and roll, state-driven depth motion."""
+    T = [np.eye(4)]
+    v = rng.normal(0, 1.0, 2)
+    roll_rate = 0.0
+    for _ in range(n - 1):
+        x = T[-1][0, 3]
+        v = 0.85 * v + rng.normal(0, 0.45, 2) - 0.01 * np.array([x, T[-1][1, 3]])
+        roll_rate = 0.9 * roll_rate + rng.normal(0, 0.004)
+        dz = 0.8 * np.tanh(x / 8.0)
+        step = from_rt(rotvec_to_matrix(np.array([0.0, 0.0, roll_rate])), np.array([v[0], v[1], dz]))
+        T.append(T[-1] @ step)
+    return np.stack(T)
+
+
+def _render(texture: np.ndarray, T_anchor_camera: np.ndarray, offset: np.ndarray, size: int) -> np.ndarray:
+    """Orthographic view of the texture plane: pixel u maps to plane point t_xy + R_xy (u - c) / PX_PER_MM."""
+    R = T_anchor_camera[:2, :2]
+    c = (size - 1) / 2
+    M = np.zeros((2, 3))
+    M[:, :2] = R
+    M[:, 2] = PX_PER_MM * T_anchor_camera[:2, 3] - R @ np.array([c, c]) + offset
+    return cv2.warpAffine(texture, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_WRAP)
+
+
+def make_dataset(root: str | Path, frames: dict[str, int] | None = None, horizon: int = 8, size: int = 64,
+                 seed: int = 0, gap: bool = True) -> Path:
+    """Write shards and manifest.json under ``root``; splits by specimen; stats over train windows only.
+
+    ``frames`` maps split -> frames per sequence (two train sequences on two specimens, one val, one test).
+    """
+    root = Path(root)
+    frames = frames or {"train": 200, "val": 120, "test": 120}
+    rng = np.random.default_rng(seed)
+    layout = [("S01", "S01_L_pre", "train"), ("S02", "S02_R_pre", "train"), ("S03", "S03_L_pre", "val"),
+              ("S04", "S04_L_pre", "test")]
+    shards, splits = [], {"train": [], "val": [], "test": []}
+    train_states, train_actions = [], []
+    for specimen, sequence, split in layout:
+        n = frames[split]
+        T = _trajectory(rng, n)
+        texture = _texture(rng)
+        offset = rng.uniform(0, 256, 2)
+        images = np.stack([_render(texture, T[i], offset, size) for i in range(n)])
+        valid = np.ones(n, bool)
+        if gap:
+            valid[n // 2: n // 2 + 3] = False  # a tracking dropout: no window may cross it
+        pose = T.copy()
+        pose[~valid] = np.nan
+        yy, xx = np.mgrid[:size, :size]
+        seq = SequenceData(
+            images=images, mask=np.hypot(yy - (size - 1) / 2, xx - (size - 1) / 2) <= size / 2,
+            time=np.arange(n) / 30.0, pose=pose, valid=valid,
+            texture=images.std(axis=(1, 2, 3)).astype(np.float32),
+            brightness=images.mean(axis=(1, 2, 3)).astype(np.float32),
+            attrs={"specimen": specimen, "sequence": sequence, "side": "left", "phase": "pre", "fps": 30.0},
+        )
+        rel = f"shards/{specimen}/{sequence}.h5"
+        write_shard(root / rel, seq)
+        shards.append({"path": rel, "sequence": sequence, "specimen": specimen, "frames": n,
+                       "sha256": sha256_file(root / rel)})
+        splits[split].append(sequence)
+        if split == "train":
+            t0 = window_starts(valid, horizon)
+            steps = np.zeros((n, 6))
+            steps[1:] = matrix_to_pose6d(steps_from_poses(T))
+            train_states.append(matrix_to_pose6d(T[t0]))
+            train_actions.append(steps[t0[:, None] + np.arange(1, horizon + 1)].reshape(-1, 6))
+
+    def stats(x: np.ndarray) -> dict:
+        return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
+                "std": x.std(0).tolist(), "count": len(x)}
+
+    manifest = header("endo.dataset", 1, config={"synthetic": True, "seed": seed})
+    manifest.update({"splits": splits, "horizon": horizon,
+                     "stats": {"state": stats(np.concatenate(train_states)),
+                               "action": stats(np.concatenate(train_actions))},
+                     "shards": shards})
+    write_json(root / "manifest.json", manifest)
+    return root

@@ -1,0 +1,373 @@
+"""endo build-dataset on small hand-made sessions whose poses are known analytically.
+
+The helpers write a real session: mp4 videos (cv2 via endocal.video.write_video) with capture-clock sidecars, NDI
+Track CSV logs (endocal.tracking.ndi_track) from a closed-form marker trajectory with a dropout, a camera.json and a
+handeye.json. Truth for every frame is the same closed form evaluated at capture time + offset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from endocal import geometry as g
+from endocal.artifacts import header, write_json
+from endocal.camera import CameraModel, FovCircle
+from endocal.dataset.build import BuildConfig, build_dataset
+from endocal.dataset.manifest import load_session
+from endocal.dataset.shard import ShardWindows, read_shard, read_shard_arrays
+from endocal.dataset.stats import dataset_stats, window_samples
+from endocal.dataset.validate import validate_dataset
+from endocal.errors import EndoError
+from endocal.tracking.stream import PoseStream
+
+W, H = 160, 128
+FPS = 30.0
+TRACKER_HZ = 60.0
+OFFSET_S = 0.037
+CAPTURE_T0 = 1000.0
+T_MARKER_CAMERA = g.from_rt(g.rotvec_to_matrix(np.array([0.1, -0.2, 0.3])), np.array([5.0, -3.0, 40.0]))
+
+
+def marker_pose(t_tracker: np.ndarray, phase: float) -> np.ndarray:
+    """Closed-form smooth trajectory T_tracker_marker(t) (tracker clock)."""
+    u = t_tracker - CAPTURE_T0
+    rotvec = np.stack([0.2 * np.sin(u + phase), 0.1 * u, 0.05 * np.cos(2 * u)], -1)
+    trans = np.stack([10 * u, 5 * np.sin(u), 100 + 3 * u + phase], -1)
+    return g.from_rt(g.rotvec_to_matrix(rotvec), trans)
+
+
+def write_camera(path: Path, width: int = W, height: int = H) -> Path:
+    K = np.array([[120.0, 0, width / 2], [0, 120.0, height / 2], [0, 0, 1]])
+    camera = CameraModel("pinhole", width, height, K, np.array([-0.1, 0.01, 0, 0, 0]),
+                         FovCircle(width / 2, height / 2, 0.45 * min(width, height)))
+    return camera.save(path)
+
+
+def write_handeye(path: Path, T_marker_camera: np.ndarray = T_MARKER_CAMERA, offset_s: float = OFFSET_S) -> Path:
+    doc = header("endo.handeye", 1)
+    doc.update({"T_marker_camera": T_marker_camera, "time_offset_s": offset_s})
+    return write_json(path, doc)
+
+
+def write_sequence(root: Path, seq_id: str, n_frames: int, phase: float, dropout: tuple[float, float] | None,
+                   size: tuple[int, int] = (W, H), tool: str = "Endoscope", shift_s: float = 0.0,
+                   tracker_t0: float = CAPTURE_T0) -> dict:
+    """Video + sidecar + NDI CSV for one sequence; returns the truth (capture times, T_tracker_camera, tracked)."""
+    from endocal.tracking.ndi_track import write_ndi_track_csv
+    from endocal.video import write_video
+
+    rng = np.random.default_rng(abs(hash(seq_id)) % 2**32)
+    capture = CAPTURE_T0 + shift_s + np.arange(n_frames) / FPS
+    base = rng.integers(0, 255, (size[1] // 8, size[0] // 8, 3), dtype=np.uint8)
+    frames = []
+    for i in range(n_frames):
+        img = np.kron(np.roll(base, i, axis=1), np.ones((8, 8, 1), np.uint8))
+        img[..., 0] = img[..., 0] // 4 + 150  # strong blue (BGR channel 0): checks the RGB order in the shard
+        frames.append(img)
+    video = root / f"{seq_id}.mp4"
+    write_video(video, frames, FPS, frame_times=capture)
+    t_tracker = np.arange(tracker_t0 - 1.0, tracker_t0 + n_frames / FPS + 1.0, 1.0 / TRACKER_HZ)
+    ok = np.ones(len(t_tracker), bool)
+    if dropout is not None:
+        ok &= ~((t_tracker >= dropout[0]) & (t_tracker <= dropout[1]))
+    T = marker_pose(t_tracker, phase)
+    T[~ok] = np.nan
+    stream = PoseStream(tool, t_tracker, T, ok, np.where(ok, "OK", "Missing").astype(object),
+                        np.full(len(t_tracker), 0.1), np.arange(len(t_tracker)), {})
+    tracker = root / f"{seq_id}_tracker.csv"
+    write_ndi_track_csv(tracker, [stream])
+    # A frame is tracked when its tracker time lies inside one contiguous run of OK samples.
+    q = capture + OFFSET_S
+    tracked = np.ones(n_frames, bool)
+    if dropout is not None:
+        ok_t = t_tracker[ok]
+        before = ok_t[ok_t < dropout[0]].max()
+        after = ok_t[ok_t > dropout[1]].min()
+        tracked = ~((q > before) & (q < after))
+    return {"video": video.name, "frame_times": f"{seq_id}.frames.csv", "tracker": tracker.name, "capture": capture,
+            "T_tracker_camera": marker_pose(q, phase) @ T_MARKER_CAMERA, "tracked": tracked}
+
+
+def make_session(root: Path, specs: list[dict] | None = None, split: dict | None = None) -> tuple[Path, dict]:
+    """A session.toml with one sequence per spec (defaults: train S01 with a dropout, val S02, test S03)."""
+    root.mkdir(parents=True, exist_ok=True)
+    specs = specs or [
+        {"id": "S01_L_pre", "specimen": "S01", "n": 40, "phase": 0.0, "dropout": (CAPTURE_T0 + 0.5, CAPTURE_T0 + 0.7)},
+        {"id": "S01_R_post", "specimen": "S01", "n": 30, "phase": 1.0, "dropout": None},
+        {"id": "S02_L_pre", "specimen": "S02", "n": 30, "phase": 2.0, "dropout": None},
+        {"id": "S03_L_pre", "specimen": "S03", "n": 30, "phase": 3.0, "dropout": None},
+    ]
+    split = split or {"train": ["S01"], "val": ["S02"], "test": ["S03"]}
+    truth = {}
+    lines = ['schema_version = 1', 'name = "handmade"', "", "[split]"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in split.items()]
+    for spec in specs:
+        info = write_sequence(root, spec["id"], spec["n"], spec["phase"], spec["dropout"],
+                              size=spec.get("size", (W, H)), shift_s=spec.get("shift_s", 0.0),
+                              tracker_t0=spec.get("tracker_t0", CAPTURE_T0))
+        truth[spec["id"]] = info
+        lines += ["", "[[sequence]]", f'id = "{spec["id"]}"', f'specimen = "{spec["specimen"]}"',
+                  f'video = "{spec.get("video", info["video"])}"',
+                  f'frame_times = "{info["frame_times"] if spec.get("sidecar", True) else ""}"',
+                  f'tracker = "{info["tracker"]}"', f'tool = "{spec.get("tool", "Endoscope")}"',
+                  'side = "left"', 'phase = "pre"']
+    session = root / "session.toml"
+    session.write_text("\n".join(lines) + "\n")
+    write_camera(root / "camera.json")
+    write_handeye(root / "handeye.json")
+    return session, truth
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("handmade")
+    session, truth = make_session(root / "session")
+    out = root / "dataset"
+    result = build_dataset(session, root / "session" / "camera.json", root / "session" / "handeye.json", out,
+                           BuildConfig(size=64, horizon=4))
+    return out, result, truth
+
+
+def test_poses_match_truth_and_coverage(built):
+    out, result, truth = built
+    doc = json.loads((out / "manifest.json").read_text())
+    assert [s.status for s in result.sequences] == ["built"] * 4
+    for item in doc["shards"]:
+        seq = read_shard(out / item["path"])
+        t = truth[item["sequence"]]
+        np.testing.assert_array_equal(seq.valid, t["tracked"])
+        assert seq.time == pytest.approx(t["capture"], abs=1e-6)
+        first = int(np.argmax(t["tracked"]))
+        T_anchor_camera = g.anchor(t["T_tracker_camera"], first)[t["tracked"]]
+        err_mm = np.linalg.norm(seq.pose[seq.valid, :3, 3] - T_anchor_camera[:, :3, 3], axis=1)
+        err_deg = np.rad2deg(g.geodesic_angle(seq.pose[seq.valid], T_anchor_camera))
+        assert err_mm.max() < 0.01 and err_deg.max() < 0.01
+        assert np.all(np.isnan(seq.pose[~seq.valid]))
+        assert np.allclose(seq.pose[first], np.eye(4), atol=1e-12)
+        # Stored RGB: the blue-tinted video has its strong channel last in the shard.
+        inside = seq.images[:, seq.mask]
+        assert inside[..., 2].mean() > inside[..., 0].mean() + 50
+        assert np.all(seq.images[:, ~seq.mask] == 0)
+        assert seq.mask.shape == (64, 64) and 0.4 < seq.mask.mean() < 1.0
+        assert np.all(seq.texture > 0) and np.all((seq.brightness > 0) & (seq.brightness < 255))
+    coverage = {i["sequence"]: i["valid_frames"] / i["frames"] for i in doc["shards"]}
+    assert coverage["S01_L_pre"] == pytest.approx(truth["S01_L_pre"]["tracked"].mean())
+    assert 0.7 < coverage["S01_L_pre"] < 0.95
+
+
+def test_manifest_stats_are_train_only_and_validate(built):
+    out, _, _ = built
+    doc = json.loads((out / "manifest.json").read_text())
+    assert doc["schema"] == "endo.dataset" and doc["horizon"] == 4
+    assert doc["splits"] == {"train": ["S01_L_pre", "S01_R_post"], "val": ["S02_L_pre"], "test": ["S03_L_pre"]}
+    arrays = {i["sequence"]: read_shard_arrays(out / i["path"]) for i in doc["shards"]}
+    tuples = {k: (a["pose"], a["pose6d"], a["valid"]) for k, a in arrays.items()}
+    train = dataset_stats([tuples["S01_L_pre"], tuples["S01_R_post"]], 4)
+    leaked = dataset_stats(list(tuples.values()), 4)
+    assert doc["stats"] == json.loads(json.dumps(train))
+    assert doc["stats"]["state"]["count"] != leaked["state"]["count"]
+    assert doc["stats"]["action"]["count"] == 4 * doc["stats"]["state"]["count"]
+    report = validate_dataset(out)
+    assert report.ok, report.problems
+    assert report.checks["anchor"] == 4 and report.checks["stats"] == 1
+
+
+def test_validate_catches_leaked_stats_and_tampered_shard(built, tmp_path):
+    import shutil
+
+    out, _, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    doc = json.loads((copy / "manifest.json").read_text())
+    arrays = [read_shard_arrays(copy / i["path"]) for i in doc["shards"]]
+    doc["stats"] = dataset_stats([(a["pose"], a["pose6d"], a["valid"]) for a in arrays], 4)
+    (copy / "manifest.json").write_text(json.dumps(doc))
+    with h5py.File(copy / doc["shards"][3]["path"], "r+") as f:
+        f["texture"][0] = 0.0
+    problems = validate_dataset(copy).problems
+    assert any("stats" in p for p in problems)
+    assert any("SHA-256" in p and "S03_L_pre" in p for p in problems)
+
+
+def test_shard_windows_match_stats_windows(built):
+    out, _, _ = built
+    doc = json.loads((out / "manifest.json").read_text())
+    path = out / doc["shards"][0]["path"]
+    a = read_shard_arrays(path, ("pose", "pose6d", "valid", "images"))
+    states, actions = window_samples(a["pose"], a["pose6d"], a["valid"], 4)
+    with ShardWindows(path, 4) as windows:
+        assert len(windows) == len(states) == doc["shards"][0]["windows"]
+        w = windows[3]
+        np.testing.assert_array_equal(w.image_t, a["images"][w.t])
+        np.testing.assert_array_equal(w.image_tk, a["images"][w.t + 4])
+        np.testing.assert_array_equal(w.state6d, states[3])
+        np.testing.assert_allclose(w.actions6d, actions[3], atol=1e-12)
+        # Chaining the k steps from the state reproduces the pose at t + k.
+        chained = g.poses_from_steps(a["pose"][w.t], g.pose6d_to_matrix(w.actions6d))[-1]
+        np.testing.assert_allclose(chained, a["pose"][w.t + 4], atol=1e-9)
+
+
+def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
+    session, _ = make_session(tmp_path / "s")
+    out = tmp_path / "dataset"
+    args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
+    config = BuildConfig(size=32, horizon=2)
+
+    def interrupt(sequence, done, total):
+        if sequence == "S02_L_pre" and done > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(*args, config, progress=interrupt)
+    finished = sorted(p.name for p in (out / "shards").rglob("*.h5"))
+    assert finished == ["S01_L_pre.h5", "S01_R_post.h5"]
+    assert not list((out / "shards").rglob("*.part")) and not (out / "manifest.json").exists()
+    first = out / "shards" / "S01" / "S01_L_pre.h5"
+    stamp = first.stat().st_mtime_ns
+    result = build_dataset(*args, config)
+    assert [s.status for s in result.sequences] == ["kept", "kept", "built", "built"]
+    assert first.stat().st_mtime_ns == stamp
+    assert validate_dataset(out).ok
+    # A changed input rebuilds only its own shard; --force rebuilds all.
+    log = tmp_path / "s" / "S01_R_post_tracker.csv"
+    log.write_text(log.read_text() + "\n")
+    result = build_dataset(*args, config)
+    assert [s.status for s in result.sequences] == ["kept", "built", "kept", "kept"]
+    result = build_dataset(*args, BuildConfig(size=32, horizon=2, force=True))
+    assert {s.status for s in result.sequences} == {"built"}
+
+
+def test_container_times_without_sidecar(tmp_path):
+    specs = [{"id": f"seq{i}", "specimen": f"S0{i}", "n": 25, "phase": float(i), "dropout": None,
+              "shift_s": -CAPTURE_T0, "tracker_t0": 0.0, "sidecar": False} for i in range(3)]
+    session, truth = make_session(tmp_path / "s", specs, split={"train": ["S00"], "val": ["S01"], "test": ["S02"]})
+    out = tmp_path / "d"
+    build_dataset(session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out, BuildConfig(size=32))
+    seq = read_shard(out / "shards" / "S00" / "seq0.h5", images=False)
+    t = truth["seq0"]
+    assert seq.time == pytest.approx(t["capture"], abs=1e-3)
+    T_anchor_camera = g.anchor(t["T_tracker_camera"], 0)
+    assert seq.valid.all()
+    assert np.abs(seq.pose[:, :3, 3] - T_anchor_camera[:, :3, 3]).max() < 0.01
+
+
+def test_every_problem_reported_in_one_pass(tmp_path):
+    specs = [
+        {"id": "good", "specimen": "S01", "n": 20, "phase": 0.0, "dropout": None},
+        {"id": "no_video", "specimen": "S01", "n": 20, "phase": 0.0, "dropout": None, "video": "absent.mp4"},
+        {"id": "wrong_tool", "specimen": "S01", "n": 20, "phase": 0.0, "dropout": None, "tool": "Pointer"},
+        {"id": "no_overlap", "specimen": "S02", "n": 20, "phase": 0.0, "dropout": None, "shift_s": 500.0},
+        {"id": "wrong_size", "specimen": "S02", "n": 20, "phase": 0.0, "dropout": None, "size": (96, 96)},
+    ]
+    session, _ = make_session(tmp_path / "s", specs, split={"train": ["S01"], "val": ["S02"], "test": ["S09"]})
+    out = tmp_path / "dataset"
+    args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
+    with pytest.raises(EndoError) as err:
+        build_dataset(*args, BuildConfig(size=32))
+    message = str(err.value)
+    for needle in ("no_video: video", "absent.mp4 does not exist", "wrong_tool:", "'Pointer'",
+                   "no_overlap: no tracking overlap", "wrong_size: video is 96x96", "split 'test' has no sequences"):
+        assert needle in message, message
+    assert "good:" not in message
+    assert not out.exists()
+
+
+def test_skip_bad_builds_the_rest_and_refuses_an_emptied_split(tmp_path):
+    specs = [
+        {"id": "a", "specimen": "S01", "n": 20, "phase": 0.0, "dropout": None},
+        {"id": "b_bad", "specimen": "S01", "n": 20, "phase": 0.0, "dropout": None, "tool": "Pointer"},
+        {"id": "c", "specimen": "S02", "n": 20, "phase": 0.0, "dropout": None},
+        {"id": "d_bad", "specimen": "S03", "n": 20, "phase": 0.0, "dropout": None, "shift_s": 500.0},
+    ]
+    session, _ = make_session(tmp_path / "s1", specs)
+    args = (session, tmp_path / "s1" / "camera.json", tmp_path / "s1" / "handeye.json", tmp_path / "d1")
+    with pytest.raises(EndoError, match="split 'test' has no usable sequence"):
+        build_dataset(*args, BuildConfig(size=32, skip_bad=True))
+    assert not (tmp_path / "d1").exists()
+    specs[3] = {"id": "e", "specimen": "S03", "n": 20, "phase": 0.0, "dropout": None}
+    session, _ = make_session(tmp_path / "s2", specs)
+    args = (session, tmp_path / "s2" / "camera.json", tmp_path / "s2" / "handeye.json", tmp_path / "d2")
+    result = build_dataset(*args, BuildConfig(size=32, skip_bad=True))
+    assert [s.sequence for s in result.sequences] == ["a", "c", "e"]
+    assert [seq for seq, _ in result.skipped] == ["b_bad"]
+    assert json.loads((tmp_path / "d2" / "manifest.json").read_text())["splits"]["train"] == ["a"]
+
+
+def test_load_session_collects_entry_problems(tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    (tmp_path / "t.csv").write_text("x")
+    (tmp_path / "session.toml").write_text("""
+[split]
+train = ["S01"]
+val = ["S01"]
+test = ["S03"]
+
+[[sequence]]
+id = "A"
+specimen = "S01"
+video = "v.mp4"
+tracker = "t.csv"
+tool = "Endoscope"
+side = "middle"
+
+[[sequence]]
+id = "A"
+specimen = "S07"
+video = "missing.mp4"
+tracker = "t.csv"
+
+[[sequence]]
+id = "B"
+specimen = "S03"
+video = "v.mp4"
+tracker = "t.csv"
+tool = "Endoscope"
+frame_times = "absent.frames.csv"
+phase = "pre"
+""")
+    with pytest.raises(EndoError) as err:
+        load_session(tmp_path / "session.toml")
+    lines = str(err.value).splitlines()
+    expected = ["specimen 'S01' is in both split train and val", "A: side 'middle'", "A: id is used by another",
+                "A: specimen 'S07' is in no split", "missing.mp4 does not exist", "A: 'tool' is missing",
+                "B: frame times"]
+    for needle in expected:
+        assert any(needle in line for line in lines), (needle, lines)
+    session = load_session(tmp_path / "session.toml", strict=False)
+    assert session.sequences == []
+    assert os.path.isabs(session.path.parent.resolve())
+
+
+def test_killed_build_process_resumes(tmp_path):
+    """SIGKILL a real ``endo build-dataset`` once its first shard exists; the rerun keeps every finished shard."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    specs = [{"id": f"k{i}", "specimen": f"S0{i % 3 + 1}", "n": 120, "phase": float(i), "dropout": None}
+             for i in range(4)]
+    session, _ = make_session(tmp_path / "s", specs)
+    out = tmp_path / "d"
+    cmd = [sys.executable, "-m", "cli.main", "build-dataset", str(session), "--camera", str(tmp_path / "s/camera.json"),
+           "--handeye", str(tmp_path / "s/handeye.json"), "--out", str(out), "--size", "64"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while not list(out.rglob("*.h5")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = {p: p.stat().st_mtime_ns for p in out.rglob("*.h5")}
+    assert finished, "the build never wrote a shard"
+    result = build_dataset(session, tmp_path / "s/camera.json", tmp_path / "s/handeye.json", out, BuildConfig(size=64))
+    kept = {s.sequence for s in result.sequences if s.status == "kept"}
+    assert kept == {p.stem for p in finished}
+    assert all(p.stat().st_mtime_ns == stamp for p, stamp in finished.items())
+    assert not list(out.rglob("*.part"))
+    assert validate_dataset(out).ok
