@@ -1,8 +1,9 @@
 """Benchmark of ``endo build-dataset``: build rate against the decode rate of the same files, worker scaling, and
 the window read rate of one shard reader.
 
-    python benchmarks/bench_dataset.py                       # simulates a session (endocal.sim, preset "tiny")
-    python benchmarks/bench_dataset.py --preset small
+    python benchmarks/bench_dataset.py                       # a generated 640x480 session (4 x 300 frames)
+    python benchmarks/bench_dataset.py --width 1280 --height 1024
+    python benchmarks/bench_dataset.py --preset tiny          # a simulated session (endocal.sim), true calibration
     python benchmarks/bench_dataset.py --session S.toml --camera C.json --handeye H.json
 
 Prints: decode frames/s (VideoReader alone over every sequence video), build frames/s with 1 and 2 workers
@@ -13,6 +14,7 @@ by one ``ShardWindows`` (source + target image and the poses, random order).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 import time
@@ -21,28 +23,28 @@ from pathlib import Path
 import numpy as np
 
 
-def decode_rate(session_path: Path) -> tuple[int, float]:
-    """Frames and seconds to decode every sequence video of a session (with its frame times), nothing else."""
+def decode_rate(session_path: Path) -> tuple[int, float, float]:
+    """Frames, wall and CPU seconds to decode every sequence video of a session (with its frame times), nothing else."""
     from endocal.dataset.manifest import load_session
     from endocal.video import VideoReader
 
     frames = 0
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for entry in load_session(session_path).sequences:
         for _ in VideoReader(entry.video, entry.frame_times):
             frames += 1
-    return frames, time.perf_counter() - start
+    return frames, time.perf_counter() - start, time.process_time() - cpu
 
 
 def build_rate(session_path: Path, camera: Path, handeye: Path, out: Path, workers: int,
-               compression: str | None = None) -> tuple[int, float]:
-    """Frames and seconds of a full (forced) build with ``workers`` processes."""
+               compression: str | None = None) -> tuple[int, float, float]:
+    """Frames, wall and CPU seconds (this process only) of a full (forced) build with ``workers`` processes."""
     from endocal.dataset.build import BuildConfig, build_dataset
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     config = BuildConfig(workers=workers, force=True, compression=compression)
     result = build_dataset(session_path, camera, handeye, out, config)
-    return sum(s.frames for s in result.sequences), time.perf_counter() - start
+    return sum(s.frames for s in result.sequences), time.perf_counter() - start, time.process_time() - cpu
 
 
 def window_rate(dataset: Path, seconds: float = 3.0) -> tuple[int, float]:
@@ -70,31 +72,93 @@ def main() -> None:
     parser.add_argument("--session", type=Path)
     parser.add_argument("--camera", type=Path)
     parser.add_argument("--handeye", type=Path)
-    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--preset", help="simulate a session with this endocal.sim preset")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--frames", type=int, default=300, help="frames per generated sequence")
+    parser.add_argument("--repeat", type=int, default=3, help="rounds; the fastest of each measurement is shown")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_dataset_"))
+    # One-time imports (scipy.interpolate, h5py, the tracker readers) are not part of a build's rate.
+    import endocal.dataset.build  # noqa: F401
+    import endocal.sync  # noqa: F401
+    import endocal.tracking  # noqa: F401
+
     try:
-        if args.session is None:
-            from endocal.sim import simulate_session
+        if args.session is None and args.preset is None:
+            args.session, args.camera, args.handeye = generate_session(work / "session", args.width, args.height,
+                                                                       args.frames)
+        elif args.session is None:
+            from endocal.sim.session import simulate_session
 
             args.session = Path(simulate_session(work / "session", preset=args.preset, seed=0))
             # The simulator's truth stands in for the calibration stages (not what is measured here).
             args.camera, args.handeye = _calibration_from_truth(args.session.parent)
-        n_dec, t_dec = decode_rate(args.session)
-        n_b1, t_b1 = build_rate(args.session, args.camera, args.handeye, work / "d1", workers=1)
-        n_b2, t_b2 = build_rate(args.session, args.camera, args.handeye, work / "d2", workers=2)
-        n_lzf, t_lzf = build_rate(args.session, args.camera, args.handeye, work / "d3", workers=1, compression="lzf")
+        # Interleaved rounds, best of each: the machine is shared, and the least-disturbed run is the comparable one.
+        runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "b1": [], "b2": [], "lzf": []}
+        for _ in range(args.repeat):
+            runs["dec"].append(decode_rate(args.session))
+            runs["b1"].append(build_rate(args.session, args.camera, args.handeye, work / "d1", workers=1))
+            runs["b2"].append(build_rate(args.session, args.camera, args.handeye, work / "d2", workers=2))
+            runs["lzf"].append(build_rate(args.session, args.camera, args.handeye, work / "d3", 1, "lzf"))
+        best = {k: min(v, key=lambda r: r[1]) for k, v in runs.items()}
+        (n_dec, t_dec, c_dec), (n_b1, t_b1, c_b1) = best["dec"], best["b1"]
+        (n_b2, t_b2, _), (n_lzf, t_lzf, _) = best["b2"], best["lzf"]
         n_win, t_win = window_rate(work / "d1")
-        dec, b1, b2 = n_dec / t_dec, n_b1 / t_b1, n_b2 / t_b2
-        print(f"session: {args.session}  frames: {n_dec}")
-        print(f"decode            {dec:9.1f} frames/s  ({t_dec:.2f} s)")
-        lzf = n_lzf / t_lzf
-        print(f"build, 1 worker   {b1:9.1f} frames/s  ({t_b1:.2f} s)   build/decode {b1 / dec:.2f} (target >= 0.7)")
+        dec, b1, b2, lzf = n_dec / t_dec, n_b1 / t_b1, n_b2 / t_b2, n_lzf / t_lzf
+        print(f"session: {args.session}  frames: {n_dec}  best of {args.repeat}  load: {os.getloadavg()[0]:.1f}")
+        print(f"decode            {dec:9.1f} frames/s  ({t_dec:.2f} s, CPU {1e3 * c_dec / n_dec:.2f} ms/frame)")
+        print(f"build, 1 worker   {b1:9.1f} frames/s  ({t_b1:.2f} s, CPU {1e3 * c_b1 / n_b1:.2f} ms/frame)   "
+              f"build/decode {b1 / dec:.2f} (target >= 0.7)")
         print(f"build, 2 workers  {b2:9.1f} frames/s  ({t_b2:.2f} s)   speed-up {t_b1 / t_b2:.2f}x")
         print(f"build, lzf shards {lzf:9.1f} frames/s  ({t_lzf:.2f} s)   build/decode {lzf / dec:.2f}")
         print(f"reader            {n_win / t_win:9.1f} windows/s (two images + poses, one ShardWindows)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def generate_session(root: Path, width: int, height: int, frames: int, sequences: int = 4) -> tuple[Path, Path, Path]:
+    """A session of smooth panning textures inside a circular FOV (mp4 + sidecar), 60 Hz NDI logs of a smooth
+    marker motion, a pinhole camera.json and a handeye.json (3 specimens: train, val, test)."""
+    import cv2
+
+    from endocal import geometry
+    from endocal.artifacts import header, write_json
+    from endocal.camera import CameraModel, FovCircle
+    from endocal.tracking.ndi_track import write_ndi_track_csv
+    from endocal.tracking.stream import PoseStream
+    from endocal.video import write_video
+
+    root.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    fov = FovCircle(width / 2, height / 2, 0.48 * min(width, height))
+    K = np.array([[0.6 * width, 0, width / 2], [0, 0.6 * width, height / 2], [0, 0, 1]])
+    camera = CameraModel("pinhole", width, height, K, np.array([-0.2, 0.05, 0, 0, 0]), fov).save(root / "camera.json")
+    doc = header("endo.handeye", 1)
+    doc.update({"T_marker_camera": np.eye(4), "time_offset_s": 0.02})
+    handeye = write_json(root / "handeye.json", doc)
+    circle = fov.mask(width, height)
+    lines = ["schema_version = 1", 'name = "bench"', "[split]", 'train = ["S1"]', 'val = ["S2"]', 'test = ["S3"]']
+    for i in range(sequences):
+        texture = cv2.GaussianBlur(rng.integers(0, 255, (height, 2 * width, 3), dtype=np.uint8), (0, 0), 4)
+        images = []
+        for f in range(frames):
+            img = np.ascontiguousarray(np.roll(texture, 2 * f, axis=1)[:, :width])
+            img[~circle] = 0
+            images.append(img)
+        times = 100.0 + np.arange(frames) / 30.0
+        write_video(root / f"q{i}.mp4", images, 30.0, frame_times=times)
+        t = np.arange(99.0, 101.0 + frames / 30.0, 1 / 60.0)
+        T = geometry.from_rt(geometry.rotvec_to_matrix(np.stack([0.1 * np.sin(t), 0.05 * t, 0 * t], -1)),
+                             np.stack([10 * t, np.sin(t), 0 * t], -1))
+        n = len(t)
+        stream = PoseStream("Endoscope", t, T, np.ones(n, bool), np.full(n, "OK", object), np.full(n, 0.1),
+                            np.arange(n), {})
+        write_ndi_track_csv(root / f"q{i}.csv", [stream])
+        lines += ["[[sequence]]", f'id = "q{i}"', f'specimen = "S{min(i, 2) + 1}"', f'video = "q{i}.mp4"',
+                  f'frame_times = "q{i}.frames.csv"', f'tracker = "q{i}.csv"', 'tool = "Endoscope"']
+    (root / "session.toml").write_text("\n".join(lines) + "\n")
+    return root / "session.toml", camera, handeye
 
 
 def _calibration_from_truth(root: Path) -> tuple[Path, Path]:

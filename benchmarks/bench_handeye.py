@@ -121,7 +121,8 @@ def simulate_recording(folder: Path, offset_s: float, duration_s: float = 15.0, 
 
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
-    camera = CameraModel("pinhole", size, size, np.array([[300.0, 0, size / 2], [0, 300.0, size / 2], [0, 0, 1]]),
+    focal = 0.9375 * size  # the 9x6 board at 45 mm fills about 40% of the width
+    camera = CameraModel("pinhole", size, size, np.array([[focal, 0, size / 2], [0, focal, size / 2], [0, 0, 1]]),
                          np.array([-0.05, 0.01, 0, 0, 0]))
     camera.save(folder / "camera.json")
     board = BoardSpec.parse("9x6", 2.5)
@@ -186,10 +187,10 @@ def main() -> None:
     cam = solve_handeye(T1, T2)
     print(f"camodocal: flagged {[(f['index'], f['reason'][:40]) for f in cam.flagged if 'index' in f]}")
 
-    for offset in (-0.163, 0.037, 0.188):
+    for seed, offset in enumerate((-0.163, 0.037, 0.188)):
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            truth = simulate_recording(Path(tmp), offset)
+            truth = simulate_recording(Path(tmp), offset, duration_s=10.0, seed=seed)
             proc = run_cli(["calib", "handeye", str(truth["video"]), "--tracker", str(truth["tracker"]),
                             "--tool", "Endoscope", "--camera", str(truth["camera"]), "--board", "9x6",
                             "--square", "2.5", "--frame-times", str(truth["frame_times"]),

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from cli.common import console, handle_errors, progress, table
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from endocal.camera import CameraModel
+    from endocal.intrinsics import RecordingCalibration
 
 
 def register(calib_app: typer.Typer) -> None:
@@ -66,14 +73,14 @@ def intrinsics(
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
 
 
-def _write_yaml(path: Path, camera) -> None:
+def _write_yaml(path: Path, camera: CameraModel) -> None:
     from endocal.artifacts import atomic_path
 
     with atomic_path(path) as tmp:
         camera.to_opencv_yaml(tmp)
 
 
-def _summary(result):
+def _summary(result: RecordingCalibration) -> Table:
     camera, report = result.camera, result.report
     std = report.uncertainties
 
@@ -99,7 +106,7 @@ def _summary(result):
     return table("intrinsic calibration", ["quantity", "value"], rows)
 
 
-def _write_report_png(path: Path, result) -> None:
+def _write_report_png(path: Path, result: RecordingCalibration) -> None:
     """Per-view RMS bars (dropped views in red) and the image coverage of the used corners."""
     import matplotlib
 

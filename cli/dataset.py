@@ -31,12 +31,17 @@ def build_dataset_cmd(
     max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across"),
     force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
+    compression: str = typer.Option("none", "--compression", help="image compression in the shards: none, lzf, gzip"),
 ) -> None:
-    """Decode, synchronise, undistort and anchor every sequence of a session into HDF5 shards + manifest.json."""
+    """Decode, synchronise, undistort and anchor every sequence of a session into HDF5 shards + manifest.json.
+
+    Every problem of the session is reported at once and nothing is built (with --skip-bad the broken sequences are
+    left out instead); re-running finishes an interrupted build and keeps shards whose inputs are unchanged.
+    """
     from endocal.dataset.build import BuildConfig, build_dataset
 
     config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, workers=workers, force=force,
-                         skip_bad=skip_bad)
+                         skip_bad=skip_bad, compression=None if compression == "none" else compression)
     with progress() as bar:
         overall = bar.add_task("all frames", total=0)
         tasks: dict[str, tuple[int, int]] = {}

@@ -1,7 +1,167 @@
-"""Placeholder: this command group is being written."""
+"""``endo demo``: the whole pipeline on a synthetic session, each stage checked against the simulator's truth.
+
+The demo runs the very commands a user runs on a real recording (it prints each one), then compares what each
+stage recovered with the exact ground truth the simulator wrote.
+"""
+
+from __future__ import annotations
+
+import shlex
+import time
+from pathlib import Path
+from typing import Any
 
 import typer
 
+from cli.common import console, handle_errors, table
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the ``endo`` app."""
+    """Add ``demo`` to the ``endo`` app."""
+    app.command("demo")(handle_errors(demo))
+
+
+def demo(
+    out: Path = typer.Option(Path("demo"), "--out", help="Folder for every artifact of the demo."),
+    fast: bool = typer.Option(False, "--fast", help="A smaller session and shorter training (about 3 minutes)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated session and of training."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Training epochs (default: the preset's, fewer with --fast)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing demo folder."),
+) -> None:
+    """Simulate a session, calibrate, estimate hand-eye and clock offset, build the dataset, train, evaluate.
+
+    Every stage prints what it recovered next to the simulator's truth, then the paper's two tables.
+    """
+    from endocal.errors import EndoError
+
+    if out.exists() and any(out.iterdir()) and not force:
+        raise EndoError(f"{out} exists and is not empty; pass --force to replace it or choose another --out")
+    summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
+    console.rule("[bold]endo demo: recovered vs truth")
+    console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",
+                                                                      "error"], summary["rows"]))
+    console.print(f"artifacts in {out}/ (report: {out / 'report'}/); total {summary['seconds']:.0f} s")
+
+
+def _endo(args: list[str]) -> None:
+    """Run one ``endo`` command in this process, echoing it like a shell would; stop the demo if it fails."""
+    from typer.main import get_command
+
+    from cli.main import app
+    from endocal.errors import EndoError
+
+    console.rule(f"[bold cyan]$ endo {shlex.join(args)}", align="left")
+    try:
+        code = get_command(app).main(args, prog_name="endo", standalone_mode=False)
+    except SystemExit as err:
+        code = err.code
+    if code not in (None, 0):
+        raise EndoError(f"the demo stopped: `endo {shlex.join(args)}` failed (exit {code}); see the message above")
+
+
+def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = None) -> dict[str, Any]:
+    """Run the pipeline into ``out`` and return the recovered-vs-truth rows (also used by the end-to-end test)."""
+    import tomllib
+
+    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    session = out / "session"
+    _endo(["simulate", "--out", str(session), "--preset", "tiny" if fast else "demo", "--seed", str(seed),
+           "--preview", "--force"])
+    manifest = tomllib.loads((session / "session.toml").read_text())
+    calib = manifest["calibration"]
+    video = str(session / calib["video"])
+    times = str(session / calib["frame_times"])
+    board = ["--board", str(calib["board"]), "--square", str(calib["square_mm"])]
+    camera_json, handeye_json = out / "camera.json", out / "handeye.json"
+    _endo(["calib", "intrinsics", video, "--frame-times", times, *board, "--out", str(camera_json), "--force"])
+    _endo(["calib", "handeye", video, "--frame-times", times, "--tracker", str(session / calib["tracker"]),
+           "--tool", calib["tool"], "--camera", str(camera_json), *board, "--out", str(handeye_json), "--force"])
+    dataset = out / "dataset"
+    _endo(["build-dataset", str(session / "session.toml"), "--camera", str(camera_json), "--handeye",
+           str(handeye_json), "--out", str(dataset), "--force"])
+    run = out / "run"
+    train_args = ["train", str(dataset), "--out", str(run), "--preset", "tiny", "--seed", str(seed), "--force"]
+    if epochs is not None or fast:
+        train_args += ["--epochs", str(epochs if epochs is not None else 4)]
+    _endo(train_args)
+    eval_args = ["eval", str(dataset), "--policy", str(run / "best.pt"), "--split", "test", "--out",
+                 str(out / "report"), "--force"]
+    if _has_pycolmap():
+        eval_args += ["--baseline", "sfm-sift"]
+    _endo(eval_args)
+    rows = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
+    return {"rows": rows, "seconds": time.perf_counter() - started}
+
+
+def _has_pycolmap() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("pycolmap") is not None
+
+
+def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dataset: Path,
+                       report: Path) -> list[tuple[str, str, str, str, str]]:
+    """Rows (stage, quantity, recovered, truth, error) comparing each artifact with the simulator's truth."""
+    import json
+
+    import numpy as np
+
+    from endocal.artifacts import read_json
+    from endocal.camera import CameraModel
+    from endocal.dataset.shard import read_shard
+    from endocal.geometry import anchor, geodesic_angle, invert
+    from endocal.sim.session import load_truth
+
+    truth = load_truth(session)
+    cam_true: CameraModel = truth["camera"]
+    cam = CameraModel.load(camera_json)
+    rows: list[tuple[str, str, str, str, str]] = []
+    for name, est, ref in (("fx (px)", cam.fx, cam_true.fx), ("fy (px)", cam.fy, cam_true.fy)):
+        rows.append(("intrinsics", name, f"{est:.2f}", f"{ref:.2f}", f"{100 * (est - ref) / ref:+.3f} %"))
+    rows.append(("intrinsics", "principal point (px)", f"({cam.cx:.1f}, {cam.cy:.1f})",
+                 f"({cam_true.cx:.1f}, {cam_true.cy:.1f})", f"{np.hypot(cam.cx - cam_true.cx, cam.cy - cam_true.cy):.2f} px"))
+
+    handeye = read_json(handeye_json, "endo.handeye", 1)
+    T_est = np.asarray(handeye["T_marker_camera"], dtype=np.float64)
+    E = invert(truth["T_marker_camera"]) @ T_est
+    rows.append(("hand-eye", "T_marker_camera rotation", handeye.get("method", "?"), "-",
+                 f"{np.degrees(geodesic_angle(E)):.3f} deg"))
+    rows.append(("hand-eye", "T_marker_camera translation", f"{np.linalg.norm(T_est[:3, 3]):.1f} mm from marker",
+                 f"{np.linalg.norm(truth['T_marker_camera'][:3, 3]):.1f} mm", f"{np.linalg.norm(E[:3, 3]):.3f} mm"))
+    offset, offset_true = float(handeye["time_offset_s"]), float(truth["time_offset_s"])
+    rows.append(("sync", "clock offset (ms)", f"{1e3 * offset:.2f}", f"{1e3 * offset_true:.2f}",
+                 f"{1e3 * (offset - offset_true):+.2f} ms"))
+
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    trans_err: list[np.ndarray] = []
+    rot_err: list[np.ndarray] = []
+    covered = tracked = frames = 0
+    for shard in manifest["shards"]:
+        seq = read_shard(dataset / shard["path"], images=False)
+        seq_truth = truth["sequences"][shard["sequence"]]
+        valid = seq.valid
+        first = int(np.flatnonzero(valid)[0])
+        T_true = anchor(seq_truth["T_tracker_camera"][: len(valid)], first)
+        E = invert(T_true[valid]) @ seq.pose[valid]
+        trans_err.append(np.linalg.norm(E[:, :3, 3], axis=1))
+        rot_err.append(np.degrees(geodesic_angle(E)))
+        covered += int(valid.sum())
+        tracked += int(seq_truth["tracked"][: len(valid)].sum())
+        frames += len(valid)
+    t_all, r_all = np.concatenate(trans_err), np.concatenate(rot_err)
+    rows.append(("dataset", "anchored pose error (max)", f"{t_all.max():.3f} mm / {r_all.max():.3f} deg", "0",
+                 f"median {np.median(t_all):.3f} mm / {np.median(r_all):.3f} deg"))
+    rows.append(("dataset", "coverage (%)", f"{100 * covered / frames:.1f}", f"{100 * tracked / frames:.1f}",
+                 f"{100 * (covered - tracked) / frames:+.1f} pts"))
+
+    results = report / "results.json"
+    if results.exists():
+        methods = {m["method"]: m for m in json.loads(results.read_text()).get("table1", [])}
+        policy = next((m for name, m in methods.items() if name.startswith("policy")), None)
+        mean_motion = methods.get("mean-motion")
+        if policy is not None and mean_motion is not None:
+            ratio = policy["trans_mm_mean"] / mean_motion["trans_mm_mean"]
+            rows.append(("policy", "test RPE w=8 translation (mm)", f"{policy['trans_mm_mean']:.3f}",
+                         f"mean-motion {mean_motion['trans_mm_mean']:.3f}", f"ratio {ratio:.2f}"))
+    return rows

@@ -33,6 +33,7 @@ def eval_command(
     match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
     mapper: str = typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
+    challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
@@ -46,7 +47,7 @@ def eval_command(
         raise EndoError(f"--mapper {mapper!r} is not one of global, incremental")
     check_output_dir(out, force)
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper)
+                     match=match, sfm_mapper=mapper, challenge=challenge)
     with console.status("evaluating") as status:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
                           workdir=out, progress=lambda msg: status.update(msg))
@@ -57,6 +58,11 @@ def eval_command(
             for m in summary["methods"]]
     console.print(table(f"Window RPE, w={w}, split {split} ({len(result.sequences)} sequences)",
                         ["method", "trans (mm)", "rot (deg)", "coverage %", "windows"], rows))
+    seq_rows = [(m["name"], seq, f"{ps['trans_mm']['mean']:.3f}", f"{ps['rot_deg']['mean']:.3f}",
+                 f"{ps['coverage_pct']:.1f}", ps["windows"])
+                for m in summary["methods"] for seq, ps in m["per_sequence"].items()]
+    console.print(table("Per sequence (mean)", ["method", "sequence", "trans (mm)", "rot (deg)", "coverage %",
+                                                "windows"], seq_rows))
     rows2 = []
     for m in summary["methods"]:
         t, i = m["bins"]["texture"]["trans_mm"], m["bins"]["illum"]["trans_mm"]
@@ -70,7 +76,7 @@ def eval_command(
             extra.append(f"{m['name']}: Spearman(window disagreement, error) = "
                          f"{m['confidence']['spearman_disagreement_vs_error']:.3f} over {m['confidence']['frames']} "
                          "frames")
-        if m.get("rollout"):
+        if m.get("rollout") and "ate_se3_mm" in m["rollout"]:
             r = {k: m["rollout"].get(k, float("nan")) for k in ("ate_sim3_mm", "ate_se3_mm", "drift_per_100mm")}
             extra.append(f"{m['name']} rollout: ATE Sim(3) {r['ate_sim3_mm']:.3f} mm, SE(3) {r['ate_se3_mm']:.3f} mm, "
                          f"drift {r['drift_per_100mm']:.2f} mm per 100 mm")

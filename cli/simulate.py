@@ -1,7 +1,57 @@
-"""Placeholder: this command group is being written."""
+"""``endo simulate``: a synthetic tracked-endoscopy session with exact ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cli.common import console, handle_errors, progress, table
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the ``endo`` app."""
+    """Add the ``simulate`` command to the ``endo`` app."""
+    app.command("simulate")(handle_errors(simulate))
+
+
+def simulate(
+    out: Path = typer.Option(..., "--out", help="Session folder to create (refused if it exists and is not empty)."),
+    preset: str = typer.Option("demo", "--preset", help="Session size: tiny (tests), demo or bench."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same session on a machine."),
+    no_noise: bool = typer.Option(False, "--no-noise", help="No tracker, timestamp or sensor noise (dropouts stay)."),
+    preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of frames."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing, non-empty --out folder."),
+) -> None:
+    """Simulate a session: checkerboard calibration video, endoscopy sequences, tracker logs, session.toml, truth."""
+    import time
+
+    import numpy as np
+
+    from endocal.sim.presets import get_preset
+    from endocal.sim.session import check_out_dir, load_truth, simulate_session
+
+    get_preset(preset)
+    check_out_dir(out, force)
+    start = time.perf_counter()
+    with progress() as bar:
+        task = bar.add_task("simulating", total=None)
+
+        def on_progress(stage: str, done: int, total: int) -> None:
+            bar.update(task, description=stage, completed=done, total=total)
+
+        toml = simulate_session(out, preset=preset, seed=seed, noise=not no_noise, force=force,
+                                progress=on_progress, preview=preview)
+    elapsed = time.perf_counter() - start
+    truth = load_truth(out)
+    rows = [(sid, s["specimen"], s["side"], s["phase"], len(s["frame_times_s"]), f"{100 * s['tracked'].mean():.0f}%",
+             f"{100 * s['rich_fraction'].mean():.0f}%") for sid, s in truth["sequences"].items()]
+    calib = truth["calibration"]
+    rows.insert(0, ("calibration", "-", "-", "-", len(calib["frame_times_s"]), f"{100 * calib['tracked'].mean():.0f}%",
+                    "-"))
+    console.print(table(f"endo simulate --preset {preset} --seed {seed}",
+                        ["recording", "specimen", "side", "phase", "frames", "tracked", "rich texture"], rows))
+    camera = truth["camera"]
+    console.print(f"camera {camera.model} {camera.width}x{camera.height}, f = {camera.fx:.2f} px; "
+                  f"clock offset {1000 * truth['time_offset_s']:+.1f} ms; "
+                  f"marker {np.linalg.norm(truth['T_marker_camera'][:3, 3]):.0f} mm from the lens")
+    console.print(f"wrote {toml} in {elapsed:.1f} s" + (f" (and {Path(out) / 'preview.png'})" if preview else ""))

@@ -63,6 +63,10 @@ class CameraModel:
         dist[: min(n, given.size)] = given[:n]
         object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64).reshape(3, 3))
+        # Neither of OpenCV's models reads K[0, 1] (cv2.fisheye keeps skew in a separate alpha), so a K with skew
+        # would project differently here and in OpenCV.
+        if self.K[0, 1] != 0:
+            raise EndoError(f"K has skew {self.K[0, 1]:g}; OpenCV's {self.model} model has none, set K[0][1] to 0")
 
     @property
     def image_size(self) -> tuple[int, int]:

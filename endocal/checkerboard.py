@@ -99,33 +99,44 @@ def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = 
     """Sub-pixel inner corners (N, 2) float32 of ``board`` in a BGR or grey image, or None if not found whole.
 
     ``findChessboardCornersSB`` (Duda & Frese 2018, localised to sub-pixel accuracy) runs first; the classic
-    ``findChessboardCorners`` + ``cornerSubPix`` is the fallback. A detection with any corner outside ``fov`` is
-    rejected (corners on the blurred rim of an endoscope image are unreliable).
+    ``findChessboardCorners`` is the fallback; both are refined by ``cornerSubPix``. A detection with any corner,
+    or any square of its outer ring, outside ``fov`` is rejected (the rim of an endoscope image is unreliable).
     """
     import cv2
 
     gray = _gray(image)
     found, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
-                                                 flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
+                                                 flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    classic = False
     if not found:
         found, corners = cv2.findChessboardCorners(
             gray, board.pattern_size,
             flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK)
         if not found:
             return None
-        c = corners.reshape(board.rows, board.cols, 2)
-        spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(),
-                      np.linalg.norm(np.diff(c, axis=1), axis=2).min())
-        # The search window must stay inside one square, or the refinement jumps to a neighbouring corner.
-        half = int(np.clip(0.4 * spacing, 2, 11))
-        corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1),
-                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3))
-        corners = _orient(gray, corners.reshape(-1, 2), board)
-    corners = np.asarray(corners, dtype=np.float32).reshape(-1, 2)
+        classic = True
+    corners = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
     if corners.shape[0] != board.n_corners:
         return None
-    if fov is not None and np.any(np.hypot(corners[:, 0] - fov.cx, corners[:, 1] - fov.cy) > fov.radius):
-        return None
+    # Both detectors leave a bias on foreshortened, distorted squares (SB's ~0.1 px inward pull costs ~0.3 % of
+    # the focal length on synthetic truth); the gradient-orthogonality refinement of cornerSubPix removes it. Its
+    # window must stay inside one square, or the refinement jumps to a neighbouring corner.
+    c = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
+    half = int(np.clip(0.4 * spacing, 2, 11))
+    corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)).reshape(-1, 2)
+    if classic:
+        corners = _orient(gray, corners, board)
+    if fov is not None:
+        # The outer ring of squares (one spacing beyond the corner grid) must lie inside the FOV too: where it is
+        # cut by the rim, the black surround next to the white margin mimics a row of squares and the detector can
+        # return a grid shifted by one row.
+        g = corners.reshape(board.rows, board.cols, 2)
+        ring = np.concatenate([g.reshape(-1, 2), 2 * g[0] - g[1], 2 * g[-1] - g[-2], 2 * g[:, 0] - g[:, 1],
+                               2 * g[:, -1] - g[:, -2]])
+        if np.any(np.hypot(ring[:, 0] - fov.cx, ring[:, 1] - fov.cy) > fov.radius):
+            return None
     return corners
 
 

@@ -133,6 +133,8 @@ def solve_method(method: str, T_base_marker: np.ndarray, T_camera_board: np.ndar
                                     list(T_camera_board[:, :3, :3]), list(T_camera_board[:, :3, 3]),
                                     method=_cv_flag(method))
         T_marker_camera = geometry.from_rt(R, np.ravel(t))
+        if not np.all(np.isfinite(T_marker_camera)):
+            raise EndoError(f"{method} returned a non-finite hand-eye on these poses")
         T_base_board = mean_pose(T_base_marker @ T_marker_camera @ T_camera_board)
         return T_marker_camera, T_base_board
     if method in AXZB_METHODS:
@@ -386,14 +388,15 @@ def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera)
 
 def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
                               camera, stream, offset_range_s: float = 2.0, method: str = "auto",
-                              max_pairs: int = 80, max_refine_frames: int = 400):
+                              max_pairs: int = 80):
     """Hand-eye and clock offset from a checkerboard video's corners and the endoscope marker's tracker stream.
 
     1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
     (``endocal.sync.coarse_offset``). 3. ``solve_handeye`` on up to ``max_pairs`` evenly spread frames with the marker
     pose interpolated at frame time + offset. 4. Joint least-squares refinement of offset, ``T_marker_camera`` and
-    ``T_tracker_board`` on reprojection error (``endocal.sync.refine_offset_handeye``). Returns the ``HandEyeResult``
-    (frame indices in ``inliers`` / ``flagged`` refer to the detections) and the coarse correlation curve.
+    ``T_tracker_board`` over every frame (``endocal.sync.refine_offset_handeye``, weighted by tracker noise); the
+    checkerboard reprojection error of the result is reported per frame. Returns the ``HandEyeResult`` (frame
+    indices in ``inliers`` / ``flagged`` refer to the detections) and the coarse correlation curve.
     """
     from endocal import sync
 
@@ -410,16 +413,19 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
         raise EndoError("fewer than 3 frames have a tracked marker pose; check --tool and that the marker was visible")
     pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
     linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
-    refine = np.unique(np.linspace(0, frame_times.size - 1, min(max_refine_frames, frame_times.size))
-                       .round().astype(int))
-    joint = sync.refine_offset_handeye(stream, frame_times[refine], image_points[refine], object_points, camera,
-                                       coarse.offset_s, linear.T_marker_camera, linear.T_tracker_board)
+    joint = sync.refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s,
+                                       linear.T_marker_camera, linear.T_tracker_board)
+    used = joint.frames_used
+    T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
+    predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
+    reprojection = sync.reprojection_rms(predicted, image_points[used][ok], object_points, camera)
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
     residuals = dict(linear.residuals)
-    residuals["pairs"] = pick.tolist()
-    residuals["reprojection_px"] = joint.reprojection_rms_px
-    residuals["reprojection_frames"] = refine[joint.frames_used].tolist()
-    residuals["rms_reprojection_px"] = joint.rms_px
+    residuals.update({"pairs": pick.tolist(), "reprojection_px": reprojection,
+                      "reprojection_frames": used[ok].tolist(),
+                      "rms_reprojection_px": float(np.sqrt(np.mean(reprojection**2))),
+                      "refined_rotation_deg": joint.rot_residual_deg,
+                      "refined_translation_mm": joint.trans_residual_mm})
     result = HandEyeResult(joint.T_marker_camera, joint.T_base_board, None, linear.method, linear.methods,
                            pick[linear.inliers].tolist(), flagged, residuals, joint.time_offset_s,
                            joint.time_offset_std_s,

@@ -114,12 +114,24 @@ def _fit(model: str, objs: list, imgs: list, image_size: tuple[int, int], flags:
                 flags=0 if flags is None else flags)
             std = dict(zip(PINHOLE_PARAMS, np.asarray(std_intrinsics).ravel()[: len(PINHOLE_PARAMS)], strict=True))
         else:
-            fisheye_flags = (cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-                             if flags is None else flags)
             criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-            _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(
-                [o.reshape(-1, 1, 3) for o in objs], [i.reshape(-1, 1, 2) for i in imgs], (w, h), None, None,
-                flags=fisheye_flags, criteria=criteria)
+            fisheye_objs = [o.reshape(-1, 1, 3) for o in objs]
+            fisheye_imgs = [i.reshape(-1, 1, 2) for i in imgs]
+            if flags is None:
+                # Two stages: from OpenCV's default start, a free k1..k4 can run away in the first iterations on
+                # wide-angle views (the per-iteration extrinsic re-initialisation then fails on NaN points);
+                # fitting K with the lens polynomial fixed first gives the full fit a good start.
+                base = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+                fixed = (cv2.fisheye.CALIB_FIX_K1 | cv2.fisheye.CALIB_FIX_K2 | cv2.fisheye.CALIB_FIX_K3
+                         | cv2.fisheye.CALIB_FIX_K4)
+                _, K, dist, _, _ = cv2.fisheye.calibrate(fisheye_objs, fisheye_imgs, (w, h), None, None,
+                                                         flags=base | fixed, criteria=criteria)
+                _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(
+                    fisheye_objs, fisheye_imgs, (w, h), K, dist,
+                    flags=base | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS, criteria=criteria)
+            else:
+                _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(fisheye_objs, fisheye_imgs, (w, h), None, None,
+                                                                 flags=flags, criteria=criteria)
             std = {}
     except cv2.error as err:
         first = str(err).strip().splitlines()[-1][:160]
@@ -374,7 +386,11 @@ def calibrate_recording(source: str | os.PathLike, board: BoardSpec, model: str 
     )
     from endocal.video import VideoReader
 
+    if model not in CALIBRATION_MODELS:
+        raise EndoError(f"unknown camera model {model!r}; choose one of {', '.join(CALIBRATION_MODELS)}")
     source = Path(source)
+    if not source.exists():
+        raise EndoError(f"{source} does not exist; give a checkerboard video or a folder of images")
     report_progress = progress if progress is not None else (lambda stage, done, total: None)
     if source.is_dir():
         paths = list_images(source)

@@ -138,6 +138,10 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     w_grid = np.full(grid.size, np.nan)
     both = ok_a & ok_b
     w_grid[both] = geometry.geodesic_angle(T_a[both], T_b[both]) / frame_dt
+    # A wrong PnP solution (a flipped board) is a single huge speed spike; clipping keeps it from ruling Pearson's r.
+    w_cam = np.minimum(w_cam, np.percentile(w_cam, 99))
+    if np.any(np.isfinite(w_grid)):
+        w_grid = np.minimum(w_grid, np.nanpercentile(w_grid, 99))
     lags = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
     correlation = np.full(lags.size, np.nan)
     for i, lag in enumerate(lags):
@@ -168,33 +172,36 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
 
 @dataclass
 class JointRefinement:
-    """Result of the joint least-squares refinement of offset, hand-eye and board pose on reprojection error."""
+    """Result of the joint least-squares refinement of offset, hand-eye and board pose."""
 
     time_offset_s: float
     time_offset_std_s: float
     T_marker_camera: np.ndarray
     T_base_board: np.ndarray
     frames_used: np.ndarray
-    reprojection_rms_px: np.ndarray
-    rms_px: float
+    rot_residual_deg: np.ndarray
+    trans_residual_mm: np.ndarray
 
 
-def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, image_points: np.ndarray,
-                          object_points: np.ndarray, camera, offset0: float, T_marker_camera0: np.ndarray,
-                          T_base_board0: np.ndarray, max_gap_s: float = DEFAULT_MAX_GAP_S,
+def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_board: np.ndarray, offset0: float,
+                          T_marker_camera0: np.ndarray, T_base_board0: np.ndarray, rot_sigma_deg: float = 0.2,
+                          trans_sigma_mm: float = 0.25, max_gap_s: float = DEFAULT_MAX_GAP_S,
                           margin_s: float = 0.05) -> JointRefinement:
-    """Refine offset, ``T_marker_camera`` and ``T_tracker_board`` together on checkerboard reprojection error.
+    """Refine offset, ``T_marker_camera`` (X) and ``T_tracker_board`` (Z) together by nonlinear least squares.
 
-    Minimises sum_i sum_k || project(inv(X) inv(T_tracker_marker(t_i + offset)) Z p_k) - u_ik ||^2 with
-    ``scipy.optimize.least_squares`` (trust region reflective, Huber loss at 1 px), the marker pose interpolated
-    inside its OK segments. Only frames whose interpolated pose is valid over ``offset0 +- margin_s`` take part, so the
-    residual set stays fixed. Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
-    ``image_points`` is (N, K, 2) for N frames; ``camera`` an ``endocal.camera.CameraModel``.
+    The tracker is the noisy sensor (0.2 deg on a marker 150 mm behind the lens moves the camera by ~0.5 mm), while
+    checkerboard PnP poses are an order of magnitude more precise, so the residual is the tracker's own error: for
+    each frame, the marker pose predicted from the board, ``Z @ inv(T_camera_board_i) @ inv(X)``, against the
+    interpolated measurement ``T_tracker_marker(t_i + offset)``, as a rotation vector over ``rot_sigma_deg`` and a
+    translation over ``trans_sigma_mm`` (the AX = ZB cost of Strobl & Hirzinger, IROS 2006, with a time shift).
+    Minimising image reprojection error instead treats the tracker as exact; measured on simulated recordings that
+    biased the offset by half a tracker period and the hand-eye by ~0.6 deg. ``scipy.optimize.least_squares`` (TRF,
+    soft-L1 loss at 3 sigma); only frames whose interpolated pose stays valid over ``offset0 +- margin_s`` take part.
+    Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
     """
     from scipy.optimize import least_squares
 
     frame_times = np.asarray(frame_times, dtype=np.float64)
-    image_points = np.asarray(image_points, dtype=np.float64)
     interpolator = PoseInterpolator(stream, max_gap_s)
     usable = np.ones(frame_times.size, bool)
     for shift in (-margin_s, 0.0, margin_s):
@@ -202,35 +209,47 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, image_poi
     if np.count_nonzero(usable) < 3:
         raise EndoError("fewer than 3 video frames have a tracked marker pose near them; check the offset range, "
                         "the tool name and that the marker was visible while the board was filmed")
-    t_used, uv = frame_times[usable], image_points[usable]
-    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
+    t_used = frame_times[usable]
+    T_board_camera = geometry.invert(np.asarray(T_camera_board, dtype=np.float64)[usable])
+    # The sigmas are RMS magnitudes of the 3-vector errors: per axis they are sqrt(3) smaller.
+    sigma = np.concatenate([np.full(3, np.radians(rot_sigma_deg)), np.full(3, trans_sigma_mm)]) / np.sqrt(3)
 
     def unpack(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         return float(x[0]), geometry.pose6d_to_matrix(x[1:7]), geometry.pose6d_to_matrix(x[7:13])
 
-    def residual(x: np.ndarray) -> np.ndarray:
+    def errors(x: np.ndarray) -> np.ndarray:
         offset, X, Z = unpack(x)
         T_tracker_marker, ok = interpolator(t_used + offset)
         T_tracker_marker[~ok] = np.eye(4)
-        T_camera_board = geometry.invert(X) @ geometry.invert(T_tracker_marker) @ Z
-        p_camera = np.einsum("nij,kj->nki", T_camera_board[:, :3, :], obj_h)
-        r = camera.project(p_camera) - uv
+        predicted = Z @ T_board_camera @ geometry.invert(X)
+        error = geometry.relative(predicted, T_tracker_marker)
+        r = np.concatenate([geometry.matrix_to_rotvec(error[:, :3, :3]), error[:, :3, 3]], axis=1)
         r[~ok] = 0.0
-        return r.ravel()
+        return r
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        return (errors(x) / sigma).ravel()
 
     x0 = np.concatenate([[offset0], geometry.matrix_to_pose6d(T_marker_camera0),
                          geometry.matrix_to_pose6d(T_base_board0)])
     scale = np.concatenate([[1e-3], np.full(3, 1e-3), np.full(3, 0.1), np.full(3, 1e-3), np.full(3, 0.1)])
-    sol = least_squares(residual, x0, x_scale=scale, loss="huber", f_scale=1.0, method="trf")
+    sol = least_squares(residual, x0, x_scale=scale, loss="soft_l1", f_scale=3.0, method="trf")
     offset, X, Z = unpack(sol.x)
-    r = sol.fun.reshape(t_used.size, -1, 2)
     dof = max(sol.fun.size - sol.x.size, 1)
     sigma2 = float(np.sum(sol.fun**2) / dof)
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2
-        offset_std = float(np.sqrt(max(cov[0, 0], 0.0)))
+        offset_std = float(np.sqrt(max(np.linalg.inv(sol.jac.T @ sol.jac)[0, 0] * sigma2, 0.0)))
     except np.linalg.LinAlgError:
         offset_std = float("nan")
-    per_frame = np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))
-    return JointRefinement(offset, offset_std, X, Z, np.flatnonzero(usable), per_frame,
-                           float(np.sqrt(np.mean(np.sum(r**2, axis=2)))))
+    final = errors(sol.x)
+    return JointRefinement(offset, offset_std, X, Z, np.flatnonzero(usable),
+                           np.degrees(np.linalg.norm(final[:, :3], axis=1)), np.linalg.norm(final[:, 3:], axis=1))
+
+
+def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
+                     camera) -> np.ndarray:
+    """Per-frame RMS (px) of projecting ``object_points`` with ``T_camera_board`` (N,4,4) against (N,K,2) corners."""
+    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
+    p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)
+    r = camera.project(p_camera) - np.asarray(image_points, dtype=np.float64)
+    return np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))

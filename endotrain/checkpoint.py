@@ -35,7 +35,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback
-        raise EndoError(f"{path} is not a readable endo checkpoint ({type(err).__name__}); retrain or re-copy it") from None
+        raise EndoError(f"{path} is not a readable endo checkpoint ({type(err).__name__}); retrain or copy it again"
+                        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise EndoError(f"{path} is not an endo policy checkpoint")
     if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:

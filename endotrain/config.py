@@ -147,7 +147,7 @@ def validate(cfg: Config) -> None:
     if cfg.train.normalisation not in ("minmax", "zscore"):
         raise EndoError(f"[train] normalisation = {cfg.train.normalisation!r}; use 'minmax' or 'zscore'")
     if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:
-        raise EndoError("z-score normalisation with clip_sample = true would clip real actions; set clip_sample = false")
+        raise EndoError("z-score normalisation with clip_sample = true clips real actions; set clip_sample = false")
     widths = (*cfg.model.stem_widths, cfg.model.joint_width, *cfg.model.down_dims)
     if any(w % cfg.model.n_groups for w in widths):
         raise EndoError(f"every width {widths} must be a multiple of n_groups = {cfg.model.n_groups}")

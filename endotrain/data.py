@@ -69,7 +69,7 @@ class TrainingNoise:
 
 def perturb_state(state6d: np.ndarray, rng: np.random.Generator, rot_sigma_rad: float,
                   trans_sigma_mm: float) -> np.ndarray:
-    """Zero-mean Gaussian SE(3) noise on a pose: ``T @ exp([dr, dt])`` with ``dr ~ N(0, sr^2 I)``, ``dt ~ N(0, st^2 I)``.
+    """Zero-mean Gaussian SE(3) noise on a pose: ``T @ [R(dr), dt]``, ``dr ~ N(0, sr^2 I)``, ``dt ~ N(0, st^2 I)``.
 
     The perturbation is applied in the camera frame (right-multiplied), the same frame as the step actions.
     """

@@ -54,6 +54,7 @@ class EvalConfig:
     rollout: bool = False
     match: str = "auto"
     sfm_mapper: str = "global"
+    challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
 
 
 @dataclass
@@ -160,8 +161,15 @@ def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
 
 
 def true_steps6d(pose: np.ndarray, starts: np.ndarray, w: int) -> np.ndarray:
-    """True step actions (B, w, 6) of the windows at ``starts``."""
-    return np.stack([matrix_to_pose6d(steps_from_poses(pose[t:t + w + 1])) for t in starts]).reshape(-1, w, 6)
+    """True step actions (B, w, 6) of the windows at ``starts`` (whose frames t..t+w are all valid)."""
+    starts = np.asarray(starts, dtype=np.int64)
+    if len(starts) == 0:
+        return np.zeros((0, w, 6))
+    needed = np.unique(starts[:, None] + np.arange(w))
+    steps = np.zeros((len(pose) - 1, 6))
+    # NaN poses of untracked frames give NaN steps, but only steps inside valid windows are converted.
+    steps[needed] = matrix_to_pose6d(steps_from_poses(pose)[needed])
+    return steps[starts[:, None] + np.arange(w)]
 
 
 def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:
@@ -304,6 +312,9 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     shards = split_shards(manifest, dataset, cfg.split)
+    if cfg.challenge is not None and cfg.challenge not in shards:
+        raise EndoError(f"--challenge {cfg.challenge!r} is not a sequence of split {cfg.split!r}; "
+                        f"choose one of {', '.join(shards)}")
     horizon = int(manifest.get("horizon", cfg.w))
     K_windows = max(horizon, cfg.w)
     notes: list[str] = []

@@ -38,6 +38,15 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
             per_seq[seq]["runtime_s"] = m.runtime_s[seq]
         if seq in m.rollout:
             per_seq[seq]["rollout"] = m.rollout[seq]
+    challenge = result.config.challenge
+    groups = {}
+    if challenge is not None:
+        for label, in_group in (("challenge", True), ("others", False)):
+            sel = (win["sequence"] == challenge) == in_group
+            members = [q for q in result.sequences if (q == challenge) == in_group]
+            groups[label] = {"sequences": members, "trans_mm": metrics.summarize(win["trans_mm"][sel]).to_dict(),
+                             "rot_deg": metrics.summarize(win["rot_deg"][sel]).to_dict(),
+                             "coverage_pct": m.coverage_pct(members), "windows": int(sel.sum())}
     bins = {}
     for score in ("texture", "illum"):
         bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], sc[score], result.bins[score]).to_dict(),
@@ -49,6 +58,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
         "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
         "per_sequence": per_seq, "bins": bins, "notes": list(m.notes),
     }
+    if groups:
+        out["breakdown"] = groups
     if m.runtime_s:
         total = sum(m.runtime_s.values())
         out["runtime_s"] = total
@@ -98,12 +109,16 @@ def table1_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Table 1: per method overall translation and rotation (mean ± std), coverage, windows, and per sequence
     mean translation / rotation."""
     seqs = summary["sequences"]
-    cols = ["Method", "Trans. (mm)", "Rot. (deg)", "Cov. (%)", "Windows"] + [f"{s} (mm / deg)" for s in seqs]
+    cols = ["Method", "Trans. (mm)", "Rot. (deg)", "Cov. (%)", "Windows"]
+    challenge = summary["config"].get("challenge")
+    if challenge is not None:
+        cols += [f"Challenge {challenge} (mm / deg)", f"Other {len(seqs) - 1} (mm / deg)"]
+    cols += [f"{s} (mm / deg)" for s in seqs]
     rows = []
     for m in summary["methods"]:
         row = [m["name"], _pm(m["trans_mm"]), _pm(m["rot_deg"]), _num(m["coverage_pct"], 1), str(m["windows"])]
-        for s in seqs:
-            ps = m["per_sequence"][s]
+        groups = [m["breakdown"]["challenge"], m["breakdown"]["others"]] if challenge is not None else []
+        for ps in groups + [m["per_sequence"][s] for s in seqs]:
             row.append(f"{_num(ps['trans_mm']['mean'])} / {_num(ps['rot_deg']['mean'])}")
         rows.append(row)
     return cols, rows
@@ -210,10 +225,11 @@ def plot_errors(result: EvaluationResult, path: Path) -> None:
     names = [m.name for m in result.methods]
     for ax, key, unit in ((axes[0], "trans_mm", "translation RPE (mm)"), (axes[1], "rot_deg", "rotation RPE (deg)")):
         data = [m.windows()[key] if len(m.windows()[key]) else np.array([np.nan]) for m in result.methods]
-        ax.boxplot(data, vert=False, showfliers=True, flierprops={"markersize": 2})
+        ax.boxplot(data, orientation="horizontal", showfliers=True, flierprops={"markersize": 2})
         ax.set_yticks(range(1, len(names) + 1), names if ax is axes[0] else [""] * len(names))
         ax.set_xlabel(unit)
         ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlim(left=0)
     fig.suptitle(f"Window RPE, w = {result.config.w}, split {result.config.split}")
     fig.tight_layout()
     with atomic_path(path) as tmp:

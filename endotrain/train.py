@@ -290,7 +290,8 @@ def _result(run_dir: Path, cfg: Config, net: MotionPolicyNet, history: list[dict
             best: dict[str, float], mm_trans: float, mm_rot: float, train_ds: WindowDataset, val_ds: Subset,
             step_rows: list[tuple[int, int, float]], samples_per_s: float) -> TrainResult:
     return TrainResult(run_dir=run_dir, epochs=len(history), parameters=count_parameters(net),
-                       samples_per_s=samples_per_s, best_epoch=int(best["epoch"]), best_trans_mm=float(best["trans_mm"]),
+                       samples_per_s=samples_per_s, best_epoch=int(best["epoch"]),
+                       best_trans_mm=float(best["trans_mm"]),
                        best_rot_deg=math.degrees(best["rot_rad"]), mean_motion_trans_mm=mm_trans,
                        mean_motion_rot_deg=math.degrees(mm_rot), train_windows=len(train_ds), val_windows=len(val_ds),
                        history=history, step_losses=[r[2] for r in step_rows])
@@ -316,4 +317,5 @@ def train_ddp(nproc: int, dataset_dir: str | os.PathLike, run_dir: str | os.Path
                        best_rot_deg=math.degrees(best["rot_rad"]),
                        mean_motion_trans_mm=float(last.get("mean_motion_trans_mm", math.nan)),
                        mean_motion_rot_deg=float(last.get("mean_motion_rot_deg", math.nan)),
-                       train_windows=int(ckpt["windows"][0]), val_windows=int(ckpt["windows"][1]), history=history, step_losses=[r[2] for r in ckpt["steps"]])
+                       train_windows=int(ckpt["windows"][0]), val_windows=int(ckpt["windows"][1]), history=history,
+                       step_losses=[r[2] for r in ckpt["steps"]])

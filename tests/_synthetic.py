@@ -2,7 +2,7 @@
 
 Each camera looks straight down at a periodic random texture (orthographic view); its in-plane translation and roll
 move the image exactly as the pose does, so the image pair reveals the in-plane motion. The motion along the optical
-axis is invisible in the images but is a function of the state (``dz = 0.8 tanh(x / 8)`` mm per frame, x the
+axis is invisible in the images but is a function of the state (``dz = 0.5 tanh(x / 5)`` mm per frame, x the
 anchored lateral position), so a policy needs both inputs to predict the full step actions.
 """
 
@@ -24,7 +24,7 @@ def _texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Periodic band-limited colour noise (filtered in Fourier space, so it tiles with BORDER_WRAP)."""
     f = np.fft.fftfreq(size)
     radius = np.hypot(f[:, None], f[None, :])
-    filt = np.exp(-(radius / 0.04) ** 2)
+    filt = np.exp(-(radius / 0.06) ** 2)
     chans = [np.real(np.fft.ifft2(np.fft.fft2(rng.standard_normal((size, size))) * filt)) for _ in range(3)]
     tex = np.stack(chans, -1)
     tex = (tex - tex.mean()) / tex.std()
@@ -34,13 +34,13 @@ def _texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
 def _trajectory(rng: np.random.Generator, n: int) -> np.ndarray:
     """Anchored poses (n, 4, 4): smooth random in-plane velocity and roll, state-driven depth motion."""
     T = [np.eye(4)]
-    v = rng.normal(0, 1.0, 2)
+    v = rng.normal(0, 0.5, 2)
     roll_rate = 0.0
     for _ in range(n - 1):
         x = T[-1][0, 3]
-        v = 0.85 * v + rng.normal(0, 0.45, 2) - 0.01 * np.array([x, T[-1][1, 3]])
+        v = 0.85 * v + rng.normal(0, 0.25, 2) - 0.01 * np.array([x, T[-1][1, 3]])
         roll_rate = 0.9 * roll_rate + rng.normal(0, 0.004)
-        dz = 0.8 * np.tanh(x / 8.0)
+        dz = 0.5 * np.tanh(x / 5.0)
         step = from_rt(rotvec_to_matrix(np.array([0.0, 0.0, roll_rate])), np.array([v[0], v[1], dz]))
         T.append(T[-1] @ step)
     return np.stack(T)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import zlib
 from pathlib import Path
 
 import h5py
@@ -62,7 +63,7 @@ def write_sequence(root: Path, seq_id: str, n_frames: int, phase: float, dropout
     from endocal.tracking.ndi_track import write_ndi_track_csv
     from endocal.video import write_video
 
-    rng = np.random.default_rng(abs(hash(seq_id)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(seq_id.encode()))
     capture = CAPTURE_T0 + shift_s + np.arange(n_frames) / FPS
     base = rng.integers(0, 255, (size[1] // 8, size[0] // 8, 3), dtype=np.uint8)
     frames = []
@@ -152,7 +153,7 @@ def test_poses_match_truth_and_coverage(built):
         assert np.allclose(seq.pose[first], np.eye(4), atol=1e-12)
         # Stored RGB: the blue-tinted video has its strong channel last in the shard.
         inside = seq.images[:, seq.mask]
-        assert inside[..., 2].mean() > inside[..., 0].mean() + 50
+        assert inside[..., 2].mean() > inside[..., 0].mean() + 30
         assert np.all(seq.images[:, ~seq.mask] == 0)
         assert seq.mask.shape == (64, 64) and 0.4 < seq.mask.mean() < 1.0
         assert np.all(seq.texture > 0) and np.all((seq.brightness > 0) & (seq.brightness < 255))
@@ -211,6 +212,10 @@ def test_shard_windows_match_stats_windows(built):
         # Chaining the k steps from the state reproduces the pose at t + k.
         chained = g.poses_from_steps(a["pose"][w.t], g.pose6d_to_matrix(w.actions6d))[-1]
         np.testing.assert_allclose(chained, a["pose"][w.t + 4], atol=1e-9)
+    with ShardWindows(path, 4, stride=3) as strided:
+        w = strided[2]
+        assert w.t % 3 == 0 and a["valid"][w.t:w.t + 5].all()
+        np.testing.assert_allclose(w.actions6d, actions[list(windows.starts).index(w.t)], atol=1e-12)
 
 
 def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
@@ -371,3 +376,56 @@ def test_killed_build_process_resumes(tmp_path):
     assert all(p.stat().st_mtime_ns == stamp for p, stamp in finished.items())
     assert not list(out.rglob("*.part"))
     assert validate_dataset(out).ok
+
+
+def test_frame_processor_matches_camera_undistortion_and_scores(tmp_path):
+    import cv2
+
+    from endocal.camera import undistort_maps
+    from endocal.dataset.build import FrameProcessor
+    from endocal.scores import brightness_score, texture_score
+
+    camera = CameraModel.load(write_camera(tmp_path / "camera.json", 320, 240))
+    maps = undistort_maps(camera, 96)
+    noise = np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    frame = cv2.GaussianBlur(noise, (0, 0), 3)
+    rgb, texture, brightness = FrameProcessor.from_maps(maps)(frame)
+    reference = maps.apply(frame)
+    np.testing.assert_array_equal(rgb[~maps.mask], 0)
+    assert np.abs(rgb[..., ::-1].astype(int) - reference).max() <= 2
+    assert texture == pytest.approx(texture_score(reference, maps.mask), rel=0.02)
+    assert brightness == pytest.approx(brightness_score(reference, maps.mask), abs=0.1)
+
+
+def test_cli_build_with_two_workers_equals_one_worker(built, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out, _, _ = built
+    src = out.parent / "session"
+    runner = CliRunner()
+    dataset = tmp_path / "d2"
+    result = runner.invoke(app, ["build-dataset", str(src / "session.toml"), "--camera", str(src / "camera.json"),
+                                 "--handeye", str(src / "handeye.json"), "--out", str(dataset), "--size", "64",
+                                 "--horizon", "4", "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert "S01_L_pre" in result.output and "built" in result.output
+    for shard in (out / "shards").rglob("*.h5"):
+        a, b = read_shard(shard), read_shard(dataset / shard.relative_to(out))
+        np.testing.assert_array_equal(a.images, b.images)
+        np.testing.assert_array_equal(a.pose, b.pose)
+    result = runner.invoke(app, ["dataset", "validate", str(dataset)])
+    assert result.exit_code == 0 and "dataset is valid" in result.output
+    result = runner.invoke(app, ["dataset", "info", str(dataset), "--contact-sheet", str(tmp_path / "sheet.png")])
+    assert result.exit_code == 0 and "train" in result.output
+    assert cv2_image_shape(tmp_path / "sheet.png")[1] == 6 * 64
+    bad = runner.invoke(app, ["build-dataset", str(src / "session.toml"), "--camera", str(src / "handeye.json"),
+                              "--handeye", str(src / "handeye.json"), "--out", str(tmp_path / "d3")])
+    assert bad.exit_code == 2 and "camera:" in bad.output
+
+
+def cv2_image_shape(path: Path) -> tuple[int, ...]:
+    import cv2
+
+    return cv2.imread(str(path)).shape

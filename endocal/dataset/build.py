@@ -12,7 +12,11 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    ``valid=False`` and a NaN pose;
 4. each frame is undistorted straight to the S x S output with maps computed once per camera
    (``endocal.camera.undistort_maps``), masked to the field of view and stored RGB; texture and brightness
-   (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask.
+   (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame).
+
+Decoding runs in a background thread so it overlaps the per-frame work. Images are stored uncompressed by default:
+LZF saves about a third (mostly the black outside the FOV: 77 -> 51 kB per 160 px frame on the simulator) but cost
+~2 ms per frame on this machine, which halves the build rate; ``compression="lzf"`` (or gzip) opts in.
 
 Bad input policy: every problem of the session (missing files, unknown tools, no tracking overlap, empty split,
 camera size mismatch) is collected before anything is built and reported in one EndoError. By default the whole
@@ -47,6 +51,7 @@ from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_
 from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
+from endocal.tracking.stream import PoseStream
 
 DATASET_SCHEMA = "endo.dataset"
 DATASET_SCHEMA_VERSION = 1
@@ -88,9 +93,9 @@ class HandEye:
         doc = read_json(path, HANDEYE_SCHEMA, 1)
         try:
             T = np.asarray(doc["T_marker_camera"], dtype=np.float64)
-            offset = float(doc.get("time_offset_s", 0.0))
+            offset = float(doc["time_offset_s"])
         except (KeyError, TypeError, ValueError):
-            raise EndoError(f"{path} lacks a 4x4 T_marker_camera; rerun endo calib handeye") from None
+            raise EndoError(f"{path} lacks T_marker_camera (4x4) or time_offset_s; rerun endo calib handeye") from None
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise EndoError(f"{path}: T_marker_camera must be a finite 4x4 matrix; rerun endo calib handeye")
         return cls(T, offset)
@@ -166,7 +171,7 @@ class FrameProcessor:
 
         undistorted = cv2.remap(frame_bgr, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         # Grey as endocal.scores defines it (BT.601 on BGR), computed once for both scores.
-        gray = undistorted.astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
+        gray = cv2.cvtColor(undistorted.astype(np.float32), cv2.COLOR_BGR2GRAY)
         return (cv2.cvtColor(undistorted, cv2.COLOR_BGR2RGB), texture_score(gray, self.mask),
                 brightness_score(gray, self.mask))
 
@@ -208,14 +213,14 @@ def _prefetched(frames: Iterator[Any], depth: int = 32) -> Iterator[Any]:
         thread.join()
 
 
-def _tracker_stream(entry: SequenceEntry) -> Any:
+def _tracker_stream(entry: SequenceEntry) -> PoseStream:
     from endocal.tracking import read_tracker
 
     streams = read_tracker(entry.tracker, tool=entry.tool, reference_tool=entry.reference_tool)
     return next(iter(streams.values()))
 
 
-def _interpolate(stream: Any, tracker_times: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _interpolate(stream: PoseStream, tracker_times: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
     from endocal.sync import interpolate_poses
 
     T_tracker_marker, valid = interpolate_poses(stream, tracker_times, max_gap_s=max_gap_s)
@@ -228,6 +233,7 @@ class _Job:
     split: str
     shard: Path
     processor: FrameProcessor
+    stream: PoseStream  # the tool's poses (relative to the reference tool if any), parsed once by the checks
     handeye: HandEye
     config: BuildConfig
     attrs: dict[str, Any]
@@ -239,7 +245,6 @@ def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSu
 
     start = time_mod.perf_counter()
     entry, size = job.entry, job.config.size
-    stream = _tracker_stream(entry)
     reader = VideoReader(entry.video, entry.frame_times)
     total = _frame_count_hint(entry)
     times, textures, brightness = [], [], []
@@ -254,7 +259,7 @@ def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSu
             if index % 16 == 15:
                 report(index + 1, total)
         time_arr = np.asarray(times, dtype=np.float64)
-        T_tracker_marker, valid = _interpolate(stream, time_arr + job.handeye.time_offset_s, job.config.max_gap_s)
+        T_tracker_marker, valid = _interpolate(job.stream, time_arr + job.handeye.time_offset_s, job.config.max_gap_s)
         pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
         anchor_index = int(np.argmax(valid)) if valid.any() else -1
         fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else reader.fps
@@ -274,9 +279,11 @@ def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
 
 
 def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None,
-                   max_gap_s: float) -> list[str]:
+                   max_gap_s: float) -> tuple[list[str], PoseStream | None]:
     """Problems of one sequence that need its files: video opens at the camera's size, tracker log readable with the
-    tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video)."""
+    tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video).
+
+    Returns the problems and the tool's pose stream (None when the log could not be used)."""
     from endocal.video import VideoReader
 
     problems: list[str] = []
@@ -308,7 +315,7 @@ def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: Ha
             span = (f"{stream.times[0]:.3f}..{stream.times[-1]:.3f} s" if len(stream) else "empty")
             problems.append(f"no tracking overlap: frames at tracker time {tracker_times[0]:.3f}.."
                             f"{tracker_times[-1]:.3f} s, log covers {span}; check the frame times and time offset")
-    return problems
+    return problems, stream
 
 
 def _frame_count_hint(entry: SequenceEntry) -> int:
@@ -384,25 +391,37 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
             except EndoError as err:
                 failed.append((job.entry.id, str(err)))
         return done, failed
-    ctx = mp.get_context("spawn")
+    # fork starts a worker without re-importing numpy/OpenCV/h5py (seconds each); workers touch no parent state but
+    # the job they are handed, and no HDF5 file is open at this point.
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         progress_queue = manager.Queue()
-        futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
-        pending = set(futures)
-        while pending:
-            finished, pending = cf.wait(pending, timeout=0.1)
+
+        def drain() -> None:
             while True:
                 try:
                     sid, d, t = progress_queue.get_nowait()
                 except queue_mod.Empty:
-                    break
+                    return
                 if progress:
                     progress(sid, d, t)
-            for future in finished:
-                try:
-                    done.append(future.result())
-                except EndoError as err:
-                    failed.append((futures[future].entry.id, str(err)))
+
+        futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
+        pending = set(futures)
+        try:
+            while pending:
+                finished, pending = cf.wait(pending, timeout=0.1)
+                drain()
+                for future in finished:
+                    try:
+                        done.append(future.result())
+                    except EndoError as err:
+                        failed.append((futures[future].entry.id, str(err)))
+        except BaseException:
+            # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries).
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        drain()
     return done, failed
 
 
@@ -433,11 +452,13 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     except EndoError as err:
         global_problems.append(("", f"hand-eye: {err}"))
     good: list[SequenceEntry] = []
+    streams: dict[str, PoseStream] = {}
     for entry in session.sequences:
-        problems = check_sequence(entry, camera, handeye, config.max_gap_s)
+        problems, stream = check_sequence(entry, camera, handeye, config.max_gap_s)
         entry_problems += [(entry.id, p) for p in problems]
-        if not problems:
+        if not problems and stream is not None:
             good.append(entry)
+            streams[entry.id] = stream
     if global_problems or (entry_problems and not config.skip_bad):
         raise EndoError(format_problems(session.path, global_problems + entry_problems))
     usable = Session(session.path, session.name, session.split, good, session.calibration)
@@ -463,7 +484,10 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                  "phase": entry.phase, "tool": entry.tool, "reference_tool": entry.reference_tool or "",
                  "size": config.size, "time_offset_s": handeye.time_offset_s, "max_gap_s": config.max_gap_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
-        jobs.append(_Job(entry, split, shard, processor, handeye, config, attrs))
+        jobs.append(_Job(entry, split, shard, processor, streams[entry.id], handeye, config, attrs))
+    if jobs and (out_dir / "manifest.json").is_file():
+        # The old manifest would describe shards about to change; the new one is written when all are done.
+        (out_dir / "manifest.json").unlink()
     if progress:
         for job in jobs:
             progress(job.entry.id, 0, _frame_count_hint(job.entry))

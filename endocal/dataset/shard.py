@@ -69,7 +69,8 @@ class ShardWriter:
         self.size = int(size)
         self.compression = compression
         self.block = int(block)
-        self._buffer: list[np.ndarray] = []
+        self._buffer = np.zeros((self.block, self.size, self.size, 3), np.uint8)
+        self._buffered = 0
         self._count = 0
         self._finished = False
         self._stack = contextlib.ExitStack()
@@ -88,18 +89,19 @@ class ShardWriter:
         """Add the next frame, (S, S, 3) uint8 RGB."""
         if image_rgb.shape != (self.size, self.size, 3):
             raise ValueError(f"frame of shape {image_rgb.shape}, expected {(self.size, self.size, 3)}")
-        self._buffer.append(image_rgb)
-        if len(self._buffer) >= self.block:
+        self._buffer[self._buffered] = image_rgb
+        self._buffered += 1
+        if self._buffered == self.block:
             self._flush()
 
     def _flush(self) -> None:
-        if not self._buffer:
+        n = self._buffered
+        if n == 0:
             return
-        n = len(self._buffer)
         self._images.resize(self._count + n, axis=0)
-        self._images[self._count:self._count + n] = np.stack(self._buffer)
+        self._images[self._count:self._count + n] = self._buffer[:n]
         self._count += n
-        self._buffer = []
+        self._buffered = 0
 
     def finish(self, mask: np.ndarray, time: np.ndarray, pose: np.ndarray, valid: np.ndarray, texture: np.ndarray,
                brightness: np.ndarray, attrs: dict[str, Any] | None = None) -> None:
@@ -219,6 +221,8 @@ class ShardWindows:
     """
 
     def __init__(self, path: str | os.PathLike, k: int, stride: int = 1) -> None:
+        from endocal.dataset.stats import window_samples
+
         self.path = Path(path)
         self.k = int(k)
         self._file = _open(self.path)
@@ -226,17 +230,17 @@ class ShardWindows:
         self.pose6d = self._file["pose6d"][()]
         self.valid = self._file["valid"][()]
         self.starts = window_starts(self.valid, self.k, stride)
+        # States and actions of every window at once (vectorised), exactly as the manifest's stats define them.
+        _, actions = window_samples(self.pose, self.pose6d, self.valid, self.k)
+        self._actions = actions[np.searchsorted(window_starts(self.valid, self.k), self.starts)]
         self._images = self._file["images"]
 
     def __len__(self) -> int:
         return int(len(self.starts))
 
     def __getitem__(self, i: int) -> Window:
-        from endocal.geometry import matrix_to_pose6d, steps_from_poses
-
         t = int(self.starts[i])
-        steps = steps_from_poses(self.pose[t:t + self.k + 1])
-        return Window(t, self._images[t], self._images[t + self.k], self.pose6d[t], matrix_to_pose6d(steps))
+        return Window(t, self._images[t], self._images[t + self.k], self.pose6d[t], self._actions[i])
 
     def close(self) -> None:
         self._file.close()

@@ -176,13 +176,13 @@ class BoardMotion:
 
 
 def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray, board_extent_mm: np.ndarray,
-                 distance_mm: tuple[float, float], knot_s: float = 0.7, max_tilt_deg: float = 50.0) -> BoardMotion:
+                 distance_mm: tuple[float, float], knot_s: float = 0.7, max_tilt_deg: float = 55.0) -> BoardMotion:
     """A random calibration wiggle (see ``BoardMotion``) between the given distances from the board centre."""
     n = max(6, int(round(duration_s / knot_s)) + 3)
     distance = rng.uniform(*distance_mm, n)
     tilt = np.deg2rad(rng.uniform(5.0, max_tilt_deg, n))
     azimuth = np.cumsum(rng.uniform(0.6, 1.6, n) * rng.choice([-1, 1], n)) + rng.uniform(0, 2 * np.pi)
-    target = rng.uniform(-0.45, 0.45, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
+    target = rng.uniform(-0.65, 0.65, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
     roll = np.cumsum(rng.normal(0, 0.5, n)) + rng.uniform(0, 2 * np.pi)
     return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
                        bspline_curve(target, duration_s), bspline_curve(roll, duration_s),

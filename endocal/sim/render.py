@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endocal.camera import CameraModel
-from endocal.sim.scene import Scene
+from endocal.sim.scene import MIP_FOOTPRINTS_PX, Scene
 
 MAX_DEPTH_MM = 120.0
 RICH_THRESHOLD = 0.5
@@ -63,6 +63,7 @@ class EndoscopeRenderer:
         self._map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / s)[:, None], (h, w)).copy()
         self._cv2 = cv2
         self.exposure = 1.0
+        self.pixel_angle = 2.0 / (camera.fx + camera.fy)
 
     def trace(self, scene: Scene, origin: np.ndarray, dirs: np.ndarray, iterations: int = 40) -> np.ndarray:
         """Sphere-trace rays ``origin + t * dirs`` (world frame) to the wall; returns t (mm), capped at MAX_DEPTH_MM."""
@@ -82,7 +83,7 @@ class EndoscopeRenderer:
 
     def render(self, scene: Scene, T_world_camera: np.ndarray, rng: np.random.Generator | None = None, *,
                light: float = 1.0, noise: bool = True, blur_px: tuple[float, float] = (0.0, 0.0),
-               auto_exposure: float = 0.6, refine_steps: int = 1) -> Frame:
+               auto_exposure: float = 0.45, refine_steps: int = 1) -> Frame:
         """Render the view of a camera at pose ``T_world_camera`` (4x4, mm) in ``scene``.
 
         ``light`` scales the lamp power, ``blur_px`` is the image-plane motion (du, dv) during the exposure (motion
@@ -96,7 +97,8 @@ class EndoscopeRenderer:
         h, w = self.camera.height, self.camera.width
         dirs_lo = self.rays_lo @ R.T
         t_lo = self.trace(scene, origin, dirs_lo)
-        attr_lo = scene.sample_attributes(origin.astype(np.float32) + t_lo[:, None] * dirs_lo)
+        hit_lo = origin.astype(np.float32) + t_lo[:, None] * dirs_lo
+        attr_lo = np.concatenate([scene.sample_gradient(hit_lo), scene.sample_richness(hit_lo)[:, None]], 1)
         shape_lo = (len(self._lo_v), len(self._lo_u))
         # Upsample depth, normal and richness together: one remap of a 5-channel coarse image.
         coarse = np.concatenate([t_lo[:, None], attr_lo], 1).reshape(*shape_lo, 5)
@@ -113,13 +115,13 @@ class EndoscopeRenderer:
         normal = fine[:, 1:4]  # f grows into free space, so its gradient is the wall normal facing the camera
         normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-9
         richness = np.clip(fine[:, 4], 0, 1)
-        albedo = self._albedo(scene, p, normal, richness)
         cos_inc = np.clip(-np.sum(normal * dirs, axis=1), 0.0, 1.0)
+        albedo = self._albedo(scene, p, normal, richness, t, cos_inc)
         far = t >= MAX_DEPTH_MM - 1e-3
         # Radiometry in arbitrary units: 100 mm^2 puts a wall 10 mm away at about mid-grey before exposure.
         falloff = (100.0 * light / np.maximum(t, 1.0) ** 2)[:, None]
         diffuse = albedo * (cos_inc[:, None] * falloff)
-        specular = 0.9 * (cos_inc**60)[:, None] * falloff
+        specular = 0.8 * (cos_inc**30)[:, None] * falloff
         radiance = (diffuse + specular) * self.vignette[mask][:, None]
         radiance[far] = 0.0
         mean = float(np.mean(radiance))
@@ -145,34 +147,44 @@ class EndoscopeRenderer:
         depth_img[mask] = t
         return Frame(out, rich_img, depth_img)
 
-    def _albedo(self, scene: Scene, p: np.ndarray, normal: np.ndarray, richness: np.ndarray) -> np.ndarray:
-        """BGR albedo (N, 3) from triplanar atlases: detail and vessels scaled by richness."""
+    def _albedo(self, scene: Scene, p: np.ndarray, normal: np.ndarray, richness: np.ndarray, t: np.ndarray,
+                cos_inc: np.ndarray) -> np.ndarray:
+        """BGR albedo (N, 3) from triplanar atlases: detail and vessels scaled by richness.
+
+        The atlas level is chosen per pixel from its footprint on the wall (depth / focal / cos(incidence), in atlas
+        pixels), blending the two nearest pyramid levels, so distant walls do not alias into false texture.
+        """
         cv2 = self._cv2
+        textures = scene.textures
         weights = np.abs(normal) ** 4
         weights /= weights.sum(1, keepdims=True)
-        coords = (p / np.float32(scene.atlas_mm)).astype(np.float32)
-        detail = np.zeros(len(p), np.float32)
-        vessel = np.zeros(len(p), np.float32)
-        size = scene.atlases.shape[1]
+        coords = (p / np.float32(textures.atlas_mm)).astype(np.float32)
+        footprint = t * self.pixel_angle / (textures.atlas_mm * np.maximum(cos_inc, 0.3))
+        level = np.interp(np.log(footprint), np.log(MIP_FOOTPRINTS_PX), np.arange(len(MIP_FOOTPRINTS_PX)))
+        size = textures.maps.shape[2]
         n = len(p)
         # cv2.remap wants 2-D maps narrower than 32767: lay the N look-ups out as rows of 1024.
         rows = -(-n // 1024)
+        sampled = np.zeros((n, 2), np.float32)
         for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
             mx = np.zeros(rows * 1024, np.float32)
             my = np.zeros(rows * 1024, np.float32)
             mx[:n] = np.mod(coords[:, a], size)
             my[:n] = np.mod(coords[:, b], size)
             mx, my = mx.reshape(rows, 1024), my.reshape(rows, 1024)
-            d = cv2.remap(scene.atlases[axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
-            v = cv2.remap(scene.vessels[axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
-            detail += weights[:, axis] * d
-            vessel += weights[:, axis] * v
+            for lvl in range(textures.maps.shape[0]):
+                w_level = np.clip(1.0 - np.abs(level - lvl), 0.0, 1.0) * weights[:, axis]
+                if not np.any(w_level > 0):
+                    continue
+                look = cv2.remap(textures.maps[lvl, axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+                sampled += look.reshape(-1, 2)[:n] * w_level[:, None]
+        detail, vessel = sampled[:, 0], sampled[:, 1]
         rich = richness[:, None]
         base = scene.albedo_bgr[None, :]
         # Smooth regions keep only a faint low-contrast mottling; rich regions get spots, grain and vessels.
-        shade = 1.0 + (0.03 + 0.32 * rich) * detail[:, None]
+        shade = 1.0 + (0.015 + 0.7 * rich) * detail[:, None]
         vessel_tint = np.array([0.55, 0.35, 0.75], np.float32)[None, :]
-        albedo = base * shade * (1.0 - 0.6 * rich * vessel[:, None] * (1.0 - vessel_tint))
+        albedo = base * np.maximum(shade, 0.15) * (1.0 - 0.9 * rich * vessel[:, None] * (1.0 - vessel_tint))
         return np.clip(albedo, 0.02, 1.0)
 
 

@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from endocal import geometry
 
 SAMPLE_STEP_MM = 0.25
+RICHNESS_VOXEL_MM = 1.5
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,7 @@ def make_tube(rng: np.random.Generator, start: np.ndarray, direction: np.ndarray
         width = rng.uniform(5.0, 9.0)
         radius = radius + rng.uniform(1.0, 1.8) * base_radius_mm * np.exp(-0.5 * ((s - centre) / width) ** 2)
     # Circumferential folds of the mucosa: a small ripple along the passage.
-    radius = radius * (1 + 0.04 * np.sin(2 * np.pi * s / rng.uniform(4.0, 7.0) + rng.uniform(0, 2 * np.pi)))
+    radius = radius * (1 + 0.02 * np.sin(2 * np.pi * s / rng.uniform(4.0, 7.0) + rng.uniform(0, 2 * np.pi)))
     # Taper the far end shut so the passage closes smoothly instead of ending in a flat cap.
     radius = radius * np.clip((length_mm - s) / 6.0, 0.25, 1.0)
     ellipticity = 0.12 + 0.1 * np.tanh(_smooth_noise(rng, n, int(15 / SAMPLE_STEP_MM)))
@@ -112,14 +113,39 @@ def make_tube(rng: np.random.Generator, start: np.ndarray, direction: np.ndarray
     return Tube(points, tangents, normals, np.cross(tangents, normals), radius, ellipticity, ellipse_angle)
 
 
+@dataclass(frozen=True)
+class Textures:
+    """Triplanar texture atlases with a small blur pyramid against aliasing (a coarse mipmap).
+
+    ``maps`` (L, 3, A, A, 2) float32: per pyramid level and per plane (yz, xz, xy) the zero-mean detail (channel 0)
+    and the vessel map (channel 1); level l is blurred by ``MIP_SIGMAS_PX[l]``. ``atlas_mm`` is mm per atlas pixel.
+    """
+
+    maps: np.ndarray
+    atlas_mm: float
+
+
+MIP_SIGMAS_PX = (0.0, 1.2, 3.5)
+MIP_FOOTPRINTS_PX = (1.0, 2.5, 7.0)
+
+
+def make_textures(rng: np.random.Generator, atlas_px: int = 768, atlas_mm: float = 0.07) -> Textures:
+    """A bank of mucosa textures; one bank can serve many scenes (each scene's richness field differs)."""
+    from scipy.ndimage import gaussian_filter
+
+    planes = np.stack([np.stack(_texture_atlas(rng, atlas_px, atlas_mm), -1) for _ in range(3)])
+    levels = [planes] + [gaussian_filter(planes, (0, sigma, sigma, 0), mode="wrap") for sigma in MIP_SIGMAS_PX[1:]]
+    return Textures(np.ascontiguousarray(np.stack(levels), np.float32), atlas_mm)
+
+
 @dataclass
 class Scene:
     """A voxelised scene: free-space field, wall normals and richness on a regular grid, plus texture atlases.
 
-    ``field`` is f on a (nz, ny, nx) float32 grid and ``volume`` (nz, ny, nx, 4) float32 holds
-    ``[grad_x, grad_y, grad_z, richness]``; voxel (k, j, i) sits at ``origin + voxel_mm * (i, j, k)``.
-    ``atlases`` (3, A, A) float32 are the triplanar detail textures for the yz, xz and xy planes, ``atlas_mm``
-    their pixel size; ``vessels`` (3, A, A) the vessel-darkening maps.
+    ``field`` is f on a (nz, ny, nx) float32 grid and ``volume`` (nz, ny, nx, 3) float32 its gradient
+    ``[grad_x, grad_y, grad_z]``; voxel (k, j, i) sits at ``origin + voxel_mm * (i, j, k)``. ``richness`` is the
+    texture-richness field in [0, 1] on a coarser grid (``RICHNESS_VOXEL_MM``) with the same origin.
+    ``textures`` holds the triplanar detail and vessel atlases.
     """
 
     tubes: list[Tube]
@@ -127,9 +153,8 @@ class Scene:
     voxel_mm: float
     field: np.ndarray
     volume: np.ndarray
-    atlases: np.ndarray
-    vessels: np.ndarray
-    atlas_mm: float
+    richness: np.ndarray
+    textures: Textures
     albedo_bgr: np.ndarray
 
     @property
@@ -147,8 +172,15 @@ class Scene:
         g = self._grid_coords(points)
         return map_coordinates(self.field, g[:, ::-1].T, order=1, mode="constant", cval=-5.0, prefilter=False)
 
-    def sample_attributes(self, points: np.ndarray) -> np.ndarray:
-        """Trilinear ``[grad f (3), richness]`` (N, 4) at world points (N, 3), clamped to the grid."""
+    def sample_richness(self, points: np.ndarray) -> np.ndarray:
+        """Trilinear texture richness in [0, 1] at world points (N, 3)."""
+        from scipy.ndimage import map_coordinates
+
+        g = (np.asarray(points, dtype=np.float32) - self.origin.astype(np.float32)) / np.float32(RICHNESS_VOXEL_MM)
+        return map_coordinates(self.richness, g[:, ::-1].T, order=1, mode="nearest", prefilter=False)
+
+    def sample_gradient(self, points: np.ndarray) -> np.ndarray:
+        """Trilinear gradient of f (N, 3) at world points (N, 3), clamped to the grid."""
         g = self._grid_coords(points)
         nz, ny, nx = self.field.shape
         upper = np.array([nx - 1.001, ny - 1.001, nz - 1.001], np.float32)
@@ -178,14 +210,14 @@ def _band_noise(rng: np.random.Generator, shape: tuple[int, ...], scales_px: lis
     for sigma, weight in scales_px:
         g = np.exp(-2 * (np.pi * sigma) ** 2 * f2)
         spectrum += weight * g / np.sqrt(np.mean(g**2) * 2)
-    out = np.fft.irfftn(white * spectrum, s=shape).astype(np.float32)
+    out = np.fft.irfftn(white * spectrum, s=shape, axes=tuple(range(len(shape)))).astype(np.float32)
     return out / (out.std() + 1e-9)
 
 
 def _texture_atlas(rng: np.random.Generator, size: int, pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """A mucosa detail atlas (zero-mean multi-scale noise) and a vessel map (thin dark ridges), both tileable."""
-    detail = _band_noise(rng, (size, size), [(s / pixel_mm, a) for s, a in ((0.12, 0.5), (0.3, 0.8), (0.8, 0.7),
-                                                                             (2.0, 0.4))])
+    detail = _band_noise(rng, (size, size), [(s / pixel_mm, a) for s, a in ((0.12, 0.3), (0.3, 0.8), (0.8, 1.0),
+                                                                             (2.0, 0.6))])
     vessels = np.zeros((size, size), np.float32)
     for scale_mm, width, strength in ((1.5, 0.06, 1.0), (0.6, 0.05, 0.6)):
         field = _band_noise(rng, (size, size), [(scale_mm / pixel_mm, 1.0)])
@@ -194,9 +226,45 @@ def _texture_atlas(rng: np.random.Generator, size: int, pixel_mm: float) -> tupl
     return detail, vessels
 
 
+def _wall_field(tubes: list[Tube], lo: np.ndarray, shape: tuple[int, int, int], voxel_mm: float,
+                pad: float) -> np.ndarray:
+    """f on the (nz, ny, nx) voxel grid; voxels farther than ``pad`` outside every wall get ``-pad``."""
+    nz, ny, nx = shape
+    field = np.full(nz * ny * nx, -pad, np.float32)
+    # Only voxels near a tube's wall need the exact look-up: find them on a grid 4x coarser first (a voxel's nearest
+    # coarse node is at most sqrt(3) coarse half-steps away, so widening the bound by that keeps every needed voxel).
+    step = 4
+    axes = [np.arange(0, n + step, step) for n in (nz, ny, nx)]
+    coarse_xyz = lo + voxel_mm * np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)[:, ::-1]
+    margin = np.sqrt(3) * step * voxel_mm / 2 + 0.5
+    k, j, i = ((np.arange(n) + step // 2) // step for n in (nz, ny, nx))
+    for tube in tubes:
+        sub = tube.points[::2]
+        sub_radius = tube.radius[::2]
+        dist, idx = cKDTree(sub).query(coarse_xyz, distance_upper_bound=float(tube.radius.max()) + pad + margin)
+        near_coarse = np.isfinite(dist)
+        near_coarse[near_coarse] = dist[near_coarse] < sub_radius[idx[near_coarse]] + pad + margin
+        cells = near_coarse.reshape([len(a) for a in axes])
+        flat_idx = np.flatnonzero(cells[k[:, None, None], j[None, :, None], i[None, None, :]])
+        kji = np.stack([flat_idx // (ny * nx), (flat_idx // nx) % ny, flat_idx % nx], 1)
+        points = lo + voxel_mm * kji[:, ::-1]
+        # Every second sample (0.5 mm apart) is enough: the nearest-point distance is then off by < 0.01 mm.
+        dist, idx = cKDTree(sub).query(points, distance_upper_bound=float(tube.radius.max()) + pad)
+        near = np.isfinite(dist)
+        s_idx = np.minimum(2 * idx[near], len(tube.points) - 1)
+        offset = points[near] - tube.points[s_idx]
+        theta = np.arctan2(np.sum(offset * tube.binormals[s_idx], 1), np.sum(offset * tube.normals[s_idx], 1))
+        r = tube.radius[s_idx] * (1 - tube.ellipticity[s_idx] * np.cos(2 * (theta - tube.ellipse_angle[s_idx])))
+        target = flat_idx[near]
+        field[target] = np.maximum(field[target], np.maximum(r - dist[near], -pad).astype(np.float32))
+    return field.reshape(nz, ny, nx)
+
+
 def build_scene(rng: np.random.Generator, length_mm: float = 70.0, base_radius_mm: float = 4.0, branches: int = 2,
-                chambers: int = 2, voxel_mm: float = 0.5, atlas_px: int = 1024, atlas_mm: float = 0.06) -> Scene:
+                chambers: int = 2, voxel_mm: float = 0.5, textures: Textures | None = None) -> Scene:
     """Sample a random sinus-like scene and voxelise it (about a second for the default size)."""
+    from scipy.ndimage import gaussian_filter
+
     main = make_tube(rng, np.zeros(3), np.array([1.0, 0.0, 0.0]), length_mm, base_radius_mm, chambers)
     tubes = [main]
     for _ in range(branches):
@@ -212,32 +280,18 @@ def build_scene(rng: np.random.Generator, length_mm: float = 70.0, base_radius_m
     rmax = max(float(t.radius.max()) for t in tubes)
     lo = all_pts.min(0) - rmax - pad
     hi = all_pts.max(0) + rmax + pad
-    shape = np.ceil((hi - lo) / voxel_mm).astype(int) + 1
-    zs, ys, xs = (lo[2] + voxel_mm * np.arange(shape[2]), lo[1] + voxel_mm * np.arange(shape[1]),
-                  lo[0] + voxel_mm * np.arange(shape[0]))
-    grid = np.stack(np.meshgrid(xs, ys, zs, indexing="xy"), -1)  # (ny, nx, nz, 3)
-    grid = np.transpose(grid, (2, 0, 1, 3)).reshape(-1, 3)  # z-major order matching (nz, ny, nx)
-    field = np.full(len(grid), -pad - rmax, np.float32)
-    for tube in tubes:
-        # Every second sample (0.5 mm apart) is enough: the nearest-point distance is then off by < 0.01 mm.
-        centre = tube.points[::2]
-        dist, idx = cKDTree(centre).query(grid, distance_upper_bound=float(tube.radius.max()) + pad, workers=-1)
-        idx = np.minimum(2 * idx, len(tube.points) - 1)
-        near = np.isfinite(dist)
-        j = idx[near]
-        offset = grid[near] - tube.points[j]
-        theta = np.arctan2(np.sum(offset * tube.binormals[j], 1), np.sum(offset * tube.normals[j], 1))
-        r = tube.radius[j] * (1 - tube.ellipticity[j] * np.cos(2 * (theta - tube.ellipse_angle[j])))
-        field[near] = np.maximum(field[near], (r - dist[near]).astype(np.float32))
-    nz, ny, nx = shape[2], shape[1], shape[0]
-    field = field.reshape(nz, ny, nx)
-    gz, gy, gx = np.gradient(field, voxel_mm)
-    richness_raw = _band_noise(rng, (int(nz), int(ny), int(nx)), [(6.0 / voxel_mm, 1.0)])
+    nx, ny, nz = (int(v) for v in np.ceil((hi - lo) / voxel_mm).astype(int) + 1)
+    field = _wall_field(tubes, lo, (nz, ny, nx), voxel_mm, pad)
+    # Normals from a lightly smoothed field: the trilinear gradient is only C0, and its voxel facets would show in
+    # the specular highlights.
+    gz, gy, gx = np.gradient(gaussian_filter(field, 0.8), voxel_mm)
+    coarse_shape = tuple(max(8, int(np.ceil(n * voxel_mm / RICHNESS_VOXEL_MM)) + 1) for n in (nz, ny, nx))
+    richness_raw = _band_noise(rng, coarse_shape, [(10.0 / RICHNESS_VOXEL_MM, 1.0)])
     # A steep sigmoid: large connected regions are either clearly smooth or clearly rich, with short transitions.
-    richness = 1.0 / (1.0 + np.exp(-4.0 * (richness_raw + 0.1)))
-    volume = np.stack([gx, gy, gz, richness], -1).astype(np.float32)
-    atlases, vessels = zip(*[_texture_atlas(rng, atlas_px, atlas_mm) for _ in range(3)], strict=True)
+    richness = (1.0 / (1.0 + np.exp(-5.0 * (richness_raw - 0.1)))).astype(np.float32)
+    volume = np.stack([gx, gy, gz], -1).astype(np.float32)
+    textures = textures if textures is not None else make_textures(rng)
     hue = rng.uniform(-0.05, 0.05)
     albedo = np.array([0.33 + hue, 0.38 + 0.5 * hue, 0.86], np.float32)
-    return Scene(tubes, lo.astype(np.float64), voxel_mm, np.ascontiguousarray(field, np.float32), volume,
-                 np.stack(atlases), np.stack(vessels), atlas_mm, albedo)
+    return Scene(tubes, lo.astype(np.float64), voxel_mm, np.ascontiguousarray(field, np.float32), volume, richness,
+                 textures, albedo)

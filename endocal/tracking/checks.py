@@ -122,3 +122,21 @@ def short_tool_name(label: str) -> str:
     name = re.sub(r"^\s*port\s*[^:]*:\s*", "", label, flags=re.IGNORECASE)
     name = re.sub(r"\s*s/n\s*:.*$", "", name, flags=re.IGNORECASE)
     return name.strip() or label.strip()
+
+
+def frame_timing(times: np.ndarray, frame: np.ndarray, tol_s: float = 0.005) -> tuple[np.ndarray, bool]:
+    """Times from the tracker's frame counter, anchored to the logged clock: a straight-line fit time ~ frame.
+
+    NDI's advice is to time samples by frame number, not by the host clock (which jitters by milliseconds). The fit
+    (least squares, slope = 1 / rate) keeps the log's clock and removes the jitter. It is used only when it explains
+    every logged time within ``tol_s`` (no counter reset, no rate change); otherwise the logged times are returned.
+    """
+    use = (frame >= 0) & np.isfinite(times)
+    if np.count_nonzero(use) < 3 or np.ptp(frame[use]) == 0:
+        return times, False
+    f0 = float(frame[use][0])
+    slope, intercept = np.polyfit(frame[use] - f0, times[use], 1)
+    fitted = intercept + slope * (frame - f0)
+    if not slope > 0 or np.max(np.abs(fitted[use] - times[use])) > tol_s:
+        return times, False
+    return np.where(use, fitted, times), True

@@ -21,6 +21,7 @@ from endocal.errors import EndoError
 from endocal.tracking.checks import (
     NDI_INVALID,
     finish_stream,
+    frame_timing,
     poses_from_quat,
     short_tool_name,
     status_is_ok,
@@ -77,7 +78,8 @@ def write_ndi_track_csv(path: str | os.PathLike, streams: list[PoseStream], with
             if with_time:
                 block.append(_TIME_FMT.format(stream.times[i]))
             if stream.ok[i]:
-                pose = [_Q_FMT.format(v) for v in quats[i]] + [_T_FMT.format(v) for v in stream.T_tracker_tool[i, :3, 3]]
+                pose = [_Q_FMT.format(v) for v in quats[i]]
+                pose += [_T_FMT.format(v) for v in stream.T_tracker_tool[i, :3, 3]]
                 rms = stream.rms[i]
                 block += ["1", "OK", *pose, _ERR_FMT.format(rms if np.isfinite(rms) else 0.0), "0"]
             else:
@@ -117,16 +119,22 @@ def _parse_block(fields: list[str], pos: int, has_time: bool | None) -> tuple[di
             "q": values[0:4], "t": values[4:7], "rms": values[7]}, end
 
 
-def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ) -> dict[str, PoseStream]:
+def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ,
+                       timing: str = "time") -> dict[str, PoseStream]:
     """Read an NDI Track CSV into one ``PoseStream`` per tool, keyed by short tool name (``meta['label']`` = full).
 
-    Times come from the Time column when present, else ``frame / rate_hz``. A tool absent from a row gets a missing
-    sample at that row's frame. Incomplete (truncated) blocks are dropped and counted in ``meta['dropped_blocks']``
-    with a warning; samples are missing whenever the state is not OK or any value is NDI-invalid / zero-quaternion.
+    Times are the Time column as logged (``timing="time"``, what the writer wrote, exactly) or, with
+    ``timing="frame"``, the frame counter fitted to the Time column (``checks.frame_timing``: no host jitter, NDI's
+    advice); without a Time column they are ``frame / rate_hz``. A tool absent from a row gets a missing sample at
+    that row's frame. Incomplete (truncated) blocks are dropped and counted in
+    ``meta['dropped_blocks']`` with a warning; samples are missing whenever the state is not OK or any value is
+    NDI-invalid / zero-quaternion.
     """
     path = Path(path)
     if not path.is_file():
         raise EndoError(f"{path} does not exist")
+    if timing not in ("time", "frame"):
+        raise EndoError(f"timing must be 'time' or 'frame', got {timing!r}")
     lines = path.read_text(errors="replace").splitlines()
     has_time: bool | None = None
     blocks: list[tuple[int, dict]] = []
@@ -173,15 +181,19 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
                                 "q": [np.nan] * 4, "t": [np.nan] * 3, "rms": np.nan})
         frame = np.array([s["frame"] for s in samples], np.int64)
         times = np.array([s["time"] for s in samples], np.float64)
-        has_time_values = not np.all(np.isnan(times))
-        if not has_time_values:
-            times = frame / float(rate_hz)
+        if np.all(np.isnan(times)):
+            times, time_source = frame / float(rate_hz), "frame"
+        elif timing == "frame":
+            times, by_frame = frame_timing(times, frame)
+            time_source = "frame_fit_to_time_column" if by_frame else "time_column"
+        else:
+            time_source = "time_column"
         status = np.array([s["state"] for s in samples], dtype=object)
         ok = np.array([status_is_ok(s) for s in status])
         T, ok = poses_from_quat(np.array([s["q"] for s in samples]), np.array([s["t"] for s in samples]), ok)
         rms = np.array([s["rms"] if o else np.nan for s, o in zip(samples, ok, strict=True)])
         name = short_tool_name(label)
         meta = {"label": label, "format": "ndi_track", "source": str(path), "dropped_blocks": len(dropped),
-                "dropped_lines": dropped, "time_source": "time_column" if has_time_values else "frame"}
+                "dropped_lines": dropped, "time_source": time_source}
         streams[name] = finish_stream(name, times, T, ok, status, rms, frame, meta, str(path))
     return streams

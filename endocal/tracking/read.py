@@ -105,7 +105,12 @@ def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = 
     path = Path(path)
     if not path.is_file():
         raise EndoError(f"tracker log {path} does not exist")
-    streams = _read_format(path, detect_format(path) if fmt == "auto" else fmt, **options)
+    fmt = detect_format(path) if fmt == "auto" else fmt
+    if fmt in ("csv", "tum") and tool:
+        options.setdefault("tool", tool)  # a one-tool trajectory takes the name it is asked for
+    streams = _read_format(path, fmt, **options)
+    if not streams:
+        raise EndoError(f"{path} holds no tool transforms (an image-only sequence?); give the tracker log")
     if reference_tool:
         reference = find_tool(streams, reference_tool, path)
         if reference.n_ok == 0:

@@ -8,10 +8,12 @@ fixed. pycolmap is the optional extra ``endo[baselines]``.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,8 +48,8 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
 
     ``images`` (N, S, S, 3) uint8 RGB, ``mask`` (S, S) bool FOV, ``K`` the 3x3 pinhole matrix of the undistorted
     images (OpenCV pixel centres; COLMAP's are offset by half a pixel). ``frames`` selects which frames to use
-    (default all). Models are written under ``workdir/sparse/N`` (binary) and read back with the project's own
-    reader, so what is scored is exactly what a user would import.
+    (default all). Models are written under ``workdir/models/N`` (binary, largest first) and read back with the
+    project's own reader, so what is scored is exactly what a user would import.
     """
     import cv2
     import pycolmap
@@ -62,8 +64,37 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     mask_path = root / "mask.png"
     cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
     database = root / "database.db"
-    if database.exists():
-        database.unlink()
+    # A rerun starts clean: no stale database rows or sub-models from an earlier run.
+    database.unlink(missing_ok=True)
+    for stale in (root / "sparse", root / "models"):
+        shutil.rmtree(stale, ignore_errors=True)
+    # COLMAP logs every image at INFO level; keep only errors while it runs.
+    loglevel = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        models, used, runtime = _reconstruct(root, image_dir, mask_path, database, K, mapper, overlap, num_threads)
+    finally:
+        pycolmap.logging.minloglevel = loglevel
+    # Rewrite every model as binary in models/N in a fixed order (largest first), whatever the mapper wrote.
+    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    out = root / "models"
+    for n, rec in enumerate(ordered):
+        (out / str(n)).mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(out / str(n)))
+    if ordered:
+        traj = read_colmap_trajectory(out, sequence, len(images))
+    else:
+        traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
+    if own_tmp:
+        shutil.rmtree(root, ignore_errors=True)
+    return SfMResult(traj, used, runtime, len(ordered))
+
+
+def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K: np.ndarray, mapper: str,
+                 overlap: int, num_threads: int) -> tuple[dict[int, Any], str, float]:
+    """SIFT extraction, sequential matching and mapping; returns the models, the mapper used and the runtime (s)."""
+    import pycolmap
+
     start = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
@@ -101,19 +132,4 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
         options.ba_refine_principal_point = False
         options.ba_refine_extra_params = False
         models = pycolmap.incremental_mapping(database, image_dir, sparse, options)
-    runtime = time.perf_counter() - start
-    # Rewrite every model as binary in sparse/N in a fixed order (largest first), whatever the mapper wrote.
-    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
-    out = root / "models"
-    for n, rec in enumerate(ordered):
-        (out / str(n)).mkdir(parents=True, exist_ok=True)
-        rec.write_binary(str(out / str(n)))
-    if ordered:
-        traj = read_colmap_trajectory(out, sequence, len(images))
-    else:
-        traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
-    if own_tmp:
-        import shutil
-
-        shutil.rmtree(root, ignore_errors=True)
-    return SfMResult(traj, used, runtime, len(ordered))
+    return models, used, time.perf_counter() - start

@@ -97,19 +97,24 @@ def _colmap_pose(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 def _read_images_txt(path: Path) -> list[tuple[str, np.ndarray]]:
     out = []
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    # Two lines per image: the pose line and the 2-D points line (which may be empty and was then dropped).
+    # Two lines per image, strictly alternating: the pose line and the 2-D points line (empty when no points).
+    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
     i = 0
     while i < len(lines):
         parts = lines[i].split()
-        if len(parts) >= 10 and parts[0].isdigit() and parts[8].isdigit():
-            try:
-                q = np.array([float(v) for v in parts[1:5]])
-                t = np.array([float(v) for v in parts[5:8]])
-            except ValueError:
-                raise EndoError(f"{path}: line '{lines[i][:60]}' is not an images.txt pose line") from None
-            out.append((" ".join(parts[9:]), _colmap_pose(q, t)))
-        i += 1
+        if not parts:  # stray blank line (e.g. at the end of the file)
+            i += 1
+            continue
+        try:
+            q = np.array([float(v) for v in parts[1:5]])
+            t = np.array([float(v) for v in parts[5:8]])
+            if len(parts) < 10 or len(q) != 4 or len(t) != 3:
+                raise ValueError
+        except ValueError:
+            raise EndoError(f"{path}: line '{lines[i][:60]}' is not an images.txt pose line "
+                            "(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME)") from None
+        out.append((" ".join(parts[9:]), _colmap_pose(q, t)))
+        i += 2
     return out
 
 

@@ -59,8 +59,8 @@ class ConditionalUnet1D(nn.Module):
     def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple[int, ...], kernel: int, groups: int,
                  step_embed_dim: int) -> None:
         super().__init__()
-        self.step_embed = nn.Sequential(SinusoidalEmbedding(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
-                                        nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
+        d = step_embed_dim
+        self.step_embed = nn.Sequential(SinusoidalEmbedding(d), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
         cond = step_embed_dim + cond_dim
         dims = [action_dim, *down_dims]
         levels = list(zip(dims[:-1], dims[1:], strict=True))

@@ -88,7 +88,7 @@ def make_eval_dataset(root: str | Path, frames: int = 60, size: int = 128, horiz
     layout = [("S01", "S01_L_pre", "train", (0.0, 30.0)), ("S02", "S02_L_pre", "val", (60.0, 85.0))]
     layout += [(f"S{3 + i:02d}", f"S{3 + i:02d}_L_pre", "test", span)
                for i, span in enumerate([(26.0, 70.0), (0.0, 30.0), (60.0, 85.0)][:test_sequences])]
-    shards, splits, train_actions = [], {"train": [], "val": [], "test": []}, []
+    shards, splits, train_actions, train_states = [], {"train": [], "val": [], "test": []}, [], []
     for specimen, sequence, split, (xa, xb) in layout:
         T_world_camera = camera_path(rng, frames, xa, xb)
         gain = 1.0 + 0.25 * np.sin(np.linspace(0, 3 * np.pi, frames) + rng.uniform(0, 6))
@@ -114,12 +114,16 @@ def make_eval_dataset(root: str | Path, frames: int = 60, size: int = 128, horiz
             steps = matrix_to_pose6d(steps_from_poses(anchor(T_world_camera, 0)))
             t0 = window_starts(valid, horizon)
             train_actions.append(steps[t0[:, None] + np.arange(horizon)].reshape(-1, 6))
-    actions = np.concatenate(train_actions)
+            train_states.append(matrix_to_pose6d(pose[t0]))
+
+    def stats(x: np.ndarray) -> dict:
+        return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
+                "std": x.std(0).tolist(), "count": len(x)}
+
     manifest = header("endo.dataset", 1, config={"synthetic": "tests/data/eval_synth", "seed": seed})
     manifest.update({"splits": splits, "horizon": horizon, "size": size,
-                     "stats": {"action": {"min": actions.min(0).tolist(), "max": actions.max(0).tolist(),
-                                          "mean": actions.mean(0).tolist(), "std": actions.std(0).tolist(),
-                                          "count": len(actions)}},
+                     "stats": {"state": stats(np.concatenate(train_states)),
+                               "action": stats(np.concatenate(train_actions))},
                      "shards": shards, "camera": camera.to_dict()})
     write_json(root / "manifest.json", manifest)
     return root

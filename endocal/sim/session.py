@@ -1,0 +1,295 @@
+"""A whole synthetic recording session with exact ground truth (what ``endo simulate`` writes).
+
+Layout (docs/artifacts.md): ``calibration/`` (checkerboard video, frame times, tracker log), ``sequences/<specimen>/``
+(one video, frame-times sidecar and tracker log per sequence), ``session.toml`` (the manifest ``endo build-dataset``
+reads), ``truth.json`` (camera, hand-eye, clock offset, board pose and every frame's true camera pose) and, with
+``preview``, ``preview.png``. Everything is written into a temporary folder beside ``out_dir`` and renamed at the end,
+so an interrupted run leaves nothing that looks finished.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from endocal.artifacts import header, write_json
+from endocal.camera import CameraModel
+from endocal.errors import EndoError
+from endocal.sim.calibration import CAPTURE_EPOCH_S, random_hand_eye, random_placement, simulate_calibration
+from endocal.sim.motion import bspline_curve, image_motion_px, passage_motion
+from endocal.sim.presets import Preset, get_preset, make_camera
+from endocal.sim.render import EndoscopeRenderer
+from endocal.sim.scene import build_scene, make_textures
+from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
+
+TRUTH_SCHEMA = "endo.truth"
+TRUTH_SCHEMA_VERSION = 1
+ProgressFn = Callable[[str, int, int], None]
+_THUMB = 128
+
+
+def check_out_dir(out_dir: Path, force: bool) -> None:
+    """Refuse an ``out_dir`` that is a file, or a non-empty folder unless ``force`` (EndoError, one line)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise EndoError(f"{out_dir} exists and is not a folder; choose another --out")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
+        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another --out")
+
+
+def _toml_str(value: str) -> str:
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def session_toml(name: str, preset: Preset, split: dict[str, list[str]], sequences: list[dict[str, str]]) -> str:
+    """The ``session.toml`` manifest text (paths relative to its folder; schema in docs/artifacts.md)."""
+    lines = [
+        "schema_version = 1",
+        f"name = {_toml_str(name)}",
+        "",
+        "[calibration]",
+        'video = "calibration/calib.mp4"',
+        'frame_times = "calibration/calib.frames.csv"',
+        'tracker = "calibration/tracker.csv"',
+        f"tool = {_toml_str(TOOL_NAME)}",
+        f'board = "{preset.board.cols}x{preset.board.rows}"',
+        f"square_mm = {preset.board.square_mm}",
+        "",
+        "[split]",
+    ]
+    for part in ("train", "val", "test"):
+        lines.append(f"{part} = [{', '.join(_toml_str(s) for s in split[part])}]")
+    for seq in sequences:
+        lines += ["", "[[sequence]]"] + [f"{key} = {_toml_str(value)}" for key, value in seq.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _contact_sheet(thumbs: list[tuple[str, np.ndarray]], columns: int = 6) -> np.ndarray:
+    """A grid of labelled thumbnails (BGR)."""
+    import cv2
+
+    rows = -(-len(thumbs) // columns)
+    sheet = np.zeros((rows * (_THUMB + 16), columns * _THUMB, 3), np.uint8)
+    for k, (label, image) in enumerate(thumbs):
+        r, c = divmod(k, columns)
+        y, x = r * (_THUMB + 16), c * _THUMB
+        sheet[y + 16:y + 16 + _THUMB, x:x + _THUMB] = cv2.resize(image, (_THUMB, _THUMB), interpolation=cv2.INTER_AREA)
+        cv2.putText(sheet, label, (x + 2, y + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    return sheet
+
+
+def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random.Generator, scene: Any,
+                      camera: CameraModel, renderer: EndoscopeRenderer, T_tracker_world: np.ndarray,
+                      T_marker_camera: np.ndarray, time_offset_s: float, capture_start_s: float, n_frames: int,
+                      fps: float, noise: bool, dropout_interval_s: float,
+                      progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Render one endoscopy sequence through ``scene`` and log its tracker; returns the sequence's truth.
+
+    Truth: ``frame_times_s`` (capture clock), ``T_tracker_camera`` (N, 4, 4), ``tracked`` (N,), ``rich_fraction``
+    (N,) the share of FOV pixels that see rich texture, ``T_tracker_world`` (the specimen's pose in tracker space).
+    """
+    from endocal.tracking.ndi_track import write_ndi_track_csv
+    from endocal.video import write_video
+
+    rng_motion, rng_tracker, rng_render, rng_light = (np.random.default_rng(s) for s in
+                                                      np.random.SeedSequence(scene_rng.integers(2**63)).spawn(4))
+    duration = (n_frames - 1) / fps
+    motion = passage_motion(rng_motion, scene, duration)
+    rel = np.arange(n_frames) / fps
+    if noise:
+        rel = rel + rng_render.normal(0.0, 5e-4, n_frames)
+    frame_times = file_time(capture_start_s + rel, 9)
+    rel = frame_times - capture_start_s
+    # Lamp power drifts slowly and sometimes dips (the surgeon's light source, fluid on the lens).
+    light = bspline_curve(np.exp(rng_light.normal(0.0, 0.45, max(4, int(duration / 0.8)))), duration)
+
+    def pose(capture_times: np.ndarray) -> np.ndarray:
+        return T_tracker_world @ motion.pose(np.asarray(capture_times) - capture_start_s)
+
+    T_world_camera = motion.pose(rel)
+    stream = simulate_tracker(pose, frame_times[0], frame_times[-1], T_marker_camera, time_offset_s, rng_tracker,
+                              noise, 1.0 / fps, dropout_interval_s=dropout_interval_s)
+    rich_fraction = np.zeros(n_frames)
+    exposure_s = 0.6 / fps
+    state = {"depth": 10.0}
+    thumbs: list[np.ndarray] = []
+
+    def frames():
+        for i in range(n_frames):
+            before, after = motion.pose(np.array([rel[i] - exposure_s / 2, rel[i] + exposure_s / 2]))
+            blur = image_motion_px(camera.K, before, after, state["depth"])
+            frame = renderer.render(scene, T_world_camera[i], rng_render, light=float(light(np.clip(rel[i], 0,
+                                    duration))), noise=noise, blur_px=blur)
+            inside = renderer.in_fov
+            rich_fraction[i] = float(np.mean(frame.rich_label[inside]))
+            state["depth"] = float(np.median(frame.depth[inside]))
+            if i in (0, n_frames // 2, n_frames - 1):
+                thumbs.append(frame.image)
+            if progress is not None:
+                progress(i + 1)
+            yield frame.image
+
+    write_video(video_path, frames(), fps, frame_times)
+    write_ndi_track_csv(tracker_path, [stream], with_time=True)
+    return {
+        "frame_times_s": frame_times,
+        "T_tracker_camera": T_tracker_world @ T_world_camera,
+        "tracked": tracked_at(stream, frame_times + time_offset_s),
+        "rich_fraction": rich_fraction,
+        "T_tracker_world": T_tracker_world,
+        "thumbnails": thumbs,
+    }
+
+
+def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int = 0, noise: bool = True,
+                     force: bool = False, progress: ProgressFn | None = None, preview: bool = False) -> Path:
+    """Write a complete synthetic session into ``out_dir`` and return the path of its ``session.toml``.
+
+    ``preset`` is ``tiny`` (tests: seconds), ``demo`` (the README's demo: 6 specimens x 2 sequences, < 3 min on two
+    cores) or ``bench``. ``noise=False`` turns off tracker noise, timestamp jitter and sensor noise (dropouts stay,
+    they are part of the truth). ``progress(stage, done, total)`` is called as frames are rendered. Refuses a
+    non-empty ``out_dir`` unless ``force``. Deterministic per machine for a given seed.
+    """
+    config = get_preset(preset)
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise EndoError(f"seed must be a non-negative integer, got {seed!r}")
+    out_dir = Path(out_dir)
+    check_out_dir(out_dir, force)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
+    try:
+        _write_session(tmp, config, int(seed), noise, progress, preview)
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+        # mkdtemp makes the folder private; give the session a normal folder's permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(out_dir, 0o777 & ~umask)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir / "session.toml"
+
+
+def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
+                   preview: bool) -> None:
+    seeds = np.random.SeedSequence(seed)
+    session_seed, calib_seed, *specimen_seeds = seeds.spawn(2 + config.specimens)
+    rng = np.random.default_rng(session_seed)
+    camera = make_camera(config.lens, config.image_size, rng)
+    T_marker_camera = random_hand_eye(rng)
+    time_offset_s = float(rng.uniform(-0.2, 0.2))
+    T_tracker_board = random_placement(rng)
+    clock = CAPTURE_EPOCH_S + float(rng.uniform(0, 1e7))
+    frame_counts = rng.integers(config.frames[0], config.frames[1] + 1, (config.specimens, len(config.sequences)))
+    total = int(round(config.calib_duration_s * config.fps)) + 1 + int(frame_counts.sum())
+    done = [0]
+
+    def tick(stage: str) -> Callable[[int], None]:
+        start = done[0]
+
+        def report(k: int) -> None:
+            done[0] = start + k
+            if progress is not None:
+                progress(stage, done[0], total)
+
+        return report
+
+    calib_tick = tick("calibration")
+    calib = simulate_calibration(root / "calibration", camera, T_marker_camera, time_offset_s, config.board,
+                                 seed=calib_seed, noise=noise, duration_s=config.calib_duration_s, fps=config.fps,
+                                 T_tracker_board=T_tracker_board, capture_start_s=clock,
+                                 progress=lambda _stage, k, _n: calib_tick(k))
+    clock = float(calib["frame_times_s"][-1]) + float(rng.uniform(30, 90))
+    renderer = EndoscopeRenderer(camera)
+    textures = make_textures(rng)
+    specimens = [f"S{k + 1:02d}" for k in range(config.specimens)]
+    entries: list[dict[str, str]] = []
+    truth_sequences: dict[str, Any] = {}
+    thumbs: list[tuple[str, np.ndarray]] = []
+    for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True)):
+        spec_rng = np.random.default_rng(spec_seed)
+        T_tracker_world = random_placement(spec_rng)
+        scenes: dict[str, Any] = {}
+        for j, (side, phase) in enumerate(config.sequences):
+            if side not in scenes:
+                scenes[side] = build_scene(spec_rng, length_mm=config.scene_length_mm * spec_rng.uniform(0.85, 1.15),
+                                           base_radius_mm=spec_rng.uniform(3.2, 4.6),
+                                           branches=int(spec_rng.integers(1, 3)), chambers=int(spec_rng.integers(1, 3)),
+                                           textures=textures)
+            seq_id = f"{specimen}_{side[0].upper()}_{phase}"
+            folder = root / "sequences" / specimen
+            folder.mkdir(parents=True, exist_ok=True)
+            renderer.exposure = 1.0
+            truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng,
+                                      scenes[side], camera, renderer, T_tracker_world, T_marker_camera, time_offset_s,
+                                      clock, int(frame_counts[k, j]), config.fps, noise, config.dropout_interval_s,
+                                      progress=tick(f"{seq_id}"))
+            clock = float(truth["frame_times_s"][-1]) + float(rng.uniform(20, 120))
+            thumbs += [(f"{seq_id} {n}", im) for n, im in zip(("start", "mid", "end"), truth.pop("thumbnails"),
+                                                               strict=True)]
+            truth_sequences[seq_id] = dict(truth, specimen=specimen, side=side, phase=phase)
+            entries.append({
+                "id": seq_id, "specimen": specimen,
+                "video": f"sequences/{specimen}/{seq_id}.mp4",
+                "frame_times": f"sequences/{specimen}/{seq_id}.frames.csv",
+                "tracker": f"sequences/{specimen}/{seq_id}_tracker.csv",
+                "tool": TOOL_NAME, "reference_tool": "", "side": side, "phase": phase,
+            })
+    n_train, n_val, _ = config.split
+    split = {"train": specimens[:n_train], "val": specimens[n_train:n_train + n_val],
+             "test": specimens[n_train + n_val:]}
+    (root / "session.toml").write_text(session_toml(f"sim-{config.name}-{seed}", config, split, entries))
+    doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "seed": seed, "noise": noise})
+    doc.update({
+        "camera": camera.to_dict(),
+        "T_marker_camera": T_marker_camera,
+        "time_offset_s": time_offset_s,
+        "T_tracker_board": T_tracker_board,
+        "board": config.board.to_dict(),
+        "tool": TOOL_NAME,
+        "tracker_rate_hz": 60.0,
+        "fps": config.fps,
+        "split": split,
+        "sequences": truth_sequences,
+        "calibration": {key: calib[key] for key in ("frame_times_s", "T_tracker_camera", "T_board_camera",
+                                                    "tracked")},
+    })
+    write_json(root / "truth.json", doc)
+    if preview:
+        import cv2
+
+        cap = cv2.VideoCapture(str(root / "calibration" / "calib.mp4"))
+        ok, first = cap.read()
+        cap.release()
+        sheet = _contact_sheet(([("calibration", first)] if ok else []) + thumbs)
+        if not cv2.imwrite(str(root / "preview.png"), sheet):
+            raise EndoError(f"cannot write {root / 'preview.png'}; check the folder is writable")
+
+
+def load_truth(session_dir: str | os.PathLike) -> dict[str, Any]:
+    """Read a session's ``truth.json`` with arrays back as numpy (poses (N, 4, 4), flags bool)."""
+    from endocal.artifacts import read_json
+
+    doc = read_json(Path(session_dir) / "truth.json", TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION)
+    for key in ("T_marker_camera", "T_tracker_board"):
+        doc[key] = np.asarray(doc[key], dtype=np.float64)
+    doc["camera"] = CameraModel.from_dict(doc["camera"])
+    parts = list(doc["sequences"].values()) + [doc["calibration"]]
+    for part in parts:
+        for key, value in part.items():
+            if key.startswith("T_") or key in ("frame_times_s", "rich_fraction"):
+                part[key] = np.asarray(value, dtype=np.float64)
+            elif key == "tracked":
+                part[key] = np.asarray(value, dtype=bool)
+    return doc

@@ -1,0 +1,113 @@
+"""Window dataset, normaliser and SE(3) state noise against the synthetic fixture's known poses."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from _synthetic import make_dataset
+
+from endocal.dataset.shard import read_shard
+from endocal.errors import EndoError
+from endocal.geometry import geodesic_angle, invert, matrix_to_pose6d, pose6d_to_matrix
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("ds"), frames={"train": 60, "val": 40, "test": 30})
+
+
+def test_windows_are_valid_and_actions_chain_to_the_true_motion(dataset_dir):
+    ds = WindowDataset(dataset_dir, "train", 8, 64)
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    shards = {e["sequence"]: read_shard(dataset_dir / e["path"]) for e in manifest["shards"]}
+    # 60 frames with a 3-frame dropout at 30..32: starts 0..21 and 33..51 per sequence, two sequences.
+    assert len(ds) == 2 * (22 + 19)
+    for index in (0, 17, len(ds) - 1):
+        item = ds[index]
+        seq = shards[ds.sequences[ds.seq_index[index]]]
+        t = int(ds.starts[index])
+        assert seq.valid[t:t + 9].all()
+        T_t = pose6d_to_matrix(item["state"].numpy())
+        chained = T_t
+        for step in item["action"].numpy():
+            chained = chained @ pose6d_to_matrix(step)
+        assert np.allclose(chained, seq.pose[t + 8], atol=1e-3)  # float32 actions
+        assert np.array_equal(item["img_t"].numpy(), seq.images[t])
+        assert np.array_equal(item["img_tk"].numpy(), seq.images[t + 8])
+
+
+def test_no_window_crosses_the_dropout(dataset_dir):
+    ds = WindowDataset(dataset_dir, "train", 8, 64)
+    for t in ds.starts:
+        assert not (t <= 32 and t + 8 >= 30)
+
+
+def test_manifest_stats_are_train_windows_only(dataset_dir):
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    ds = WindowDataset(dataset_dir, "train", 8, 64)
+    assert np.allclose(manifest["stats"]["action"]["mean"], ds.actions.reshape(-1, 6).mean(0), atol=1e-5)
+    assert np.allclose(manifest["stats"]["state"]["max"], ds.states.max(0), atol=1e-6)
+    assert manifest["stats"]["action"]["count"] == len(ds) * 8
+
+
+def test_cache_resize_and_workers_give_the_same_items(dataset_dir):
+    noise = TrainingNoise(math.radians(1.0), 1.0, 100, seed=3)
+    lazy = WindowDataset(dataset_dir, "val", 8, 48, noise=noise)
+    cached = WindowDataset(dataset_dir, "val", 8, 48, cache=True, noise=noise)
+    a = next(iter(torch.utils.data.DataLoader(lazy, batch_size=6, num_workers=2)))
+    b = next(iter(torch.utils.data.DataLoader(cached, batch_size=6, num_workers=0)))
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert a["img_t"].dtype == torch.uint8 and a["img_t"].shape == (6, 48, 48, 3)
+
+
+def test_per_sample_noise_depends_on_epoch_and_index_only(dataset_dir):
+    ds = WindowDataset(dataset_dir, "val", 8, 64, noise=TrainingNoise(0.02, 1.0, 100, seed=0))
+    first = ds[4]
+    assert torch.equal(ds[4]["eps"], first["eps"]) and torch.equal(ds[4]["state"], first["state"])
+    ds.set_epoch(1)
+    assert not torch.equal(ds[4]["eps"], first["eps"])
+
+
+def test_state_noise_is_zero_mean_with_the_stated_sigma():
+    rng = np.random.default_rng(0)
+    T = pose6d_to_matrix(np.array([0.3, -0.2, 0.1, 10.0, -5.0, 40.0]))
+    noisy = np.stack([perturb_state(matrix_to_pose6d(T), rng, math.radians(1.0), 1.0) for _ in range(4000)])
+    delta = invert(T) @ pose6d_to_matrix(noisy)
+    # Right-multiplied noise: in the camera frame the translation is N(0, 1 mm^2 I), the angle Maxwell with sigma 1 deg.
+    assert np.abs(delta[:, :3, 3].mean(0)).max() < 0.06
+    assert np.allclose(delta[:, :3, 3].std(0), 1.0, atol=0.05)
+    assert math.degrees(np.sqrt(np.mean(geodesic_angle(delta) ** 2))) == pytest.approx(math.sqrt(3), rel=0.05)
+
+
+def test_normaliser_minmax_zscore_and_constant_dimensions():
+    stats = {"state": {"min": [-1, -2, 0, 0, 0, 5], "max": [1, 2, 0, 10, 10, 5], "mean": [0] * 6, "std": [1] * 6},
+             "action": {"min": [0] * 6, "max": [2] * 6, "mean": [1] * 6, "std": [0.5] * 6}}
+    norm = Normaliser(stats)
+    lo, hi = torch.tensor(stats["state"]["min"], dtype=torch.float64), torch.tensor(stats["state"]["max"],
+                                                                                    dtype=torch.float64)
+    assert torch.allclose(norm.normalise("state", hi)[[0, 1, 3, 4]], torch.ones(4, dtype=torch.float64))
+    assert torch.allclose(norm.normalise("state", lo)[[0, 1, 3, 4]], -torch.ones(4, dtype=torch.float64))
+    # A dimension constant in training normalises to 0 and any prediction there maps back to the constant.
+    assert float(norm.normalise("state", hi)[5]) == 0.0
+    assert float(norm.denormalise("state", torch.full((6,), 0.7, dtype=torch.float64))[5]) == 5.0
+    z = Normaliser(stats, "zscore")
+    assert torch.allclose(z.normalise("action", torch.full((6,), 1.5)), torch.ones(6))
+    x = torch.randn(10, 6)
+    assert torch.allclose(Normaliser.from_dict(norm.to_dict()).denormalise("action", norm.normalise("action", x)), x)
+
+
+def test_resize_and_missing_split(dataset_dir, tmp_path):
+    img = np.zeros((2, 64, 64, 3), np.uint8)
+    img[:, :32] = 200
+    small = resize_images(img, 32)
+    assert small.shape == (2, 32, 32, 3) and small[:, :16].min() == 200 and small[:, 16:].max() == 0
+    with pytest.raises(EndoError, match="no 'calib' split"):
+        WindowDataset(dataset_dir, "calib", 8, 64)
+    with pytest.raises(EndoError, match="no window of 101 valid frames"):
+        WindowDataset(dataset_dir, "train", 100, 64)

@@ -1,0 +1,80 @@
+"""endo build-dataset on a simulated session (endocal.sim, preset tiny, noise off) against the simulator's truth.
+
+The camera, hand-eye and clock offset are TAKEN FROM THE TRUTH here, so the only error left is the build's own
+(interpolation, composition, anchoring); the end-to-end test redoes this with the estimated calibration.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from endocal import geometry as g
+from endocal.artifacts import header, write_json
+from endocal.dataset.build import BuildConfig, build_dataset
+from endocal.dataset.shard import read_shard, read_shard_arrays
+from endocal.dataset.stats import dataset_stats
+from endocal.dataset.validate import validate_dataset
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    from endocal.sim.session import load_truth, simulate_session
+
+    root = tmp_path_factory.mktemp("sim")
+    session = simulate_session(root / "session", preset="tiny", seed=0, noise=False)
+    truth = load_truth(session.parent)
+    camera = truth["camera"].save(root / "camera_truth.json")
+    doc = header("endo.handeye", 1)
+    doc.update({"T_marker_camera": truth["T_marker_camera"], "time_offset_s": truth["time_offset_s"]})
+    handeye = write_json(root / "handeye_truth.json", doc)
+    out = root / "dataset"
+    result = build_dataset(session, camera, handeye, out, BuildConfig())
+    return out, result, truth
+
+
+def test_anchored_poses_match_truth(sim):
+    out, _, truth = sim
+    doc = json.loads((out / "manifest.json").read_text())
+    assert len(doc["shards"]) == len(truth["sequences"])
+    for item in doc["shards"]:
+        seq = read_shard(out / item["path"], images=False)
+        t = truth["sequences"][item["sequence"]]
+        assert seq.valid.any()
+        np.testing.assert_allclose(seq.time, t["frame_times_s"], rtol=0, atol=1e-9)
+        first = int(np.argmax(seq.valid))
+        T_anchor_camera = g.anchor(t["T_tracker_camera"], first)[seq.valid]
+        err_mm = np.linalg.norm(seq.pose[seq.valid, :3, 3] - T_anchor_camera[:, :3, 3], axis=1)
+        err_deg = np.rad2deg(g.geodesic_angle(seq.pose[seq.valid], T_anchor_camera))
+        assert err_mm.max() < 0.5 and err_deg.max() < 0.1, (item["sequence"], err_mm.max(), err_deg.max())
+
+
+def test_coverage_equals_tracked_fraction(sim):
+    out, _, truth = sim
+    doc = json.loads((out / "manifest.json").read_text())
+    fractions = []
+    for item in doc["shards"]:
+        valid = read_shard_arrays(out / item["path"], ("valid",))["valid"]
+        tracked = truth["sequences"][item["sequence"]]["tracked"]
+        np.testing.assert_array_equal(valid, tracked)
+        assert item["valid_frames"] / item["frames"] == pytest.approx(tracked.mean())
+        fractions.append(tracked.mean())
+    assert min(fractions) < 1.0, "the tiny preset should have a dropout somewhere"
+
+
+def test_stats_from_train_shards_only_and_dataset_valid(sim):
+    out, _, truth = sim
+    doc = json.loads((out / "manifest.json").read_text())
+    train_ids = [s for s, spec in truth["sequences"].items() if spec["specimen"] in truth["split"]["train"]]
+    assert doc["splits"]["train"] == train_ids
+    arrays = {i["sequence"]: read_shard_arrays(out / i["path"]) for i in doc["shards"]}
+    train = dataset_stats([(arrays[s]["pose"], arrays[s]["pose6d"], arrays[s]["valid"]) for s in train_ids], 8)
+    everything = dataset_stats([(a["pose"], a["pose6d"], a["valid"]) for a in arrays.values()], 8)
+    assert doc["stats"] == json.loads(json.dumps(train))
+    assert doc["stats"]["state"]["count"] < everything["state"]["count"]
+    report = validate_dataset(out)
+    assert report.ok, report.problems

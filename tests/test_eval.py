@@ -1,0 +1,247 @@
+"""``endo eval`` end to end on a rendered dataset with exact truth: oracle and noisy-oracle policies, sanity rows,
+external trajectories, rollout, the SfM baseline, the report files and the CLI's handling of bad input."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from endocal.dataset.shard import read_shard, window_starts
+from endocal.geometry import Sim3, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
+from endotrain.baselines.trajectory import write_tum
+from endotrain.evaluate import EvalConfig, evaluate, load_manifest, split_shards
+from endotrain.report import summarize, write_report
+
+_spec = importlib.util.spec_from_file_location("eval_synth", Path(__file__).parent / "data" / "eval_synth" / "synth.py")
+synth = importlib.util.module_from_spec(_spec)
+sys.modules["eval_synth"] = synth
+_spec.loader.exec_module(synth)
+
+
+class Oracle:
+    """Follows the policy protocol and returns the TRUE step actions (looked up by the source image)."""
+
+    def __init__(self, dataset: Path, horizon: int = 8, offset_mm: np.ndarray | None = None) -> None:
+        self.horizon = horizon
+        self.offset_mm = np.zeros(3) if offset_mm is None else np.asarray(offset_mm, dtype=float)
+        self.calls = 0
+        self.lut: dict[bytes, np.ndarray] = {}
+        manifest = load_manifest(dataset)
+        for path in split_shards(manifest, dataset, "test").values():
+            seq = read_shard(path)
+            for t in window_starts(seq.valid, horizon):
+                self.lut[seq.images[t].tobytes()] = matrix_to_pose6d(steps_from_poses(seq.pose[t:t + horizon + 1]))
+
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
+                seed: int = 0) -> np.ndarray:
+        self.calls += 1
+        out = np.stack([self.lut[im.tobytes()] for im in img_t]).copy()
+        out[:, 0, 3:] += self.offset_mm  # a known error: the chained window end moves by exactly |offset|
+        return out
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return synth.make_eval_dataset(tmp_path_factory.mktemp("evalds"), frames=60, size=128)
+
+
+def method(result, name: str):
+    return next(m for m in result.methods if m.name == name)
+
+
+def candidate_count(dataset: Path, k: int = 8) -> int:
+    manifest = load_manifest(dataset)
+    return sum(len(window_starts(read_shard(p, images=False).valid, k))
+               for p in split_shards(manifest, dataset, "test").values())
+
+
+def test_oracle_scores_zero_error_and_full_coverage(dataset: Path) -> None:
+    oracle = Oracle(dataset)
+    result = evaluate(dataset, EvalConfig(batch=16), predictors={"Oracle": oracle})
+    s = summarize(result)
+    m = next(x for x in s["methods"] if x["name"] == "Oracle")
+    assert m["trans_mm"]["mean"] < 1e-9 and m["rot_deg"]["mean"] < 1e-9
+    assert m["coverage_pct"] == 100.0
+    # 60 frames, dropout at 30..32: windows 0..21 and 33..51 per sequence, 2 test sequences.
+    assert m["windows"] == candidate_count(dataset) == 2 * (22 + 19)
+    assert oracle.calls == 2 * int(np.ceil(41 / 16))  # batched
+    assert [x["name"] for x in s["methods"]] == ["Oracle", "Identity (no motion)", "Constant mean motion"]
+
+
+def test_noisy_oracle_error_is_the_known_offset(dataset: Path) -> None:
+    offset = np.array([0.3, 0.0, -0.4])  # |offset| = 0.5 mm
+    result = evaluate(dataset, EvalConfig(w=5), predictors={"Noisy": Oracle(dataset, offset_mm=offset)})
+    win = method(result, "Noisy").windows()
+    np.testing.assert_allclose(win["trans_mm"], 0.5, atol=1e-9)
+    np.testing.assert_allclose(win["rot_deg"], 0.0, atol=1e-9)
+
+
+def test_sanity_rows_score_the_true_motion(dataset: Path) -> None:
+    result = evaluate(dataset, EvalConfig(stride=4))
+    ident = method(result, "Identity (no motion)").windows()
+    manifest = load_manifest(dataset)
+    paths = split_shards(manifest, dataset, "test")
+    expected = []
+    for seq_id in result.sequences:
+        pose = read_shard(paths[seq_id], images=False).pose
+        starts = ident["start"][ident["sequence"] == seq_id]
+        expected.append(np.linalg.norm((np.linalg.inv(pose[starts]) @ pose[starts + 8])[:, :3, 3], axis=1))
+    # Predicting no motion, the translation error is the true translation over the window.
+    np.testing.assert_allclose(ident["trans_mm"], np.concatenate(expected), atol=1e-9)
+    assert np.all(ident["start"] % 4 == 0)
+    const = method(result, "Constant mean motion").windows()
+    assert const["trans_mm"].mean() < ident["trans_mm"].mean()
+
+
+def test_short_horizon_checkpoint_and_missing_checkpoint_are_skipped(dataset: Path, tmp_path: Path) -> None:
+    result = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset, horizon=4)},
+                      policies=[tmp_path / "missing.pt"])
+    assert [m.name for m in result.methods] == ["Identity (no motion)", "Constant mean motion"]
+    assert any("horizon k=4 is shorter than the window w=8" in n for n in result.notes)
+    assert any("missing.pt" in n and "skipped" in n for n in result.notes)
+
+
+def test_rollout_of_the_oracle_has_no_drift(dataset: Path) -> None:
+    result = evaluate(dataset, EvalConfig(rollout=True), predictors={"Oracle": Oracle(dataset),
+                                                                     "Noisy": Oracle(dataset, offset_mm=[0.2, 0, 0])})
+    for seq, stats in method(result, "Oracle").rollout.items():
+        assert stats["ate_se3_mm"] < 1e-9 and stats["drift_per_100mm"] < 1e-9, seq
+    noisy = method(result, "Noisy").rollout
+    assert all(s["drift_per_100mm"] > 1.0 for s in noisy.values())
+    conf = summarize(result)["methods"][1]["confidence"]
+    assert conf["frames"] > 50 and np.isfinite(conf["spearman_disagreement_vs_error"])
+
+
+def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_path: Path) -> None:
+    manifest = load_manifest(dataset)
+    paths = split_shards(manifest, dataset, "test")
+    seq_id = next(iter(paths))
+    seq = read_shard(paths[seq_id], images=False)
+    sim = Sim3(0.37, rotvec_to_matrix(np.array([0.3, -0.2, 1.0])), np.array([5.0, -2.0, 30.0]))
+    keep = seq.valid.copy()
+    keep[40:44] = False  # unregistered frames: windows crossing them are not scored
+    folder = tmp_path / "other_slam"
+    write_tum(folder / f"{seq_id}.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]))
+    write_tum(folder / "S99_unknown.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]))
+    line = seq.pose[keep].copy()
+    line[:, :3, 3] = np.arange(keep.sum())[:, None] * np.array([1.0, 2.0, 3.0])
+    other = [s for s in paths if s != seq_id][0]
+    other_seq = read_shard(paths[other], images=False)
+    write_tum(folder / f"{other}.txt", other_seq.time[keep], line)
+    result = evaluate(dataset, EvalConfig(), trajectories=[folder])
+    m = method(result, "other_slam")
+    win = m.windows()
+    assert win["trans_mm"].max() < 1e-6 and win["rot_deg"].max() < 1e-6
+    assert m.scale[seq_id] == pytest.approx(1 / 0.37, rel=1e-9)
+    starts = win["start"][win["sequence"] == seq_id]
+    assert not np.any((starts <= 43) & (starts + 8 >= 40))
+    assert m.covered[seq_id] == (int(keep.sum()), int(seq.valid.sum()))
+    assert m.covered[other][0] == 0
+    assert any("S99_unknown" in n and "not in the dataset" in n for n in m.notes)
+    assert any("collinear" in n for n in m.notes)
+
+
+def test_missing_pycolmap_is_one_note(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import endotrain.baselines.sfm as sfm
+
+    monkeypatch.setattr(sfm, "pycolmap_missing", lambda: sfm.MISSING_NOTE)
+    result = evaluate(dataset, EvalConfig(), baselines=["sfm-sift"])
+    assert sfm.MISSING_NOTE in result.notes
+    assert len(result.methods) == 2
+
+
+def test_report_files(dataset: Path, tmp_path: Path) -> None:
+    result = evaluate(dataset, EvalConfig(), predictors={"Oracle": Oracle(dataset)})
+    out = tmp_path / "report"
+    write_report(result, out)
+    names = {p.name for p in out.iterdir()}
+    for f in ("report.json", "table1.md", "table1.csv", "table1.tex", "table2.md", "table2.csv", "table2.tex",
+              "windows.csv", "errors_by_method.png", "errors_by_bin.png"):
+        assert f in names
+    assert any(n.startswith("trajectory_") for n in names)
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["schema"] == "endo.eval" and doc["w"] == 8
+    tex = (out / "table1.tex").read_text()
+    assert "\\toprule" in tex and "\\bottomrule" in tex and "$\\pm$" in tex
+    rows = (out / "windows.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * candidate_count(dataset)
+    t2 = (out / "table2.md").read_text()
+    assert "Texture low" in t2 and "Oracle" in t2
+    with pytest.raises(Exception, match="--force"):
+        write_report(result, out)
+
+
+def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    runner = CliRunner()
+    out = tmp_path / "rep"
+    manifest = load_manifest(dataset)
+    challenge = manifest["splits"]["test"][0]
+    args = ["eval", str(dataset), "--out", str(out), "--policy", str(tmp_path / "nope.pt"), "--stride", "2",
+            "--challenge", challenge]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "Window RPE" in res.output and "nope.pt" in res.output and "Per sequence" in res.output
+    header_row = (out / "table1.md").read_text().splitlines()[0]
+    assert f"Challenge {challenge}" in header_row and "Other 1" in header_row
+    doc = json.loads((out / "report.json").read_text())
+    ident = doc["methods"][0]["breakdown"]
+    assert ident["challenge"]["sequences"] == [challenge] and ident["others"]["windows"] > 0
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "--force" in res.output
+    assert runner.invoke(app, args + ["--force"]).exit_code == 0
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r2"), "--split", "nosuch"])
+    assert res.exit_code == 2 and "no split 'nosuch'" in res.output
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r3"), "--challenge", "S77"])
+    assert res.exit_code == 2 and "--challenge 'S77'" in res.output
+
+
+@pytest.mark.slow
+def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) -> None:
+    pytest.importorskip("pycolmap")
+    result = evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path)
+    s = summarize(result)
+    sfm = next(m for m in s["methods"] if m["name"] == "SfM (SIFT)")
+    crossing = result.sequences[0]  # the sequence that flies over the textureless stretch
+    assert sfm["per_sequence"][crossing]["coverage_pct"] < 90.0
+    assert sfm["coverage_pct"] < 100.0
+    assert all(ps["runtime_s"] > 0 for ps in sfm["per_sequence"].values())
+    low, high = sfm["bins"]["texture"]["trans_mm"]["low"], sfm["bins"]["texture"]["trans_mm"]["high"]
+    assert low["n"] < high["n"]  # low-texture windows are the ones it cannot register
+    assert sfm["trans_mm"]["mean"] < 0.5  # where it does register, the rendered views are reconstructed well
+    assert (tmp_path / "sfm" / crossing / "models" / "0" / "images.bin").is_file()
+
+
+def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Path) -> None:
+    """A randomly initialised tiny policy saved as a checkpoint is loaded and scored; a k=4 one and a corrupt file
+    are reported and skipped while the other methods still run."""
+    pytest.importorskip("torch")
+    from endotrain.checkpoint import save_checkpoint
+    from endotrain.config import preset
+    from endotrain.data import Normaliser
+    from endotrain.model import MotionPolicyNet
+
+    stats = load_manifest(dataset)["stats"]
+    paths = []
+    for k in (8, 4):
+        cfg = preset("tiny")
+        cfg.model.horizon = k
+        net = MotionPolicyNet(cfg.model)
+        paths.append(save_checkpoint(tmp_path / f"k{k}.pt", {"config": cfg.to_dict(), "model": net.state_dict(),
+                                                             "normaliser": Normaliser(stats).to_dict()}))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    result = evaluate(dataset, EvalConfig(stride=8, steps=2), policies=[*paths, tmp_path / "bad.pt"])
+    names = [m.name for m in result.methods]
+    assert names == ["Policy (k8)", "Identity (no motion)", "Constant mean motion"]
+    pol = method(result, "Policy (k8)").windows()
+    assert len(pol["start"]) > 0 and np.all(np.isfinite(pol["trans_mm"]))
+    assert any("horizon k=4" in n for n in result.notes)
+    assert any("bad.pt" in n for n in result.notes)

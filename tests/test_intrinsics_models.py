@@ -1,0 +1,66 @@
+"""calibrate_intrinsics on exact synthetic corners: both lens models, model choice, uncertainties, degeneracy."""
+
+import numpy as np
+import pytest
+from test_intrinsics_board import BOARD, FISHEYE, PINHOLE, truth
+from test_intrinsics_cli import calibration_poses
+
+from endocal.errors import EndoError
+from endocal.geometry import from_rt
+from endocal.intrinsics import calibrate_intrinsics, estimate_fov
+
+OBJ = BOARD.object_points()
+
+
+def noisy_views(camera, n=24, sigma=0.1, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = calibration_poses(camera, n, seed=seed + 3)
+    return poses, [truth(camera, T) + rng.normal(0, sigma, (len(OBJ), 2)) for T in poses]
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
+def test_recovers_parameters_within_their_uncertainty(camera):
+    poses, corners = noisy_views(camera)
+    got, report = calibrate_intrinsics([OBJ] * len(corners), corners, (640, 480), camera.model)
+    # 2-D residuals of sigma per axis, less what each view's 6 pose parameters absorb.
+    assert report.rms_px == pytest.approx(0.1 * np.sqrt(2 * (1 - 6 / (2 * len(OBJ)))), rel=0.1)
+    truth_values = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
+    for name, value in truth_values.items():
+        std = report.uncertainties[name]
+        assert 0 < std < 1.0
+        assert abs(getattr(got, name) - value) < 4 * std + 1e-3, (name, getattr(got, name), value, std)
+    # The recovered board poses are the true ones (mm).
+    t_err = [np.linalg.norm(T[:3, 3] - P[:3, 3]) for T, P in zip(report.T_camera_board, poses, strict=True)]
+    assert max(t_err) < 0.2
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
+def test_auto_picks_the_lens_model_by_held_out_error(camera):
+    # The fisheye lens has a 170-degree field; at the image corners a pinhole polynomial cannot follow it.
+    _, corners = noisy_views(camera, n=20, seed=1)
+    got, report = calibrate_intrinsics([OBJ] * len(corners), corners, (640, 480), "auto")
+    assert set(report.heldout_rms_px) == {"pinhole", "fisheye"}
+    assert got.model == report.model == min(report.heldout_rms_px, key=report.heldout_rms_px.get)
+    if camera.model == "fisheye":
+        assert got.model == "fisheye"
+    assert report.heldout_rms_px[got.model] < 0.25
+
+
+def test_fronto_parallel_set_is_degenerate():
+    rng = np.random.default_rng(2)
+    corners = []
+    for k in range(10):
+        T = from_rt(np.eye(3), [-10.0 + rng.uniform(-3, 3), -6.0 + rng.uniform(-3, 3), 30.0 + 2 * k])
+        corners.append(truth(PINHOLE, T) + rng.normal(0, 0.1, (len(OBJ), 2)))
+    with pytest.raises(EndoError, match="degenerate views"):
+        calibrate_intrinsics([OBJ] * 10, corners, (640, 480), "pinhole")
+
+
+def test_estimate_fov_none_for_full_frame_images():
+    full = np.full((480, 640), 120, np.uint8)
+    assert estimate_fov([full]) is None
+    endoscope = np.zeros((480, 640), np.uint8)
+    yy, xx = np.mgrid[0:480, 0:640]
+    endoscope[(xx - 330) ** 2 + (yy - 236) ** 2 <= 200**2] = 150
+    fov = estimate_fov([endoscope])
+    assert abs(fov.cx - 330) < 1 and abs(fov.cy - 236) < 1 and abs(fov.radius - 198) < 1.5

@@ -1,0 +1,50 @@
+"""The policy network: the paper's layout and size, and per-sample independence (no statistics shared in a batch)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from endotrain.config import preset
+from endotrain.model import MotionPolicyNet, count_parameters
+
+
+def _inputs(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(batch, 8, 6, generator=g), torch.randint(0, 100, (batch,), generator=g),
+            torch.rand(batch, 3, size, size, generator=g) * 2 - 1, torch.rand(batch, 3, size, size, generator=g) * 2 - 1,
+            torch.randn(batch, 6, generator=g))
+
+
+def test_paper_architecture_size_and_shapes():
+    torch.manual_seed(0)
+    net = MotionPolicyNet(preset("paper").model)
+    # Scoped estimate for the full model: about 33 M parameters (31.2 M with this head and U-Net).
+    assert 28e6 < count_parameters(net) < 36e6
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in net.modules())
+    x, t, a, b, s = _inputs(2, 160)
+    stem = net.pair_encoder.stem(a)
+    assert stem.shape == (2, 128, 40, 40)  # DESIGN.md: two 128-ch maps concatenate to 256 ch at 40x40
+    assert net(x, t, a, b, s).shape == (2, 8, 6)
+
+
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_output_of_a_sample_does_not_depend_on_its_batch(train_mode):
+    torch.manual_seed(0)
+    net = MotionPolicyNet(preset("tiny").model).train(train_mode)
+    x, t, a, b, s = _inputs(5, 48)
+    with torch.no_grad():
+        together = net(x, t, a, b, s)
+        alone = torch.cat([net(x[i:i + 1], t[i:i + 1], a[i:i + 1], b[i:i + 1], s[i:i + 1]) for i in range(5)])
+    assert torch.allclose(together, alone, atol=1e-5)
+
+
+def test_both_inputs_reach_the_output():
+    torch.manual_seed(0)
+    net = MotionPolicyNet(preset("tiny").model).eval()
+    x, t, a, b, s = _inputs(3, 48)
+    with torch.no_grad():
+        ref = net(x, t, a, b, s)
+        assert not torch.allclose(ref, net(x, t, a, a, s), atol=1e-4)  # the target image matters
+        assert not torch.allclose(ref, net(x, t, a, b, s + 1.0), atol=1e-4)  # the state matters
+        assert not torch.allclose(ref, net(x, (t + 50) % 100, a, b, s), atol=1e-4)  # the timestep matters

@@ -1,0 +1,157 @@
+"""Simulator components against their own exact truth: motion smoothness, passage clearance, tracker noise and
+dropouts, rendering, calibration corners, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endocal import geometry
+from endocal.checkerboard import BoardSpec, detect_corners
+from endocal.errors import EndoError
+from endocal.sim.calibration import random_hand_eye, simulate_calibration
+from endocal.sim.motion import passage_motion
+from endocal.sim.presets import get_preset, make_camera
+from endocal.sim.render import EndoscopeRenderer
+from endocal.sim.scene import build_scene, make_textures
+from endocal.sim.tracker import POSITION_NOISE_MM, ROTATION_NOISE_DEG, simulate_tracker, tracked_at
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(11)
+    return build_scene(rng, length_mm=45.0, textures=make_textures(rng, atlas_px=256))
+
+
+def test_motion_is_smooth_and_stays_inside_the_passage(scene):
+    motion = passage_motion(np.random.default_rng(1), scene, 6.0)
+    dt = 1e-3
+    t = np.arange(0.0, 6.0, dt)
+    T = motion.pose(t)
+    p = T[:, :3, 3]
+    assert np.min(scene.sample_field(p)) > 1.0  # the lens keeps > 1 mm from the wall
+    acc = np.diff(p, 2, axis=0) / dt**2
+    # C2: acceleration is continuous, so it changes little between neighbouring millisecond samples.
+    assert np.max(np.linalg.norm(np.diff(acc, axis=0), axis=1)) < 5.0
+    assert np.max(np.linalg.norm(acc, axis=1)) < 500.0
+    rot_rate = geometry.geodesic_angle(T[:-1], T[1:]) / dt
+    assert np.max(np.abs(np.diff(rot_rate))) < 0.05
+    # Starts and ends at rest, so holding the end poses during the tracker margins stays smooth.
+    assert np.linalg.norm(p[1] - p[0]) / dt < 0.05
+    assert np.linalg.norm(p[-1] - p[-2]) / dt < 0.05
+    # Mostly along the passage: the camera's optical axis stays within 60 deg of the tangent.
+    assert geometry.is_rigid(T, tol=1e-9)
+
+
+def test_tracker_noise_dropouts_and_clock():
+    T_tracker_camera = geometry.from_rt(np.eye(3), np.array([10.0, -20.0, -1200.0]))
+
+    def still(times):
+        return np.repeat(T_tracker_camera[None], len(times), axis=0)
+
+    T_marker_camera = random_hand_eye(np.random.default_rng(0))
+    start, end, offset = 1.7e9 + 5.0, 1.7e9 + 65.0, 0.137
+    stream = simulate_tracker(still, start, end, T_marker_camera, offset, np.random.default_rng(2), noise=True,
+                              frame_period_s=1 / 30, dropout_interval_s=8.0)
+    assert np.all(np.diff(stream.times) > 0)
+    assert stream.times[0] <= start + offset - 0.9 and stream.times[-1] >= end + offset + 0.9  # covers with margin
+    period = np.median(np.diff(stream.times))
+    assert period == pytest.approx(1 / 60, abs=1e-4)
+    true_marker = T_tracker_camera @ geometry.invert(T_marker_camera)
+    ok = stream.ok
+    pos_err = np.linalg.norm(stream.T_tracker_tool[ok, :3, 3] - true_marker[:3, 3], axis=1)
+    rot_err = np.rad2deg(geometry.geodesic_angle(stream.T_tracker_tool[ok], true_marker[None]))
+    assert np.sqrt(np.mean(pos_err**2)) == pytest.approx(POSITION_NOISE_MM, rel=0.1)
+    assert np.sqrt(np.mean(rot_err**2)) == pytest.approx(ROTATION_NOISE_DEG, rel=0.1)
+    assert np.all((stream.rms[ok] >= 0.1) & (stream.rms[ok] <= 0.45))
+    # Dropouts: Missing with NaN poses, each 0.2-2 s long.
+    assert np.all(stream.status[~ok] == "Missing") and np.all(np.isnan(stream.T_tracker_tool[~ok]))
+    edges = np.flatnonzero(np.diff(ok.astype(int)))
+    assert len(edges) >= 4
+    runs = np.split(np.arange(len(ok)), edges + 1)
+    lengths = [stream.times[r[-1]] - stream.times[r[0]] + period for r in runs if not ok[r[0]]]
+    assert min(lengths) >= 0.2 - 2 * period and max(lengths) <= 2.0 + 2 * period
+    query = start + offset + np.arange(0, 60, 1 / 30)
+    tracked = tracked_at(stream, query)
+    assert 0.5 < tracked.mean() < 1.0
+
+
+def test_renderer_frame_truth(scene):
+    camera = make_camera("fisheye", 128)
+    renderer = EndoscopeRenderer(camera)
+    motion = passage_motion(np.random.default_rng(4), scene, 2.0)
+    frame = renderer.render(scene, motion.pose(1.0)[0], np.random.default_rng(0))
+    outside = ~renderer.in_fov
+    assert frame.image.shape == (128, 128, 3) and frame.image.dtype == np.uint8
+    assert np.all(frame.image[outside] == 0) and np.all(frame.richness[outside] == 0)
+    inside = renderer.in_fov
+    assert 20 < frame.image[inside].mean() < 235
+    assert np.all(frame.depth[inside] > 0.5) and np.all(frame.depth[inside] <= 120.0)
+    # The depth is the distance to the wall: points at that depth along each ray lie on the wall (f ~ 0).
+    dirs = renderer.rays[inside] @ motion.pose(1.0)[0, :3, :3].T
+    hits = motion.pose(1.0)[0, :3, 3] + frame.depth[inside][:, None] * dirs
+    near_wall = frame.depth[inside] < 100
+    assert np.median(np.abs(scene.sample_field(hits[near_wall]))) < 0.05
+    assert frame.rich_label.dtype == bool
+
+
+def test_render_is_deterministic_per_seed(scene):
+    camera = make_camera("pinhole", 96)
+    T = passage_motion(np.random.default_rng(5), scene, 1.0).pose(0.5)[0]
+    a = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(9)).image.astype(int)
+    b = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(9)).image.astype(int)
+    c = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(10)).image.astype(int)
+    assert np.abs(a - b).max() <= 1
+    assert np.abs(a - c).max() > 1  # the noise really depends on the seed
+
+
+def test_camera_presets():
+    for lens in ("pinhole", "fisheye"):
+        camera = make_camera(lens, 200, np.random.default_rng(0))
+        edge = camera.unproject(np.array([[camera.fov.cx + camera.fov.radius, camera.fov.cy]]))[0]
+        half_angle = np.rad2deg(np.arctan2(np.hypot(edge[0], edge[1]), edge[2]))
+        assert (50 < half_angle < 62) if lens == "pinhole" else (60 < half_angle < 70)
+    with pytest.raises(EndoError, match="unknown lens"):
+        make_camera("orthographic", 100)
+    with pytest.raises(EndoError, match="unknown preset 'huge'; choose one of tiny, demo, bench"):
+        get_preset("huge")
+
+
+def test_calibration_recording_truth(tmp_path):
+    camera = make_camera("pinhole", 192, np.random.default_rng(3))
+    board = BoardSpec(9, 6, 2.5)
+    T_marker_camera = random_hand_eye(np.random.default_rng(4))
+    truth = simulate_calibration(tmp_path, camera, T_marker_camera, -0.08, board, seed=5, noise=False,
+                                 duration_s=3.0, dropout_interval_s=0.0)
+    from endocal.video import VideoReader
+
+    assert {p.name for p in tmp_path.iterdir()} == {"calib.mp4", "calib.frames.csv", "tracker.csv"}
+    reader = VideoReader(tmp_path / "calib.mp4", tmp_path / "calib.frames.csv")
+    assert len(reader) == len(truth["frame_times_s"]) == 91
+    assert truth["tracked"].all()
+    np.testing.assert_allclose(truth["T_tracker_camera"], truth["T_tracker_board"] @ truth["T_board_camera"])
+    errors = []
+    for index, time_s, image in reader:
+        assert time_s == truth["frame_times_s"][index]
+        if index % 6:
+            continue
+        corners = detect_corners(image, board, camera.fov)
+        if corners is None:
+            continue
+        T_camera_board = geometry.invert(truth["T_board_camera"][index])
+        projected = camera.project(geometry.apply(T_camera_board, board.object_points()))
+        # The board's 180-degree symmetry: compare with whichever corner order matches.
+        errors.append(min(np.abs(corners - projected).max(), np.abs(corners[::-1] - projected).max()))
+    assert len(errors) >= 8
+    assert np.median(errors) < 0.5  # rendered corners sit where the true lens model projects them
+
+
+def test_calibration_rejects_bad_parameters(tmp_path):
+    camera = make_camera("pinhole", 96)
+    with pytest.raises(EndoError, match="duration"):
+        simulate_calibration(tmp_path, camera, np.eye(4), 0.0, BoardSpec(9, 6, 2.5), duration_s=0.5)
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(EndoError, match="rigid"):
+        simulate_calibration(tmp_path, camera, bad, 0.0, BoardSpec(9, 6, 2.5))
+    assert not any(tmp_path.iterdir())

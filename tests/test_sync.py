@@ -1,0 +1,102 @@
+"""Interpolation inside OK segments, the coarse angular-speed offset and the joint offset + hand-eye refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endocal import geometry
+from endocal.errors import EndoError
+from endocal.sync import coarse_offset, interpolate_poses, refine_offset_handeye
+from endocal.tracking import PoseStream
+
+
+def _motion(tau: np.ndarray) -> np.ndarray:
+    """A brisk hand-held wiggle (up to ~90 deg/s, 40 mm amplitude)."""
+    w = 2 * np.pi * tau
+    rotvec = np.stack([0.5 * np.sin(0.9 * w), 0.4 * np.sin(1.3 * w + 1), 0.3 * np.sin(0.6 * w + 2)], 1)
+    t = np.stack([40 * np.sin(0.8 * w), 30 * np.cos(1.1 * w), -1400 + 20 * np.sin(0.5 * w)], 1)
+    return geometry.pose6d_to_matrix(np.concatenate([rotvec, t], 1))
+
+
+def _stream(times: np.ndarray, T: np.ndarray, ok: np.ndarray | None = None) -> PoseStream:
+    n = times.size
+    ok = np.ones(n, bool) if ok is None else ok
+    T = T.copy()
+    T[~ok] = np.nan
+    return PoseStream("Endoscope", times, T, ok, np.array(["OK"] * n, object), np.zeros(n), np.arange(n), {})
+
+
+def test_interpolation_respects_segments_gaps_and_ends() -> None:
+    times = np.arange(0, 3, 1 / 60)
+    ok = np.ones(times.size, bool)
+    ok[60:66] = False  # a dropout
+    times = np.where(times > 2.0, times + 0.2, times)  # a 0.2 s hole in the log after 2 s
+    stream = _stream(times, _motion(times), ok)
+    query = np.linspace(-0.5, 3.5, 4001)
+    T, valid = interpolate_poses(stream, query)
+    assert not np.any(valid[(query > times[59]) & (query < times[66])])  # never across non-OK samples
+    assert not np.any(valid[(query > 2.0 + 1e-9) & (query < times[times > 2.0][0] - 1e-9)])  # never across the gap
+    assert not np.any(valid[(query < 0) | (query > times[-1])])  # never extrapolated
+    assert np.all(np.isnan(T[~valid]))
+    T_knots, ok_knots = interpolate_poses(stream, times[ok])
+    assert ok_knots.all()
+    np.testing.assert_allclose(T_knots, stream.T_tracker_tool[ok], atol=1e-9)
+
+
+def test_spline_beats_slerp_lerp_during_brisk_motion() -> None:
+    times = np.arange(0, 4, 1 / 60)
+    stream = _stream(times, _motion(times))
+    query = np.linspace(0.1, 3.9, 3000)
+    truth = _motion(query)
+    errors = {}
+    for method in ("spline", "linear"):
+        T, valid = interpolate_poses(stream, query, method=method)
+        assert valid.all()
+        errors[method] = (np.degrees(geometry.geodesic_angle(T, truth)).max(),
+                          np.linalg.norm(T[:, :3, 3] - truth[:, :3, 3], axis=1).max())
+    # Measured: spline 0.002 deg / 0.001 mm, slerp+lerp 0.05 deg / 0.08 mm at 60 Hz.
+    assert errors["spline"][0] < errors["linear"][0] / 5 and errors["spline"][1] < errors["linear"][1] / 5
+    assert errors["spline"][0] < 0.01 and errors["spline"][1] < 0.01
+
+
+def _recording(offset_s: float, rot_noise_deg: float = 0.2, pos_noise_mm: float = 0.25, seed: int = 0):
+    """Board poses in a 30 fps camera and a noisy 60 Hz marker stream; tracker time = capture time + offset."""
+    rng = np.random.default_rng(seed)
+    X = geometry.from_rt(geometry.rotvec_to_matrix(np.array([0.3, -0.2, 0.9])), np.array([12.0, -25.0, 150.0]))
+    Z = geometry.from_rt(geometry.rotvec_to_matrix(np.array([2.0, 0.4, -0.3])), np.array([-60.0, 40.0, -1400.0]))
+    T_board_camera = geometry.from_rt(np.eye(3), np.array([10.0, 6.0, -45.0]))
+
+    def T_tracker_marker(tau: np.ndarray) -> np.ndarray:
+        # The camera wiggles about the board; its marker follows through the hand-eye.
+        return Z @ _motion(tau) @ geometry.invert(_motion(np.zeros(1))[0]) @ T_board_camera @ geometry.invert(X)
+
+    frame_times = 500.0 + np.arange(0, 12, 1 / 30)
+    T_camera_board = geometry.invert(geometry.invert(Z) @ T_tracker_marker(frame_times - 500.0) @ X)
+    t_tracker = np.arange(frame_times[0] + offset_s - 1, frame_times[-1] + offset_s + 1, 1 / 60)
+    noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(rot_noise_deg), (t_tracker.size, 3)),
+                                                      rng.normal(0, pos_noise_mm, (t_tracker.size, 3))], 1))
+    stream = _stream(t_tracker, T_tracker_marker(t_tracker - offset_s - 500.0) @ noise)
+    return frame_times, T_camera_board, stream, X, Z
+
+
+@pytest.mark.parametrize("offset_s", [-0.19, 0.037, 0.152])
+def test_coarse_then_joint_offset_recovers_truth(offset_s: float) -> None:
+    frame_times, T_camera_board, stream, X, Z = _recording(offset_s)
+    coarse = coarse_offset(frame_times, T_camera_board[:, :3, :3], stream, search_s=2.0)
+    assert abs(coarse.offset_s - offset_s) < 0.010 and coarse.peak > 0.9
+    assert coarse.lags_s[np.nanargmax(coarse.correlation)] == pytest.approx(offset_s, abs=0.011)
+    X0 = X @ geometry.pose6d_to_matrix(np.array([0.01, -0.01, 0.01, 1.0, -1.0, 2.0]))
+    joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s, X0, Z)
+    assert abs(joint.time_offset_s - offset_s) < 0.001
+    assert 0 < joint.time_offset_std_s < 0.001
+    assert np.degrees(geometry.geodesic_angle(joint.T_marker_camera, X)) < 0.1
+    assert np.linalg.norm(joint.T_marker_camera[:3, 3] - X[:3, 3]) < 0.5
+
+
+def test_too_little_rotation_speed_variation_is_refused() -> None:
+    frame_times = np.arange(0, 5, 1 / 30)
+    R = np.repeat(np.eye(3)[None], frame_times.size, axis=0)
+    stream = _stream(frame_times, geometry.from_rt(R, np.zeros((frame_times.size, 3))))
+    with pytest.raises(EndoError, match="brisk"):
+        coarse_offset(frame_times, R, stream)

@@ -1,0 +1,137 @@
+"""Training: checkpoints load with weights_only, a killed run resumes exactly, DDP follows the 1-process curve,
+``endo train`` fails with one clear line on bad input, and the tiny preset learns from both of its inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from _synthetic import make_dataset
+from typer.testing import CliRunner
+
+from endotrain.config import Config, ModelConfig, TrainConfig, preset
+from endotrain.data import WindowDataset
+from endotrain.policy import Policy
+from endotrain.train import train, train_ddp, validation_rpe
+
+
+def micro(epochs: int = 1, batch: int = 8) -> Config:
+    """Every component at toy widths and 32x32 images: seconds per epoch on the fixture."""
+    return Config(preset="micro",
+                  model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                    state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16),
+                  train=TrainConfig(epochs=epochs, batch_size=batch, lr=1e-3, num_workers=0, cache_images=True,
+                                    val_max_windows=16))
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("ds"), frames={"train": 60, "val": 40, "test": 30})
+
+
+def _losses(run_dir) -> list[float]:
+    with open(run_dir / "steps.csv") as f:
+        return [float(r["loss"]) for r in csv.DictReader(f)]
+
+
+def test_run_dir_checkpoints_and_policy_api(dataset_dir, tmp_path):
+    result = train(dataset_dir, tmp_path / "run", micro(), device="cpu")
+    run = tmp_path / "run"
+    assert {"config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt"} <= {p.name for p in run.iterdir()}
+    assert json.loads((run / "config.json").read_text())["config"]["model"]["image_size"] == 32
+    ckpt = torch.load(run / "best.pt", weights_only=True)  # plain types only
+    assert ckpt["epoch"] == 1 and ckpt["dataset_image_size"] == 64
+    assert result.train_windows == 82 and math.isfinite(result.best_trans_mm)
+
+    policy = Policy.load(run / "best.pt")
+    assert policy.horizon == 8 and policy.config.model.image_size == 32
+    val = WindowDataset(dataset_dir, "val", 8, 64)
+    items = [val[i] for i in range(5)]
+    a, b, s = (np.stack([it[key].numpy() for it in items]) for key in ("img_t", "img_tk", "state"))
+    pred = policy.predict(a, b, s, steps=10, seed=0)
+    assert pred.shape == (5, 8, 6) and pred.dtype == np.float64
+    alone = np.concatenate([policy.predict(a[i:i + 1], b[i:i + 1], s[i:i + 1]) for i in range(5)])
+    assert np.allclose(pred, alone, atol=1e-5)  # a window's prediction ignores the rest of its batch
+    assert np.array_equal(pred, policy.predict(a, b, s, seed=0))
+    assert not np.allclose(pred, policy.predict(a, b, s, seed=1))
+    lo, hi = (np.asarray(policy.normaliser.stats["action"][k]) for k in ("min", "max"))
+    assert np.all(pred >= lo - 1e-6) and np.all(pred <= hi + 1e-6)  # x0 clipped to [-1, 1] before denormalising
+
+
+def test_resume_after_kill_continues_exactly(dataset_dir, tmp_path):
+    cfg = micro(epochs=2)
+    full = train(dataset_dir, tmp_path / "full", cfg, device="cpu")
+    steps_per_epoch = math.ceil(82 / 8)
+    # The process dies three steps into epoch 2: only epoch 1's last.pt is on disk.
+    train(dataset_dir, tmp_path / "killed", micro(epochs=2), device="cpu", stop_after_steps=steps_per_epoch + 3)
+    assert torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["epoch"] == 1
+    resumed = train(dataset_dir, tmp_path / "killed", micro(epochs=2), device="cpu", resume=True)
+    assert resumed.step_losses == pytest.approx(full.step_losses, abs=1e-6)
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["model"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert [r["epoch"] for r in resumed.history] == [1, 2]
+
+
+def test_ddp_two_gloo_processes_follow_the_single_process_curve(dataset_dir, tmp_path):
+    single = train(dataset_dir, tmp_path / "one", micro(), device="cpu")
+    double = train_ddp(2, dataset_dir, tmp_path / "two", micro(), device="cpu")
+    assert len(double.step_losses) == len(single.step_losses) == math.ceil(82 / 8)
+    assert double.step_losses == pytest.approx(single.step_losses, rel=1e-4, abs=1e-5)
+    assert _losses(tmp_path / "two") == pytest.approx(single.step_losses, rel=1e-4, abs=1e-5)
+
+
+def _cli(*args: str):
+    from cli.main import app
+
+    return CliRunner().invoke(app, ["train", *args])
+
+
+def test_cli_errors_are_one_line(dataset_dir, tmp_path):
+    (tmp_path / "over.toml").write_text("[model]\nimage_size = 32\nstem_widths = [8, 16]\njoint_width = 32\n"
+                                        "visual_dim = 32\nstate_branch_dim = 16\ndown_dims = [16, 32]\n"
+                                        "step_embed_dim = 16\n[train]\nval_max_windows = 8\n")
+    ok = _cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--config",
+              str(tmp_path / "over.toml"), "--epochs", "1", "--device", "cpu")
+    assert ok.exit_code == 0, ok.output
+    assert "mean-motion RPE" in ok.output
+
+    def fails(result, text: str) -> None:
+        assert result.exit_code == 2, result.output
+        assert text in result.output and len(result.output.strip().splitlines()) == 1, result.output
+
+    fails(_cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--device", "cpu"),
+          "exists; pass --resume")
+    fails(_cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--resume", "--device", "cpu"),
+          "another architecture")
+    if not torch.cuda.is_available():
+        fails(_cli(str(dataset_dir), "--out", str(tmp_path / "cuda"), "--device", "cuda"), "no CUDA device")
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    bad = tmp_path / "newer"
+    bad.mkdir()
+    (bad / "manifest.json").write_text(json.dumps({**manifest, "schema_version": 99}))
+    fails(_cli(str(bad), "--out", str(tmp_path / "r2"), "--device", "cpu"), "schema version 99")
+    short = make_dataset(tmp_path / "short", frames={"train": 8, "val": 40, "test": 30}, gap=False)
+    fails(_cli(str(short), "--out", str(tmp_path / "r3"), "--preset", "tiny", "--device", "cpu"),
+          "no window of 9 valid frames")
+
+
+@pytest.mark.slow
+def test_tiny_preset_learns_from_images_and_state(tmp_path):
+    """Tiny on the synthetic session: under 0.8x the mean-motion error, and worse with shuffled states."""
+    root = make_dataset(tmp_path / "ds", frames={"train": 400, "val": 200, "test": 60})
+    cfg = preset("tiny")
+    result = train(root, tmp_path / "run", cfg, device="cpu")
+    policy = Policy.load(tmp_path / "run" / "best.pt")
+    val = WindowDataset(root, "val", 8, cfg.model.image_size, cache=True)
+    trans, _ = validation_rpe(policy, val, 10, 0)
+    perm = np.random.default_rng(0).permutation(len(val))
+    shuffled, _ = validation_rpe(policy, val, 10, 0, state_permutation=perm)
+    print(f"tiny: val {trans:.3f} mm, mean-motion {result.mean_motion_trans_mm:.3f} mm, shuffled state "
+          f"{shuffled:.3f} mm, {result.samples_per_s:.1f} samples/s")
+    assert trans < 0.8 * result.mean_motion_trans_mm
+    assert trans < shuffled
