@@ -108,7 +108,7 @@ def simulate_recording(folder: Path, offset_s: float, duration_s: float = 15.0, 
                        seed: int = 0) -> dict:
     """Write a checkerboard calibration recording: calib.mp4 + calib.frames.csv, tracker.csv, camera.json.
 
-    Clock model (DESIGN.md): video frames at capture times 1000 + i / fps; the 60 Hz tracker log on its own clock,
+    Clock model (DESIGN.md): video frames at capture times 1.7e9 + i / fps; the 60 Hz tracker log on its own clock,
     tracker time = capture time + ``offset_s``. Marker poses get Gaussian noise (``pos_noise_mm`` per axis,
     ``rot_noise_deg`` per axis). Returns the truth (offset, T_marker_camera, T_tracker_board) and the paths.
     """
@@ -127,7 +127,7 @@ def simulate_recording(folder: Path, offset_s: float, duration_s: float = 15.0, 
     camera.save(folder / "camera.json")
     board = BoardSpec.parse("9x6", 2.5)
     centre = board.object_points().mean(0)
-    capture_start = 1000.0
+    capture_start = 1.7e9  # epoch-like capture clock, as real capture programs write
     tau_video = np.arange(int(duration_s * fps)) / fps
     T_camera_board = geometry.invert(_T_board_camera(tau_video, centre, 45.0))
     renderer = BoardRenderer(camera, supersample=2)
@@ -202,6 +202,35 @@ def main() -> None:
             print(f"simulated offset {offset * 1e3:+.0f} ms: estimated {sim.time_offset_s * 1e3:+.2f} "
                   f"± {sim.time_offset_std_s * 1e3:.2f} ms (error {(sim.time_offset_s - offset) * 1e3:+.2f} ms), "
                   f"hand-eye error {rot:.3f} deg / {trans:.3f} mm  [{time.perf_counter() - start:.0f} s]")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        peer_recording(Path(tmp))
+
+
+def peer_recording(folder: Path, offset_s: float = 0.121, seed: int = 1) -> None:
+    """The same CLI on ``endocal.sim.calibration`` output: blur, FOV circle, dropouts, timestamp jitter."""
+    from endocal.checkerboard import BoardSpec
+    from endocal.handeye import HandEyeResult
+    from endocal.sim.calibration import random_hand_eye, simulate_calibration
+    from endocal.sim.presets import make_camera
+
+    rng = np.random.default_rng(seed)
+    camera = make_camera("pinhole", 256, rng)
+    T_marker_camera = random_hand_eye(rng)
+    camera.save(folder / "camera.json")
+    start = time.perf_counter()
+    simulate_calibration(folder, camera, T_marker_camera, offset_s, BoardSpec.parse("9x6", 2.5), seed=seed,
+                         duration_s=12.0)
+    proc = run_cli(["calib", "handeye", str(folder / "calib.mp4"), "--tracker", str(folder / "tracker.csv"),
+                    "--camera", str(folder / "camera.json"), "--frame-times", str(folder / "calib.frames.csv"),
+                    "--out", str(folder / "handeye.json")])
+    if proc.returncode:
+        raise SystemExit(proc.stdout + proc.stderr)
+    result = HandEyeResult.load(folder / "handeye.json")
+    rot, trans = pose_error(result.T_marker_camera, T_marker_camera)
+    print(f"endocal.sim.calibration recording (offset {offset_s * 1e3:+.0f} ms): offset error "
+          f"{(result.time_offset_s - offset_s) * 1e3:+.2f} ± {result.time_offset_std_s * 1e3:.2f} ms, hand-eye error "
+          f"{rot:.3f} deg / {trans:.3f} mm  [{time.perf_counter() - start:.0f} s]")
 
 
 if __name__ == "__main__":

@@ -43,10 +43,13 @@ def build_dataset_cmd(
     config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, workers=workers, force=force,
                          skip_bad=skip_bad, compression=None if compression == "none" else compression)
     with progress() as bar:
-        overall = bar.add_task("all frames", total=0)
         tasks: dict[str, tuple[int, int]] = {}
 
         def report(sequence: str, done: int, total: int) -> None:
+            # The bars appear with the first report, i.e. only once the session passed its checks.
+            if not tasks:
+                tasks[""] = (bar.add_task("all frames", total=0), 0)
+            overall = tasks[""][0]
             if sequence not in tasks:
                 tasks[sequence] = (bar.add_task(sequence, total=total), 0)
                 bar.update(overall, total=bar.tasks[overall].total + total)

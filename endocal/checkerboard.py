@@ -95,32 +95,37 @@ def _orient(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarr
     return corners if level_first >= level_last else corners[::-1].copy()
 
 
-def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = None) -> np.ndarray | None:
+def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = None,
+                   detect_width: int = 800) -> np.ndarray | None:
     """Sub-pixel inner corners (N, 2) float32 of ``board`` in a BGR or grey image, or None if not found whole.
 
-    ``findChessboardCornersSB`` (Duda & Frese 2018, localised to sub-pixel accuracy) runs first; the classic
-    ``findChessboardCorners`` is the fallback; both are refined by ``cornerSubPix``. A detection with any corner,
-    or any square of its outer ring, outside ``fov`` is rejected (the rim of an endoscope image is unreliable).
+    ``findChessboardCornersSB`` (Duda & Frese 2018) runs first; the classic ``findChessboardCorners`` is the
+    fallback; both are refined by ``cornerSubPix`` on the full-resolution image. Images wider than twice
+    ``detect_width`` are searched at an integer reduction (the search, not the refinement, is what costs time on HD
+    frames). A detection with any corner, or any square of its outer ring, outside ``fov`` is rejected (the rim of
+    an endoscope image is unreliable).
     """
     import cv2
 
     gray = _gray(image)
-    found, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
-                                                 flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    factor = max(1, gray.shape[1] // detect_width)
+    small = gray if factor == 1 else cv2.resize(gray, None, fx=1 / factor, fy=1 / factor, interpolation=cv2.INTER_AREA)
+    found, corners = cv2.findChessboardCornersSB(small, board.pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
     classic = False
     if not found:
         found, corners = cv2.findChessboardCorners(
-            gray, board.pattern_size,
+            small, board.pattern_size,
             flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK)
         if not found:
             return None
         classic = True
-    corners = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
+    # Pixel centres sit at integer coordinates, so an area reduction by f maps x_small to (x_small + 0.5) f - 0.5.
+    corners = (np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2) + 0.5) * factor - 0.5
     if corners.shape[0] != board.n_corners:
         return None
     # Both detectors leave a bias on foreshortened, distorted squares (SB's ~0.1 px inward pull costs ~0.3 % of
     # the focal length on synthetic truth); the gradient-orthogonality refinement of cornerSubPix removes it. Its
-    # window must stay inside one square, or the refinement jumps to a neighbouring corner.
+    # half-window (0.4 x the corner spacing) must not reach a neighbouring corner, or the refinement jumps to it.
     c = corners.reshape(board.rows, board.cols, 2)
     spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
     half = int(np.clip(0.4 * spacing, 2, 11))

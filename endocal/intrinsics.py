@@ -114,7 +114,7 @@ def _fit(model: str, objs: list, imgs: list, image_size: tuple[int, int], flags:
                 flags=0 if flags is None else flags)
             std = dict(zip(PINHOLE_PARAMS, np.asarray(std_intrinsics).ravel()[: len(PINHOLE_PARAMS)], strict=True))
         else:
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
             fisheye_objs = [o.reshape(-1, 1, 3) for o in objs]
             fisheye_imgs = [i.reshape(-1, 1, 2) for i in imgs]
             if flags is None:
@@ -125,7 +125,7 @@ def _fit(model: str, objs: list, imgs: list, image_size: tuple[int, int], flags:
                 fixed = (cv2.fisheye.CALIB_FIX_K1 | cv2.fisheye.CALIB_FIX_K2 | cv2.fisheye.CALIB_FIX_K3
                          | cv2.fisheye.CALIB_FIX_K4)
                 _, K, dist, _, _ = cv2.fisheye.calibrate(fisheye_objs, fisheye_imgs, (w, h), None, None,
-                                                         flags=base | fixed, criteria=criteria)
+                                                         flags=base | fixed, criteria=(criteria[0], 30, 1e-6))
                 _, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(
                     fisheye_objs, fisheye_imgs, (w, h), K, dist,
                     flags=base | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS, criteria=criteria)
@@ -141,10 +141,7 @@ def _fit(model: str, objs: list, imgs: list, image_size: tuple[int, int], flags:
     if not (np.all(np.isfinite(camera.K)) and np.all(np.isfinite(camera.dist)) and camera.fx > 0 and camera.fy > 0):
         raise EndoError(f"{model} calibration diverged on these views; record more views at varied tilts and distances")
     T = [pose6d_to_matrix(np.r_[np.ravel(r), np.ravel(t)]) for r, t in zip(rvecs, tvecs, strict=True)]
-    fit = _Fit(camera, T, std)
-    if model == "fisheye":
-        fit.std = _jacobian_std(fit, objs, imgs)
-    return fit
+    return _Fit(camera, T, std)
 
 
 def _jacobian_std(fit: _Fit, objs: list, imgs: list) -> dict[str, float]:
@@ -260,6 +257,8 @@ def _calibrate_one(model: str, objs: list, imgs: list, view_ids: list, image_siz
                                   f"{median:.2f} px and > {outlier_min_px:g} px"})
         fit = _fit(model, [objs[k] for k in kept], [imgs[k] for k in kept], image_size, flags)
     spread = _check_spread(fit.T_camera_board, min_tilt_spread_deg)
+    if model == "fisheye":
+        fit.std = _jacobian_std(fit, [objs[k] for k in kept], [imgs[k] for k in kept])
     return fit, kept, dropped, per_view, spread
 
 
@@ -327,7 +326,8 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
     """The endoscope's FOV circle from sample frames, or None when the image has no dark surround.
 
     A circular field of view leaves the image corners black in every frame; if any corner patch is bright in the
-    per-pixel maximum, the image is full-frame and there is no circle to find.
+    per-pixel maximum, the image is full-frame and there is no circle to find. A found circle must be bright
+    (in the per-pixel maximum) over 90% of its area.
     """
     from endocal.camera import detect_fov_circle
 
@@ -341,7 +341,13 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
     level = max(8.0, 0.08 * float(np.percentile(peak, 99)))
     if any(float(np.median(c)) > level for c in corners):
         return None
-    return detect_fov_circle(list(frames))
+    fov = detect_fov_circle(list(frames))
+    # A real field of view is bright all over; a circle fitted around whatever was lit (a board moving in a dark
+    # room) is not, and would wrongly reject detections.
+    inside = fov.mask(w, h)
+    if not inside.any() or float(np.mean(peak[inside] > level)) < 0.9:
+        return None
+    return fov
 
 
 @dataclass

@@ -103,6 +103,16 @@ class CoarseOffset:
     correlation: np.ndarray
 
 
+def _rebased(stream: PoseStream, t_ref: float) -> PoseStream:
+    """The stream with ``t_ref`` subtracted from its times.
+
+    Epoch times (~1.7e9 s) carry only ~0.2 us of float64 resolution, below which a finite-difference step in the
+    offset vanishes; optimising on times relative to the recording keeps full precision.
+    """
+    return PoseStream(stream.tool, stream.times - t_ref, stream.T_tracker_tool, stream.ok, stream.status, stream.rms,
+                      stream.frame, stream.meta)
+
+
 def angular_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Angular-speed magnitude (rad/s) between consecutive rotations ``(N,3,3)`` at the mid times.
 
@@ -124,7 +134,9 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     interval. The normalised cross-correlation is evaluated every ``step_s`` over ``+-search_s`` and the peak refined by
     a parabola through its neighbours. EndoError when the motion is too small or too uniform to correlate.
     """
-    frame_times = np.asarray(frame_times, dtype=np.float64)
+    t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
+    frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
+    stream = _rebased(stream, t_ref)
     frame_dt = float(np.median(np.diff(frame_times)))
     t_cam, w_cam = angular_speed(frame_times, R_camera_board, 1.5 * frame_dt)
     if t_cam.size < 10 or np.degrees(np.std(w_cam)) < 5.0:
@@ -201,8 +213,9 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
     """
     from scipy.optimize import least_squares
 
-    frame_times = np.asarray(frame_times, dtype=np.float64)
-    interpolator = PoseInterpolator(stream, max_gap_s)
+    t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
+    frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
+    interpolator = PoseInterpolator(_rebased(stream, t_ref), max_gap_s)
     usable = np.ones(frame_times.size, bool)
     for shift in (-margin_s, 0.0, margin_s):
         usable &= interpolator(frame_times + offset0 + shift)[1]

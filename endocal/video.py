@@ -140,8 +140,9 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
     import cv2
 
     path = Path(path)
-    if path.exists() and not force:
-        raise EndoError(f"{path} exists; pass --force to overwrite it")
+    for existing in (path, frame_times_path(path) if frame_times is not None else None):
+        if existing is not None and existing.exists() and not force:
+            raise EndoError(f"{existing} exists; pass --force to overwrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".part.mp4", dir=path.parent)
     os.close(fd)

@@ -29,7 +29,7 @@ from endocal.errors import EndoError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, steps_from_poses
 from endotrain import metrics
 from endotrain.baselines import sanity
-from endotrain.baselines.trajectory import AlignedTrajectory, Trajectory, align_trajectory, discover, load_trajectory
+from endotrain.baselines.trajectory import Trajectory, align_trajectory, discover, load_trajectory
 
 
 class Predictor(Protocol):
@@ -63,6 +63,7 @@ class MethodResult:
 
     name: str
     kind: str  # policy | sanity | trajectory | sfm
+    key: str  # short machine id in report.json: policy-<stem>, sfm-sift, traj-<folder>, identity, mean-motion
     sequence: list[str] = field(default_factory=list)
     start: list[np.ndarray] = field(default_factory=list)
     trans_mm: list[np.ndarray] = field(default_factory=list)
@@ -73,6 +74,7 @@ class MethodResult:
     rollout: dict[str, dict[str, float]] = field(default_factory=dict)
     confidence: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (2, N) disagreement, error
     trajectory: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (N, 4, 4) estimate, NaN where missing
+    rollout_trajectory: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (N, 4, 4) own-state rollout
     notes: list[str] = field(default_factory=list)
 
     def add(self, seq: str, starts: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> None:
@@ -209,7 +211,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
                 T = T @ dT
                 est[t + i] = T
             t += k
-        if best is None or t - a > best[1] - best[0]:
+        if best is None or t + 1 - a > best[1] - best[0]:
             best = (a, t + 1)
     if best is None or best[1] - best[0] < 3:
         return est, {}
@@ -250,20 +252,21 @@ def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, 
         result.confidence[seq_id] = np.stack([dis, err])
     result.trajectory[seq_id] = est
     if cfg.rollout:
-        _, stats = rollout(predictor, seq, cfg)
+        rolled, stats = rollout(predictor, seq, cfg)
+        result.rollout_trajectory[seq_id] = rolled
         if stats:
             result.rollout[seq_id] = stats
 
 
 def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: str, seq: SequenceData,
-                        candidates: np.ndarray, cfg: EvalConfig) -> AlignedTrajectory | None:
+                        candidates: np.ndarray, cfg: EvalConfig) -> None:
     """Score one external (or SfM) trajectory on one sequence after per-model Sim(3) alignment to the truth."""
     valid = seq.valid.astype(bool)
     if traj is None or len(traj.frames) == 0:
         result.covered[seq_id] = (0, int(valid.sum()))
         result.add(seq_id, np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
         result.notes.append(f"{seq_id}: no registered frames; scored as not covered")
-        return None
+        return
     aligned = align_trajectory(traj, seq.pose, valid)
     result.notes += aligned.notes
     starts = np.concatenate([metrics.scorable_starts(candidates, aligned.segment == s, cfg.w)
@@ -279,7 +282,6 @@ def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: s
         largest = max(aligned.alignments, key=lambda s: int(np.count_nonzero(aligned.segment == s)))
         result.scale[seq_id] = aligned.alignments[largest].scale
     result.trajectory[seq_id] = aligned.T_anchor_camera
-    return aligned
 
 
 def load_policy(path: str | os.PathLike) -> Predictor:
@@ -321,7 +323,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
 
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in (predictors or {}).items():
-        window_predictors.append((MethodResult(name, "policy"), pred))
+        window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
     for path in policies:
         try:
             pred = load_policy(path)
@@ -331,7 +333,11 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
         except Exception as err:  # a corrupt checkpoint must not stop the other methods
             notes.append(f"policy {path}: could not be loaded ({type(err).__name__}: {err}); skipped")
             continue
-        window_predictors.append((MethodResult(f"Policy ({Path(path).stem})", "policy"), pred))
+        name, key = f"Policy ({Path(path).stem})", f"policy-{Path(path).stem}"
+        if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
+            name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
+            key = f"policy-{Path(path).parent.name}-{Path(path).stem}"
+        window_predictors.append((MethodResult(name, "policy", key), pred))
     kept = []
     for res, pred in window_predictors:
         if int(pred.horizon) < cfg.w:
@@ -349,14 +355,15 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
             ok = tr.valid[:-1] & tr.valid[1:]
             train_steps.append(matrix_to_pose6d(steps_from_poses(tr.pose))[ok] if len(tr) > 1 else np.zeros((0, 6)))
     mean_step = sanity.mean_train_step(action_stats, train_steps)
-    sanity_rows = [(MethodResult(sanity.IdentityPredictor.name, "sanity"), sanity.IdentityPredictor(K_windows)),
-                   (MethodResult(sanity.ConstantMotionPredictor.name, "sanity"),
+    sanity_rows = [(MethodResult(sanity.IdentityPredictor.name, "sanity", "identity"),
+                    sanity.IdentityPredictor(K_windows)),
+                   (MethodResult(sanity.ConstantMotionPredictor.name, "sanity", "mean-motion"),
                     sanity.ConstantMotionPredictor(K_windows, mean_step))]
 
     external: list[tuple[MethodResult, dict[str, Path]]] = []
     for folder in trajectories:
         found = discover(folder)
-        res = MethodResult(Path(folder).name, "trajectory")
+        res = MethodResult(Path(folder).name, "trajectory", f"traj-{Path(folder).name}")
         for seq_id in sorted(set(found) - set(shards)):
             where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
                 "not in the dataset"
@@ -377,7 +384,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
         if missing:
             notes.append(missing)
         else:
-            sfm_res = MethodResult("SfM (SIFT)", "sfm")
+            sfm_res = MethodResult("SfM (SIFT)", "sfm", "sfm-sift")
             K_sfm = undistorted_K(manifest)
 
     # First pass: candidate windows and their scores over the whole split (the global bin distribution).

@@ -52,7 +52,7 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
         bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], sc[score], result.bins[score]).to_dict(),
                        "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict()}
     out: dict[str, Any] = {
-        "name": m.name, "kind": m.kind,
+        "id": m.key, "name": m.name, "kind": m.kind,
         "trans_mm": metrics.summarize(win["trans_mm"]).to_dict(),
         "rot_deg": metrics.summarize(win["rot_deg"]).to_dict(),
         "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
@@ -171,14 +171,14 @@ def csv_text(cols: list[str], rows: list[list[Any]]) -> str:
 
 def table1_csv(summary: dict[str, Any]) -> str:
     """Table 1 in long form with plain numbers: one row per method and sequence ("all" for the whole split)."""
-    cols = ["method", "sequence", "trans_mm_mean", "trans_mm_std", "rot_deg_mean", "rot_deg_std", "coverage_pct",
+    cols = ["id", "method", "sequence", "trans_mm_mean", "trans_mm_std", "rot_deg_mean", "rot_deg_std", "coverage_pct",
             "windows", "sim3_scale", "runtime_s"]
     rows = []
     for m in summary["methods"]:
-        rows.append([m["name"], "all", m["trans_mm"]["mean"], m["trans_mm"]["std"], m["rot_deg"]["mean"],
+        rows.append([m["id"], m["name"], "all", m["trans_mm"]["mean"], m["trans_mm"]["std"], m["rot_deg"]["mean"],
                      m["rot_deg"]["std"], m["coverage_pct"], m["windows"], "", m.get("runtime_s", "")])
         for s, ps in m["per_sequence"].items():
-            rows.append([m["name"], s, ps["trans_mm"]["mean"], ps["trans_mm"]["std"], ps["rot_deg"]["mean"],
+            rows.append([m["id"], m["name"], s, ps["trans_mm"]["mean"], ps["trans_mm"]["std"], ps["rot_deg"]["mean"],
                          ps["rot_deg"]["std"], ps["coverage_pct"], ps["windows"], ps.get("sim3_scale", ""),
                          ps.get("runtime_s", "")])
     return csv_text(cols, rows)
@@ -285,16 +285,22 @@ def plot_trajectory(result: EvaluationResult, sequence: str, path: Path) -> None
         if est is None or not np.isfinite(est[:, 0, 3]).any():
             continue
         p = est[:, :3, 3]
-        axes[0].plot(p[:, 0], p[:, 2], ".", ms=3, label=m.name)
+        dots = axes[0].plot(p[:, 0], p[:, 2], ".", ms=3, label=m.name)[0]
         for a in range(3):
-            axes[a + 1].plot(p[:, a], ".", ms=3)
+            axes[a + 1].plot(p[:, a], ".", ms=3, color=dots.get_color())
+        rolled = m.rollout_trajectory.get(sequence)
+        if rolled is not None and m.kind == "policy" and np.isfinite(rolled[:, 0, 3]).any():
+            r = rolled[:, :3, 3]
+            axes[0].plot(r[:, 0], r[:, 2], "--", lw=1, color=dots.get_color(), label=f"{m.name} rollout")
+            for a in range(3):
+                axes[a + 1].plot(r[:, a], "--", lw=1, color=dots.get_color())
     axes[0].set_xlabel("x (mm)")
     axes[0].set_ylabel("z (mm)")
     axes[0].set_title(f"{sequence}: top view")
     axes[0].axis("equal")
     axes[0].legend(fontsize=7)
     fig.suptitle("Predicted vs true positions (window predictors: pose at t+w from the oracle state at t; "
-                 "trajectories: after Sim(3) alignment)", fontsize=9)
+                 "trajectories: after Sim(3) alignment; dashed: autoregressive rollout)", fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)

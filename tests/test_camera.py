@@ -98,7 +98,7 @@ def test_undistortion_straightens_lines():
     camera = CameraModel("pinhole", 640, 480, [[420, 0, 321], [0, 420, 239], [0, 0, 1]], [-0.35, 0.15, 0, 0, -0.03])
     board = BoardSpec(9, 6, 3.0)
     T = from_rt(np.eye(3), [-12.0, -7.5, 32.0])
-    image = render_checkerboard(camera, board, T, supersample=3)
+    image = render_checkerboard(camera, board, T, supersample=2)
     maps = undistort_maps(camera, size=480, max_half_angle_deg=60)
 
     def line_residual(corners):

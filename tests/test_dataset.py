@@ -8,7 +8,6 @@ handeye.json. Truth for every frame is the same closed form evaluated at capture
 from __future__ import annotations
 
 import json
-import os
 import zlib
 from pathlib import Path
 
@@ -246,6 +245,12 @@ def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
     assert [s.status for s in result.sequences] == ["kept", "built", "kept", "kept"]
     result = build_dataset(*args, BuildConfig(size=32, horizon=2, force=True))
     assert {s.status for s in result.sequences} == {"built"}
+    # A refused build (a video went missing) touches nothing that is already there.
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    (tmp_path / "s" / "S02_L_pre.mp4").rename(tmp_path / "s" / "moved.mp4")
+    with pytest.raises(EndoError, match="S02_L_pre: video"):
+        build_dataset(*args, config)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == stamps
 
 
 def test_container_times_without_sidecar(tmp_path):
@@ -345,8 +350,7 @@ phase = "pre"
     for needle in expected:
         assert any(needle in line for line in lines), (needle, lines)
     session = load_session(tmp_path / "session.toml", strict=False)
-    assert session.sequences == []
-    assert os.path.isabs(session.path.parent.resolve())
+    assert session.sequences == [] and len(session.problems) == len(lines) - 1
 
 
 def test_killed_build_process_resumes(tmp_path):

@@ -202,6 +202,8 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     assert res.exit_code == 2 and "no split 'nosuch'" in res.output
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r3"), "--challenge", "S77"])
     assert res.exit_code == 2 and "--challenge 'S77'" in res.output
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r4"), "--baseline", "orb-slam"])
+    assert res.exit_code == 2 and "unknown baseline 'orb-slam'" in res.output
 
 
 @pytest.mark.slow

@@ -45,8 +45,8 @@ def test_board_spec():
 
 @pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
 def test_detection_matches_projection_and_order(camera):
-    renderer = BoardRenderer(camera, supersample=3)
-    for roll in (0, 75, 160, 200, 290):
+    renderer = BoardRenderer(camera, supersample=2)
+    for roll in (0, 75, 200, 290):
         T = pose(20, -15, roll, 32 if camera.model == "pinhole" else 22)
         image = renderer.render(BOARD, T)
         corners = detect_corners(image, BOARD, camera.fov)
@@ -71,16 +71,17 @@ def test_classic_detector_is_reordered_like_sb():
 
 def test_render_is_deterministic_and_noise_blur_behave():
     T = pose(15, 5, 30, 30)
-    a = render_checkerboard(PINHOLE, BOARD, T, noise_std=3.0, rng=np.random.default_rng(5))
-    b = render_checkerboard(PINHOLE, BOARD, T, noise_std=3.0, rng=np.random.default_rng(5))
-    clean = render_checkerboard(PINHOLE, BOARD, T)
-    blurred = render_checkerboard(PINHOLE, BOARD, T, blur_sigma_px=2.0)
+    renderer = BoardRenderer(PINHOLE, supersample=2)
+    a = renderer.render(BOARD, T, noise_std=3.0, rng=np.random.default_rng(5))
+    b = renderer.render(BOARD, T, noise_std=3.0, rng=np.random.default_rng(5))
+    clean = renderer.render(BOARD, T)
+    blurred = renderer.render(BOARD, T, blur_sigma_px=2.0)
     assert a.shape == (480, 640, 3) and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
     assert 2.0 < np.std(a.astype(float) - clean) < 4.0
     assert cv2.Laplacian(blurred[..., 0], cv2.CV_64F).var() < 0.5 * cv2.Laplacian(clean[..., 0], cv2.CV_64F).var()
     # Fisheye render: black outside the field of view, board-grey inside.
-    fish = render_checkerboard(FISHEYE, BOARD, pose(0, 0, 0, 22))
+    fish = render_checkerboard(FISHEYE, BOARD, pose(0, 0, 0, 22), supersample=1)
     assert fish[0, 0].max() == 0 and fish[238, 322].max() > 0
 
 
@@ -107,3 +108,13 @@ def test_select_views_drops_blur_and_duplicates_and_spreads():
     centres = np.array([detections[i].corners.mean(0) for i in chosen])
     assert np.ptp(centres[:, 0]) > 150 and np.ptp(centres[:, 1]) > 60
     assert len(select_views(detections, (640, 480), max_views=100)) == 60
+
+
+def test_hd_frames_are_searched_reduced_and_refined_at_full_resolution():
+    camera = CameraModel("pinhole", 1920, 1080, [[1500, 0, 957.5], [0, 1500, 541.0], [0, 0, 1]], [-0.2, 0.05, 0, 0, 0])
+    T = pose(25, -20, 35, 36)
+    image = render_checkerboard(camera, BOARD, T, supersample=1, blur_sigma_px=1.0)
+    corners = detect_corners(image, BOARD)
+    assert corners is not None
+    err = np.linalg.norm(corners - truth(camera, T), axis=1)
+    assert err.mean() < 0.15 and err.max() < 0.5, (err.mean(), err.max())

@@ -5,6 +5,7 @@ import pytest
 from test_intrinsics_board import BOARD, FISHEYE, PINHOLE, truth
 from test_intrinsics_cli import calibration_poses
 
+from endocal.camera import CameraModel, FovCircle
 from endocal.errors import EndoError
 from endocal.geometry import from_rt
 from endocal.intrinsics import calibrate_intrinsics, estimate_fov
@@ -34,16 +35,29 @@ def test_recovers_parameters_within_their_uncertainty(camera):
     assert max(t_err) < 0.2
 
 
-@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
-def test_auto_picks_the_lens_model_by_held_out_error(camera):
-    # The fisheye lens has a 170-degree field; at the image corners a pinhole polynomial cannot follow it.
-    _, corners = noisy_views(camera, n=20, seed=1)
+# A wide fisheye (150-degree field) seen up to 77 degrees off axis, where no pinhole polynomial can follow it.
+WIDE = CameraModel("fisheye", 640, 480, [[165, 0, 321], [0, 165, 239], [0, 0, 1]], [0.02, -0.006, 0.001, 0],
+                   FovCircle(321, 239, 236))
+
+
+@pytest.mark.slow
+def test_auto_picks_fisheye_for_a_wide_lens():
+    rng = np.random.default_rng(0)
+    poses = calibration_poses(WIDE, 20, seed=4, distance=12, shift_mm=(14, 10))
+    corners = [truth(WIDE, T) + rng.normal(0, 0.1, (len(OBJ), 2)) for T in poses]
+    got, report = calibrate_intrinsics([OBJ] * len(corners), corners, (640, 480), "auto")
+    assert got.model == report.model == "fisheye"
+    assert report.heldout_rms_px["fisheye"] < 0.2 and report.heldout_rms_px["pinhole"] > 5 * 0.2
+    assert abs(got.fx / WIDE.fx - 1) < 0.003 and abs(got.cx - WIDE.cx) < 0.5
+
+
+@pytest.mark.slow
+def test_auto_on_a_pinhole_lens_reports_both_models():
+    _, corners = noisy_views(PINHOLE, n=20, seed=1)
     got, report = calibrate_intrinsics([OBJ] * len(corners), corners, (640, 480), "auto")
     assert set(report.heldout_rms_px) == {"pinhole", "fisheye"}
-    assert got.model == report.model == min(report.heldout_rms_px, key=report.heldout_rms_px.get)
-    if camera.model == "fisheye":
-        assert got.model == "fisheye"
-    assert report.heldout_rms_px[got.model] < 0.25
+    assert got.model == min(report.heldout_rms_px, key=report.heldout_rms_px.get)
+    assert report.heldout_rms_px[got.model] < 0.2
 
 
 def test_fronto_parallel_set_is_degenerate():
@@ -64,3 +78,7 @@ def test_estimate_fov_none_for_full_frame_images():
     endoscope[(xx - 330) ** 2 + (yy - 236) ** 2 <= 200**2] = 150
     fov = estimate_fov([endoscope])
     assert abs(fov.cx - 330) < 1 and abs(fov.cy - 236) < 1 and abs(fov.radius - 198) < 1.5
+    # A lit board in a dark room is not a field of view.
+    dark_room = np.zeros((480, 640), np.uint8)
+    dark_room[150:300, 200:480] = 200
+    assert estimate_fov([dark_room]) is None

@@ -11,8 +11,8 @@ from endotrain.model import MotionPolicyNet, count_parameters
 
 def _inputs(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(batch, 8, 6, generator=g), torch.randint(0, 100, (batch,), generator=g),
-            torch.rand(batch, 3, size, size, generator=g) * 2 - 1, torch.rand(batch, 3, size, size, generator=g) * 2 - 1,
+    images = torch.rand(2, batch, 3, size, size, generator=g) * 2 - 1
+    return (torch.randn(batch, 8, 6, generator=g), torch.randint(0, 100, (batch,), generator=g), images[0], images[1],
             torch.randn(batch, 6, generator=g))
 
 

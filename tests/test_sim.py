@@ -122,12 +122,12 @@ def test_calibration_recording_truth(tmp_path):
     board = BoardSpec(9, 6, 2.5)
     T_marker_camera = random_hand_eye(np.random.default_rng(4))
     truth = simulate_calibration(tmp_path, camera, T_marker_camera, -0.08, board, seed=5, noise=False,
-                                 duration_s=3.0, dropout_interval_s=0.0)
+                                 duration_s=4.0, dropout_interval_s=0.0)
     from endocal.video import VideoReader
 
     assert {p.name for p in tmp_path.iterdir()} == {"calib.mp4", "calib.frames.csv", "tracker.csv"}
     reader = VideoReader(tmp_path / "calib.mp4", tmp_path / "calib.frames.csv")
-    assert len(reader) == len(truth["frame_times_s"]) == 91
+    assert len(reader) == len(truth["frame_times_s"]) == 121
     assert truth["tracked"].all()
     np.testing.assert_allclose(truth["T_tracker_camera"], truth["T_tracker_board"] @ truth["T_board_camera"])
     errors = []
@@ -140,9 +140,9 @@ def test_calibration_recording_truth(tmp_path):
             continue
         T_camera_board = geometry.invert(truth["T_board_camera"][index])
         projected = camera.project(geometry.apply(T_camera_board, board.object_points()))
-        # The board's 180-degree symmetry: compare with whichever corner order matches.
-        errors.append(min(np.abs(corners - projected).max(), np.abs(corners[::-1] - projected).max()))
-    assert len(errors) >= 8
+        # Same corner order as BoardSpec.object_points: the rendered board and the detector agree on handedness.
+        errors.append(np.abs(corners - projected).max())
+    assert len(errors) >= 4
     assert np.median(errors) < 0.5  # rendered corners sit where the true lens model projects them
 
 

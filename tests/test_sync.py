@@ -71,12 +71,12 @@ def _recording(offset_s: float, rot_noise_deg: float = 0.2, pos_noise_mm: float 
         # The camera wiggles about the board; its marker follows through the hand-eye.
         return Z @ _motion(tau) @ geometry.invert(_motion(np.zeros(1))[0]) @ T_board_camera @ geometry.invert(X)
 
-    frame_times = 500.0 + np.arange(0, 12, 1 / 30)
-    T_camera_board = geometry.invert(geometry.invert(Z) @ T_tracker_marker(frame_times - 500.0) @ X)
+    frame_times = 1.7e9 + np.arange(0, 12, 1 / 30)  # epoch times: float64 keeps only ~0.2 us here
+    T_camera_board = geometry.invert(geometry.invert(Z) @ T_tracker_marker(frame_times - 1.7e9) @ X)
     t_tracker = np.arange(frame_times[0] + offset_s - 1, frame_times[-1] + offset_s + 1, 1 / 60)
     noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(rot_noise_deg), (t_tracker.size, 3)),
                                                       rng.normal(0, pos_noise_mm, (t_tracker.size, 3))], 1))
-    stream = _stream(t_tracker, T_tracker_marker(t_tracker - offset_s - 500.0) @ noise)
+    stream = _stream(t_tracker, T_tracker_marker(t_tracker - offset_s - 1.7e9) @ noise)
     return frame_times, T_camera_board, stream, X, Z
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from endocal.dataset.manifest import SPLITS
 from endocal.dataset.shard import read_shard_arrays, window_starts
 from endocal.dataset.validate import load_manifest
+from endocal.errors import EndoError
 
 
 @dataclass
@@ -47,6 +48,8 @@ def dataset_info(dataset_dir: str | os.PathLike) -> list[SplitInfo]:
         frames = valid_frames = windows = 0
         textures, brightness = [], []
         for seq in doc["splits"].get(name, []):
+            if seq not in by_sequence:
+                raise EndoError(f"{root}: split {name} lists {seq} but no shard does; run endo dataset validate")
             arrays = read_shard_arrays(root / by_sequence[seq]["path"], ("valid", "texture", "brightness"))
             valid = arrays["valid"]
             frames += len(valid)

@@ -34,9 +34,9 @@ def board_distance_range(camera: CameraModel, board: BoardSpec, min_square_px: f
     edge = camera.unproject(np.array([[cx + 0.8 * fov_radius, cy]]))[0]
     half_angle = np.arctan2(np.hypot(edge[0], edge[1]), edge[2])
     half_diagonal = 0.5 * np.hypot(board.cols + 1, board.rows + 1) * board.square_mm
-    near = half_diagonal / np.tan(min(half_angle, np.deg2rad(60.0))) * 0.75
+    near = half_diagonal / np.tan(min(half_angle, np.deg2rad(60.0))) * 1.1
     far = 0.5 * (camera.fx + camera.fy) * board.square_mm / min_square_px
-    return float(near), float(max(far, 1.4 * near))
+    return float(near), float(max(far, 1.5 * near))
 
 
 def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_marker_camera: np.ndarray,

@@ -149,7 +149,7 @@ def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, kn
 class BoardMotion:
     """A calibration wiggle over a checkerboard: ``pose(t) -> T_board_camera``.
 
-    The camera sits on a spherical cap above the board (distance, tilt and azimuth splines), looks at a moving
+    The camera sits on a spherical cap in front of the board (distance, tilt and azimuth splines), looks at a moving
     point near the board centre, and rolls; tilts about varied axes and rolls give the rotation diversity that
     hand-eye calibration and time-offset estimation need.
     """
@@ -168,8 +168,10 @@ class BoardMotion:
         tilt, azimuth = ta[:, :1], ta[:, 1:2]
         target = self.centre + np.concatenate([_evaluate(self.target, t, self.duration_s),
                                                np.zeros((len(t), 1))], 1)
+        # The camera looks at the printed side, which is the board frame's -z side: OpenCV's corner order (x along
+        # a row, y down the rows) then gives a right-handed board frame with z pointing away from the camera.
         position = self.centre + d * np.concatenate([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth),
-                                                     np.cos(tilt)], 1)
+                                                     -np.cos(tilt)], 1)
         roll = _evaluate(self.roll, t, self.duration_s)[:, None]
         up = np.concatenate([np.cos(roll), np.sin(roll), np.zeros_like(roll)], 1)
         return geometry.from_rt(look_rotation(target - position, up), position)
@@ -182,7 +184,7 @@ def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray
     distance = rng.uniform(*distance_mm, n)
     tilt = np.deg2rad(rng.uniform(5.0, max_tilt_deg, n))
     azimuth = np.cumsum(rng.uniform(0.6, 1.6, n) * rng.choice([-1, 1], n)) + rng.uniform(0, 2 * np.pi)
-    target = rng.uniform(-0.65, 0.65, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
+    target = rng.uniform(-0.5, 0.5, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
     roll = np.cumsum(rng.normal(0, 0.5, n)) + rng.uniform(0, 2 * np.pi)
     return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
                        bspline_curve(target, duration_s), bspline_curve(roll, duration_s),

@@ -13,6 +13,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -147,13 +148,15 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
 
 
 def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int = 0, noise: bool = True,
-                     force: bool = False, progress: ProgressFn | None = None, preview: bool = False) -> Path:
+                     force: bool = False, progress: ProgressFn | None = None, preview: bool = False,
+                     workers: int | None = None) -> Path:
     """Write a complete synthetic session into ``out_dir`` and return the path of its ``session.toml``.
 
     ``preset`` is ``tiny`` (tests: seconds), ``demo`` (the README's demo: 6 specimens x 2 sequences, < 3 min on two
     cores) or ``bench``. ``noise=False`` turns off tracker noise, timestamp jitter and sensor noise (dropouts stay,
     they are part of the truth). ``progress(stage, done, total)`` is called as frames are rendered. Refuses a
-    non-empty ``out_dir`` unless ``force``. Deterministic per machine for a given seed.
+    non-empty ``out_dir`` unless ``force``. ``workers`` processes render specimens in parallel (default: the
+    preset's, capped by the CPU count); the result does not depend on it. Deterministic per machine for a seed.
     """
     config = get_preset(preset)
     if not isinstance(seed, int | np.integer) or seed < 0:
@@ -163,7 +166,8 @@ def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
     try:
-        _write_session(tmp, config, int(seed), noise, progress, preview)
+        n_workers = workers if workers is not None else min(config.workers, os.cpu_count() or 1)
+        _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)))
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
             os.replace(out_dir, old)
@@ -181,71 +185,129 @@ def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int
     return out_dir / "session.toml"
 
 
+@dataclass(frozen=True)
+class _SpecimenJob:
+    """Everything one worker needs to simulate one specimen's sequences (picklable)."""
+
+    root: Path
+    config: Preset
+    specimen: str
+    seed: np.random.SeedSequence
+    texture_seed: np.random.SeedSequence
+    camera: CameraModel
+    T_marker_camera: np.ndarray
+    time_offset_s: float
+    capture_starts_s: tuple[float, ...]
+    frame_counts: tuple[int, ...]
+    noise: bool
+
+
+_TEXTURES: dict[tuple, Any] = {}
+
+
+def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] | None = None) -> list[tuple]:
+    """Render every sequence of one specimen; returns ``(manifest entry, truth, thumbnails)`` per sequence."""
+    import cv2
+
+    # Workers run side by side on few cores: one OpenCV thread each avoids oversubscription.
+    cv2.setNumThreads(1)
+    key = (job.texture_seed.entropy, job.texture_seed.spawn_key)
+    if key not in _TEXTURES:
+        _TEXTURES.clear()
+        _TEXTURES[key] = make_textures(np.random.default_rng(job.texture_seed))
+    config = job.config
+    spec_rng = np.random.default_rng(job.seed)
+    T_tracker_world = random_placement(spec_rng)
+    renderer = EndoscopeRenderer(job.camera)
+    scenes: dict[str, Any] = {}
+    results = []
+    for (side, phase), start, n_frames in zip(config.sequences, job.capture_starts_s, job.frame_counts, strict=True):
+        if side not in scenes:
+            scenes[side] = build_scene(spec_rng, length_mm=config.scene_length_mm * spec_rng.uniform(0.85, 1.15),
+                                       base_radius_mm=spec_rng.uniform(3.2, 4.6),
+                                       branches=int(spec_rng.integers(1, 3)), chambers=int(spec_rng.integers(1, 3)),
+                                       textures=_TEXTURES[key])
+        seq_id = f"{job.specimen}_{side[0].upper()}_{phase}"
+        folder = job.root / "sequences" / job.specimen
+        folder.mkdir(parents=True, exist_ok=True)
+        renderer.exposure = 1.0
+        truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng, scenes[side],
+                                  job.camera, renderer, T_tracker_world, job.T_marker_camera, job.time_offset_s, start,
+                                  n_frames, config.fps, job.noise, config.dropout_interval_s,
+                                  progress=None if progress is None else (lambda k, s=seq_id: progress(s, k)))
+        thumbs = truth.pop("thumbnails")
+        entry = {
+            "id": seq_id, "specimen": job.specimen,
+            "video": f"sequences/{job.specimen}/{seq_id}.mp4",
+            "frame_times": f"sequences/{job.specimen}/{seq_id}.frames.csv",
+            "tracker": f"sequences/{job.specimen}/{seq_id}_tracker.csv",
+            "tool": TOOL_NAME, "reference_tool": "", "side": side, "phase": phase,
+        }
+        results.append((entry, dict(truth, specimen=job.specimen, side=side, phase=phase), thumbs))
+    return results
+
+
 def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
-                   preview: bool) -> None:
+                   preview: bool, workers: int) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
     seeds = np.random.SeedSequence(seed)
-    session_seed, calib_seed, *specimen_seeds = seeds.spawn(2 + config.specimens)
+    session_seed, calib_seed, texture_seed, *specimen_seeds = seeds.spawn(3 + config.specimens)
     rng = np.random.default_rng(session_seed)
     camera = make_camera(config.lens, config.image_size, rng)
     T_marker_camera = random_hand_eye(rng)
     time_offset_s = float(rng.uniform(-0.2, 0.2))
     T_tracker_board = random_placement(rng)
-    clock = CAPTURE_EPOCH_S + float(rng.uniform(0, 1e7))
+    calib_start = CAPTURE_EPOCH_S + float(rng.uniform(0, 1e7))
     frame_counts = rng.integers(config.frames[0], config.frames[1] + 1, (config.specimens, len(config.sequences)))
-    total = int(round(config.calib_duration_s * config.fps)) + 1 + int(frame_counts.sum())
-    done = [0]
-
-    def tick(stage: str) -> Callable[[int], None]:
-        start = done[0]
-
-        def report(k: int) -> None:
-            done[0] = start + k
-            if progress is not None:
-                progress(stage, done[0], total)
-
-        return report
-
-    calib_tick = tick("calibration")
-    calib = simulate_calibration(root / "calibration", camera, T_marker_camera, time_offset_s, config.board,
-                                 seed=calib_seed, noise=noise, duration_s=config.calib_duration_s, fps=config.fps,
-                                 T_tracker_board=T_tracker_board, capture_start_s=clock,
-                                 progress=lambda _stage, k, _n: calib_tick(k))
-    clock = float(calib["frame_times_s"][-1]) + float(rng.uniform(30, 90))
-    renderer = EndoscopeRenderer(camera)
-    textures = make_textures(rng)
+    # Recordings follow each other on the capture clock, with pauses between them.
+    clock = calib_start + config.calib_duration_s + float(rng.uniform(30, 90))
+    starts = np.zeros(frame_counts.shape)
+    for k in range(config.specimens):
+        for j in range(len(config.sequences)):
+            starts[k, j] = clock
+            clock += frame_counts[k, j] / config.fps + float(rng.uniform(20, 120))
     specimens = [f"S{k + 1:02d}" for k in range(config.specimens)]
+    jobs = [_SpecimenJob(root, config, specimen, spec_seed, texture_seed, camera, T_marker_camera, time_offset_s,
+                         tuple(starts[k].tolist()), tuple(int(n) for n in frame_counts[k]), noise)
+            for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True))]
+    n_calib = int(round(config.calib_duration_s * config.fps)) + 1
+    total = n_calib + int(frame_counts.sum())
+    done = {"calibration": 0}
+
+    def report(stage: str, k: int) -> None:
+        done[stage] = k
+        if progress is not None:
+            progress(stage, sum(done.values()), total)
+
+    def calibrate() -> dict[str, Any]:
+        return simulate_calibration(root / "calibration", camera, T_marker_camera, time_offset_s, config.board,
+                                    seed=calib_seed, noise=noise, duration_s=config.calib_duration_s, fps=config.fps,
+                                    T_tracker_board=T_tracker_board, capture_start_s=calib_start,
+                                    progress=lambda _stage, k, _n: report("calibration", k))
+
+    if workers > 1:
+        # Specimens render in worker processes while this one renders the calibration video.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_simulate_specimen, job) for job in jobs]
+            calib = calibrate()
+            per_specimen = []
+            for future in futures:
+                per_specimen.append(future.result())
+                for entry, truth, _ in per_specimen[-1]:
+                    report(entry["id"], len(truth["frame_times_s"]))
+    else:
+        calib = calibrate()
+        per_specimen = [_simulate_specimen(job, report) for job in jobs]
     entries: list[dict[str, str]] = []
     truth_sequences: dict[str, Any] = {}
     thumbs: list[tuple[str, np.ndarray]] = []
-    for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True)):
-        spec_rng = np.random.default_rng(spec_seed)
-        T_tracker_world = random_placement(spec_rng)
-        scenes: dict[str, Any] = {}
-        for j, (side, phase) in enumerate(config.sequences):
-            if side not in scenes:
-                scenes[side] = build_scene(spec_rng, length_mm=config.scene_length_mm * spec_rng.uniform(0.85, 1.15),
-                                           base_radius_mm=spec_rng.uniform(3.2, 4.6),
-                                           branches=int(spec_rng.integers(1, 3)), chambers=int(spec_rng.integers(1, 3)),
-                                           textures=textures)
-            seq_id = f"{specimen}_{side[0].upper()}_{phase}"
-            folder = root / "sequences" / specimen
-            folder.mkdir(parents=True, exist_ok=True)
-            renderer.exposure = 1.0
-            truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng,
-                                      scenes[side], camera, renderer, T_tracker_world, T_marker_camera, time_offset_s,
-                                      clock, int(frame_counts[k, j]), config.fps, noise, config.dropout_interval_s,
-                                      progress=tick(f"{seq_id}"))
-            clock = float(truth["frame_times_s"][-1]) + float(rng.uniform(20, 120))
-            thumbs += [(f"{seq_id} {n}", im) for n, im in zip(("start", "mid", "end"), truth.pop("thumbnails"),
-                                                               strict=True)]
-            truth_sequences[seq_id] = dict(truth, specimen=specimen, side=side, phase=phase)
-            entries.append({
-                "id": seq_id, "specimen": specimen,
-                "video": f"sequences/{specimen}/{seq_id}.mp4",
-                "frame_times": f"sequences/{specimen}/{seq_id}.frames.csv",
-                "tracker": f"sequences/{specimen}/{seq_id}_tracker.csv",
-                "tool": TOOL_NAME, "reference_tool": "", "side": side, "phase": phase,
-            })
+    for results in per_specimen:
+        for entry, truth, images in results:
+            entries.append(entry)
+            truth_sequences[entry["id"]] = truth
+            thumbs += [(f"{entry['id']} {n}", im) for n, im in zip(("start", "mid", "end"), images, strict=True)]
     n_train, n_val, _ = config.split
     split = {"train": specimens[:n_train], "val": specimens[n_train:n_train + n_val],
              "test": specimens[n_train + n_val:]}

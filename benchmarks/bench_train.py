@@ -1,0 +1,119 @@
+"""Training and inference throughput of the motion policy for the ``tiny`` and ``paper`` presets.
+
+Prints, per preset: parameters; training samples/s; data-loader windows/s against what the training step consumes
+(the loader must deliver at least 3x); inference latency per window at 10 and 100 DDIM steps (batch 1); batched
+inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160 (tests/_synthetic.py).
+
+    python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from _synthetic import make_dataset  # noqa: E402
+
+from endotrain.config import preset  # noqa: E402
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor, load_manifest  # noqa: E402
+from endotrain.diffusion import DDIM  # noqa: E402
+from endotrain.model import MotionPolicyNet, count_parameters  # noqa: E402
+from endotrain.policy import Policy  # noqa: E402
+
+
+def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm: Normaliser, steps: int,
+                device: torch.device) -> float:
+    """Samples/s of full optimiser steps (one warm-up step not timed)."""
+    ddim = DDIM()
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    batches = iter(loader)
+    seen, elapsed = 0, 0.0
+    for i in range(steps + 1):
+        batch = {k: v.to(device) for k, v in next(batches).items()}
+        t0 = time.perf_counter()
+        x0 = norm.normalise("action", batch["action"])
+        pred = net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
+                   images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]))
+        loss = torch.nn.functional.mse_loss(pred, x0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i > 0:
+            elapsed += time.perf_counter() - t0
+            seen += len(x0)
+    return seen / elapsed
+
+
+def _loader_rate(loader: torch.utils.data.DataLoader, batches: int) -> float:
+    """Windows/s the DataLoader delivers (first batch, which starts the workers, not timed)."""
+    it = iter(loader)
+    next(it)
+    t0 = time.perf_counter()
+    n = sum(len(next(it)["action"]) for _ in range(batches))
+    return n / (time.perf_counter() - t0)
+
+
+def bench(name: str, root: Path, train_steps: int, device: torch.device) -> None:
+    cfg = preset(name)
+    manifest = load_manifest(root)
+    norm = Normaliser(manifest["stats"])
+    noise = TrainingNoise(math.radians(1.0), 1.0, 100, 0)
+    ds = WindowDataset(root, "train", 8, cfg.model.image_size, cache=cfg.train.cache_images, noise=noise)
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch_size, shuffle=True,
+                                         num_workers=cfg.train.num_workers, drop_last=True)
+    torch.manual_seed(0)
+    net = MotionPolicyNet(cfg.model).to(device)
+    rate = _train_rate(net, loader, norm, train_steps, device)
+    load = _loader_rate(loader, max(2, min(8, len(loader) - 1)))
+    policy = Policy(net, norm, cfg, device)
+    item = ds[0]
+    a, b = item["img_t"][None].to(device), item["img_tk"][None].to(device)
+    s = norm.normalise("state", item["state"][None].to(device))
+    latency = {}
+    for steps in (10, 100):
+        policy.sample_normalised(a, b, s, steps, 0)
+        t0 = time.perf_counter()
+        reps = 3
+        for _ in range(reps):
+            policy.sample_normalised(a, b, s, steps, 0)
+        latency[steps] = (time.perf_counter() - t0) / reps * 1e3
+    batch = 64 if name == "tiny" or device.type == "cuda" else 16
+    big = next(iter(torch.utils.data.DataLoader(ds, batch_size=batch)))
+    bs = norm.normalise("state", big["state"].to(device))
+    t0 = time.perf_counter()
+    policy.sample_normalised(big["img_t"].to(device), big["img_tk"].to(device), bs, 10, 0)
+    batched = batch / (time.perf_counter() - t0)
+    print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "
+          f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps) | loader {load:8.1f} windows/s "
+          f"(ratio {load / rate:6.1f}, workers {cfg.train.num_workers}, cache {cfg.train.cache_images}) | "
+          f"latency/window {latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
+          f"batched ({batch}) {batched:7.1f} windows/s @10", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny", "paper"])
+    parser.add_argument("--tiny-steps", type=int, default=10)
+    parser.add_argument("--paper-steps", type=int, default=1)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = make_dataset(Path(tmp) / "ds", frames={"train": 200, "val": 30, "test": 20}, size=160)
+        for name in args.presets:
+            bench(name, root, args.tiny_steps if name == "tiny" else args.paper_steps, device)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""``endo simulate`` end to end on the tiny preset: layout, manifest, truth replay through the project's readers,
+and refusal of bad input without leaving anything half-written."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from endocal import geometry
+from endocal.errors import EndoError
+from endocal.sim import session as sim_session
+from endocal.sim.session import load_truth, simulate_session
+from endocal.sync import interpolate_poses
+from endocal.tracking import read_tracker
+from endocal.video import VideoReader, read_frame_times
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "session"
+    toml = simulate_session(out, preset="tiny", seed=3, noise=False)
+    assert toml == out / "session.toml"
+    return out
+
+
+def test_layout_and_manifest(tiny):
+    manifest = tomllib.loads((tiny / "session.toml").read_text())
+    assert manifest["schema_version"] == 1
+    calib = manifest["calibration"]
+    for key in ("video", "frame_times", "tracker"):
+        assert (tiny / calib[key]).is_file()
+    assert calib["board"] == "9x6" and calib["square_mm"] == 2.5 and calib["tool"] == "Endoscope"
+    split = manifest["split"]
+    specimens = [s for part in ("train", "val", "test") for s in split[part]]
+    assert len(specimens) == len(set(specimens)) == 3  # split by specimen, each specimen in one split
+    assert all(split[part] for part in ("train", "val", "test"))
+    assert len(manifest["sequence"]) == 3
+    for seq in manifest["sequence"]:
+        assert seq["specimen"] in specimens and seq["side"] in ("left", "right")
+        assert seq["phase"] in ("pre", "intra", "post")
+        for key in ("video", "frame_times", "tracker"):
+            assert (tiny / seq[key]).is_file(), seq[key]
+        assert seq["video"] == f"sequences/{seq['specimen']}/{seq['id']}.mp4"
+    assert not [p for p in tiny.parent.iterdir() if p.name.startswith(".")]  # no temporary folder left
+
+
+def test_truth_replays_through_reader_interpolation_and_hand_eye(tiny):
+    truth = load_truth(tiny)
+    assert abs(truth["time_offset_s"]) <= 0.2
+    assert 150 <= np.linalg.norm(truth["T_marker_camera"][:3, 3]) <= 310
+    manifest = tomllib.loads((tiny / "session.toml").read_text())
+    recordings = [(seq["tracker"], seq["frame_times"], truth["sequences"][seq["id"]]) for seq in manifest["sequence"]]
+    recordings.append((manifest["calibration"]["tracker"], manifest["calibration"]["frame_times"],
+                       truth["calibration"]))
+    for tracker, frame_times, part in recordings:
+        stream = read_tracker(tiny / tracker, tool="Endoscope")["Endoscope"]
+        assert stream.times[0] > 1e9  # epoch seconds like a real NDI export
+        _, times = read_frame_times(tiny / frame_times)
+        np.testing.assert_array_equal(times, part["frame_times_s"])
+        T_tracker_marker, valid = interpolate_poses(stream, times + truth["time_offset_s"])
+        np.testing.assert_array_equal(valid, part["tracked"])
+        assert valid.mean() > 0.4
+        T_tracker_camera = T_tracker_marker[valid] @ truth["T_marker_camera"]
+        expected = part["T_tracker_camera"][valid]
+        assert np.abs(T_tracker_camera[:, :3, 3] - expected[:, :3, 3]).max() < 0.01
+        assert np.rad2deg(geometry.geodesic_angle(T_tracker_camera, expected)).max() < 0.001
+
+
+def test_videos_match_truth(tiny):
+    truth = load_truth(tiny)
+    camera = truth["camera"]
+    for seq_id, part in truth["sequences"].items():
+        reader = VideoReader(tiny / "sequences" / part["specimen"] / f"{seq_id}.mp4",
+                             tiny / "sequences" / part["specimen"] / f"{seq_id}.frames.csv")
+        assert reader.size == (camera.width, camera.height)
+        frames = [frame for _, _, frame in reader]
+        assert len(frames) == len(part["frame_times_s"]) == 60
+        outside = ~camera.fov.mask(camera.width, camera.height)
+        assert max(float(f[outside].mean()) for f in frames) < 3.0  # black outside the circular FOV
+        assert np.all((part["rich_fraction"] >= 0) & (part["rich_fraction"] <= 1))
+        # Capture-clock frame times at 30 fps, and the motion is not a still image.
+        assert np.diff(part["frame_times_s"]) == pytest.approx(1 / 30, abs=1e-6)
+        steps = geometry.steps_from_poses(part["T_tracker_camera"])
+        assert np.linalg.norm(steps[:, :3, 3], axis=1).sum() > 1.0
+
+
+def test_refuses_bad_input_and_leaves_nothing(tmp_path, tiny):
+    with pytest.raises(EndoError, match="unknown preset 'huge'"):
+        simulate_session(tmp_path / "a", preset="huge")
+    with pytest.raises(EndoError, match="seed"):
+        simulate_session(tmp_path / "a", preset="tiny", seed=-1)
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "mine.txt").write_text("keep")
+    with pytest.raises(EndoError, match="not empty; pass --force"):
+        simulate_session(occupied, preset="tiny")
+    assert [p.name for p in occupied.iterdir()] == ["mine.txt"]
+    as_file = tmp_path / "file"
+    as_file.write_text("x")
+    with pytest.raises(EndoError, match="not a folder"):
+        simulate_session(as_file, preset="tiny")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "occupied"]
+
+
+def test_crash_midway_leaves_no_partial_session(tmp_path, monkeypatch):
+    def boom(out_dir, *args, **kwargs):
+        Path(out_dir).mkdir(parents=True)
+        (Path(out_dir) / "calib.mp4").write_bytes(b"half a video")
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(sim_session, "simulate_calibration", boom)
+    out = tmp_path / "session"
+    with pytest.raises(RuntimeError, match="disk full"):
+        simulate_session(out, preset="tiny")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_errors_are_one_line():
+    from cli.main import app
+
+    result = CliRunner().invoke(app, ["simulate", "--out", "/tmp/unused-endo-sim", "--preset", "huge"])
+    assert result.exit_code == 2
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "unknown preset 'huge'" in lines[0]
