@@ -71,16 +71,18 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 
 
 def corrupt_pairs(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, T_tracker_boardmarker: np.ndarray,
-                  fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Append ``fraction`` x N corrupted pairs: a real pair whose board pose is perturbed by 10-30 deg / 20-60 mm."""
+                  fraction: float, seed: int = 0, angle_deg: tuple[float, float] = (10, 30),
+                  shift_mm: tuple[float, float] = (20, 60)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Append ``fraction`` x N corrupted pairs: a real pair whose board pose is perturbed by ``angle_deg`` (range)
+    about a random axis and ``shift_mm`` (range) in a random direction."""
     rng = np.random.default_rng(seed)
     n_bad = max(1, int(round(fraction * T_tracker_marker.shape[0])))
     pick = rng.choice(T_tracker_marker.shape[0], n_bad, replace=False)
     axis = rng.normal(size=(n_bad, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    angle = np.radians(rng.uniform(10, 30, n_bad))
+    angle = np.radians(rng.uniform(*angle_deg, n_bad))
     shift = rng.normal(size=(n_bad, 3))
-    shift *= rng.uniform(20, 60, (n_bad, 1)) / np.linalg.norm(shift, axis=1, keepdims=True)
+    shift *= rng.uniform(*shift_mm, (n_bad, 1)) / np.linalg.norm(shift, axis=1, keepdims=True)
     bad = geometry.from_rt(geometry.rotvec_to_matrix(axis * angle[:, None]), shift) @ T_camera_board[pick]
     return (np.concatenate([T_tracker_marker, T_tracker_marker[pick]]), np.concatenate([T_camera_board, bad]),
             np.concatenate([T_tracker_boardmarker, T_tracker_boardmarker[pick]]))
@@ -175,13 +177,14 @@ def main() -> None:
     print(f"Viking (CLI, method {viking.method}): {rot:.3f} deg, {trans:.3f} mm from the peer's saved hand-eye")
 
     clean = solve_handeye(D, E, T_tracker_boardmarker=M)
-    shifts = []
-    for seed in range(5):
-        bad = solve_handeye(*corrupt_pairs(D, E, M, 0.1, seed)[:2], T_tracker_boardmarker=corrupt_pairs(
-            D, E, M, 0.1, seed)[2])
-        shifts.append(pose_error(bad.T_marker_camera, clean.T_marker_camera))
-    print("Viking + 10% corrupted pairs, 5 seeds: worst shift "
-          f"{max(s[0] for s in shifts):.3f} deg, {max(s[1] for s in shifts):.3f} mm")
+    for angle_deg, shift_mm in (((10, 30), (20, 60)), ((2, 5), (2, 5)), ((0.5, 1), (0.5, 1))):
+        shifts = []
+        for seed in range(10):
+            D2, E2, M2 = corrupt_pairs(D, E, M, 0.1, seed, angle_deg, shift_mm)
+            bad = solve_handeye(D2, E2, T_tracker_boardmarker=M2)
+            shifts.append(pose_error(bad.T_marker_camera, clean.T_marker_camera))
+        print(f"Viking + 10% pairs corrupted by {angle_deg} deg / {shift_mm} mm, 10 seeds: worst shift "
+              f"{max(s[0] for s in shifts):.3f} deg, {max(s[1] for s in shifts):.3f} mm")
 
     T1, T2 = camodocal_poses()
     cam = solve_handeye(T1, T2)

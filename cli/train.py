@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import typer
@@ -45,19 +46,24 @@ def register(app: typer.Typer) -> None:
             console.print(f"training with {n} DDP processes ({'nccl' if dev.type == 'cuda' else 'gloo'})")
             result = train_ddp(n, dataset, out, cfg, dev.type, resume, force)
         else:
-            quiet = distributed.under_torchrun() and int(__import__("os").environ.get("RANK", "0")) != 0
-            with progress() as bar:
-                task = bar.add_task("epoch 1", total=None, visible=not quiet)
-                val = {"text": ""}
+            quiet = distributed.under_torchrun() and os.environ.get("RANK", "0") != "0"
+            bar = progress()
+            task = bar.add_task("epoch 1", total=None)
+            val = {"text": ""}
 
-                def on_step(epoch: int, step: int, steps: int, loss: float) -> None:
-                    bar.update(task, total=steps, completed=step + 1,
-                               description=f"epoch {epoch + 1}/{cfg.train.epochs} loss {loss:.4f}{val['text']}")
+            def on_step(epoch: int, step: int, steps: int, loss: float) -> None:
+                if not bar.live.is_started:  # started on the first step, so a setup error stays one line
+                    bar.start()
+                bar.update(task, total=steps, completed=step + 1,
+                           description=f"epoch {epoch + 1}/{cfg.train.epochs} loss {loss:.4f}{val['text']}")
 
-                def on_epoch(row: dict[str, float]) -> None:
-                    val["text"] = f" | val RPE {row['val_trans_mm']:.2f} mm {row['val_rot_deg']:.2f} deg"
+            def on_epoch(row: dict[str, float]) -> None:
+                val["text"] = f" | val RPE {row['val_trans_mm']:.2f} mm {row['val_rot_deg']:.2f} deg"
 
+            try:
                 result = train(dataset, out, cfg, dev.type, resume, force, Callbacks(on_step, on_epoch))
+            finally:
+                bar.stop()
             if quiet:
                 return
         rows = [("epochs", result.epochs), ("parameters", result.parameters),

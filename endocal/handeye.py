@@ -240,6 +240,27 @@ def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float,
     return best_err <= max(5.0 * 1.4826 * best_med, np.radians(0.2))
 
 
+def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: float,
+               flagged: list[dict[str, Any]]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """Run each named method: ``{name: (X, Z, consistency score)}``; failures are appended to ``flagged``."""
+    solutions: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+    for name in names:
+        try:
+            X, Z = solve_method(name, G, C)
+        except Exception as err:  # noqa: BLE001 - OpenCV raises cv2.error on data a method cannot handle
+            if not any(f.get("method") == name for f in flagged):
+                flagged.append({"method": name, "reason": f"solver failed: {err}"})
+            continue
+        if not (np.all(np.isfinite(X)) and geometry.is_rigid(X, 1e-6)):
+            flagged.append({"method": name, "reason": "solver returned a non-rigid result"})
+            continue
+        rot, trans = pose_residuals(G, C, X, Z)
+        solutions[name] = (X, Z, _score(rot, trans, depth))
+    if not solutions:
+        raise EndoError(f"every hand-eye method failed on these poses; {MOTION_ADVICE}")
+    return solutions
+
+
 def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, method: str = "auto",
                   T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True,
                   seed: int = 0) -> HandEyeResult:
@@ -248,7 +269,8 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     ``method="auto"`` runs every OpenCV method and keeps the one with the smallest board-pose consistency residual
     (rotation plus translation over scene depth, RMS over the inliers), flagging methods that disagree with it.
     Before solving: near-duplicate pairs are dropped, motion is checked (EndoError with advice when degenerate), and
-    with ``robust`` outliers are flagged by the screw-angle invariant and by a LMedS consensus of minimal solves.
+    with ``robust`` outliers are flagged by the screw-angle invariant, by a LMedS consensus of minimal solves and, after
+    the solve, by a 3-robust-sigma test on each pair's residual (then everything is solved again without them).
     With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
     ``T_boardmarker_board``.
     """
@@ -299,22 +321,22 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     inliers = np.flatnonzero(keep)
     if inliers.size < 3:
         raise EndoError(f"only {inliers.size} consistent pose pairs remain; {MOTION_ADVICE}")
-    G, C = T_base_marker[inliers], T_camera_board[inliers]
-    solutions: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
-    for name in (METHODS if method == "auto" else (method,)):
-        try:
-            X, Z = solve_method(name, G, C)
-        except Exception as err:  # noqa: BLE001 - OpenCV raises cv2.error on data a method cannot handle
-            flagged.append({"method": name, "reason": f"solver failed: {err}"})
-            continue
-        if not (np.all(np.isfinite(X)) and geometry.is_rigid(X, 1e-6)):
-            flagged.append({"method": name, "reason": "solver returned a non-rigid result"})
-            continue
-        rot, trans = pose_residuals(G, C, X, Z)
-        solutions[name] = (X, Z, _score(rot, trans, depth))
-    if not solutions:
-        raise EndoError(f"every hand-eye method failed on these poses; {MOTION_ADVICE}")
+    names = METHODS if method == "auto" else (method,)
+    solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
     chosen = min(solutions, key=lambda k: solutions[k][2])
+    if robust and inliers.size >= 6:
+        # Residual test of the chosen solution: a pair more than 3 robust sigmas off is dropped and all re-solved.
+        rot, trans = pose_residuals(T_base_marker[inliers], T_camera_board[inliers], *solutions[chosen][:2])
+        error = np.sqrt(rot**2 + (trans / depth) ** 2)
+        limit = max(3.0 * 1.4826 * float(np.median(error)), np.radians(0.2))
+        if np.any(error > limit) and np.count_nonzero(error <= limit) >= 3:
+            for k in np.flatnonzero(error > limit):
+                flagged.append({"index": int(inliers[k]), "reason": f"residual {np.degrees(error[k]):.2f} deg-equiv "
+                                f"> {np.degrees(limit):.2f} (3 robust sigmas) after the {chosen} solve"})
+            inliers = inliers[error <= limit]
+            solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
+            chosen = min(solutions, key=lambda k: solutions[k][2])
+    G, C = T_base_marker[inliers], T_camera_board[inliers]
     X, Z, _ = solutions[chosen]
     methods: dict[str, dict[str, Any]] = {}
     for name, (X_m, Z_m, score) in solutions.items():

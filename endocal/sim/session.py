@@ -249,8 +249,8 @@ def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] |
 
 def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
                    preview: bool, workers: int) -> None:
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
 
     seeds = np.random.SeedSequence(seed)
     session_seed, calib_seed, texture_seed, *specimen_seeds = seeds.spawn(3 + config.specimens)
@@ -288,8 +288,11 @@ def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress:
                                     progress=lambda _stage, k, _n: report("calibration", k))
 
     if workers > 1:
-        # Specimens render in worker processes while this one renders the calibration video.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        # Specimens render in worker processes while this one renders the calibration video. Fork (where there is
+        # one) starts workers instantly and works from any __main__ (a notebook, stdin); the pool starts before
+        # this process runs any OpenCV work.
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
             futures = [pool.submit(_simulate_specimen, job) for job in jobs]
             calib = calibrate()
             per_specimen = []
