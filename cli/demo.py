@@ -155,13 +155,14 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
     rows.append(("dataset", "coverage (%)", f"{100 * covered / frames:.1f}", f"{100 * tracked / frames:.1f}",
                  f"{100 * (covered - tracked) / frames:+.1f} pts"))
 
-    results = report / "results.json"
-    if results.exists():
-        methods = {m["method"]: m for m in json.loads(results.read_text()).get("table1", [])}
-        policy = next((m for name, m in methods.items() if name.startswith("policy")), None)
-        mean_motion = methods.get("mean-motion")
-        if policy is not None and mean_motion is not None:
-            ratio = policy["trans_mm_mean"] / mean_motion["trans_mm_mean"]
-            rows.append(("policy", "test RPE w=8 translation (mm)", f"{policy['trans_mm_mean']:.3f}",
-                         f"mean-motion {mean_motion['trans_mm_mean']:.3f}", f"ratio {ratio:.2f}"))
+    doc = json.loads((report / "report.json").read_text())
+    methods = {m["id"]: m for m in doc["methods"]}
+    policy = next((m for key, m in methods.items() if key.startswith("policy-")), None)
+    mean_motion = methods["mean-motion"]
+    for m in [policy] if policy is not None else []:
+        ratio = m["trans_mm"]["mean"] / mean_motion["trans_mm"]["mean"]
+        rows.append(("policy", f"test RPE w={doc['w']} translation (mm)", f"{m['trans_mm']['mean']:.3f}",
+                     f"mean-motion {mean_motion['trans_mm']['mean']:.3f}", f"ratio {ratio:.2f}"))
+        rows.append(("policy", f"test RPE w={doc['w']} rotation (deg)", f"{m['rot_deg']['mean']:.3f}",
+                     f"mean-motion {mean_motion['rot_deg']['mean']:.3f}", "-"))
     return rows

@@ -240,6 +240,12 @@ def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float,
     return best_err <= max(5.0 * 1.4826 * best_med, np.radians(0.2))
 
 
+def _orthonormalised(T: np.ndarray) -> np.ndarray:
+    """Transforms with each rotation block replaced by its nearest rotation (polar decomposition via SVD)."""
+    U, _, Vt = np.linalg.svd(T[:, :3, :3])
+    return geometry.from_rt(U @ Vt, T[:, :3, 3])
+
+
 def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: float,
                flagged: list[dict[str, Any]]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
     """Run each named method: ``{name: (X, Z, consistency score)}``; failures are appended to ``flagged``."""
@@ -270,7 +276,7 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     (rotation plus translation over scene depth, RMS over the inliers), flagging methods that disagree with it.
     Before solving: near-duplicate pairs are dropped, motion is checked (EndoError with advice when degenerate), and
     with ``robust`` outliers are flagged by the screw-angle invariant, by a LMedS consensus of minimal solves and, after
-    the solve, by a 3-robust-sigma test on each pair's residual (then everything is solved again without them).
+    the solve, by a 2.5-robust-sigma test on each pair's residual (then everything is solved again without them).
     With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
     ``T_boardmarker_board``.
     """
@@ -288,8 +294,10 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
                             "marker poses; give one per pair")
         T_base_marker = geometry.relative(T_tracker_boardmarker, T_tracker_marker)
     for name, T in (("marker", T_base_marker), ("board", T_camera_board)):
-        if not np.all(np.isfinite(T)) or not geometry.is_rigid(T, 1e-4):
+        if not np.all(np.isfinite(T)) or not geometry.is_rigid(T, 2e-3):
             raise EndoError(f"the {name} poses are not all finite rigid transforms; check the input files")
+    # Files round their matrices: project every rotation block back onto SO(3) before solving.
+    T_base_marker, T_camera_board = _orthonormalised(T_base_marker), _orthonormalised(T_camera_board)
     if method != "auto" and method not in METHODS:
         raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
     n = T_base_marker.shape[0]
@@ -325,14 +333,14 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
     chosen = min(solutions, key=lambda k: solutions[k][2])
     if robust and inliers.size >= 6:
-        # Residual test of the chosen solution: a pair more than 3 robust sigmas off is dropped and all re-solved.
+        # Residual test of the chosen solution: a pair more than 2.5 robust sigmas off is dropped and all re-solved.
         rot, trans = pose_residuals(T_base_marker[inliers], T_camera_board[inliers], *solutions[chosen][:2])
         error = np.sqrt(rot**2 + (trans / depth) ** 2)
-        limit = max(3.0 * 1.4826 * float(np.median(error)), np.radians(0.2))
+        limit = max(2.5 * 1.4826 * float(np.median(error)), np.radians(0.2))
         if np.any(error > limit) and np.count_nonzero(error <= limit) >= 3:
             for k in np.flatnonzero(error > limit):
                 flagged.append({"index": int(inliers[k]), "reason": f"residual {np.degrees(error[k]):.2f} deg-equiv "
-                                f"> {np.degrees(limit):.2f} (3 robust sigmas) after the {chosen} solve"})
+                                f"> {np.degrees(limit):.2f} (2.5 robust sigmas) after the {chosen} solve"})
             inliers = inliers[error <= limit]
             solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
             chosen = min(solutions, key=lambda k: solutions[k][2])

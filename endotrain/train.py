@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +36,8 @@ from endotrain.policy import Policy
 
 METRICS_COLUMNS = ("epoch", "train_loss", "val_trans_mm", "val_rot_deg", "mean_motion_trans_mm", "mean_motion_rot_deg",
                    "samples_per_s", "epoch_s")
+
+RUN_FILES = ("config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt")
 
 
 @dataclass
@@ -126,7 +127,10 @@ def _prepare_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
     if run_dir.exists() and any(run_dir.iterdir()):
         if not force:
             raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
-        shutil.rmtree(run_dir)
+        # Only what a run writes is removed: --force on a wrong directory must not delete a user's files.
+        for path in run_dir.iterdir():
+            if path.name in RUN_FILES or path.name.startswith("events.out.tfevents."):
+                path.unlink()
     run_dir.mkdir(parents=True, exist_ok=True)
 
 

@@ -58,16 +58,21 @@ def _render(texture: np.ndarray, T_anchor_camera: np.ndarray, offset: np.ndarray
 
 
 def make_dataset(root: str | Path, frames: dict[str, int] | None = None, horizon: int = 8, size: int = 64,
-                 seed: int = 0, gap: bool = True) -> Path:
+                 seed: int = 0, gap: bool = True, sequences: dict[str, int] | None = None) -> Path:
     """Write shards and manifest.json under ``root``; splits by specimen; stats over train windows only.
 
-    ``frames`` maps split -> frames per sequence (two train sequences on two specimens, one val, one test).
+    ``frames`` maps split -> frames per sequence, ``sequences`` split -> number of sequences (default 2 train, 1 val,
+    1 test), each on its own specimen with its own texture.
     """
     root = Path(root)
     frames = frames or {"train": 200, "val": 120, "test": 120}
+    counts = sequences or {"train": 2, "val": 1, "test": 1}
     rng = np.random.default_rng(seed)
-    layout = [("S01", "S01_L_pre", "train"), ("S02", "S02_R_pre", "train"), ("S03", "S03_L_pre", "val"),
-              ("S04", "S04_L_pre", "test")]
+    layout = []
+    for split in ("train", "val", "test"):
+        for _ in range(counts[split]):
+            specimen = f"S{len(layout) + 1:02d}"
+            layout.append((specimen, f"{specimen}_L_pre", split))
     shards, splits = [], {"train": [], "val": [], "test": []}
     train_states, train_actions = [], []
     for specimen, sequence, split in layout:

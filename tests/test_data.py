@@ -16,6 +16,15 @@ from endocal.geometry import geodesic_angle, invert, matrix_to_pose6d, pose6d_to
 from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("ds"), frames={"train": 60, "val": 40, "test": 30})

@@ -69,10 +69,11 @@ def test_viking_cli_matches_the_peers_saved_handeye(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_viking_with_ten_percent_corrupted_pairs_barely_moves(seed: int) -> None:
+@pytest.mark.parametrize("severity", [((10, 30), (20, 60)), ((2, 5), (2, 5))], ids=["gross", "2-5deg"])
+def test_viking_with_ten_percent_corrupted_pairs_barely_moves(seed: int, severity: tuple) -> None:
     D, E, M, _ = bench.viking_poses()
     clean = solve_handeye(D, E, T_tracker_boardmarker=M)
-    D2, E2, M2 = bench.corrupt_pairs(D, E, M, 0.1, seed)
+    D2, E2, M2 = bench.corrupt_pairs(D, E, M, 0.1, seed, *severity)
     noisy = solve_handeye(D2, E2, T_tracker_boardmarker=M2)
     rot, trans = bench.pose_error(noisy.T_marker_camera, clean.T_marker_camera)
     assert rot < 0.2 and trans < 1.0

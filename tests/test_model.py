@@ -9,6 +9,15 @@ from endotrain.config import preset
 from endotrain.model import MotionPolicyNet, count_parameters
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _inputs(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     g = torch.Generator().manual_seed(seed)
     images = torch.rand(2, batch, 3, size, size, generator=g) * 2 - 1

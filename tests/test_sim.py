@@ -155,3 +155,20 @@ def test_calibration_rejects_bad_parameters(tmp_path):
     with pytest.raises(EndoError, match="rigid"):
         simulate_calibration(tmp_path, camera, bad, 0.0, BoardSpec(9, 6, 2.5))
     assert not any(tmp_path.iterdir())
+
+
+def test_calibration_is_deterministic_per_seed(tmp_path):
+    from endocal.video import VideoReader
+
+    camera = make_camera("pinhole", 96)
+    board = BoardSpec(9, 6, 2.5)
+    T_marker_camera = random_hand_eye(np.random.default_rng(0))
+    runs = [simulate_calibration(tmp_path / name, camera, T_marker_camera, 0.05, board, seed=seed, duration_s=1.5)
+            for name, seed in (("a", 7), ("b", 7), ("c", 8))]
+    np.testing.assert_allclose(runs[0]["T_tracker_camera"], runs[1]["T_tracker_camera"], atol=1e-9)
+    np.testing.assert_array_equal(runs[0]["frame_times_s"], runs[1]["frame_times_s"])
+    assert np.abs(runs[0]["T_tracker_camera"][:, :3, 3] - runs[2]["T_tracker_camera"][:, :3, 3]).max() > 1.0
+    frames_a = [f for _, _, f in VideoReader(tmp_path / "a" / "calib.mp4")]
+    frames_b = [f for _, _, f in VideoReader(tmp_path / "b" / "calib.mp4")]
+    assert max(np.abs(a.astype(int) - b).mean() for a, b in zip(frames_a, frames_b, strict=True)) < 0.5
+    assert (tmp_path / "a" / "tracker.csv").read_text() == (tmp_path / "b" / "tracker.csv").read_text()

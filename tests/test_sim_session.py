@@ -126,3 +126,16 @@ def test_cli_errors_are_one_line():
     assert result.exit_code == 2
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "unknown preset 'huge'" in lines[0]
+
+
+@pytest.mark.slow
+def test_parallel_workers_give_the_same_session(tiny, tmp_path):
+    out = tmp_path / "parallel"
+    simulate_session(out, preset="tiny", seed=3, noise=False, workers=2)
+    serial, parallel = load_truth(tiny), load_truth(out)
+    for seq_id, part in serial["sequences"].items():
+        np.testing.assert_allclose(parallel["sequences"][seq_id]["T_tracker_camera"], part["T_tracker_camera"],
+                                   atol=1e-9)
+        video = f"sequences/{part['specimen']}/{seq_id}.mp4"
+        for (_, _, a), (_, _, b) in zip(VideoReader(tiny / video), VideoReader(out / video), strict=True):
+            assert np.abs(a.astype(int) - b).mean() < 0.5

@@ -16,7 +16,16 @@ from typer.testing import CliRunner
 from endotrain.config import Config, ModelConfig, TrainConfig, preset
 from endotrain.data import WindowDataset
 from endotrain.policy import Policy
-from endotrain.train import train, train_ddp, validation_rpe
+from endotrain.train import mean_motion_rpe, train, train_ddp, validation_rpe
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def micro(epochs: int = 1, batch: int = 8) -> Config:
@@ -123,15 +132,17 @@ def test_cli_errors_are_one_line(dataset_dir, tmp_path):
 @pytest.mark.slow
 def test_tiny_preset_learns_from_images_and_state(tmp_path):
     """Tiny on the synthetic session: under 0.8x the mean-motion error, and worse with shuffled states."""
-    root = make_dataset(tmp_path / "ds", frames={"train": 400, "val": 200, "test": 60})
+    root = make_dataset(tmp_path / "ds", frames={"train": 100, "val": 100, "test": 30},
+                        sequences={"train": 8, "val": 2, "test": 1})
     cfg = preset("tiny")
     result = train(root, tmp_path / "run", cfg, device="cpu")
     policy = Policy.load(tmp_path / "run" / "best.pt")
     val = WindowDataset(root, "val", 8, cfg.model.image_size, cache=True)
     trans, _ = validation_rpe(policy, val, 10, 0)
+    mean_motion, _ = mean_motion_rpe(val, policy.normaliser, 8)
     perm = np.random.default_rng(0).permutation(len(val))
     shuffled, _ = validation_rpe(policy, val, 10, 0, state_permutation=perm)
-    print(f"tiny: val {trans:.3f} mm, mean-motion {result.mean_motion_trans_mm:.3f} mm, shuffled state "
-          f"{shuffled:.3f} mm, {result.samples_per_s:.1f} samples/s")
-    assert trans < 0.8 * result.mean_motion_trans_mm
+    print(f"tiny: val {trans:.3f} mm, mean-motion {mean_motion:.3f} mm, shuffled state "
+          f"{shuffled:.3f} mm, {result.samples_per_s:.1f} samples/s, {result.epochs} epochs")
+    assert trans < 0.8 * mean_motion
     assert trans < shuffled

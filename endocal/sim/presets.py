@@ -67,7 +67,7 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", 192, "pinhole", 3, (("left", "pre"),), (60, 60), (1, 1, 1), 6.0, 45.0,
                    dropout_interval_s=6.0, workers=1),
-    "demo": Preset("demo", 256, "pinhole", 6, (("left", "pre"), ("right", "post")), (170, 230), (4, 1, 1), 24.0,
+    "demo": Preset("demo", 256, "pinhole", 6, (("left", "pre"), ("right", "post")), (150, 210), (4, 1, 1), 24.0,
                    65.0),
     "bench": Preset("bench", 320, "fisheye", 10, (("left", "pre"), ("right", "pre"), ("left", "post")),
                     (250, 350), (6, 2, 2), 30.0, 75.0),
