@@ -1,8 +1,7 @@
-"""``endo``: camera pose recovery in tracked endoscopy.
+"""endo: camera pose recovery in tracked endoscopy.
 
-Stage one calibrates the endoscope and builds a synchronised, anchored dataset; stage two trains and evaluates a
-diffusion policy that predicts short-horizon camera motion. Commands import their heavy libraries when they run,
-so this help is instant.
+Stage one calibrates the endoscope and builds a synchronised, anchored dataset; stage two trains and evaluates
+a diffusion policy that predicts short-horizon camera motion. Try `endo demo` first.
 """
 
 from __future__ import annotations
@@ -13,7 +12,7 @@ import typer
 
 app = typer.Typer(
     name="endo",
-    help=__doc__,
+    help=" ".join(__doc__.split()),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,

@@ -107,6 +107,8 @@ def make_dataset(root: str | Path, frames: dict[str, int] | None = None, horizon
             train_actions.append(steps[t0[:, None] + np.arange(1, horizon + 1)].reshape(-1, 6))
 
     def stats(x: np.ndarray) -> dict:
+        if len(x) == 0:  # no train window at all: what a builder writes for an unusable split
+            return {"min": [0.0] * 6, "max": [0.0] * 6, "mean": [0.0] * 6, "std": [0.0] * 6, "count": 0}
         return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
                 "std": x.std(0).tolist(), "count": len(x)}
 
