@@ -4,7 +4,7 @@ Prints, per preset: parameters; training samples/s; data-loader windows/s agains
 (the loader must deliver at least 3x); inference latency per window at 10 and 100 DDIM steps (batch 1); batched
 inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160 (tests/_synthetic.py).
 
-    python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu]
+    python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu] [--threads N]
 """
 
 from __future__ import annotations
@@ -106,7 +106,10 @@ def main() -> None:
     parser.add_argument("--tiny-steps", type=int, default=10)
     parser.add_argument("--paper-steps", type=int, default=1)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -50,7 +50,8 @@ def _endo(args: list[str]) -> None:
     from cli.main import app
     from endocal.errors import EndoError
 
-    console.rule(f"[bold cyan]$ endo {shlex.join(args)}", align="left")
+    console.rule()
+    console.print(f"[bold cyan]$ endo {shlex.join(args)}", soft_wrap=True)
     try:
         code = get_command(app).main(args, prog_name="endo", standalone_mode=False)
     except SystemExit as err:

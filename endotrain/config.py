@@ -115,7 +115,7 @@ def preset(name: str) -> Config:
             preset="tiny",
             model=ModelConfig(image_size=48, stem_widths=(16, 32), joint_width=128, visual_dim=128,
                               state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32),
-            train=TrainConfig(epochs=12, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
+            train=TrainConfig(epochs=6, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
                               cache_images=True, val_max_windows=256),
         )
     raise EndoError(f"unknown preset {name!r}; use paper or tiny")

@@ -2,7 +2,7 @@
 
 Each camera looks straight down at a periodic random texture (orthographic view); its in-plane translation and roll
 move the image exactly as the pose does, so the image pair reveals the in-plane motion. The motion along the optical
-axis is invisible in the images but is a function of the state (``dz = 0.5 tanh(x / 3)`` mm per frame, x the
+axis is invisible in the images but is a function of the state (``dz = 0.5 tanh(x / 5)`` mm per frame, x the
 anchored lateral position), so a policy needs both inputs to predict the full step actions.
 """
 
@@ -38,9 +38,9 @@ def _trajectory(rng: np.random.Generator, n: int) -> np.ndarray:
     roll_rate = 0.0
     for _ in range(n - 1):
         x = T[-1][0, 3]
-        v = 0.97 * v + rng.normal(0, 0.12, 2) - 0.005 * np.array([x, T[-1][1, 3]])
+        v = 0.85 * v + rng.normal(0, 0.25, 2) - 0.01 * np.array([x, T[-1][1, 3]])
         roll_rate = 0.9 * roll_rate + rng.normal(0, 0.004)
-        dz = 0.5 * np.tanh(x / 3.0)
+        dz = 0.5 * np.tanh(x / 5.0)
         step = from_rt(rotvec_to_matrix(np.array([0.0, 0.0, roll_rate])), np.array([v[0], v[1], dz]))
         T.append(T[-1] @ step)
     return np.stack(T)

@@ -131,10 +131,15 @@ def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, kn
         i += 1
     s_grid = np.linspace(s_lo, s_hi + 10.0, 400)
     narrowest = float(np.min(tube.radius_at(s_grid)))
-    look = np.clip(rng.normal(0, 0.25, (n, 2)), -0.55, 0.55)
-    look[quick] = np.clip(look[quick] * 2.5, -0.8, 0.8)
-    roll = np.cumsum(rng.normal(0, 0.18, n)) + rng.uniform(0, 2 * np.pi)
-    roll[quick] += rng.normal(0, 0.5, int(quick.sum()))
+    # Gaze and roll drift slowly (mean-reverting random walks): a handheld scope turns at roughly 5-20 deg/s,
+    # so a w=8 window at 30 fps rotates a few degrees, with the quick moves well above that.
+    look = np.zeros((n, 2))
+    for j in range(1, n):
+        look[j] = 0.8 * look[j - 1] + rng.normal(0, 0.06, 2)
+    look[quick] += rng.normal(0, 0.15, (int(quick.sum()), 2))
+    look = np.clip(look, -0.45, 0.45)
+    roll = np.cumsum(rng.normal(0, 0.05, n)) + rng.uniform(0, 2 * np.pi)
+    roll[quick] += rng.normal(0, 0.15, int(quick.sum()))
     for scale in (0.45, 0.3, 0.15, 0.0):
         lateral = rng.uniform(-1, 1, (n, 2)) * scale * narrowest
         motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),

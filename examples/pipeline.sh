@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The whole pipeline on your own recordings (edit the paths). Each step reads only the previous steps' files.
+set -euo pipefail
+S=recordings            # folder holding session.toml and the videos / tracker logs it names
+OUT=work
+mkdir -p "$OUT"
+
+# 1. Intrinsics (and the field-of-view circle) from the checkerboard video.
+endo calib intrinsics "$S/calibration/calib.mp4" --frame-times "$S/calibration/calib.frames.csv" \
+    --board 9x6 --square 2.5 --model auto --out "$OUT/camera.json"
+
+# 2. Hand-eye (marker -> camera), board pose and the tracker-video clock offset from the same recording.
+endo calib handeye "$S/calibration/calib.mp4" --frame-times "$S/calibration/calib.frames.csv" \
+    --tracker "$S/calibration/track.csv" --tool Endoscope --camera "$OUT/camera.json" \
+    --board 9x6 --square 2.5 --out "$OUT/handeye.json"
+
+# 3. The anchored, undistorted 160x160 dataset (re-running resumes; --workers parallelises sequences).
+endo build-dataset "$S/session.toml" --camera "$OUT/camera.json" --handeye "$OUT/handeye.json" \
+    --out "$OUT/dataset" --workers 2
+endo dataset validate "$OUT/dataset"
+endo dataset info "$OUT/dataset" --contact-sheet "$OUT/dataset_frames.png"
+
+# 4. Train (the paper's recipe wants a GPU; --preset tiny runs on a laptop CPU).
+endo train "$OUT/dataset" --out "$OUT/run" --preset paper --device cuda
+
+# 5. Evaluate against the sanity rows and the SfM baseline (pip install "endo[baselines]").
+endo eval "$OUT/dataset" --policy "$OUT/run/best.pt" --baseline sfm-sift --split test --out "$OUT/report"
