@@ -25,7 +25,7 @@ def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder for every artifact of the demo."),
     fast: bool = typer.Option(False, "--fast", help="A smaller session and shorter training (about 3 minutes)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated session and of training."),
-    epochs: int | None = typer.Option(None, "--epochs", help="Training epochs (default: the preset's, fewer with --fast)."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Training epochs (default: the preset's)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing demo folder."),
 ) -> None:
     """Simulate a session, calibrate, estimate hand-eye and clock offset, build the dataset, train, evaluate.
@@ -40,11 +40,15 @@ def demo(
     console.rule("[bold]endo demo: recovered vs truth")
     console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",
                                                                       "error"], summary["rows"]))
+    console.print(table("time per stage", ["command", "seconds"], summary["timings"]))
     console.print(f"artifacts in {out}/ (report: {out / 'report'}/); total {summary['seconds']:.0f} s")
 
 
-def _endo(args: list[str]) -> None:
-    """Run one ``endo`` command in this process, echoing it like a shell would; stop the demo if it fails."""
+def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:
+    """Run one ``endo`` command in this process, echoing it like a shell would; stop the demo if it fails.
+
+    Appends ``(command, seconds)`` to ``timings``.
+    """
     from typer.main import get_command
 
     from cli.main import app
@@ -52,12 +56,14 @@ def _endo(args: list[str]) -> None:
 
     console.rule()
     console.print(f"[bold cyan]$ endo {shlex.join(args)}", soft_wrap=True)
+    started = time.perf_counter()
     try:
         code = get_command(app).main(args, prog_name="endo", standalone_mode=False)
     except SystemExit as err:
         code = err.code
     if code not in (None, 0):
         raise EndoError(f"the demo stopped: `endo {shlex.join(args)}` failed (exit {code}); see the message above")
+    timings.append((" ".join(args[:2]) if args[0] == "calib" else args[0], time.perf_counter() - started))
 
 
 def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = None) -> dict[str, Any]:
@@ -65,34 +71,37 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     import tomllib
 
     started = time.perf_counter()
+    timings: list[tuple[str, float]] = []
     out.mkdir(parents=True, exist_ok=True)
     session = out / "session"
     _endo(["simulate", "--out", str(session), "--preset", "tiny" if fast else "demo", "--seed", str(seed),
-           "--preview", "--force"])
+           "--preview", "--force"], timings)
     manifest = tomllib.loads((session / "session.toml").read_text())
     calib = manifest["calibration"]
     video = str(session / calib["video"])
     times = str(session / calib["frame_times"])
     board = ["--board", str(calib["board"]), "--square", str(calib["square_mm"])]
     camera_json, handeye_json = out / "camera.json", out / "handeye.json"
-    _endo(["calib", "intrinsics", video, "--frame-times", times, *board, "--out", str(camera_json), "--force"])
+    _endo(["calib", "intrinsics", video, "--frame-times", times, *board, "--out", str(camera_json), "--force"],
+          timings)
     _endo(["calib", "handeye", video, "--frame-times", times, "--tracker", str(session / calib["tracker"]),
-           "--tool", calib["tool"], "--camera", str(camera_json), *board, "--out", str(handeye_json), "--force"])
+           "--tool", calib["tool"], "--camera", str(camera_json), *board, "--out", str(handeye_json), "--force"],
+          timings)
     dataset = out / "dataset"
     _endo(["build-dataset", str(session / "session.toml"), "--camera", str(camera_json), "--handeye",
-           str(handeye_json), "--out", str(dataset), "--force"])
+           str(handeye_json), "--out", str(dataset), "--force"], timings)
     run = out / "run"
     train_args = ["train", str(dataset), "--out", str(run), "--preset", "tiny", "--seed", str(seed), "--force"]
     if epochs is not None or fast:
         train_args += ["--epochs", str(epochs if epochs is not None else 4)]
-    _endo(train_args)
+    _endo(train_args, timings)
     eval_args = ["eval", str(dataset), "--policy", str(run / "best.pt"), "--split", "test", "--out",
                  str(out / "report"), "--force"]
     if _has_pycolmap():
         eval_args += ["--baseline", "sfm-sift"]
-    _endo(eval_args)
+    _endo(eval_args, timings)
     rows = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
-    return {"rows": rows, "seconds": time.perf_counter() - started}
+    return {"rows": rows, "timings": timings, "seconds": time.perf_counter() - started}
 
 
 def _has_pycolmap() -> bool:
@@ -120,8 +129,9 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
     rows: list[tuple[str, str, str, str, str]] = []
     for name, est, ref in (("fx (px)", cam.fx, cam_true.fx), ("fy (px)", cam.fy, cam_true.fy)):
         rows.append(("intrinsics", name, f"{est:.2f}", f"{ref:.2f}", f"{100 * (est - ref) / ref:+.3f} %"))
+    pp_err = np.hypot(cam.cx - cam_true.cx, cam.cy - cam_true.cy)
     rows.append(("intrinsics", "principal point (px)", f"({cam.cx:.1f}, {cam.cy:.1f})",
-                 f"({cam_true.cx:.1f}, {cam_true.cy:.1f})", f"{np.hypot(cam.cx - cam_true.cx, cam.cy - cam_true.cy):.2f} px"))
+                 f"({cam_true.cx:.1f}, {cam_true.cy:.1f})", f"{pp_err:.2f} px"))
 
     handeye = read_json(handeye_json, "endo.handeye", 1)
     T_est = np.asarray(handeye["T_marker_camera"], dtype=np.float64)

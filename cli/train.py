@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
         dataset: Path = typer.Argument(..., help="dataset directory (manifest.json + shards/)"),
         out: Path = typer.Option(..., "--out", help="run directory: config.json, metrics.csv, last.pt, best.pt"),
         preset: str = typer.Option("paper", "--preset", help="paper (160x160, full widths) or tiny (CPU-sized)"),
-        config: Path | None = typer.Option(None, "--config", help="TOML overrides with tables model, diffusion and train"),
+        config: Path | None = typer.Option(None, "--config", help="TOML overrides (tables model, diffusion, train)"),
         device: str = typer.Option("auto", "--device", help="auto, cuda or cpu"),
         epochs: int | None = typer.Option(None, "--epochs", help="number of epochs (default: the preset's)"),
         resume: bool = typer.Option(False, "--resume", help="continue from RUN/last.pt"),

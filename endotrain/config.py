@@ -64,6 +64,7 @@ class TrainConfig:
     num_workers: int = 2
     cache_images: bool = False  # hold every (resized) image of the split in RAM
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    cpu_threads: int = 0  # torch intra-op threads on CPU; 0 = torch's default (1 is 4x faster on a shared 2-core box)
     seed: int = 0
 
 

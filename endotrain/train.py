@@ -166,6 +166,8 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     """
     callbacks = callbacks or Callbacks()
     dev = resolve_device(device)
+    if dev.type == "cpu" and cfg.train.cpu_threads > 0:
+        torch.set_num_threads(cfg.train.cpu_threads)
     info = distributed.init(dev.type)
     if dev.type == "cuda":
         dev = torch.device("cuda", info.local_rank)

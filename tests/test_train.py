@@ -6,6 +6,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -26,6 +31,11 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+MICRO_TOML = ("[model]\nimage_size = 32\nstem_widths = [8, 16]\njoint_width = 32\nvisual_dim = 32\n"
+              "state_branch_dim = 16\ndown_dims = [16, 32]\nstep_embed_dim = 16\n"
+              "[train]\nval_max_windows = 16\nbatch_size = 8\n")
 
 
 def micro(epochs: int = 1, batch: int = 8) -> Config:
@@ -86,6 +96,28 @@ def test_resume_after_kill_continues_exactly(dataset_dir, tmp_path):
     assert [r["epoch"] for r in resumed.history] == [1, 2]
 
 
+def test_sigkilled_cli_run_resumes_from_its_last_checkpoint(dataset_dir, tmp_path):
+    (tmp_path / "micro.toml").write_text(MICRO_TOML)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cli.main", "train", str(dataset_dir), "--out", str(run), "--preset", "tiny",
+           "--config", str(tmp_path / "micro.toml"), "--device", "cpu"]
+    proc = subprocess.Popen([*cmd, "--epochs", "50"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 120
+    while not (run / "last.pt").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = torch.load(run / "last.pt", weights_only=True)["epoch"]  # atomic: a complete file or none
+    assert 1 <= done < 50
+    resumed = subprocess.run([*cmd, "--epochs", str(done + 2), "--resume"], capture_output=True, text=True,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert resumed.returncode == 0, resumed.stderr
+    with open(run / "metrics.csv") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == list(range(1, done + 3))
+    reference = train(dataset_dir, tmp_path / "ref", micro(epochs=done + 2), device="cpu")
+    assert _losses(run) == pytest.approx(reference.step_losses, rel=1e-4, abs=1e-5)
+
 def test_ddp_two_gloo_processes_follow_the_single_process_curve(dataset_dir, tmp_path):
     single = train(dataset_dir, tmp_path / "one", micro(), device="cpu")
     double = train_ddp(2, dataset_dir, tmp_path / "two", micro(), device="cpu")
@@ -101,9 +133,7 @@ def _cli(*args: str):
 
 
 def test_cli_errors_are_one_line(dataset_dir, tmp_path):
-    (tmp_path / "over.toml").write_text("[model]\nimage_size = 32\nstem_widths = [8, 16]\njoint_width = 32\n"
-                                        "visual_dim = 32\nstate_branch_dim = 16\ndown_dims = [16, 32]\n"
-                                        "step_embed_dim = 16\n[train]\nval_max_windows = 8\n")
+    (tmp_path / "over.toml").write_text(MICRO_TOML)
     ok = _cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--config",
               str(tmp_path / "over.toml"), "--epochs", "1", "--device", "cpu")
     assert ok.exit_code == 0, ok.output
