@@ -183,6 +183,8 @@ class Normaliser:
         if mode not in ("minmax", "zscore"):
             raise EndoError(f"normalisation {mode!r} is unknown; use minmax or zscore")
         self.mode = mode
+        if any(stats.get(key, {}).get(s) is None for key in ("state", "action") for s in ("min", "max", "mean", "std")):
+            raise EndoError("the dataset's stats are empty (no training window); rebuild it with more valid frames")
         self.stats = {key: {s: [float(v) for v in stats[key][s]] for s in ("min", "max", "mean", "std")}
                       for key in ("state", "action")}
         for key in ("state", "action"):

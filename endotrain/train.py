@@ -183,13 +183,13 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     distributed.barrier()
 
     k = cfg.model.horizon
-    normaliser = Normaliser(manifest["stats"], cfg.train.normalisation)
     noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
                           cfg.diffusion.train_steps, cfg.train.seed)
     train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
                              cfg.train.cache_images, noise)
     val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images)
     val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
+    normaliser = Normaliser(manifest["stats"], cfg.train.normalisation)
     dataset_image_size = int(read_shard(train_ds.shard_paths[0], images=False).mask.shape[0])
 
     torch.manual_seed(cfg.train.seed)

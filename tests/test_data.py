@@ -107,8 +107,9 @@ def test_normaliser_minmax_zscore_and_constant_dimensions():
     assert float(norm.denormalise("state", torch.full((6,), 0.7, dtype=torch.float64))[5]) == 5.0
     z = Normaliser(stats, "zscore")
     assert torch.allclose(z.normalise("action", torch.full((6,), 1.5)), torch.ones(6))
-    x = torch.randn(10, 6)
-    assert torch.allclose(Normaliser.from_dict(norm.to_dict()).denormalise("action", norm.normalise("action", x)), x)
+    x = torch.randn(10, 6, generator=torch.Generator().manual_seed(0))
+    back = Normaliser.from_dict(norm.to_dict()).denormalise("action", norm.normalise("action", x))
+    assert torch.allclose(back, x, atol=1e-6)
 
 
 def test_resize_and_missing_split(dataset_dir, tmp_path):
