@@ -100,8 +100,8 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     if _has_pycolmap():
         eval_args += ["--baseline", "sfm-sift"]
     _endo(eval_args, timings)
-    rows = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
-    return {"rows": rows, "timings": timings, "seconds": time.perf_counter() - started}
+    rows, metrics = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
+    return {"rows": rows, "metrics": metrics, "timings": timings, "seconds": time.perf_counter() - started}
 
 
 def _has_pycolmap() -> bool:
@@ -111,8 +111,11 @@ def _has_pycolmap() -> bool:
 
 
 def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dataset: Path,
-                       report: Path) -> list[tuple[str, str, str, str, str]]:
-    """Rows (stage, quantity, recovered, truth, error) comparing each artifact with the simulator's truth."""
+                       report: Path) -> tuple[list[tuple[str, str, str, str, str]], dict[str, float]]:
+    """Compare each artifact with the simulator's truth.
+
+    Returns display rows (stage, quantity, recovered, truth, error) and the same errors as numbers (mm, deg, ms, %).
+    """
     import json
 
     import numpy as np
@@ -127,20 +130,27 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
     cam_true: CameraModel = truth["camera"]
     cam = CameraModel.load(camera_json)
     rows: list[tuple[str, str, str, str, str]] = []
+    metrics: dict[str, float] = {
+        "focal_error_pct": float(100 * max(abs(cam.fx / cam_true.fx - 1), abs(cam.fy / cam_true.fy - 1))),
+        "principal_point_error_px": float(np.hypot(cam.cx - cam_true.cx, cam.cy - cam_true.cy)),
+    }
     for name, est, ref in (("fx (px)", cam.fx, cam_true.fx), ("fy (px)", cam.fy, cam_true.fy)):
         rows.append(("intrinsics", name, f"{est:.2f}", f"{ref:.2f}", f"{100 * (est - ref) / ref:+.3f} %"))
-    pp_err = np.hypot(cam.cx - cam_true.cx, cam.cy - cam_true.cy)
+    pp_err = metrics["principal_point_error_px"]
     rows.append(("intrinsics", "principal point (px)", f"({cam.cx:.1f}, {cam.cy:.1f})",
                  f"({cam_true.cx:.1f}, {cam_true.cy:.1f})", f"{pp_err:.2f} px"))
 
     handeye = read_json(handeye_json, "endo.handeye", 1)
     T_est = np.asarray(handeye["T_marker_camera"], dtype=np.float64)
     E = invert(truth["T_marker_camera"]) @ T_est
+    metrics["handeye_rotation_deg"] = float(np.degrees(geodesic_angle(E)))
+    metrics["handeye_translation_mm"] = float(np.linalg.norm(E[:3, 3]))
     rows.append(("hand-eye", "T_marker_camera rotation", handeye.get("method", "?"), "-",
                  f"{np.degrees(geodesic_angle(E)):.3f} deg"))
     rows.append(("hand-eye", "T_marker_camera translation", f"{np.linalg.norm(T_est[:3, 3]):.1f} mm from marker",
                  f"{np.linalg.norm(truth['T_marker_camera'][:3, 3]):.1f} mm", f"{np.linalg.norm(E[:3, 3]):.3f} mm"))
     offset, offset_true = float(handeye["time_offset_s"]), float(truth["time_offset_s"])
+    metrics["offset_error_ms"] = 1e3 * (offset - offset_true)
     rows.append(("sync", "clock offset (ms)", f"{1e3 * offset:.2f}", f"{1e3 * offset_true:.2f}",
                  f"{1e3 * (offset - offset_true):+.2f} ms"))
 
@@ -161,6 +171,9 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
         tracked += int(seq_truth["tracked"][: len(valid)].sum())
         frames += len(valid)
     t_all, r_all = np.concatenate(trans_err), np.concatenate(rot_err)
+    metrics.update(pose_error_max_mm=float(t_all.max()), pose_error_max_deg=float(r_all.max()),
+                   pose_error_median_mm=float(np.median(t_all)), pose_error_median_deg=float(np.median(r_all)),
+                   coverage_pct=100 * covered / frames, tracked_pct=100 * tracked / frames)
     rows.append(("dataset", "anchored pose error (max)", f"{t_all.max():.3f} mm / {r_all.max():.3f} deg", "0",
                  f"median {np.median(t_all):.3f} mm / {np.median(r_all):.3f} deg"))
     rows.append(("dataset", "coverage (%)", f"{100 * covered / frames:.1f}", f"{100 * tracked / frames:.1f}",
@@ -170,10 +183,15 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
     methods = {m["id"]: m for m in doc["methods"]}
     policy = next((m for key, m in methods.items() if key.startswith("policy-")), None)
     mean_motion = methods["mean-motion"]
+    metrics["mean_motion_trans_mm"] = float(mean_motion["trans_mm"]["mean"])
+    if policy is not None:
+        metrics["policy_trans_mm"] = float(policy["trans_mm"]["mean"])
+    if "sfm-sift" in methods:
+        metrics["sfm_coverage_pct"] = float(methods["sfm-sift"]["coverage_pct"])
     for m in [policy] if policy is not None else []:
         ratio = m["trans_mm"]["mean"] / mean_motion["trans_mm"]["mean"]
         rows.append(("policy", f"test RPE w={doc['w']} translation (mm)", f"{m['trans_mm']['mean']:.3f}",
                      f"mean-motion {mean_motion['trans_mm']['mean']:.3f}", f"ratio {ratio:.2f}"))
         rows.append(("policy", f"test RPE w={doc['w']} rotation (deg)", f"{m['rot_deg']['mean']:.3f}",
                      f"mean-motion {mean_motion['rot_deg']['mean']:.3f}", "-"))
-    return rows
+    return rows, metrics
