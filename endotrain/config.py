@@ -33,6 +33,8 @@ class ModelConfig:
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128  # sinusoidal diffusion-step embedding
+    difference_image: bool = False  # tiny only: the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
+    pooled_size: int = 1  # tiny only: joint features pooled to this grid and flattened (DESIGN.md: 1, global)
 
 
 @dataclass

@@ -15,14 +15,7 @@ from endocal.errors import EndoError
 from endocal.geometry import geodesic_angle, invert, matrix_to_pose6d, pose6d_to_matrix
 from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

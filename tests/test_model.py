@@ -8,14 +8,7 @@ import torch
 from endotrain.config import preset
 from endotrain.model import MotionPolicyNet, count_parameters
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _inputs(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, ...]:

@@ -23,14 +23,7 @@ from endotrain.data import WindowDataset
 from endotrain.policy import Policy
 from endotrain.train import mean_motion_rpe, train, train_ddp, validation_rpe
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend (5x slower measured)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 MICRO_TOML = ("[model]\nimage_size = 32\nstem_widths = [8, 16]\njoint_width = 32\nvisual_dim = 32\n"

@@ -38,24 +38,38 @@ class PairEncoder(nn.Module):
     """Encode ``(I_t, I_{t+k})`` to a visual feature ``v`` after the layout of FoundationPose's refiner (Wen et al.,
     CVPR 2024): a shared stem per image (7x7/2 conv, 3x3/2 conv, two residual blocks), channel concatenation, a joint
     stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a linear head.
+
+    Two options of the CPU-sized ``tiny`` preset (the paper preset leaves both off): ``difference`` feeds the stem
+    each image together with the difference image ``I_{t+k} - I_t`` (6 channels), so the first convolution sees the
+    motion directly; ``pooled_size > 1`` average-pools the joint features to that grid and flattens it instead of
+    global pooling, keeping where in the image a motion is (forward motion is a radial flow that a global mean of
+    local features averages away).
     """
 
-    def __init__(self, stem_widths: tuple[int, int], joint_width: int, out_dim: int, groups: int) -> None:
+    def __init__(self, stem_widths: tuple[int, int], joint_width: int, out_dim: int, groups: int,
+                 difference: bool = False, pooled_size: int = 1) -> None:
         super().__init__()
         w0, w1 = stem_widths
-        self.stem = nn.Sequential(_conv(3, w0, 7, groups), _conv(w0, w1, 3, groups),
+        self.difference = difference
+        self.stem = nn.Sequential(_conv(6 if difference else 3, w0, 7, groups), _conv(w0, w1, 3, groups),
                                   ResBlock(w1, groups), ResBlock(w1, groups))
         self.joint = nn.Sequential(ResBlock(2 * w1, groups), ResBlock(2 * w1, groups),
                                    _conv(2 * w1, joint_width, 3, groups),
                                    ResBlock(joint_width, groups), ResBlock(joint_width, groups))
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(joint_width, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
+        self.pool = nn.AdaptiveAvgPool2d(pooled_size)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(joint_width * pooled_size**2, out_dim), nn.GELU(),
+                                  nn.Linear(out_dim, out_dim))
 
     def forward(self, img_t: torch.Tensor, img_tk: torch.Tensor) -> torch.Tensor:
         """Images (B, 3, S, S) scaled to [-1, 1] -> (B, out_dim)."""
-        both = self.stem(torch.cat([img_t, img_tk], dim=0))  # shared weights: one pass over both images
+        both = torch.cat([img_t, img_tk], dim=0)
+        if self.difference:
+            diff = img_tk - img_t
+            both = torch.cat([both, torch.cat([diff, diff], dim=0)], dim=1)
+        both = self.stem(both)  # shared weights: one pass over both images
         source, target = both.chunk(2, dim=0)
         x = self.joint(torch.cat([source, target], dim=1))
-        return self.head(x.mean(dim=(2, 3), keepdim=True))
+        return self.head(self.pool(x))
 
 
 class StateEncoder(nn.Module):

@@ -18,7 +18,8 @@ class MotionPolicyNet(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.pair_encoder = PairEncoder(tuple(cfg.stem_widths), cfg.joint_width, cfg.visual_dim, cfg.n_groups)
+        self.pair_encoder = PairEncoder(tuple(cfg.stem_widths), cfg.joint_width, cfg.visual_dim, cfg.n_groups,
+                                        cfg.difference_image, cfg.pooled_size)
         self.state_encoder = StateEncoder(cfg.state_branch_dim)
         self.fusion = GatedFusion(2 * cfg.state_branch_dim, cfg.visual_dim)
         self.unet = ConditionalUnet1D(ACTION_DIM, 2 * cfg.state_branch_dim, tuple(cfg.down_dims), cfg.kernel_size,
