@@ -2,12 +2,14 @@
 the window read rate of one shard reader.
 
     python benchmarks/bench_dataset.py                       # a generated 640x480 session (4 x 300 frames)
+    python benchmarks/bench_dataset.py --sequences 3          # the smallest session (train, val, test: 1 each)
     python benchmarks/bench_dataset.py --width 1280 --height 1024
     python benchmarks/bench_dataset.py --preset tiny          # a simulated session (endocal.sim), true calibration
     python benchmarks/bench_dataset.py --session S.toml --camera C.json --handeye H.json
 
 Prints: decode frames/s (VideoReader alone over every sequence video), build frames/s with 1 and 2 workers
-(``force``, same files, same run), the build/decode ratio (target >= 0.7), the 2-worker speed-up, and windows/s read
+(``force``, same files, same run), the build/decode ratio (target >= 0.7), the 2-worker speed-up (medians of
+per-round ratios, with the load average of each round), and windows/s read
 by one ``ShardWindows`` (source + target image and the poses, random order).
 """
 
@@ -76,7 +78,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--frames", type=int, default=300, help="frames per generated sequence")
-    parser.add_argument("--repeat", type=int, default=3, help="rounds; the fastest of each measurement is shown")
+    parser.add_argument("--sequences", type=int, default=4, help="sequences of the generated session (>= 3)")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds; the median of each measurement is shown")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_dataset_"))
     # One-time imports (scipy.interpolate, h5py, the tracker readers) are not part of a build's rate.
@@ -87,31 +90,36 @@ def main() -> None:
     try:
         if args.session is None and args.preset is None:
             args.session, args.camera, args.handeye = generate_session(work / "session", args.width, args.height,
-                                                                       args.frames)
+                                                                       args.frames, args.sequences)
         elif args.session is None:
             from endocal.sim.session import simulate_session
 
             args.session = Path(simulate_session(work / "session", preset=args.preset, seed=0))
             # The simulator's truth stands in for the calibration stages (not what is measured here).
             args.camera, args.handeye = _calibration_from_truth(args.session.parent)
-        # Interleaved rounds, best of each: the machine is shared, and the least-disturbed run is the comparable one.
+        # Interleaved rounds: the machine is shared, so each round's build is compared with the decode measured right
+        # before it (side by side), and the per-round ratios are summarised by their median.
         runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "b1": [], "b2": [], "lzf": []}
+        loads = []
         for _ in range(args.repeat):
             runs["dec"].append(decode_rate(args.session))
             runs["b1"].append(build_rate(args.session, args.camera, args.handeye, work / "d1", workers=1))
             runs["b2"].append(build_rate(args.session, args.camera, args.handeye, work / "d2", workers=2))
             runs["lzf"].append(build_rate(args.session, args.camera, args.handeye, work / "d3", 1, "lzf"))
-        best = {k: min(v, key=lambda r: r[1]) for k, v in runs.items()}
-        (n_dec, t_dec, c_dec), (n_b1, t_b1, c_b1) = best["dec"], best["b1"]
-        (n_b2, t_b2, _), (n_lzf, t_lzf, _) = best["b2"], best["lzf"]
+            loads.append(os.getloadavg()[0])
+        rate = {k: np.array([n / t for n, t, _ in v]) for k, v in runs.items()}
+        cpu = {k: np.array([1e3 * c / n for n, _, c in v]) for k, v in runs.items()}
         n_win, t_win = window_rate(work / "d1")
-        dec, b1, b2, lzf = n_dec / t_dec, n_b1 / t_b1, n_b2 / t_b2, n_lzf / t_lzf
-        print(f"session: {args.session}  frames: {n_dec}  best of {args.repeat}  load: {os.getloadavg()[0]:.1f}")
-        print(f"decode            {dec:9.1f} frames/s  ({t_dec:.2f} s, CPU {1e3 * c_dec / n_dec:.2f} ms/frame)")
-        print(f"build, 1 worker   {b1:9.1f} frames/s  ({t_b1:.2f} s, CPU {1e3 * c_b1 / n_b1:.2f} ms/frame)   "
-              f"build/decode {b1 / dec:.2f} (target >= 0.7)")
-        print(f"build, 2 workers  {b2:9.1f} frames/s  ({t_b2:.2f} s)   speed-up {t_b1 / t_b2:.2f}x")
-        print(f"build, lzf shards {lzf:9.1f} frames/s  ({t_lzf:.2f} s)   build/decode {lzf / dec:.2f}")
+        med = {k: float(np.median(v)) for k, v in rate.items()}
+        ratio = rate["b1"] / rate["dec"]
+        print(f"session: {args.session}  frames: {runs['dec'][0][0]}  median of {args.repeat} rounds  "
+              f"load avg (1 min) per round: {' '.join(f'{x:.1f}' for x in loads)}")
+        print(f"decode            {med['dec']:9.1f} frames/s  (CPU {np.median(cpu['dec']):.2f} ms/frame)")
+        print(f"build, 1 worker   {med['b1']:9.1f} frames/s  (CPU {np.median(cpu['b1']):.2f} ms/frame)   "
+              f"build/decode {np.median(ratio):.2f} (target >= 0.7; rounds {' '.join(f'{r:.2f}' for r in ratio)})")
+        print(f"build, 2 workers  {med['b2']:9.1f} frames/s   speed-up {np.median(rate['b2'] / rate['b1']):.2f}x   "
+              f"build/decode {np.median(rate['b2'] / rate['dec']):.2f}")
+        print(f"build, lzf shards {med['lzf']:9.1f} frames/s   build/decode {np.median(rate['lzf'] / rate['dec']):.2f}")
         print(f"reader            {n_win / t_win:9.1f} windows/s (two images + poses, one ShardWindows)")
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from cli.common import console, handle_errors, table
 
+if TYPE_CHECKING:
+    from endocal.handeye import HandEyeResult
+    from endocal.sync import CoarseOffset
 
-def _plot(path: Path, result, coarse) -> None:
+
+def _plot(path: Path, result: HandEyeResult, coarse: CoarseOffset | None) -> None:
     """PNG: per-pair residuals (and reprojection RMS) plus the offset's correlation curve when there is one."""
     import matplotlib
 
@@ -40,7 +45,7 @@ def _plot(path: Path, result, coarse) -> None:
     plt.close(fig)
 
 
-def _summary(result) -> None:
+def _summary(result: HandEyeResult) -> None:
     rows = []
     for name, m in result.methods.items():
         rows.append([name + (" *" if name == result.method else ""), m["residual_rot_deg"], m["residual_trans_mm"],
@@ -56,18 +61,23 @@ def _summary(result) -> None:
 
 
 def _video_mode(video: Path, tracker: Path, tool: str, reference_tool: str | None, camera_path: Path, board: str,
-                square: float, frame_times: Path | None, offset_range: float, method: str):
+                square: float, frame_times: Path | None, offset_range: float,
+                method: str) -> tuple[HandEyeResult, CoarseOffset]:
     import numpy as np
 
     from cli.common import progress
     from endocal.camera import CameraModel
     from endocal.checkerboard import BoardSpec, detect_corners
+    from endocal.errors import EndoError
     from endocal.handeye import calibrate_from_detections
     from endocal.tracking import read_tracker
     from endocal.video import VideoReader
 
-    camera = CameraModel.load(camera_path)
     spec = BoardSpec.parse(board, square)
+    if not spec.orientation_unique:
+        raise EndoError(f"a {board} board looks the same after a half turn, so its pose flips between frames; "
+                        "hand-eye needs a board whose inner-corner counts are one odd and one even (e.g. 9x6)")
+    camera = CameraModel.load(camera_path)
     stream = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
     stream = next(iter(stream.values()))
     reader = VideoReader(video, frame_times=frame_times)
@@ -109,8 +119,10 @@ def register(calib_app: typer.Typer) -> None:
     ) -> None:
         """Hand-eye T_marker_camera (and clock offset) from a checkerboard video + tracker log, or from pose files."""
         from endocal.errors import EndoError
-        from endocal.handeye import read_pose_lines, solve_handeye
+        from endocal.handeye import METHODS, read_pose_lines, solve_handeye
 
+        if method != "auto" and method not in METHODS:
+            raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
         png = out.with_suffix(".png")
         for path in (out, png):
             if path.exists() and not force:
@@ -120,6 +132,8 @@ def register(calib_app: typer.Typer) -> None:
         if marker_poses is not None or board_poses is not None:
             if marker_poses is None or board_poses is None:
                 raise EndoError("pose-file mode needs both --marker-poses and --board-poses")
+            if video is not None or tracker is not None:
+                raise EndoError("give a video with --tracker, or --marker-poses and --board-poses, not both")
             T_tracker_marker = read_pose_lines(marker_poses)
             T_camera_board = read_pose_lines(board_poses)
             T_tracker_boardmarker = None if board_marker_poses is None else read_pose_lines(board_marker_poses)

@@ -76,7 +76,8 @@ def intrinsics(
 def _write_yaml(path: Path, camera: CameraModel) -> None:
     from endocal.artifacts import atomic_path
 
-    with atomic_path(path) as tmp:
+    # FileStorage picks YAML / XML / JSON from the extension, so the temporary name keeps it.
+    with atomic_path(path, suffix=f".part{path.suffix}") as tmp:
         camera.to_opencv_yaml(tmp)
 
 

@@ -38,7 +38,7 @@ def eval_command(
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
     from endocal.errors import EndoError
-    from endotrain.evaluate import EvalConfig, evaluate
+    from endotrain.evaluate import EvalConfig, evaluate, load_manifest, split_shards
     from endotrain.report import check_output_dir, write_report
 
     if match not in ("auto", "time", "index"):
@@ -46,6 +46,11 @@ def eval_command(
     if mapper not in ("global", "incremental"):
         raise EndoError(f"--mapper {mapper!r} is not one of global, incremental")
     check_output_dir(out, force)
+    if plot_sequence is not None:
+        sequences = split_shards(load_manifest(dataset), dataset, split)
+        if plot_sequence not in sequences:
+            raise EndoError(f"--plot-sequence {plot_sequence!r} is not in split {split!r}; choose one of "
+                            f"{', '.join(sequences)}")
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch, rollout=rollout,
                      match=match, sfm_mapper=mapper, challenge=challenge)
     with console.status("evaluating") as status:

@@ -54,16 +54,17 @@ def _jsonable(obj: Any) -> Any:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, force: bool = True) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, force: bool = True, suffix: str = ".part") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block finishes without error.
 
-    With ``force=False`` an existing ``path`` is refused (nothing a user has is overwritten silently).
+    With ``force=False`` an existing ``path`` is refused (nothing a user has is overwritten silently). ``suffix`` ends
+    the temporary name (writers that pick the container from the extension, like OpenCV's, need the real one).
     """
     path = Path(path)
     if path.exists() and not force:
         raise EndoError(f"{path} exists; pass --force to overwrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

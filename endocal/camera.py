@@ -75,18 +75,22 @@ class CameraModel:
 
     @property
     def fx(self) -> float:
+        """Focal length along x (px)."""
         return float(self.K[0, 0])
 
     @property
     def fy(self) -> float:
+        """Focal length along y (px)."""
         return float(self.K[1, 1])
 
     @property
     def cx(self) -> float:
+        """Principal point x (px)."""
         return float(self.K[0, 2])
 
     @property
     def cy(self) -> float:
+        """Principal point y (px)."""
         return float(self.K[1, 2])
 
     def distort_normalized(self, xyz: np.ndarray) -> np.ndarray:
@@ -149,6 +153,7 @@ class CameraModel:
     # ---- persistence -------------------------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
+        """The ``camera`` block of camera.json (docs/artifacts.md)."""
         return {
             "model": self.model,
             "image_size": [self.width, self.height],
@@ -159,6 +164,7 @@ class CameraModel:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CameraModel:
+        """A camera from the ``camera`` block of camera.json (inverse of ``to_dict``)."""
         fov = d.get("fov_circle")
         return cls(
             model=d["model"],
@@ -182,7 +188,11 @@ class CameraModel:
     def load(cls, path: str | Path) -> CameraModel:
         """Read the camera of a camera.json."""
         doc = read_json(path, CAMERA_SCHEMA, CAMERA_SCHEMA_VERSION)
-        return cls.from_dict(doc["camera"])
+        try:
+            return cls.from_dict(doc["camera"])
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise EndoError(f"{path}: the camera block is incomplete or malformed ({type(err).__name__}: {err}); "
+                            "rerun endo calib intrinsics") from None
 
     def to_opencv_yaml(self, path: str | Path) -> Path:
         """Export as OpenCV FileStorage YAML (camera_matrix, distortion_coefficients, image_width/height, model)."""
@@ -242,20 +252,32 @@ def undistort_maps(camera: CameraModel, size: int = 160, max_half_angle_deg: flo
     return UndistortMaps(src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), K_out, inside)
 
 
-def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> FovCircle:
-    """Find the endoscope's bright circular field of view in a black frame.
+def fov_brightness(images: np.ndarray | list[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Per-pixel maximum grey level (H, W) over frames and the level above which a pixel is lit.
 
-    Thresholds the per-pixel maximum over the given frames (so one dark frame cannot shrink the circle), keeps the
-    largest connected region, and fits a circle to its boundary by algebraic least squares (Kasa fit), shrunk by
-    ``margin_px`` to drop the blurred rim.
+    ``images`` is one frame (H, W) or (H, W, 3), a stack (N, H, W) or (N, H, W, 3), or a list of frames. The
+    level is 8% of the 99th-percentile of that maximum, and at least 8 grey levels.
     """
-    import cv2
-
-    stack = np.asarray(images if isinstance(images, list) else [images])
+    stack = np.asarray(images)
+    single = stack.ndim == 2 or (stack.ndim == 3 and not isinstance(images, list) and stack.shape[-1] in (3, 4))
+    if single:
+        stack = stack[None]
     if stack.ndim == 4:
         stack = stack.mean(axis=-1)
     peak = stack.max(axis=0).astype(np.float32)
-    level = max(8.0, 0.08 * float(np.percentile(peak, 99)))
+    return peak, max(8.0, 0.08 * float(np.percentile(peak, 99)))
+
+
+def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> FovCircle:
+    """Find the endoscope's bright circular field of view in a black frame.
+
+    ``images`` as for ``fov_brightness``. Thresholds the per-pixel maximum over the frames (``fov_brightness``, so
+    one dark frame cannot shrink the circle), keeps the largest connected region, and fits a circle to its boundary
+    by algebraic least squares (Kasa fit), shrunk by ``margin_px`` to drop the blurred rim.
+    """
+    import cv2
+
+    peak, level = fov_brightness(images)
     binary = (peak > level).astype(np.uint8)
     binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

@@ -19,6 +19,7 @@ import numpy as np
 
 from endocal.camera import FovCircle
 from endocal.errors import EndoError
+from endocal.geometry import angle_between
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -52,6 +53,7 @@ class BoardSpec:
 
     @property
     def n_corners(self) -> int:
+        """Number of inner corners, ``cols * rows``."""
         return self.cols * self.rows
 
     def object_points(self) -> np.ndarray:
@@ -59,7 +61,14 @@ class BoardSpec:
         j, i = np.mgrid[0 : self.rows, 0 : self.cols]
         return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], 1)
 
+    @property
+    def orientation_unique(self) -> bool:
+        """True when the corner order is fixed by the colours (``cols + rows`` odd); otherwise a detection is only
+        known up to a half turn of the board, which is harmless for intrinsics but flips board poses."""
+        return (self.cols + self.rows) % 2 == 1
+
     def to_dict(self) -> dict[str, float]:
+        """``{cols, rows, square_mm}`` as stored in truth.json and handeye configs."""
         return {"cols": self.cols, "rows": self.rows, "square_mm": self.square_mm}
 
 
@@ -84,7 +93,7 @@ def _orient(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarr
     """Corners in ``object_points`` order: reverse them when corner 0's outer diagonal square is the dark one."""
     import cv2
 
-    if (board.cols + board.rows) % 2 == 0:
+    if not board.orientation_unique:
         return corners
     c = corners.reshape(board.rows, board.cols, 2)
     first = c[0, 0] - 0.5 * (c[0, 1] - c[0, 0]) - 0.5 * (c[1, 0] - c[0, 0])
@@ -279,7 +288,7 @@ def select_views(detections: Sequence[Detection], image_size: tuple[int, int], m
     sharp_u = sharp[unique] / sharp[unique].max()
     chosen = [0]
     covered = set(cells[0])
-    min_angle = np.arccos(np.clip(normals @ normals[0], -1, 1))
+    min_angle = angle_between(normals, normals[0])
     while len(chosen) < max_views:
         best, best_score = -1, -np.inf
         for k in range(len(unique)):
@@ -290,5 +299,5 @@ def select_views(detections: Sequence[Detection], image_size: tuple[int, int], m
                 best, best_score = k, score
         chosen.append(best)
         covered |= cells[best]
-        min_angle = np.minimum(min_angle, np.arccos(np.clip(normals @ normals[best], -1, 1)))
+        min_angle = np.minimum(min_angle, angle_between(normals, normals[best]))
     return sorted(unique[k] for k in chosen)

@@ -37,6 +37,7 @@ __all__ = [
     "is_rigid",
     "matrix_to_quat",
     "matrix_to_rotvec",
+    "nearest_rotation",
     "pose6d_to_matrix",
     "matrix_to_pose6d",
     "quat_to_matrix",
@@ -98,6 +99,19 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     flat = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
     return flat.reshape(R.shape[:-2] + (3,))
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest (Frobenius norm) to each matrix ``(..., 3, 3)``: ``U diag(1, 1, det(U V^T)) V^T``.
+
+    Orthogonal Procrustes / polar decomposition via the SVD ``M = U S V^T`` (Higham, "Computing the polar
+    decomposition", SIAM J. Sci. Stat. Comput. 7(4), 1986); the sign fix keeps the result right-handed. Used to
+    re-orthonormalise rotation blocks that files have rounded.
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
 
 
 def pose6d_to_matrix(pose6d: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -25,6 +25,11 @@ from scipy.spatial.transform import Rotation
 from endocal import geometry
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
+
+if TYPE_CHECKING:
+    from endocal.camera import CameraModel
+    from endocal.sync import CoarseOffset
+    from endocal.tracking.stream import PoseStream
 
 HANDEYE_SCHEMA = "endo.handeye"
 HANDEYE_SCHEMA_VERSION = 1
@@ -240,12 +245,6 @@ def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float,
     return best_err <= max(5.0 * 1.4826 * best_med, np.radians(0.2))
 
 
-def _orthonormalised(T: np.ndarray) -> np.ndarray:
-    """Transforms with each rotation block replaced by its nearest rotation (polar decomposition via SVD)."""
-    U, _, Vt = np.linalg.svd(T[:, :3, :3])
-    return geometry.from_rt(U @ Vt, T[:, :3, 3])
-
-
 def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: float,
                flagged: list[dict[str, Any]]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
     """Run each named method: ``{name: (X, Z, consistency score)}``; failures are appended to ``flagged``."""
@@ -297,7 +296,8 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
         if not np.all(np.isfinite(T)) or not geometry.is_rigid(T, 2e-3):
             raise EndoError(f"the {name} poses are not all finite rigid transforms; check the input files")
     # Files round their matrices: project every rotation block back onto SO(3) before solving.
-    T_base_marker, T_camera_board = _orthonormalised(T_base_marker), _orthonormalised(T_camera_board)
+    T_base_marker = geometry.from_rt(geometry.nearest_rotation(T_base_marker[:, :3, :3]), T_base_marker[:, :3, 3])
+    T_camera_board = geometry.from_rt(geometry.nearest_rotation(T_camera_board[:, :3, :3]), T_camera_board[:, :3, 3])
     if method != "auto" and method not in METHODS:
         raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
     n = T_base_marker.shape[0]
@@ -391,7 +391,7 @@ def read_pose_lines(path: str | os.PathLike) -> np.ndarray:
     return np.stack(poses)
 
 
-def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera) -> np.ndarray:
+def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera: CameraModel) -> np.ndarray:
     """``T_camera_board`` (N,4,4) per frame from checkerboard corners (N,K,2) by PnP.
 
     IPPE (Collins & Bartoli 2014, exact for planar targets) then Levenberg-Marquardt refinement on reprojection
@@ -417,8 +417,8 @@ def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera)
 
 
 def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
-                              camera, stream, offset_range_s: float = 2.0, method: str = "auto",
-                              max_pairs: int = 80):
+                              camera: CameraModel, stream: PoseStream, offset_range_s: float = 2.0,
+                              method: str = "auto", max_pairs: int = 80) -> tuple[HandEyeResult, CoarseOffset]:
     """Hand-eye and clock offset from a checkerboard video's corners and the endoscope marker's tracker stream.
 
     1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
@@ -430,6 +430,8 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
     """
     from endocal import sync
 
+    if method != "auto" and method not in METHODS:
+        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
     frame_times = np.asarray(frame_times, dtype=np.float64)
     image_points = np.asarray(image_points, dtype=np.float64)
     if frame_times.size < 10:

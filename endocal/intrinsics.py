@@ -329,16 +329,12 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
     per-pixel maximum, the image is full-frame and there is no circle to find. A found circle must be bright
     (in the per-pixel maximum) over 90% of its area.
     """
-    from endocal.camera import detect_fov_circle
+    from endocal.camera import detect_fov_circle, fov_brightness
 
-    stack = np.asarray(frames, dtype=np.float32)
-    if stack.ndim == 4:
-        stack = stack.mean(axis=-1)
-    peak = stack.max(axis=0)
+    peak, level = fov_brightness(list(frames))
     h, w = peak.shape
     p = max(2, min(h, w) // 40)
     corners = [peak[:p, :p], peak[:p, -p:], peak[-p:, :p], peak[-p:, -p:]]
-    level = max(8.0, 0.08 * float(np.percentile(peak, 99)))
     if any(float(np.median(c)) > level for c in corners):
         return None
     fov = detect_fov_circle(list(frames))

@@ -3,6 +3,9 @@
 * texture: mean Sobel gradient magnitude over the valid field-of-view pixels of the grey image (0-255 scale);
 * brightness: mean grey level over the same pixels. Illumination change over a window of w frames is
   ``|brightness[t + w] - brightness[t]|``.
+
+``FovScores`` computes both for many frames of one mask (the dataset build's per-frame path); it equals
+``texture_score`` and ``brightness_score`` to within float32 rounding.
 """
 
 from __future__ import annotations
@@ -18,18 +21,28 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float64)
 
 
-def texture_score(image: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Mean 3x3 Sobel gradient magnitude over ``mask`` (pixels whose 3x3 neighbourhood is inside the mask)."""
+def _inner(mask: np.ndarray) -> np.ndarray:
+    """The mask eroded by 3x3 (uint8): the pixels whose Sobel neighbourhood lies inside it, so the FOV rim (a strong
+    artificial edge) never counts as texture."""
     import cv2
 
-    gray = _gray(image).astype(np.float32)
+    return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((3, 3), np.uint8))
+
+
+def _sobel_magnitude(gray: np.ndarray) -> np.ndarray:
+    import cv2
+
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    mag = np.sqrt(gx * gx + gy * gy)
+    return cv2.magnitude(gx, gy)
+
+
+def texture_score(image: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean 3x3 Sobel gradient magnitude over ``mask`` (pixels whose 3x3 neighbourhood is inside the mask)."""
+    mag = _sobel_magnitude(_gray(image).astype(np.float32))
     if mask is None:
         return float(mag[1:-1, 1:-1].mean())
-    # Erode so the FOV rim (a strong artificial edge) never counts as texture.
-    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    inner = _inner(mask).astype(bool)
     return float(mag[inner].mean()) if inner.any() else 0.0
 
 
@@ -37,6 +50,29 @@ def brightness_score(image: np.ndarray, mask: np.ndarray | None = None) -> float
     """Mean grey level (0-255) over ``mask``."""
     gray = _gray(image)
     return float(gray[mask].mean()) if mask is not None else float(gray.mean())
+
+
+class FovScores:
+    """Texture and brightness of many BGR uint8 frames over one FOV mask, with the masks prepared once.
+
+    Same definitions as ``texture_score`` / ``brightness_score``; the means are taken by ``cv2.mean`` over uint8
+    masks (double accumulation, no boolean indexing or temporaries), so they agree to within float32 rounding.
+    """
+
+    def __init__(self, mask: np.ndarray) -> None:
+        self.mask = np.asarray(mask).astype(np.uint8)
+        self.inner = _inner(mask)
+        self._has_inner = bool(self.inner.any())
+        self._has_mask = bool(self.mask.any())
+
+    def __call__(self, image_bgr: np.ndarray) -> tuple[float, float]:
+        """``(texture, brightness)`` of one (H, W, 3) uint8 BGR image of the mask's size."""
+        import cv2
+
+        gray = cv2.cvtColor(image_bgr.astype(np.float32), cv2.COLOR_BGR2GRAY)
+        texture = cv2.mean(_sobel_magnitude(gray), self.inner)[0] if self._has_inner else 0.0
+        brightness = cv2.mean(gray, self.mask)[0] if self._has_mask else float("nan")
+        return float(texture), float(brightness)
 
 
 def illumination_change(brightness: np.ndarray, w: int) -> np.ndarray:

@@ -6,6 +6,7 @@ Clock model (DESIGN.md): tracker time = capture (video) time + offset.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -14,6 +15,9 @@ from scipy.spatial.transform import Rotation, RotationSpline
 from endocal import geometry
 from endocal.errors import EndoError
 from endocal.tracking.stream import PoseStream
+
+if TYPE_CHECKING:
+    from endocal.camera import CameraModel
 
 DEFAULT_MAX_GAP_S = 0.05
 
@@ -260,7 +264,7 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
 
 
 def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
-                     camera) -> np.ndarray:
+                     camera: CameraModel) -> np.ndarray:
     """Per-frame RMS (px) of projecting ``object_points`` with ``T_camera_board`` (N,4,4) against (N,K,2) corners."""
     obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
     p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)

@@ -8,7 +8,6 @@ variable-frame-rate files). ``CAP_PROP_FRAME_COUNT`` over-reports on real files,
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -139,48 +138,39 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
     """
     import cv2
 
+    from endocal.artifacts import atomic_path
+
     path = Path(path)
     for existing in (path, frame_times_path(path) if frame_times is not None else None):
         if existing is not None and existing.exists() and not force:
             raise EndoError(f"{existing} exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".part.mp4", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    writer = None
-    count = 0
-    try:
-        for frame in frames:
-            frame = np.ascontiguousarray(frame, dtype=np.uint8)
-            if frame.ndim == 2:
-                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-            if writer is None:
-                h, w = frame.shape[:2]
-                writer = cv2.VideoWriter(str(tmp_path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-                if not writer.isOpened():
-                    raise EndoError(f"cannot write video {path}; check the folder is writable")
-                size = (w, h)
-            elif (frame.shape[1], frame.shape[0]) != size:
-                raise EndoError(f"frame {count} is {frame.shape[1]}x{frame.shape[0]}, expected {size[0]}x{size[1]}")
-            writer.write(frame)
-            count += 1
-        if writer is None:
-            raise EndoError(f"no frames to write to {path}")
-        writer.release()
+    # OpenCV picks the container from the file extension, so the temporary name keeps it.
+    with atomic_path(path, force=force, suffix=f".part{path.suffix}") as tmp_path:
         writer = None
+        count = 0
+        try:
+            for frame in frames:
+                frame = np.ascontiguousarray(frame, dtype=np.uint8)
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                if writer is None:
+                    h, w = frame.shape[:2]
+                    writer = cv2.VideoWriter(str(tmp_path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                    if not writer.isOpened():
+                        raise EndoError(f"cannot write video {path}; check the folder is writable")
+                    size = (w, h)
+                elif (frame.shape[1], frame.shape[0]) != size:
+                    raise EndoError(f"frame {count} is {frame.shape[1]}x{frame.shape[0]}, expected {size[0]}x{size[1]}")
+                writer.write(frame)
+                count += 1
+            if writer is None:
+                raise EndoError(f"no frames to write to {path}")
+        finally:
+            if writer is not None:
+                writer.release()
         if frame_times is not None:
             times = np.asarray(frame_times, dtype=np.float64).ravel()
             if len(times) != count:
                 raise EndoError(f"{count} frames written but {len(times)} frame times given")
             write_frame_times(frame_times_path(path), np.arange(count), times)
-        # mkstemp creates the file private (0600); give the video the permissions a normal file would get.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_path, 0o666 & ~umask)
-        os.replace(tmp_path, path)
-    finally:
-        if writer is not None:
-            writer.release()
-        if tmp_path.exists():
-            tmp_path.unlink()
     return path

@@ -54,11 +54,14 @@ class TrainConfig:
     epochs: int = 20
     batch_size: int = 32
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # "constant" or "cosine" (decay to 0 over the run's steps; tiny: averages the noise)
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     normalisation: str = "minmax"  # "minmax" to [-1, 1] or "zscore" (only with clip_sample = false)
     state_noise_rot_deg: float = 1.0  # std of the zero-mean Gaussian SE(3) noise on the input state, per axis
     state_noise_trans_mm: float = 1.0
+    quarter_turns: bool = False  # tiny only: augment each window by a random 90-degree roll (endotrain.data)
+    reverse_windows: bool = False  # tiny only: play half of the training windows backwards (endotrain.data)
     window_stride: int = 1  # stride of the training windows
     val_stride: int = 1  # stride of the validation windows
     val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all
@@ -147,6 +150,8 @@ def validate(cfg: Config) -> None:
     """Reject combinations that cannot work, with the setting to change."""
     if cfg.diffusion.spacing not in ("leading", "trailing"):
         raise EndoError(f"[diffusion] spacing = {cfg.diffusion.spacing!r}; use 'leading' or 'trailing'")
+    if cfg.train.lr_schedule not in ("constant", "cosine"):
+        raise EndoError(f"[train] lr_schedule = {cfg.train.lr_schedule!r}; use 'constant' or 'cosine'")
     if cfg.train.normalisation not in ("minmax", "zscore"):
         raise EndoError(f"[train] normalisation = {cfg.train.normalisation!r}; use 'minmax' or 'zscore'")
     if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:

@@ -19,7 +19,7 @@ import torch
 from endocal.artifacts import read_json
 from endocal.dataset.shard import read_shard, window_starts
 from endocal.errors import EndoError
-from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, steps_from_poses
+from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps, steps_from_poses
 
 DATASET_SCHEMA = "endo.dataset"
 DATASET_SCHEMA_VERSION = 1
@@ -65,6 +65,37 @@ class TrainingNoise:
     trans_sigma_mm: float  # zero-mean Gaussian translation perturbation of the state, per axis
     train_steps: int  # diffusion timesteps are drawn uniformly from 0..train_steps-1
     seed: int
+    quarter_turns: bool = False  # rotate each window by a random multiple of 90 deg about the optical axis
+    reverse: bool = False  # play half of the windows backwards
+
+
+def quarter_turn(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, action6d: np.ndarray,
+                 turns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The same window seen by the camera rolled ``turns`` x 90 deg about its optical axis (an exact augmentation).
+
+    ``np.rot90`` moves the pixel (u, v) (centred) to (v, -u), i.e. camera coordinates ``p' = Q p`` with
+    ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``: the state becomes ``T @ inv(Q)`` and every step action
+    ``Q dT inv(Q)`` (rotation vector and translation both rotate by Q). Exact for a principal point at the image
+    centre with square pixels, as the dataset's undistorted images are (docs/artifacts.md, "dataset/").
+    """
+    Q = np.linalg.matrix_power(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), turns)
+    T_q = np.eye(4)
+    T_q[:3, :3] = Q.T
+    state = matrix_to_pose6d(pose6d_to_matrix(state6d) @ T_q)
+    action = np.concatenate([action6d[:, :3] @ Q.T, action6d[:, 3:] @ Q.T], axis=1).astype(action6d.dtype)
+    return np.rot90(img_t, turns), np.rot90(img_tk, turns), state, action
+
+
+def reverse_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
+                   action6d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The window played backwards (an exact augmentation): images swapped, the state ``T_{t+k}`` and the steps
+    ``inv(dT_{t+k}), ..., inv(dT_{t+1})``. The same pair of views then comes with opposite motions, so the policy
+    cannot answer from the appearance of a training scene alone and must read the motion between the images.
+    """
+    steps = pose6d_to_matrix(action6d.astype(np.float64))
+    state = matrix_to_pose6d(poses_from_steps(pose6d_to_matrix(state6d), steps)[-1])
+    action = matrix_to_pose6d(invert(steps[::-1])).astype(action6d.dtype)
+    return img_tk, img_t, state, action
 
 
 def perturb_state(state6d: np.ndarray, rng: np.random.Generator, rot_sigma_rad: float,
@@ -153,15 +184,21 @@ class WindowDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         seq, t = int(self.seq_index[index]), int(self.starts[index])
         img_t, img_tk = self._frames(seq, t)
-        state = self.states[index]
-        item = {"img_t": torch.from_numpy(np.ascontiguousarray(img_t)),
-                "img_tk": torch.from_numpy(np.ascontiguousarray(img_tk)),
-                "action": torch.from_numpy(self.actions[index]), "index": torch.tensor(index)}
+        state, action = self.states[index], self.actions[index]
+        item = {"index": torch.tensor(index)}
         if self.noise is not None:
             rng = np.random.default_rng([self.noise.seed, self.epoch, index])
             state = perturb_state(state, rng, self.noise.rot_sigma_rad, self.noise.trans_sigma_mm)
             item["t"] = torch.tensor(int(rng.integers(0, self.noise.train_steps)))
             item["eps"] = torch.from_numpy(rng.standard_normal((self.horizon, 6)).astype(np.float32))
+            # drawn last, so that the other draws do not depend on these options
+            if self.noise.quarter_turns:
+                img_t, img_tk, state, action = quarter_turn(img_t, img_tk, state, action, int(rng.integers(0, 4)))
+            if self.noise.reverse and rng.random() < 0.5:
+                img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
+        item["img_t"] = torch.from_numpy(np.ascontiguousarray(img_t))
+        item["img_tk"] = torch.from_numpy(np.ascontiguousarray(img_tk))
+        item["action"] = torch.from_numpy(np.ascontiguousarray(action))
         item["state"] = torch.from_numpy(np.asarray(state, dtype=np.float32))
         return item
 

@@ -38,7 +38,9 @@ class Predictor(Protocol):
     horizon: int
 
     def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
-                seed: int = 0) -> np.ndarray: ...
+                seed: int = 0) -> np.ndarray:
+        """Step actions (B, k, 6) in 6D (rotvec rad, t mm) for B windows (images uint8 (B, S, S, 3) RGB)."""
+        ...
 
 
 @dataclass
@@ -78,6 +80,7 @@ class MethodResult:
     notes: list[str] = field(default_factory=list)
 
     def add(self, seq: str, starts: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> None:
+        """Record the scored windows of one sequence: starts, translation (mm) and rotation (rad) errors."""
         self.sequence += [seq] * len(starts)
         self.start.append(np.asarray(starts, np.int64))
         self.trans_mm.append(np.asarray(trans, np.float64))
@@ -92,6 +95,7 @@ class MethodResult:
                 "trans_mm": cat(self.trans_mm, np.float64), "rot_deg": np.rad2deg(cat(self.rot_rad, np.float64))}
 
     def coverage_pct(self, sequences: Sequence[str] | None = None) -> float:
+        """Share (%) of tracked frames with an estimate, pooled over ``sequences`` (default all; NaN if none)."""
         keys = list(self.covered) if sequences is None else [s for s in sequences if s in self.covered]
         hit = sum(self.covered[s][0] for s in keys)
         total = sum(self.covered[s][1] for s in keys)

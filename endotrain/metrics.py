@@ -91,6 +91,7 @@ class Summary:
     n: int
 
     def to_dict(self) -> dict[str, float | int]:
+        """``{mean, std, n}`` as written in report.json."""
         return {"mean": self.mean, "std": self.std, "n": self.n}
 
 
@@ -122,9 +123,11 @@ class QuartileBins:
     high_min: float
 
     def low(self, scores: np.ndarray) -> np.ndarray:
+        """Mask of the scores in the bottom bin (``<= low_max``)."""
         return np.asarray(scores) <= self.low_max
 
     def high(self, scores: np.ndarray) -> np.ndarray:
+        """Mask of the scores in the top bin (``>= high_min``)."""
         return np.asarray(scores) >= self.high_min
 
 
@@ -148,9 +151,11 @@ class BinComparison:
 
     @property
     def delta(self) -> float:
+        """``|mean(high) - mean(low)|`` (NaN when a bin is empty)."""
         return abs(self.high.mean - self.low.mean)
 
     def to_dict(self) -> dict[str, object]:
+        """``{low, high, delta}`` as written in report.json."""
         return {"low": self.low.to_dict(), "high": self.high.to_dict(), "delta": self.delta}
 
 

@@ -162,6 +162,7 @@ def latex(cols: list[str], rows: list[list[str]], caption: str, label: str) -> s
 
 
 def csv_text(cols: list[str], rows: list[list[Any]]) -> str:
+    """CSV text (header ``cols``, then ``rows``) with ``\n`` line ends."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(cols)
@@ -209,8 +210,9 @@ def windows_csv(result: EvaluationResult) -> str:
     return csv_text(cols, rows)
 
 
-def _write_text(path: Path, text: str, force: bool) -> None:
-    with atomic_path(path, force=force) as tmp:
+def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (the report folder as a whole was checked against --force)."""
+    with atomic_path(path) as tmp:
         tmp.write_text(text)
 
 
@@ -321,27 +323,28 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
     """Write every report file under ``out`` and return the summary. Refuses an existing report without force."""
     out = Path(out)
     check_output_dir(out, force)
+    seq = plot_sequence or max(result.sequences, key=lambda s: len(result.truth[s]))
+    if seq not in result.truth:
+        raise EndoError(f"--plot-sequence {seq!r} is not in split {result.config.split!r}; choose one of "
+                        f"{', '.join(result.sequences)}")
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(result)
     write_json(out / "report.json", summary)
     c1, r1 = table1_rows(summary)
     c2, r2 = table2_rows(summary)
     w = result.config.w
-    _write_text(out / "table1.md", markdown(c1, r1), True)
-    _write_text(out / "table2.md", markdown(c2, r2), True)
-    _write_text(out / "table1.csv", table1_csv(summary), True)
-    _write_text(out / "table2.csv", table2_csv(summary), True)
+    _write_text(out / "table1.md", markdown(c1, r1))
+    _write_text(out / "table2.md", markdown(c2, r2))
+    _write_text(out / "table1.csv", table1_csv(summary))
+    _write_text(out / "table2.csv", table2_csv(summary))
     _write_text(out / "table1.tex", latex(c1, r1, f"Window-based RPE at w={w} on split {result.config.split}: "
                                                   "mean ± std translation (mm), rotation (deg), pose coverage (%).",
-                                          "tab:rpe_traj"), True)
+                                          "tab:rpe_traj"))
     _write_text(out / "table2.tex", latex(c2, r2, f"Robustness at w={w}: windows globally stratified into low "
                                                   "(bottom 25%) and high (top 25%) bins; translation RPE in mm.",
-                                          "tab:robust_all"), True)
-    _write_text(out / "windows.csv", windows_csv(result), True)
+                                          "tab:robust_all"))
+    _write_text(out / "windows.csv", windows_csv(result))
     plot_errors(result, out / "errors_by_method.png")
     plot_bins(result, out / "errors_by_bin.png")
-    seq = plot_sequence or max(result.sequences, key=lambda s: len(result.truth[s]))
-    if seq not in result.truth:
-        raise EndoError(f"--plot-sequence {seq!r} is not in split {result.config.split!r}")
     plot_trajectory(result, seq, out / f"trajectory_{seq}.png")
     return summary

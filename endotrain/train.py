@@ -184,7 +184,8 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
 
     k = cfg.model.horizon
     noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
-                          cfg.diffusion.train_steps, cfg.train.seed)
+                          cfg.diffusion.train_steps, cfg.train.seed, cfg.train.quarter_turns,
+                          cfg.train.reverse_windows)
     train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
                              cfg.train.cache_images, noise)
     val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images)
@@ -239,6 +240,10 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
                 return _result(run_dir, cfg, net, history, best, mm_trans, mm_rot, train_ds, val_ds, step_rows,
                                seen / max(train_time, 1e-9))
             batch = {key: v.to(dev, non_blocking=True) for key, v in batch.items()}
+            if cfg.train.lr_schedule == "cosine":  # a function of the step alone, so a resumed run continues exactly
+                progress = total_steps / max(cfg.train.epochs * steps_per_epoch, 1)
+                for group in optimiser.param_groups:
+                    group["lr"] = cfg.train.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
             x0 = normaliser.normalise("action", batch["action"])
             x_t = ddim.add_noise(x0, batch["eps"], batch["t"])
             state = normaliser.normalise("state", batch["state"])

@@ -60,6 +60,11 @@ def test_json_round_trip(tmp_path):
         assert doc["schema"] == "endo.camera" and doc["report"] == {"rms_px": 0.25}
     with pytest.raises(EndoError, match="--force"):
         PINHOLE.save(tmp_path / "pinhole.json", force=False)
+    broken = json.loads((tmp_path / "pinhole.json").read_text())
+    del broken["camera"]["K"]
+    (tmp_path / "broken.json").write_text(json.dumps(broken))
+    with pytest.raises(EndoError, match="malformed"):
+        CameraModel.load(tmp_path / "broken.json")
     with pytest.raises(EndoError, match="unknown camera model"):
         CameraModel("omni", 10, 10, np.eye(3), [])
     with pytest.raises(EndoError, match="skew"):
@@ -91,6 +96,13 @@ def test_detect_fov_circle_finds_a_drawn_circle():
         frames.append(np.where(image > 0, np.clip(image.astype(int) - texture, 0, 255), 0).astype(np.uint8))
     fov = detect_fov_circle(frames, margin_px=0.0)
     assert abs(fov.cx - cx) < 1 and abs(fov.cy - cy) < 1 and abs(fov.radius - r) < 1, fov
+    # The same frames as one array (colour and grey), and a single frame, give the same circle.
+    grey = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]
+    for images in (np.stack(frames), np.stack(grey), grey):
+        other = detect_fov_circle(images, margin_px=0.0)
+        assert abs(other.cx - cx) < 1 and abs(other.cy - cy) < 1 and abs(other.radius - r) < 1, other
+    single = detect_fov_circle(frames[0], margin_px=0.0)
+    assert abs(single.cx - cx) < 1 and abs(single.radius - r) < 1, single
 
 
 def test_undistortion_straightens_lines():

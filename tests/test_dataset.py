@@ -433,3 +433,50 @@ def cv2_image_shape(path: Path) -> tuple[int, ...]:
     import cv2
 
     return cv2.imread(str(path)).shape
+
+
+def _reference_scores(image_bgr: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """The scores' definitions written out in float64 numpy (BT.601 grey, 3x3 Sobel, 3x3-eroded mask)."""
+    gray = image_bgr[..., 0] * 0.114 + image_bgr[..., 1] * 0.587 + image_bgr[..., 2] * 0.299
+    padded = np.pad(gray, 1, mode="reflect")
+    gx = sum(w * padded[1 + dy:1 + dy + gray.shape[0], 2:] - w * padded[1 + dy:1 + dy + gray.shape[0], :-2]
+             for dy, w in ((-1, 1), (0, 2), (1, 1)))
+    gy = sum(w * padded[2:, 1 + dx:1 + dx + gray.shape[1]] - w * padded[:-2, 1 + dx:1 + dx + gray.shape[1]]
+             for dx, w in ((-1, 1), (0, 2), (1, 1)))
+    inner = mask.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            inner &= np.pad(mask, 1, constant_values=True)[1 + dy:1 + dy + mask.shape[0], 1 + dx:1 + dx + mask.shape[1]]
+    return float(np.hypot(gx, gy)[inner].mean()), float(gray[mask].mean())
+
+
+def test_fov_scores_equal_definitions_to_float32_rounding(tmp_path):
+    import cv2
+
+    from endocal.camera import undistort_maps
+    from endocal.scores import FovScores, brightness_score, texture_score
+
+    mask = undistort_maps(CameraModel.load(write_camera(tmp_path / "camera.json", 320, 240)), 96).mask
+    scores = FovScores(mask)
+    rng = np.random.default_rng(4)
+    for sigma in (0.7, 2.0, 6.0):
+        image = cv2.GaussianBlur(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8), (0, 0), sigma)
+        image[~mask] = 0
+        texture, brightness = scores(image)
+        ref_texture, ref_brightness = _reference_scores(image.astype(np.float64), mask)
+        assert texture == pytest.approx(ref_texture, rel=1e-5)
+        assert brightness == pytest.approx(ref_brightness, rel=1e-6)
+        assert texture == pytest.approx(texture_score(image, mask), rel=1e-6)
+        assert brightness == pytest.approx(brightness_score(image, mask), rel=1e-6)
+
+
+def test_stored_scores_equal_scores_of_stored_images(built):
+    from endocal.scores import brightness_score, texture_score
+
+    out, _, _ = built
+    for shard in sorted((out / "shards").rglob("*.h5"))[:2]:
+        seq = read_shard(shard)
+        for i in (0, len(seq) // 2, len(seq) - 1):
+            bgr = seq.images[i][..., ::-1]
+            assert seq.texture[i] == pytest.approx(texture_score(bgr, seq.mask), rel=1e-6)
+            assert seq.brightness[i] == pytest.approx(brightness_score(bgr, seq.mask), rel=1e-6)

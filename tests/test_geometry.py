@@ -105,3 +105,16 @@ def test_is_rigid_rejects_left_handed():
     T[0, 0] = -1
     assert not g.is_rigid(T)
     assert g.is_rigid(random_transforms(4))
+
+
+def test_nearest_rotation_projects_rounded_and_reflected_matrices():
+    rng = np.random.default_rng(7)
+    R = g.rotvec_to_matrix(rng.normal(size=(20, 3)))
+    noisy = R + 1e-5 * rng.normal(size=R.shape)
+    out = g.nearest_rotation(noisy)
+    assert g.is_rigid(g.from_rt(out, np.zeros(3)), 1e-12)
+    assert np.abs(out - R).max() < 1e-4
+    np.testing.assert_allclose(g.nearest_rotation(R), R, atol=1e-12)
+    flipped = R.copy()
+    flipped[:, :, 2] *= -1  # a reflection: the closest ROTATION still has det +1
+    assert np.allclose(np.linalg.det(g.nearest_rotation(flipped)), 1.0)

@@ -148,3 +148,15 @@ def test_cli_pose_file_mode_errors(tmp_path: Path) -> None:
                                    "--out", str(tmp_path / "h.json")])
     assert run.exit_code == 2 and "different numbers of poses" in run.output
     assert not (tmp_path / "h.json").exists()
+    run = CliRunner().invoke(app, ["calib", "handeye", "--marker-poses", str(A), "--board-poses", str(B),
+                                   "--method", "zhang", "--out", str(tmp_path / "h.json")])
+    assert run.exit_code == 2 and "unknown hand-eye method" in run.output
+    run = CliRunner().invoke(app, ["calib", "handeye", str(A), "--marker-poses", str(A), "--board-poses", str(B),
+                                   "--out", str(tmp_path / "h.json")])
+    assert run.exit_code == 2 and "not both" in run.output
+    # An 8x6 board looks the same after a half turn: its PnP poses would flip between frames.
+    camera = tmp_path / "camera.json"
+    run = CliRunner().invoke(app, ["calib", "handeye", str(A), "--tracker", str(A), "--camera", str(camera),
+                                   "--board", "8x6", "--out", str(tmp_path / "h.json")])
+    assert run.exit_code == 2 and "half turn" in run.output
+    assert not (tmp_path / "h.json").exists()

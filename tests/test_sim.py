@@ -11,7 +11,7 @@ from endocal.checkerboard import BoardSpec, detect_corners
 from endocal.errors import EndoError
 from endocal.sim.calibration import random_hand_eye, simulate_calibration
 from endocal.sim.motion import passage_motion
-from endocal.sim.presets import get_preset, make_camera
+from endocal.sim.presets import PRESETS, get_preset, make_camera
 from endocal.sim.render import EndoscopeRenderer
 from endocal.sim.scene import build_scene, make_textures
 from endocal.sim.tracker import POSITION_NOISE_MM, ROTATION_NOISE_DEG, simulate_tracker, tracked_at
@@ -52,7 +52,7 @@ def test_tracker_noise_dropouts_and_clock():
     T_marker_camera = random_hand_eye(np.random.default_rng(0))
     start, end, offset = 1.7e9 + 5.0, 1.7e9 + 65.0, 0.137
     stream = simulate_tracker(still, start, end, T_marker_camera, offset, np.random.default_rng(2), noise=True,
-                              frame_period_s=1 / 30, dropout_interval_s=8.0)
+                              dropout_interval_s=8.0)
     assert np.all(np.diff(stream.times) > 0)
     assert stream.times[0] <= start + offset - 0.9 and stream.times[-1] >= end + offset + 0.9  # covers with margin
     period = np.median(np.diff(stream.times))
@@ -113,7 +113,7 @@ def test_camera_presets():
         assert (50 < half_angle < 62) if lens == "pinhole" else (60 < half_angle < 70)
     with pytest.raises(EndoError, match="unknown lens"):
         make_camera("orthographic", 100)
-    with pytest.raises(EndoError, match="unknown preset 'huge'; choose one of tiny, demo, bench"):
+    with pytest.raises(EndoError, match=f"unknown preset 'huge'; choose one of {', '.join(PRESETS)}$"):
         get_preset("huge")
 
 

@@ -217,6 +217,17 @@ def test_aurora_fork_zero_tools_and_truncated_row_are_missing() -> None:
     np.testing.assert_allclose(a.T_tracker_tool[2, :3, :3], geometry.quat_to_matrix(q), atol=1e-9)
 
 
+def test_aurora_fork_recording_past_midnight_keeps_its_order(tmp_path: Path) -> None:
+    head = "Sample:,Hour,Minutes,Seconds,ms,Xa,Ya,Za,qoa,qxa,qya,qza"
+    rows = [f"{k},{h},{m},{sec},{ms},{k}.0,0,-100,1,0,0,0"
+            for k, (h, m, sec, ms) in enumerate([(23, 59, 59, 900), (23, 59, 59, 950), (0, 0, 0, 0), (0, 0, 0, 50)])]
+    path = tmp_path / "fork.csv"
+    path.write_text("\n".join([head, *rows]) + "\n")
+    a = read_tracker(path)["tool_a"]
+    np.testing.assert_allclose(np.diff(a.times), 0.05, atol=1e-9)
+    np.testing.assert_allclose(a.T_tracker_tool[:, 0, 3], [0.0, 1.0, 2.0, 3.0])
+
+
 def test_capi_standard_layout(tmp_path: Path) -> None:
     header = "#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers,State,Tx,Ty,Tz"
     ok = "Scope,{f},0A,0,Enabled,1,0,0,0,1,2,3,0.2,1,OK,1,2,3"

@@ -14,7 +14,8 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    (``endocal.camera.undistort_maps``), masked to the field of view and stored RGB; texture and brightness
    (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame).
 
-Decoding runs in a background thread so it overlaps the per-frame work. Images are stored uncompressed by default:
+Decoding and the remap to S x S run in a background thread (the full frame is remapped while still in cache and
+only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default:
 LZF saves about a third (mostly the black outside the FOV: 77 -> 51 kB per 160 px frame on the simulator) but cost
 ~2 ms per frame on this machine, which halves the build rate; ``compression="lzf"`` (or gzip) opts in.
 
@@ -51,6 +52,7 @@ from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_
 from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
+from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 
 DATASET_SCHEMA = "endo.dataset"
@@ -147,12 +149,15 @@ class FrameProcessor:
 
     The tables are ``endocal.camera.undistort_maps``'s, with the pixels outside the FOV mask pointed outside the
     source image (so the remap itself writes 0 there: no per-frame masking pass) and converted once to OpenCV's
-    fixed-point form (1/32 px), which remaps about twice as fast as float tables.
+    fixed-point form (1/32 px), which remaps about twice as fast as float tables. The build calls ``undistort`` in
+    the decode thread (right after decoding, while the full frame is still in that core's cache) and ``score`` on the
+    S x S result in the consumer; ``__call__`` does both.
     """
 
     map1: np.ndarray
     map2: np.ndarray
     mask: np.ndarray
+    scores: FovScores
 
     @classmethod
     def from_maps(cls, maps: UndistortMaps) -> FrameProcessor:
@@ -161,42 +166,56 @@ class FrameProcessor:
         map_x = np.where(maps.mask, maps.map_x, -16.0).astype(np.float32)
         map_y = np.where(maps.mask, maps.map_y, -16.0).astype(np.float32)
         map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        return cls(map1, map2, maps.mask.copy())
+        return cls(map1, map2, maps.mask.copy(), FovScores(maps.mask))
+
+    def undistort(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """The undistorted S x S BGR image, 0 outside the FOV mask."""
+        import cv2
+
+        return cv2.remap(frame_bgr, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def score(self, undistorted_bgr: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """The RGB image to store and its texture and brightness (``endocal.scores`` over the mask)."""
+        import cv2
+
+        texture, brightness = self.scores(undistorted_bgr)
+        return cv2.cvtColor(undistorted_bgr, cv2.COLOR_BGR2RGB), texture, brightness
 
     def __call__(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, float, float]:
         """The undistorted, masked RGB image and its texture and brightness (``endocal.scores`` over the mask)."""
-        import cv2
-
-        from endocal.scores import brightness_score, texture_score
-
-        undistorted = cv2.remap(frame_bgr, self.map1, self.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        # Grey as endocal.scores defines it (BT.601 on BGR), computed once for both scores.
-        gray = cv2.cvtColor(undistorted.astype(np.float32), cv2.COLOR_BGR2GRAY)
-        return (cv2.cvtColor(undistorted, cv2.COLOR_BGR2RGB), texture_score(gray, self.mask),
-                brightness_score(gray, self.mask))
+        return self.score(self.undistort(frame_bgr))
 
 
-def _prefetched(frames: Iterator[Any], depth: int = 32) -> Iterator[Any]:
-    """Iterate ``frames`` from a background thread (OpenCV decodes without the GIL), so decoding one frame
-    overlaps processing and writing the previous ones."""
+def _prefetched(frames: Iterator[Any], depth: int = 8, batch: int = 8) -> Iterator[Any]:
+    """Iterate ``frames`` from a background thread (OpenCV decodes and remaps without the GIL), so producing one
+    frame overlaps processing and writing the previous ones. Items cross the queue in lists of ``batch`` (one lock
+    hand-off per list, not per frame)."""
     items: queue_mod.Queue = queue_mod.Queue(maxsize=depth)
     stop = threading.Event()
     end = object()
 
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return True
+            except queue_mod.Full:
+                continue
+        return False
+
     def produce() -> None:
         try:
+            chunk: list[Any] = []
             for item in frames:
-                while not stop.is_set():
-                    try:
-                        items.put(item, timeout=0.1)
-                        break
-                    except queue_mod.Full:
-                        continue
-                if stop.is_set():
-                    return
-            items.put(end)
+                chunk.append(item)
+                if len(chunk) == batch:
+                    if not put(chunk):
+                        return
+                    chunk = []
+            if (not chunk or put(chunk)) and put(end):
+                return
         except BaseException as err:  # handed to the consumer, which re-raises it
-            items.put(err)
+            put(err)
 
     thread = threading.Thread(target=produce, daemon=True)
     thread.start()
@@ -207,7 +226,7 @@ def _prefetched(frames: Iterator[Any], depth: int = 32) -> Iterator[Any]:
                 return
             if isinstance(item, BaseException):
                 raise item
-            yield item
+            yield from item
     finally:
         stop.set()
         thread.join()
@@ -234,6 +253,9 @@ class _Job:
     shard: Path
     processor: FrameProcessor
     stream: PoseStream  # the tool's poses (relative to the reference tool if any), parsed once by the checks
+    # The checks' interpolation at the sidecar's capture times (tracker times, T_tracker_marker, valid), reused when
+    # the decoded frames carry exactly those times; None without a sidecar.
+    poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     handeye: HandEye
     config: BuildConfig
     attrs: dict[str, Any]
@@ -241,17 +263,33 @@ class _Job:
 
 def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
     """Decode, pose and write one sequence's shard (atomically)."""
+    import cv2
+
+    # Per frame, OpenCV's calls are on 160 px images (tens of microseconds): farming them out to its thread pool
+    # costs more than it saves, and on a loaded machine the main thread waits for busy pool threads (0.76 vs 0.56 ms
+    # per frame measured). The decode thread is the overlap this build relies on.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _build_sequence_frames(job, report)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
     from endocal.video import VideoReader
 
     start = time_mod.perf_counter()
     entry, size = job.entry, job.config.size
     reader = VideoReader(entry.video, entry.frame_times)
-    total = _frame_count_hint(entry)
+    total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
     with ShardWriter(job.shard, size, compression=job.config.compression) as writer:
-        for index, time_s, frame in _prefetched(iter(reader)):
-            rgb, texture, bright = job.processor(frame)
+        undistort = job.processor.undistort
+        undistorted = ((index, time_s, undistort(frame)) for index, time_s, frame in reader)
+        for index, time_s, small in _prefetched(undistorted):
+            rgb, texture, bright = job.processor.score(small)
             writer.append(rgb)
             times.append(time_s)
             textures.append(texture)
@@ -259,7 +297,11 @@ def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSu
             if index % 16 == 15:
                 report(index + 1, total)
         time_arr = np.asarray(times, dtype=np.float64)
-        T_tracker_marker, valid = _interpolate(job.stream, time_arr + job.handeye.time_offset_s, job.config.max_gap_s)
+        tracker_times = time_arr + job.handeye.time_offset_s
+        if job.poses is not None and np.array_equal(job.poses[0], tracker_times):
+            T_tracker_marker, valid = job.poses[1], job.poses[2]
+        else:
+            T_tracker_marker, valid = _interpolate(job.stream, tracker_times, job.config.max_gap_s)
         pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
         anchor_index = int(np.argmax(valid)) if valid.any() else -1
         fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else reader.fps
@@ -284,8 +326,16 @@ def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: Ha
     tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video).
 
     Returns the problems and the tool's pose stream (None when the log could not be used)."""
+    problems, stream, _ = _check_sequence(entry, camera, handeye, max_gap_s)
+    return problems, stream
+
+
+def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None, max_gap_s: float
+                    ) -> tuple[list[str], PoseStream | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """``check_sequence``, plus the interpolated poses at the sidecar's frame times (for the build to reuse)."""
     from endocal.video import VideoReader
 
+    poses = None
     problems: list[str] = []
     reader = None
     try:
@@ -310,12 +360,14 @@ def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: Ha
             n = max(reader.frame_count_hint, 1)
             capture_times = np.arange(n) / (reader.fps if reader.fps > 0 else 30.0)
         tracker_times = capture_times + handeye.time_offset_s
-        _, valid = _interpolate(stream, tracker_times, max_gap_s)
+        T_tracker_marker, valid = _interpolate(stream, tracker_times, max_gap_s)
+        if entry.frame_times is not None:
+            poses = (tracker_times, T_tracker_marker, valid)
         if not valid.any():
             span = (f"{stream.times[0]:.3f}..{stream.times[-1]:.3f} s" if len(stream) else "empty")
             problems.append(f"no tracking overlap: frames at tracker time {tracker_times[0]:.3f}.."
                             f"{tracker_times[-1]:.3f} s, log covers {span}; check the frame times and time offset")
-    return problems, stream
+    return problems, stream, poses
 
 
 def _frame_count_hint(entry: SequenceEntry) -> int:
@@ -452,13 +504,13 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     except EndoError as err:
         global_problems.append(("", f"hand-eye: {err}"))
     good: list[SequenceEntry] = []
-    streams: dict[str, PoseStream] = {}
+    checked: dict[str, tuple[PoseStream, tuple[np.ndarray, np.ndarray, np.ndarray] | None]] = {}
     for entry in session.sequences:
-        problems, stream = check_sequence(entry, camera, handeye, config.max_gap_s)
+        problems, stream, poses = _check_sequence(entry, camera, handeye, config.max_gap_s)
         entry_problems += [(entry.id, p) for p in problems]
         if not problems and stream is not None:
             good.append(entry)
-            streams[entry.id] = stream
+            checked[entry.id] = (stream, poses)
     if global_problems or (entry_problems and not config.skip_bad):
         raise EndoError(format_problems(session.path, global_problems + entry_problems))
     usable = Session(session.path, session.name, session.split, good, session.calibration)
@@ -484,7 +536,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                  "phase": entry.phase, "tool": entry.tool, "reference_tool": entry.reference_tool or "",
                  "size": config.size, "time_offset_s": handeye.time_offset_s, "max_gap_s": config.max_gap_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
-        jobs.append(_Job(entry, split, shard, processor, streams[entry.id], handeye, config, attrs))
+        jobs.append(_Job(entry, split, shard, processor, *checked[entry.id], handeye, config, attrs))
     if jobs and (out_dir / "manifest.json").is_file():
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()

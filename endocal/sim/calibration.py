@@ -84,7 +84,7 @@ def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_mark
 
     T_board_camera = motion.pose(frame_times - capture_start_s)
     stream = simulate_tracker(pose, frame_times[0], frame_times[-1], T_marker_camera, time_offset_s, rng_tracker,
-                              noise, 1.0 / fps, dropout_interval_s=dropout_interval_s, rate_hz=tracker_hz)
+                              noise, dropout_interval_s=dropout_interval_s, rate_hz=tracker_hz)
     renderer = BoardRenderer(camera, supersample)
     exposure_s = 0.5 / fps
 

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.interpolate import BSpline, CubicSpline
 
 from endocal import geometry
+from endocal.errors import EndoError
 from endocal.sim.scene import SAMPLE_STEP_MM, Scene, Tube
 
 PoseFunction = Callable[[np.ndarray], np.ndarray]
@@ -57,6 +58,7 @@ class CenterlineSpline:
 
     @classmethod
     def of(cls, tube: Tube) -> CenterlineSpline:
+        """Splines through the tube's centerline samples, one knot per millimetre of arc length."""
         step = max(1, int(round(1.0 / SAMPLE_STEP_MM)))
         idx = np.arange(0, len(tube.points), step)
         s = idx * SAMPLE_STEP_MM
@@ -147,7 +149,7 @@ def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, kn
         centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
         if np.min(scene.sample_field(centres)) > clearance_mm:
             return motion
-    raise RuntimeError("the passage is too narrow for the camera; this scene cannot be used")
+    raise EndoError("the simulated passage is too narrow for the camera with this seed; choose another --seed")
 
 
 @dataclass(frozen=True)
@@ -167,6 +169,7 @@ class BoardMotion:
     duration_s: float
 
     def pose(self, t: np.ndarray) -> np.ndarray:
+        """Camera poses ``T_board_camera`` (N, 4, 4) at times ``t`` (s from the start of the wiggle)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         d = _evaluate(self.distance, t, self.duration_s)[:, None]
         ta = _evaluate(self.tilt_azimuth, t, self.duration_s)

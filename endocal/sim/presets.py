@@ -1,4 +1,8 @@
-"""Simulation presets: the lens models and the size of a synthetic session (``tiny``, ``demo``, ``bench``)."""
+"""Simulation presets: the lens models and the size of a synthetic session (``tiny``, ``fast``, ``demo``, ``bench``).
+
+``fast`` is ``endo demo --fast``: many short sequences, because the policy generalises with the number of scenes
+(specimens) it has seen, not with the length of one.
+"""
 
 from __future__ import annotations
 
@@ -67,6 +71,8 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", 192, "pinhole", 3, (("left", "pre"),), (60, 60), (1, 1, 1), 6.0, 45.0,
                    dropout_interval_s=6.0, workers=1),
+    "fast": Preset("fast", 192, "pinhole", 8, (("left", "pre"),), (100, 100), (6, 1, 1), 6.0, 45.0,
+                   dropout_interval_s=6.0),
     "demo": Preset("demo", 256, "pinhole", 6, (("left", "pre"), ("right", "post")), (150, 210), (4, 1, 1), 24.0,
                    65.0),
     "bench": Preset("bench", 320, "fisheye", 10, (("left", "pre"), ("right", "pre"), ("left", "post")),

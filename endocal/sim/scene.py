@@ -41,6 +41,7 @@ class Tube:
 
     @property
     def length_mm(self) -> float:
+        """Arc length of the centerline (mm)."""
         return SAMPLE_STEP_MM * (len(self.points) - 1)
 
     def frame_at(self, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

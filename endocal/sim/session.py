@@ -114,7 +114,7 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
 
     T_world_camera = motion.pose(rel)
     stream = simulate_tracker(pose, frame_times[0], frame_times[-1], T_marker_camera, time_offset_s, rng_tracker,
-                              noise, 1.0 / fps, dropout_interval_s=dropout_interval_s)
+                              noise, dropout_interval_s=dropout_interval_s)
     rich_fraction = np.zeros(n_frames)
     exposure_s = 0.6 / fps
     state = {"depth": 10.0}

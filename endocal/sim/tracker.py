@@ -46,14 +46,14 @@ def dropout_mask(rng: np.random.Generator, times: np.ndarray, mean_interval_s: f
 
 def simulate_tracker(pose: PoseFunction, capture_start_s: float, capture_end_s: float,
                      T_marker_camera: np.ndarray, time_offset_s: float, rng: np.random.Generator, noise: bool,
-                     frame_period_s: float, dropout_interval_s: float = 10.0, margin_s: float = 1.0,
-                     rate_hz: float = TRACKER_RATE_HZ, tool: str = TOOL_NAME) -> PoseStream:
+                     dropout_interval_s: float = 10.0, margin_s: float = 1.0, rate_hz: float = TRACKER_RATE_HZ,
+                     tool: str = TOOL_NAME) -> PoseStream:
     """The tracker's log of the marker while the camera follows ``pose`` (capture time -> T_tracker_camera).
 
     The log covers ``[capture_start_s - margin_s, capture_end_s + margin_s]`` (capture clock) and is returned on
-    the tracker clock. ``frame_period_s`` is the video's frame period: without noise the first sample is placed a
-    whole number of samples before the first frame so frames land on samples (``rate_hz * frame_period_s`` should
-    be an integer for that to hold for every frame).
+    the tracker clock. Without noise the first sample is placed a whole number of tracker periods before
+    ``capture_start_s``, so every frame lands on a sample when the tracker rate is an integer multiple of the video
+    frame rate (60 Hz and 30 fps in the presets).
     """
     period = 1.0 / rate_hz
     n_margin = int(np.ceil(margin_s * rate_hz))

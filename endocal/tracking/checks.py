@@ -68,8 +68,7 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
             raise EndoError(f"{source}: sample {first} has a left-handed rotation (det {det[bad][0]:.3f}); "
                             "check the matrix layout (row- vs column-major) and the file's axis convention")
         degenerate = np.abs(det) < 1e-6
-        U, _, Vt = np.linalg.svd(R)
-        T[ok, :3, :3] = U @ Vt
+        T[ok, :3, :3] = geometry.nearest_rotation(R)
         idx = np.flatnonzero(ok)[degenerate]
         ok[idx] = False
     T[~ok] = np.nan

@@ -68,6 +68,10 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
         warnings.warn(f"{path}: {len(truncated)} truncated row(s) read as missing samples", stacklevel=3)
     times = np.array([3600 * _number(r[1]) + 60 * _number(r[2]) + _number(r[3]) + _number(r[4]) / 1000.0
                       if len(r) >= 5 else np.nan for r in rows])
+    # Time of day restarts at midnight: a recording running past it continues on the next day, not before its start.
+    finite = np.isfinite(times)
+    days = np.concatenate([[0], np.cumsum(np.diff(times[finite]) < -43200.0)])
+    times[finite] += 86400.0 * days
     frame = np.array([int(_number(r[0])) if r and np.isfinite(_number(r[0])) else -1 for r in rows], np.int64)
     keep = np.isfinite(times)
     streams = {}

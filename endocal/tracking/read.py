@@ -33,7 +33,8 @@ def detect_format(path: str | os.PathLike) -> str:
     if name.endswith(".tum") or all(len(line.split()) == 8 for line in head if line.strip()
                                      and not line.startswith("#")):
         return "tum"
-    raise EndoError(f"{path}: cannot tell the tracker log format; pass fmt= one of {', '.join(FORMATS)}")
+    raise EndoError(f"{path}: not a tracker log endo recognises (NDI Track / CAPI CSV, PLUS .igs.mha/.nrrd, TUM); "
+                    f"check the file, or name its format with read_tracker(fmt=one of {', '.join(FORMATS)})")
 
 
 def _read_format(path: Path, fmt: str, **options) -> dict[str, PoseStream]:

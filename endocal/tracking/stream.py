@@ -32,6 +32,7 @@ class PoseStream:
 
     @property
     def n_ok(self) -> int:
+        """Number of OK samples."""
         return int(np.count_nonzero(self.ok))
 
     def select(self, keep: np.ndarray) -> PoseStream:

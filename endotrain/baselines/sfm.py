@@ -58,16 +58,16 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     own_tmp = workdir is None
     root = Path(tempfile.mkdtemp(prefix=f"endo-sfm-{sequence}-")) if own_tmp else Path(workdir)
     image_dir = root / "images"
+    database = root / "database.db"
+    # A rerun starts clean: no stale images (frames an earlier run used), database rows or sub-models.
+    database.unlink(missing_ok=True)
+    for stale in (image_dir, root / "sparse", root / "models"):
+        shutil.rmtree(stale, ignore_errors=True)
     image_dir.mkdir(parents=True, exist_ok=True)
     for i in frames:
         cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
     mask_path = root / "mask.png"
     cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
-    database = root / "database.db"
-    # A rerun starts clean: no stale database rows or sub-models from an earlier run.
-    database.unlink(missing_ok=True)
-    for stale in (root / "sparse", root / "models"):
-        shutil.rmtree(stale, ignore_errors=True)
     # COLMAP logs every image at INFO level; keep only errors while it runs.
     loglevel = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2

@@ -47,6 +47,7 @@ class AlignedTrajectory:
 
     @property
     def estimated(self) -> np.ndarray:
+        """(N,) True for frames that received an aligned estimate."""
         return self.segment >= 0
 
 

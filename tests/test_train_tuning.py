@@ -1,0 +1,95 @@
+"""The tiny preset's options: the quarter-turn and reversal augmentations are exact (a rolled camera, the same
+trajectory backwards), and the encoder options leave the paper preset (and older checkpoints) unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
+from endotrain.config import Config, ModelConfig, preset
+from endotrain.data import quarter_turn, reverse_window
+from endotrain.model import MotionPolicyNet
+from endotrain.model.encoders import PairEncoder
+
+SIZE = 33  # odd, so the image centre is a pixel centre and rot90 is exact about it
+F = 20.0
+
+
+def _render(points_cam: np.ndarray) -> np.ndarray:
+    """A sparse image: one lit pixel per point, centred pinhole with square pixels (the dataset's geometry)."""
+    img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
+    c = (SIZE - 1) / 2
+    u = np.round(F * points_cam[:, 0] / points_cam[:, 2] + c).astype(int)
+    v = np.round(F * points_cam[:, 1] / points_cam[:, 2] + c).astype(int)
+    inside = (u >= 0) & (u < SIZE) & (v >= 0) & (v < SIZE)
+    img[v[inside], u[inside]] = 255
+    return img
+
+
+def test_quarter_turn_is_the_image_pair_of_the_rolled_camera():
+    rng = np.random.default_rng(3)
+    points_t = np.column_stack([rng.uniform(-6, 6, (40, 2)), rng.uniform(15, 30, 40)])  # scene in camera t
+    steps = np.column_stack([rng.normal(0, 0.01, (8, 3)), rng.normal(0, 0.4, (8, 3))])
+    T_t_tk = np.eye(4)
+    for step in pose6d_to_matrix(steps):
+        T_t_tk = T_t_tk @ step
+    points_tk = (np.linalg.inv(T_t_tk) @ np.column_stack([points_t, np.ones(40)]).T).T[:, :3]
+    state = np.array([0.1, -0.2, 0.3, 5.0, -3.0, 40.0])
+    for turns in range(4):
+        img_t, img_tk, state_q, steps_q = quarter_turn(_render(points_t), _render(points_tk), state, steps, turns)
+        # the rolled camera sees every point at Q p: derive Q from the returned state, T_ref_cam' = T_ref_cam Q^-1
+        Q = (np.linalg.inv(pose6d_to_matrix(state_q)) @ pose6d_to_matrix(state))[:3, :3]
+        assert np.allclose(Q @ Q.T, np.eye(3)) and np.isclose(Q[2, 2], 1.0)
+        T_q = np.eye(4)
+        for step in pose6d_to_matrix(steps_q):
+            T_q = T_q @ step
+        moved = (np.linalg.inv(T_q) @ np.column_stack([points_t @ Q.T, np.ones(40)]).T).T[:, :3]
+        assert np.array_equal(img_t, _render(points_t @ Q.T))
+        assert np.array_equal(img_tk, _render(moved))
+    back = quarter_turn(*quarter_turn(_render(points_t), _render(points_tk), state, steps, 1), 3)
+    assert np.array_equal(back[0], _render(points_t))
+    assert np.allclose(back[2], state) and np.allclose(back[3], steps)
+    assert np.allclose(matrix_to_pose6d(pose6d_to_matrix(back[2])), state)
+
+
+def test_reversed_window_runs_the_same_trajectory_backwards():
+    rng = np.random.default_rng(5)
+    steps = np.column_stack([rng.normal(0, 0.02, (8, 3)), rng.normal(0, 0.5, (8, 3))])
+    state = np.array([0.3, 0.1, -0.2, 1.0, 2.0, 30.0])
+    img_t, img_tk = np.zeros((4, 4, 3), np.uint8), np.full((4, 4, 3), 7, np.uint8)
+    poses = poses_from_steps(pose6d_to_matrix(state), pose6d_to_matrix(steps))
+    rev_t, rev_tk, rev_state, rev_steps = reverse_window(img_t, img_tk, state, steps)
+    assert rev_t is img_tk and rev_tk is img_t
+    # the reversed window starts where the original ended and visits the same poses in the opposite order
+    assert np.allclose(poses_from_steps(pose6d_to_matrix(rev_state), pose6d_to_matrix(rev_steps)), poses[::-1])
+    back = reverse_window(*reverse_window(img_t, img_tk, state, steps))
+    assert np.allclose(back[2], state) and np.allclose(back[3], steps)
+
+
+def test_paper_preset_keeps_the_design_encoder_and_old_checkpoints_load():
+    paper = preset("paper")
+    assert not paper.model.difference_image and paper.model.pooled_size == 1
+    assert not paper.train.quarter_turns and not paper.train.reverse_windows
+    data = preset("tiny").to_dict()
+    for key in ("difference_image", "pooled_size"):  # a config written before these options existed
+        data["model"].pop(key)
+    data["train"].pop("quarter_turns")
+    data["train"].pop("reverse_windows")
+    old = Config.from_dict(data)
+    assert not old.model.difference_image and old.model.pooled_size == 1
+    torch.manual_seed(0)
+    net = MotionPolicyNet(old.model)
+    state = net.state_dict()
+    assert state["pair_encoder.head.1.weight"].shape == (old.model.visual_dim, old.model.joint_width)
+    MotionPolicyNet(old.model).load_state_dict(state)
+
+
+def test_difference_and_grid_pooling_change_only_the_input_and_head():
+    cfg = ModelConfig(stem_widths=(8, 16), joint_width=32, visual_dim=24)
+    enc = PairEncoder(cfg.stem_widths, cfg.joint_width, cfg.visual_dim, 8, difference=True, pooled_size=3)
+    assert enc.stem[0][0].in_channels == 6 and enc.head[1].in_features == 32 * 9
+    img_t, img_tk = torch.rand(2, 3, 48, 48) * 2 - 1, torch.rand(2, 3, 48, 48) * 2 - 1
+    out = enc(img_t, img_tk)
+    assert out.shape == (2, 24)
+    assert torch.allclose(enc(img_t[:1], img_tk[:1]), out[:1], atol=1e-5)  # per-sample: no batch coupling
