@@ -74,7 +74,7 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     timings: list[tuple[str, float]] = []
     out.mkdir(parents=True, exist_ok=True)
     session = out / "session"
-    _endo(["simulate", "--out", str(session), "--preset", "tiny" if fast else "demo", "--seed", str(seed),
+    _endo(["simulate", "--out", str(session), "--preset", "fast" if fast else "demo", "--seed", str(seed),
            "--preview", "--force"], timings)
     manifest = tomllib.loads((session / "session.toml").read_text())
     calib = manifest["calibration"]
@@ -93,7 +93,7 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     run = out / "run"
     train_args = ["train", str(dataset), "--out", str(run), "--preset", "tiny", "--seed", str(seed), "--force"]
     if epochs is not None or fast:
-        train_args += ["--epochs", str(epochs if epochs is not None else 4)]
+        train_args += ["--epochs", str(epochs if epochs is not None else 8)]
     _endo(train_args, timings)
     eval_args = ["eval", str(dataset), "--policy", str(run / "best.pt"), "--split", "test", "--out",
                  str(out / "report"), "--force"]

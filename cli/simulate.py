@@ -16,7 +16,7 @@ def register(app: typer.Typer) -> None:
 
 def simulate(
     out: Path = typer.Option(..., "--out", help="Session folder to create (refused if it exists and is not empty)."),
-    preset: str = typer.Option("demo", "--preset", help="Session size: tiny (tests), demo or bench."),
+    preset: str = typer.Option("demo", "--preset", help="Session size: tiny, fast, demo or bench."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same session on a machine."),
     no_noise: bool = typer.Option(False, "--no-noise", help="No tracker, timestamp or sensor noise (dropouts stay)."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of frames."),

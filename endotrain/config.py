@@ -5,6 +5,12 @@ wd 1e-6, batch 32, 20 epochs, DDIM with 100 cosine steps and x0-prediction) with
 ("The policy"). ``tiny`` keeps every component but narrows the widths and shrinks the images so that it trains on a
 laptop CPU in about two minutes. Overrides come from a TOML file with ``[model]``, ``[diffusion]`` and ``[train]``
 tables whose keys are the field names below.
+
+Options for CPU-sized runs, all off by default and in both presets (the paper's recipe has none of them): the encoder
+can also see the difference image ``I_{t+k} - I_t`` and keep a coarse spatial grid instead of global pooling
+(``[model] difference_image``, ``pooled_size``); training can augment windows by exact 90-degree rolls about the
+optical axis and by playing them backwards (``[train] quarter_turns``, ``reverse_windows``) and decay the learning
+rate on a cosine (``[train] lr_schedule``). Written configs and checkpoints without these keys load as "off".
 """
 
 from __future__ import annotations
@@ -33,8 +39,8 @@ class ModelConfig:
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128  # sinusoidal diffusion-step embedding
-    difference_image: bool = False  # tiny only: the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
-    pooled_size: int = 1  # tiny only: joint features pooled to this grid and flattened (DESIGN.md: 1, global)
+    difference_image: bool = False  # the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
+    pooled_size: int = 1  # joint features pooled to this grid and flattened (DESIGN.md: 1, global pooling)
 
 
 @dataclass
@@ -54,14 +60,14 @@ class TrainConfig:
     epochs: int = 20
     batch_size: int = 32
     lr: float = 1e-4
-    lr_schedule: str = "constant"  # "constant" or "cosine" (decay to 0 over the run's steps; tiny: averages the noise)
+    lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the run's optimiser steps)
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     normalisation: str = "minmax"  # "minmax" to [-1, 1] or "zscore" (only with clip_sample = false)
     state_noise_rot_deg: float = 1.0  # std of the zero-mean Gaussian SE(3) noise on the input state, per axis
     state_noise_trans_mm: float = 1.0
-    quarter_turns: bool = False  # tiny only: augment each window by a random 90-degree roll (endotrain.data)
-    reverse_windows: bool = False  # tiny only: play half of the training windows backwards (endotrain.data)
+    quarter_turns: bool = False  # augment each window by a random 90-degree roll (endotrain.data)
+    reverse_windows: bool = False  # play half of the training windows backwards (endotrain.data)
     window_stride: int = 1  # stride of the training windows
     val_stride: int = 1  # stride of the validation windows
     val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all

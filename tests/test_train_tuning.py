@@ -1,16 +1,20 @@
-"""The tiny preset's options: the quarter-turn and reversal augmentations are exact (a rolled camera, the same
+"""The options for CPU-sized runs: the quarter-turn and reversal augmentations are exact (a rolled camera, the same
 trajectory backwards), and the encoder options leave the paper preset (and older checkpoints) unchanged."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
+from _synthetic import make_dataset
 
+from endocal.errors import EndoError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
-from endotrain.config import Config, ModelConfig, preset
+from endotrain.config import Config, ModelConfig, TrainConfig, preset, validate
 from endotrain.data import quarter_turn, reverse_window
 from endotrain.model import MotionPolicyNet
 from endotrain.model.encoders import PairEncoder
+from endotrain.train import train
 
 SIZE = 33  # odd, so the image centre is a pixel centre and rot90 is exact about it
 F = 20.0
@@ -93,3 +97,22 @@ def test_difference_and_grid_pooling_change_only_the_input_and_head():
     out = enc(img_t, img_tk)
     assert out.shape == (2, 24)
     assert torch.allclose(enc(img_t[:1], img_tk[:1]), out[:1], atol=1e-5)  # per-sample: no batch coupling
+
+
+def test_cosine_schedule_and_augmentations_resume_exactly(tmp_path):
+    """A killed run with every tiny option on continues exactly (all of them are functions of step and index)."""
+    torch.set_num_threads(1)
+    root = make_dataset(tmp_path / "ds", frames={"train": 40, "val": 30, "test": 30})
+    cfg = Config(preset="micro",
+                 model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                   state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16,
+                                   difference_image=True, pooled_size=2),
+                 train=TrainConfig(epochs=2, batch_size=8, lr=1e-3, lr_schedule="cosine", quarter_turns=True,
+                                   reverse_windows=True, num_workers=0, cache_images=True, val_max_windows=8))
+    full = train(root, tmp_path / "full", cfg, device="cpu")
+    steps = len(full.step_losses)
+    train(root, tmp_path / "killed", cfg, device="cpu", stop_after_steps=steps // 2 + 1)
+    resumed = train(root, tmp_path / "killed", cfg, device="cpu", resume=True)
+    assert resumed.step_losses == pytest.approx(full.step_losses, abs=1e-6)
+    with pytest.raises(EndoError, match="lr_schedule"):
+        validate(Config(train=TrainConfig(lr_schedule="linear")))

@@ -39,7 +39,7 @@ class PairEncoder(nn.Module):
     CVPR 2024): a shared stem per image (7x7/2 conv, 3x3/2 conv, two residual blocks), channel concatenation, a joint
     stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a linear head.
 
-    Two options of the CPU-sized ``tiny`` preset (the paper preset leaves both off): ``difference`` feeds the stem
+    Two options for CPU-sized runs (off by default, as in DESIGN.md): ``difference`` feeds the stem
     each image together with the difference image ``I_{t+k} - I_t`` (6 channels), so the first convolution sees the
     motion directly; ``pooled_size > 1`` average-pools the joint features to that grid and flattens it instead of
     global pooling, keeping where in the image a motion is (forward motion is a radial flow that a global mean of
