@@ -87,6 +87,19 @@ def write_json(path: str | os.PathLike, data: Mapping[str, Any], force: bool = T
     return Path(path)
 
 
+def read_toml(path: str | os.PathLike, what: str, hint: str) -> dict[str, Any]:
+    """Parse a TOML file; a missing file or bad syntax is one EndoError naming ``what`` it is (``hint``: what to do)."""
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise EndoError(f"{what} {path} does not exist; {hint}")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise EndoError(f"{path} is not valid TOML ({err}); fix the syntax") from None
+
+
 def read_json(path: str | os.PathLike, schema: str | None = None, max_version: int | None = None) -> dict[str, Any]:
     """Read a JSON artifact, checking its schema name and that its version is one this code understands."""
     path = Path(path)

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from endocal.artifacts import read_toml
 from endocal.errors import EndoError
 
 
@@ -138,12 +138,7 @@ def load_config(preset_name: str, overrides: str | os.PathLike | None = None) ->
     cfg = preset(preset_name)
     if overrides is not None:
         path = Path(overrides)
-        if not path.is_file():
-            raise EndoError(f"config overrides {path} do not exist")
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as err:
-            raise EndoError(f"{path} is not valid TOML ({err})") from None
+        data = read_toml(path, "config overrides", "give a TOML file with [model], [diffusion] or [train] tables")
         for section, values in data.items():
             if section not in ("model", "diffusion", "train") or not isinstance(values, dict):
                 raise EndoError(f"{path}: unknown table [{section}]; use [model], [diffusion] or [train]")

@@ -443,9 +443,13 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
             except EndoError as err:
                 failed.append((job.entry.id, str(err)))
         return done, failed
-    # fork starts a worker without re-importing numpy/OpenCV/h5py (seconds each); workers touch no parent state but
-    # the job they are handed, and no HDF5 file is open at this point.
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    # Workers fork from a forkserver that imported numpy/OpenCV/h5py once: a plain fork of this process could
+    # inherit OpenCV's thread pool or a progress-bar lock mid-use and deadlock; spawn re-imports everything per worker.
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["endocal.dataset.build", "cv2", "h5py"])
+    else:
+        ctx = mp.get_context("spawn")
     with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         progress_queue = manager.Queue()
 

@@ -6,11 +6,11 @@ Every problem found is collected, not raised one at a time, so a user fixes a br
 from __future__ import annotations
 
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from endocal.artifacts import read_toml
 from endocal.errors import EndoError
 
 SESSION_SCHEMA_VERSION = 1
@@ -102,12 +102,7 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
     returned in ``Session.problems`` and broken entries are left out of ``Session.sequences``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise EndoError(f"session manifest {path} does not exist; write one (docs/artifacts.md) or run endo simulate")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise EndoError(f"{path} is not valid TOML ({err}); fix the syntax") from None
+    doc = read_toml(path, "session manifest", "write one (docs/artifacts.md) or run endo simulate")
     version = doc.get("schema_version", SESSION_SCHEMA_VERSION)
     if not isinstance(version, int) or version > SESSION_SCHEMA_VERSION:
         raise EndoError(f"{path} has schema_version {version!r}; this endo reads up to {SESSION_SCHEMA_VERSION}")
