@@ -139,8 +139,11 @@ def table2_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 
 def markdown(cols: list[str], rows: list[list[str]]) -> str:
     """A GitHub-flavoured Markdown table."""
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] * len(cols)) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    def cell(s: str) -> str:
+        return s.replace("|", "\\|")  # a literal | (as in |Δ|) would split the Markdown cell
+
+    lines = ["| " + " | ".join(map(cell, cols)) + " |", "|" + "|".join(["---"] * len(cols)) + "|"]
+    lines += ["| " + " | ".join(map(cell, r)) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 
