@@ -4,17 +4,10 @@
 session.toml, truth.json); ``simulate_calibration`` writes one checkerboard calibration recording on its own.
 """
 
+from endocal.lazy import lazy_exports
+
 __all__ = ["simulate_calibration", "simulate_session"]
 
 
-def __getattr__(name: str):
-    # Lazy re-exports keep `import endocal.sim` cheap (no scipy/OpenCV until a simulation runs).
-    if name == "simulate_session":
-        from endocal.sim.session import simulate_session
-
-        return simulate_session
-    if name == "simulate_calibration":
-        from endocal.sim.calibration import simulate_calibration
-
-        return simulate_calibration
-    raise AttributeError(name)
+# Lazy re-exports keep `import endocal.sim` cheap (no scipy/OpenCV until a simulation runs).
+__getattr__ = lazy_exports(__name__, {"simulate_session": "session", "simulate_calibration": "calibration"})
