@@ -1,8 +1,9 @@
 """Training and inference throughput of the motion policy for the ``tiny`` and ``paper`` presets.
 
 Prints, per preset: parameters; training samples/s; data-loader windows/s against what the training step consumes
-(the loader must deliver at least 3x); inference latency per window at 10 and 100 DDIM steps (batch 1); batched
-inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160 (tests/_synthetic.py).
+(the loader must deliver at least 3x); inference latency per window at the preset's own, 10 and 100 DDIM steps
+(batch 1); batched inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160
+(tests/_synthetic.py).
 
     python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu] [--threads N]
 """
@@ -40,9 +41,11 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
         batch = {k: v.to(device) for k, v in next(batches).items()}
         t0 = time.perf_counter()
         x0 = norm.normalise("action", batch["action"])
-        pred = net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
-                   images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]))
+        pred, aux = net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
+                        images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]), with_aux=True)
         loss = torch.nn.functional.mse_loss(pred, x0)
+        if aux is not None:
+            loss = loss + torch.nn.functional.mse_loss(aux, x0)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -80,7 +83,8 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device) -> None
     a, b = item["img_t"][None].to(device), item["img_tk"][None].to(device)
     s = norm.normalise("state", item["state"][None].to(device))
     latency = {}
-    for steps in (10, 100):
+    own = cfg.diffusion.inference_steps
+    for steps in sorted({own, 10, 100}):
         policy.sample_normalised(a, b, s, steps, 0)
         t0 = time.perf_counter()
         reps = 3
@@ -96,7 +100,8 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device) -> None
     print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "
           f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps) | loader {load:8.1f} windows/s "
           f"(ratio {load / rate:6.1f}, workers {cfg.train.num_workers}, cache {cfg.train.cache_images}) | "
-          f"latency/window {latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
+          f"latency/window {latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
+          f"{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
           f"batched ({batch}) {batched:7.1f} windows/s @10", flush=True)
 
 

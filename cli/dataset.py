@@ -29,6 +29,7 @@ def build_dataset_cmd(
     horizon: int = typer.Option(8, "--horizon", help="action horizon k for windows and stats"),
     workers: int = typer.Option(1, "--workers", help="sequences built in parallel (processes)"),
     max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across"),
+    smooth_ms: float = typer.Option(30.0, "--smooth-ms", help="sigma (ms) of the tracker-noise smoothing; 0 = off"),
     force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
     compression: str = typer.Option("none", "--compression", help="image compression in the shards: none, lzf, gzip"),
@@ -40,7 +41,8 @@ def build_dataset_cmd(
     """
     from endocal.dataset.build import BuildConfig, build_dataset
 
-    config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, workers=workers, force=force,
+    config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, smooth_s=smooth_ms / 1000.0,
+                         workers=workers, force=force,
                          skip_bad=skip_bad, compression=None if compression == "none" else compression)
     with progress() as bar:
         tasks: dict[str, tuple[int, int]] = {}

@@ -23,7 +23,8 @@ def register(app: typer.Typer) -> None:
 
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder for every artifact of the demo."),
-    fast: bool = typer.Option(False, "--fast", help="A smaller session and shorter training (about 3 minutes)."),
+    fast: bool = typer.Option(False, "--fast", help="A smoke run (about 3 minutes): 12 training scenes, 8 epochs, "
+                              "too little for the policy to beat the mean motion."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated session and of training."),
     epochs: int | None = typer.Option(None, "--epochs", help="Training epochs (default: the preset's)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing demo folder."),
@@ -101,6 +102,10 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
         eval_args += ["--baseline", "sfm-sift"]
     _endo(eval_args, timings)
     rows, metrics = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
+    own, shuffled = state_ablation(run / "best.pt", dataset)
+    metrics.update(policy_own_state_mm=own, policy_shuffled_state_mm=shuffled)
+    rows.append(("policy", "test RPE, states shuffled across windows (mm)", f"{shuffled:.3f}",
+                 f"own states {own:.3f}", f"ratio {shuffled / own:.3f}"))
     return {"rows": rows, "metrics": metrics, "timings": timings, "seconds": time.perf_counter() - started}
 
 
@@ -108,6 +113,24 @@ def _has_pycolmap() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("pycolmap") is not None
+
+
+def state_ablation(checkpoint: Path, dataset: Path, split: str = "test", seed: int = 0) -> tuple[float, float]:
+    """Mean window translation RPE (mm) of the policy on ``split`` with each window's own state, and with the states
+    permuted across windows: is the state input used at all?"""
+    import numpy as np
+
+    from endotrain.data import WindowDataset
+    from endotrain.policy import Policy
+    from endotrain.train import validation_rpe
+
+    policy = Policy.load(checkpoint)
+    windows = WindowDataset(dataset, split, policy.horizon, policy.config.model.image_size, cache=True)
+    steps = policy.config.diffusion.inference_steps
+    own, _ = validation_rpe(policy, windows, steps, seed)
+    perm = np.random.default_rng(seed).permutation(len(windows))
+    shuffled, _ = validation_rpe(policy, windows, steps, seed, state_permutation=perm)
+    return own, shuffled
 
 
 def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dataset: Path,
@@ -187,7 +210,11 @@ def compare_with_truth(session: Path, camera_json: Path, handeye_json: Path, dat
     if policy is not None:
         metrics["policy_trans_mm"] = float(policy["trans_mm"]["mean"])
     if "sfm-sift" in methods:
-        metrics["sfm_coverage_pct"] = float(methods["sfm-sift"]["coverage_pct"])
+        sfm = methods["sfm-sift"]
+        metrics["sfm_coverage_pct"] = float(sfm["coverage_pct"])
+        texture = sfm["bins"]["texture"]["trans_mm"]
+        metrics["sfm_texture_low_mm"] = float(texture["low"]["mean"] if texture["low"]["n"] else "nan")
+        metrics["sfm_texture_high_mm"] = float(texture["high"]["mean"] if texture["high"]["n"] else "nan")
     for m in [policy] if policy is not None else []:
         ratio = m["trans_mm"]["mean"] / mean_motion["trans_mm"]["mean"]
         rows.append(("policy", f"test RPE w={doc['w']} translation (mm)", f"{m['trans_mm']['mean']:.3f}",

@@ -26,7 +26,7 @@ def eval_command(
     split: str = typer.Option("test", help="dataset split to evaluate"),
     w: int = typer.Option(8, "--w", help="window length in steps (paper: 8)"),
     stride: int = typer.Option(1, help="stride between window starts"),
-    steps: int = typer.Option(10, help="DDIM inference steps of the policy"),
+    steps: int = typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
     seed: int = typer.Option(0, help="sampling seed of the policy"),
     batch: int = typer.Option(64, help="windows per policy batch"),
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
@@ -51,7 +51,7 @@ def eval_command(
         if plot_sequence not in sequences:
             raise EndoError(f"--plot-sequence {plot_sequence!r} is not in split {split!r}; choose one of "
                             f"{', '.join(sequences)}")
-    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch, rollout=rollout,
+    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
                      match=match, sfm_mapper=mapper, challenge=challenge)
     with console.status("evaluating") as status:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,

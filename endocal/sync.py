@@ -5,6 +5,7 @@ Clock model (DESIGN.md): tracker time = capture (video) time + offset.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
     from endocal.camera import CameraModel
 
 DEFAULT_MAX_GAP_S = 0.05
+DEFAULT_SMOOTH_S = 0.03
 
 
 def ok_segments(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> list[np.ndarray]:
@@ -29,6 +31,53 @@ def ok_segments(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> lis
         return []
     breaks = (np.diff(idx) > 1) | (np.diff(stream.times[idx]) > max_gap_s)
     return np.split(idx, np.flatnonzero(breaks) + 1)
+
+
+def smooth_stream(stream: PoseStream, sigma_s: float, max_gap_s: float = DEFAULT_MAX_GAP_S) -> PoseStream:
+    """The stream with each OK segment's poses replaced by a local-linear Gaussian kernel fit (sigma ``sigma_s``).
+
+    Optical trackers add white noise to every sample (Polaris: ~0.25 mm, ~0.2 deg); the marker's rotation noise,
+    carried to the camera by the scope's lever arm, dominates a short window's relative pose. At each sample, a
+    weighted least-squares line in time (weights ``exp(-dt^2 / 2 sigma^2)``, samples within 3 sigma of the same
+    segment) is fitted to the neighbours' translations and to their rotation vectors in the sample's own frame
+    (``log(R_i^T R_j)``), and its value at the sample is kept (local-linear kernel regression, Fan & Gijbels 1996):
+    unbiased for constant velocity, also at segment ends, where a plain moving average lags. Its bias under
+    acceleration ``a`` is about ``a sigma^2 / 2`` (0.05 mm at 100 mm/s^2 and 30 ms). ``sigma_s <= 0`` returns the
+    stream unchanged; samples that are not OK are never used nor changed.
+    """
+    if sigma_s <= 0:
+        return stream
+    T_tracker_tool = stream.T_tracker_tool.copy()
+    for seg in ok_segments(stream, max_gap_s):
+        if seg.size >= 3:
+            T_tracker_tool[seg] = _local_linear_fit(stream.times[seg], stream.T_tracker_tool[seg], sigma_s)
+    return dataclasses.replace(stream, T_tracker_tool=T_tracker_tool)
+
+
+def _local_linear_fit(times: np.ndarray, T_seg: np.ndarray, sigma_s: float) -> np.ndarray:
+    """``smooth_stream`` on one segment of >= 3 samples: the intercepts of the weighted line fits, as poses."""
+    n = times.size
+    half = min(n - 1, int(np.ceil(3.0 * sigma_s / max(float(np.median(np.diff(times))), 1e-9))))
+    R = T_seg[:, :3, :3]
+    position = T_seg[:, :3, 3]
+    sums = np.zeros((3, n))  # sum w, sum w dt, sum w dt^2
+    moments = np.zeros((2, n, 6))  # sum w y, sum w dt y
+    index = np.arange(n)
+    for d in range(-half, half + 1):
+        i = index[max(0, -d):n - max(0, d)]
+        j = i + d
+        dt = times[j] - times[i]
+        w = np.exp(-0.5 * (dt / sigma_s) ** 2)
+        y = np.concatenate([geometry.matrix_to_rotvec(np.swapaxes(R[i], 1, 2) @ R[j]), position[j] - position[i]], 1)
+        sums[:, i] += w * np.stack([np.ones_like(dt), dt, dt * dt])
+        moments[0, i] += w[:, None] * y
+        moments[1, i] += (w * dt)[:, None] * y
+    s0, s1, s2 = sums
+    det = s0 * s2 - s1 * s1
+    line = det > 1e-12 * s0 * s2
+    fit = moments[0] / s0[:, None]
+    fit[line] = ((s2[:, None] * moments[0] - s1[:, None] * moments[1])[line]) / det[line, None]
+    return geometry.from_rt(R @ geometry.rotvec_to_matrix(fit[:, :3]), position + fit[:, 3:])
 
 
 class PoseInterpolator:

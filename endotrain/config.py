@@ -3,14 +3,28 @@
 ``paper`` is the recipe of the paper's "Experimental Setup" (160x160 images, k = 8, AdamW 0.95/0.999, lr 1e-4,
 wd 1e-6, batch 32, 20 epochs, DDIM with 100 cosine steps and x0-prediction) with the architecture of DESIGN.md
 ("The policy"). ``tiny`` keeps every component but narrows the widths and shrinks the images so that it trains on a
-laptop CPU in about two minutes. Overrides come from a TOML file with ``[model]``, ``[diffusion]`` and ``[train]``
+laptop CPU in a few minutes. Overrides come from a TOML file with ``[model]``, ``[diffusion]`` and ``[train]``
 tables whose keys are the field names below.
 
-Options for CPU-sized runs, all off by default and in both presets (the paper's recipe has none of them): the encoder
-can also see the difference image ``I_{t+k} - I_t`` and keep a coarse spatial grid instead of global pooling
-(``[model] difference_image``, ``pooled_size``); training can augment windows by exact 90-degree rolls about the
-optical axis and by playing them backwards (``[train] quarter_turns``, ``reverse_windows``) and decay the learning
-rate on a cosine (``[train] lr_schedule``). Written configs and checkpoints without these keys load as "off".
+Options for CPU-sized runs, all off by default (the paper's recipe has none of them): the encoder can also see the
+difference image ``I_{t+k} - I_t`` or the dense optical flow between the frames, and keep a coarse spatial grid
+instead of global pooling (``[model] difference_image``, ``flow_input``, ``pooled_size``); a linear head can regress
+x0 from the condition beside the diffusion loss (``[model] aux_regression``); training can augment windows by exact
+90-degree rolls about the optical axis and by playing them backwards (``[train] quarter_turns``,
+``reverse_windows``) and decay the learning rate on a cosine (``[train] lr_schedule``). Written configs and
+checkpoints without these keys load as "off".
+
+``tiny`` (1.4 M parameters, 48x48) turns on the flow input, a 3x3 grid and the auxiliary regression, draws 5 mm / 5
+deg state noise and samples with one "trailing" DDIM step. Measured on a simulated session of 28 training scenes
+(~2,400 windows), validation translation RPE over the mean-motion predictor's after 3-7 minutes on one CPU thread: a
+plain regression from the images alone 1.09x, with the flow 0.65x; with the unperturbed state beside the flow 1.01x
+(the network memorised the training trajectories through the state), with 5 mm / 5 deg state noise 0.78x; the policy
+with the flow but global pooling and the diffusion loss alone 1.04x (its x0 estimate at the highest noise level),
+with the grid, the auxiliary head and the state noise 0.72x. A model trained this briefly has a wide posterior: one
+DDIM sample of that policy scored 1.18x at 10 "leading" steps, 0.96x at 5 trailing steps and 0.72x at one trailing
+step, whose output is the x0 prediction at the highest noise level, i.e. the posterior-mean estimate. Halving the
+encoder's widths (16/32/128 to 8/16/64) halved the step time; on the `demo` session it reached 0.71x in 16 epochs
+(0.79x after 12 epochs at the full widths).
 """
 
 from __future__ import annotations
@@ -41,6 +55,8 @@ class ModelConfig:
     step_embed_dim: int = 128  # sinusoidal diffusion-step embedding
     difference_image: bool = False  # the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
     pooled_size: int = 1  # joint features pooled to this grid and flattened (DESIGN.md: 1, global pooling)
+    flow_input: bool = False  # the stem also sees the Farneback optical flow I_t -> I_{t+k} (DESIGN.md's encoder: off)
+    aux_regression: bool = False  # a linear head regresses x0 from the condition too (added to the loss, weight 1)
 
 
 @dataclass
@@ -125,10 +141,13 @@ def preset(name: str) -> Config:
     if name == "tiny":
         return Config(
             preset="tiny",
-            model=ModelConfig(image_size=48, stem_widths=(16, 32), joint_width=128, visual_dim=128,
-                              state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32),
-            train=TrainConfig(epochs=6, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
-                              cache_images=True, val_max_windows=256),
+            model=ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
+                              state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, flow_input=True,
+                              pooled_size=3, aux_regression=True),
+            diffusion=DiffusionConfig(inference_steps=1, spacing="trailing"),
+            train=TrainConfig(epochs=16, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
+                              cache_images=True, val_max_windows=256, state_noise_rot_deg=5.0,
+                              state_noise_trans_mm=5.0),
         )
     raise EndoError(f"unknown preset {name!r}; use paper or tiny")
 

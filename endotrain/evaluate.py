@@ -37,7 +37,7 @@ class Predictor(Protocol):
 
     horizon: int
 
-    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int | None = None,
                 seed: int = 0) -> np.ndarray:
         """Step actions (B, k, 6) in 6D (rotvec rad, t mm) for B windows (images uint8 (B, S, S, 3) RGB)."""
         ...
@@ -50,7 +50,7 @@ class EvalConfig:
     split: str = "test"
     w: int = 8
     stride: int = 1
-    steps: int = 10
+    steps: int | None = None  # DDIM steps of the policy; None = the checkpoint's own (its [diffusion] inference_steps)
     seed: int = 0
     batch: int = 64
     rollout: bool = False

@@ -60,17 +60,20 @@ class Policy:
         return self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
 
     @torch.no_grad()
-    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10, seed: int = 0,
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int | None = None,
+                seed: int = 0,
                 batch_size: int = 256) -> np.ndarray:
         """Step actions (B, k, 6) in mm/rad for uint8 RGB images (B, S, S, 3) at the dataset size and states (B, 6).
 
-        Images are resized to the model's size as in training; ``steps`` DDIM steps; ``seed`` fixes the noise.
+        Images are resized to the model's size as in training; ``steps`` DDIM steps (default: the configured
+        ``[diffusion] inference_steps``); ``seed`` fixes the noise.
         """
         img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
         state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
         if img_t.dtype != np.uint8 or img_t.ndim != 4 or img_t.shape != img_tk.shape or len(img_t) != len(state6d):
             raise ValueError("predict expects uint8 images (B, S, S, 3) twice and states (B, 6) with the same B")
         size = self.config.model.image_size
+        steps = self.config.diffusion.inference_steps if steps is None else steps
         out = []
         for lo in range(0, len(state6d), batch_size):
             hi = lo + batch_size

@@ -248,9 +248,13 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
             x_t = ddim.add_noise(x0, batch["eps"], batch["t"])
             state = normaliser.normalise("state", batch["state"])
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                pred = model(x_t, batch["t"], images_to_tensor(batch["img_t"]), images_to_tensor(batch["img_tk"]),
-                             state)
+                pred, aux = model(x_t, batch["t"], images_to_tensor(batch["img_t"]),
+                                  images_to_tensor(batch["img_tk"]), state, with_aux=True)
             loss = torch.nn.functional.mse_loss(pred.float(), x0)
+            if aux is not None:
+                # The diffusion loss reaches the encoder only at high noise levels (at low ones x_t already holds
+                # x0); a direct regression of x0 from the condition trains the encoder at every step.
+                loss = loss + torch.nn.functional.mse_loss(aux.float(), x0)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

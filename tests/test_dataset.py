@@ -130,7 +130,7 @@ def built(tmp_path_factory):
     session, truth = make_session(root / "session")
     out = root / "dataset"
     result = build_dataset(session, root / "session" / "camera.json", root / "session" / "handeye.json", out,
-                           BuildConfig(size=64, horizon=4))
+                           BuildConfig(size=64, horizon=4, smooth_s=0.0))  # noise-free log: exact interpolation
     return out, result, truth
 
 

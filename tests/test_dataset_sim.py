@@ -33,7 +33,8 @@ def sim(tmp_path_factory):
     doc.update({"T_marker_camera": truth["T_marker_camera"], "time_offset_s": truth["time_offset_s"]})
     handeye = write_json(root / "handeye_truth.json", doc)
     out = root / "dataset"
-    result = build_dataset(session, camera, handeye, out, BuildConfig())
+    # Noise off, so the tracker smoothing (there for noise) is off too: this checks exact interpolation.
+    result = build_dataset(session, camera, handeye, out, BuildConfig(smooth_s=0.0))
     return out, result, truth
 
 

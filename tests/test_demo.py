@@ -1,4 +1,9 @@
-"""End to end: `endo demo --fast` recovers the simulator's truth at every stage and writes the paper's tables."""
+"""End to end: `endo demo` recovers the simulator's truth at every stage, trains a policy that beats the
+mean-motion predictor and writes the paper's tables.
+
+The full demo (about 8 minutes here), not `--fast`: the tiny policy needs its 16 epochs over the demo's 24 training
+scenes to learn motion (with `--fast`'s 8 epochs over 12 scenes it scores like the mean motion).
+"""
 
 import pytest
 from typer.testing import CliRunner
@@ -8,21 +13,21 @@ from cli.main import app
 
 
 @pytest.fixture(scope="module")
-def fast_demo(tmp_path_factory):
+def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "demo"
-    return out, run_demo(out, fast=True, seed=0)
+    return out, run_demo(out, seed=0)
 
 
 @pytest.mark.slow
-def test_demo_fast_recovers_calibration_sync_and_poses(fast_demo):
-    out, result = fast_demo
+def test_demo_recovers_calibration_sync_and_poses(demo):
+    out, result = demo
     m = result["metrics"]
     assert m["focal_error_pct"] < 0.5
     assert m["principal_point_error_px"] < 1.5
     assert m["handeye_rotation_deg"] < 0.5 and m["handeye_translation_mm"] < 1.0
     assert abs(m["offset_error_ms"]) < 3.0
-    # Noisy tracker (0.25 mm / 0.2 deg) and estimated calibration: the dataset's poses are within a few tracker sigmas.
-    assert m["pose_error_median_mm"] < 1.5 and m["pose_error_median_deg"] < 0.6
+    # Noisy tracker (0.25 mm / 0.2 deg per sample), smoothed, and estimated calibration.
+    assert m["pose_error_median_mm"] < 0.5 and m["pose_error_median_deg"] < 0.2
     assert abs(m["coverage_pct"] - m["tracked_pct"]) < 1.0
     for name in ("report.json", "table1.md", "table1.tex", "table2.md", "table2.tex", "windows.csv",
                  "errors_by_bin.png"):
@@ -30,11 +35,12 @@ def test_demo_fast_recovers_calibration_sync_and_poses(fast_demo):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the tiny policy does not yet learn from simulated images within the CPU budget "
-                          "(test RPE about 1.0x the mean-motion predictor); see issue 6", strict=False)
-def test_demo_fast_policy_beats_mean_motion(fast_demo):
-    _, result = fast_demo
-    assert result["metrics"]["policy_trans_mm"] < result["metrics"]["mean_motion_trans_mm"]
+def test_demo_policy_beats_mean_motion_and_sfm_loses_track_on_smooth_walls(demo):
+    m = demo[1]["metrics"]
+    assert m["policy_trans_mm"] < 0.9 * m["mean_motion_trans_mm"]
+    if "sfm_coverage_pct" in m:  # pycolmap installed (the test extra has it)
+        assert m["sfm_coverage_pct"] < 100.0
+        assert m["sfm_texture_low_mm"] > m["sfm_texture_high_mm"]
 
 
 def test_demo_refuses_a_non_empty_folder(tmp_path):

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from endotrain.config import preset
 from endotrain.model import MotionPolicyNet, count_parameters
+from endotrain.model.flow import FLOW_SCALE, farneback_flow, flow_channels
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -50,3 +52,39 @@ def test_both_inputs_reach_the_output():
         assert not torch.allclose(ref, net(x, t, a, a, s), atol=1e-4)  # the target image matters
         assert not torch.allclose(ref, net(x, t, a, b, s + 1.0), atol=1e-4)  # the state matters
         assert not torch.allclose(ref, net(x, (t + 50) % 100, a, b, s), atol=1e-4)  # the timestep matters
+
+
+def _texture(size: int, seed: int = 0) -> np.ndarray:
+    """A smooth random RGB texture (uint8), twice the size, so shifted crops stay inside it."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    grey = cv2.GaussianBlur(rng.uniform(0, 255, (2 * size, 2 * size)).astype(np.float32), (0, 0), 1.5)
+    grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX)
+    return np.repeat(grey[..., None], 3, axis=2).astype(np.uint8)
+
+
+def test_flow_input_measures_a_known_image_shift():
+    size, (dx, dy) = 48, (2, -1)
+    big = _texture(size)
+    o = size // 2
+    img_t = big[o:o + size, o:o + size][None]
+    img_tk = big[o - dy:o - dy + size, o - dx:o - dx + size][None]  # content moves by (+dx, +dy) pixels
+    flow = farneback_flow(img_t, img_tk)[0]
+    inner = flow[8:-8, 8:-8].reshape(-1, 2)
+    assert np.allclose(np.median(inner, axis=0), (dx, dy), atol=0.25)
+    as_tensor = flow_channels(torch.from_numpy(img_t).permute(0, 3, 1, 2) / 127.5 - 1,
+                              torch.from_numpy(img_tk).permute(0, 3, 1, 2) / 127.5 - 1)
+    assert as_tensor.shape == (1, 2, size, size)
+    assert torch.allclose(as_tensor[0].permute(1, 2, 0), torch.from_numpy(flow) / (FLOW_SCALE * size), atol=1e-5)
+
+
+def test_auxiliary_head_regresses_actions_from_the_condition():
+    torch.manual_seed(0)
+    cfg = preset("tiny").model
+    x, t, a, b, s = _inputs(3, 48)
+    pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True)
+    assert pred.shape == aux.shape == (3, 8, 6)
+    cfg.aux_regression = False
+    pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True)
+    assert aux is None and pred.shape == (3, 8, 6)

@@ -29,7 +29,7 @@ def test_dataset_poses_from_estimated_calibration_match_truth(tmp_path):
     _endo("calib", "handeye", video, "--frame-times", times, "--tracker", str(calib / "tracker.csv"), "--tool",
           "Endoscope", "--camera", str(tmp_path / "camera.json"), *board, "--out", str(tmp_path / "handeye.json"))
     _endo("build-dataset", str(session / "session.toml"), "--camera", str(tmp_path / "camera.json"), "--handeye",
-          str(tmp_path / "handeye.json"), "--out", str(tmp_path / "dataset"))
+          str(tmp_path / "handeye.json"), "--out", str(tmp_path / "dataset"), "--smooth-ms", "0")  # noise off
 
     truth = load_truth(session)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())

@@ -7,7 +7,7 @@ import pytest
 
 from endocal import geometry
 from endocal.errors import EndoError
-from endocal.sync import coarse_offset, interpolate_poses, refine_offset_handeye
+from endocal.sync import coarse_offset, interpolate_poses, refine_offset_handeye, smooth_stream
 from endocal.tracking import PoseStream
 
 
@@ -58,6 +58,53 @@ def test_spline_beats_slerp_lerp_during_brisk_motion() -> None:
     # Measured: spline 0.002 deg / 0.001 mm, slerp+lerp 0.05 deg / 0.08 mm at 60 Hz.
     assert errors["spline"][0] < errors["linear"][0] / 5 and errors["spline"][1] < errors["linear"][1] / 5
     assert errors["spline"][0] < 0.01 and errors["spline"][1] < 0.01
+
+
+def _slow_motion(tau: np.ndarray) -> np.ndarray:
+    """Handheld endoscope-like motion: ~15 deg/s turns and ~10 mm/s advance, 1.4 m from the tracker."""
+    w = 2 * np.pi * tau
+    rotvec = np.stack([0.12 * np.sin(0.35 * w), 0.1 * np.sin(0.5 * w + 1), 0.08 * np.sin(0.25 * w + 2)], 1)
+    t = np.stack([6 * np.sin(0.3 * w), 5 * np.cos(0.4 * w), -1400 + 8 * np.sin(0.2 * w)], 1)
+    return geometry.pose6d_to_matrix(np.concatenate([rotvec, t], 1))
+
+
+def test_smoothing_is_exact_for_constant_velocity_up_to_segment_ends() -> None:
+    times = 5.0 + np.arange(0, 2, 1 / 60)
+    ok = np.ones(times.size, bool)
+    ok[50:55] = False
+    velocity = np.array([0.05, -0.02, 0.08, 4.0, -7.0, 12.0])  # rad/s and mm/s, one screw motion
+    T = geometry.pose6d_to_matrix(velocity[None] * (times - 5.0)[:, None])
+    T_start = geometry.from_rt(geometry.rotvec_to_matrix(np.array([0.3, 1.0, -0.2])), np.array([10.0, 5.0, -900.0]))
+    stream = _stream(times, T_start @ T, ok)
+    smoothed = smooth_stream(stream, 0.03)
+    np.testing.assert_allclose(smoothed.T_tracker_tool[ok], stream.T_tracker_tool[ok], atol=1e-9)
+    assert np.all(np.isnan(smoothed.T_tracker_tool[~ok]))
+    assert smooth_stream(stream, 0.0) is stream
+
+
+def test_smoothing_removes_tracker_noise_without_mixing_segments() -> None:
+    rng = np.random.default_rng(3)
+    times = np.arange(0, 20, 1 / 60)
+    truth = _slow_motion(times)
+    noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(0.2) / np.sqrt(3), (times.size, 3)),
+                                                      rng.normal(0, 0.25 / np.sqrt(3), (times.size, 3))], 1))
+    ok = np.ones(times.size, bool)
+    ok[600:602] = False  # a 33 ms dropout, inside the kernel's reach; the pose jumps by 5 mm across it
+    measured = truth @ noise
+    measured[602:, :3, 3] += 5.0
+    truth[602:, :3, 3] += 5.0
+    stream = _stream(times, measured, ok)
+    smoothed = smooth_stream(stream, 0.03).T_tracker_tool
+
+    def rms(T: np.ndarray) -> tuple[float, float]:
+        return (float(np.sqrt(np.mean(np.degrees(geometry.geodesic_angle(T[ok], truth[ok])) ** 2))),
+                float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - truth[ok, :3, 3]) ** 2, axis=1)))))
+
+    (raw_deg, raw_mm), (smooth_deg, smooth_mm) = rms(measured), rms(smoothed)
+    # A 30 ms kernel at 60 Hz averages ~6 samples: noise / 2.5 in the interior, less at the segment ends.
+    assert smooth_deg < raw_deg / 2 and smooth_mm < raw_mm / 2
+    edge = [599, 602]  # last sample before and first after the dropout: never averaged with the other side
+    assert np.all(np.linalg.norm(smoothed[edge, :3, 3] - truth[edge, :3, 3], axis=1) < 0.5)
 
 
 def _recording(offset_s: float, rot_noise_deg: float = 0.2, pos_noise_mm: float = 0.25, seed: int = 0):

@@ -161,10 +161,11 @@ def test_tiny_preset_learns_from_images_and_state(tmp_path):
     result = train(root, tmp_path / "run", cfg, device="cpu")
     policy = Policy.load(tmp_path / "run" / "best.pt")
     val = WindowDataset(root, "val", 8, cfg.model.image_size, cache=True)
-    trans, _ = validation_rpe(policy, val, 10, 0)
+    steps = cfg.diffusion.inference_steps
+    trans, _ = validation_rpe(policy, val, steps, 0)
     mean_motion, _ = mean_motion_rpe(val, policy.normaliser, 8)
     perm = np.random.default_rng(0).permutation(len(val))
-    shuffled, _ = validation_rpe(policy, val, 10, 0, state_permutation=perm)
+    shuffled, _ = validation_rpe(policy, val, steps, 0, state_permutation=perm)
     print(f"tiny: val {trans:.3f} mm, mean-motion {mean_motion:.3f} mm, shuffled state "
           f"{shuffled:.3f} mm, {result.samples_per_s:.1f} samples/s, {result.epochs} epochs")
     assert trans < 0.8 * mean_motion

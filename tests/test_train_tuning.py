@@ -74,14 +74,17 @@ def test_reversed_window_runs_the_same_trajectory_backwards():
 def test_paper_preset_keeps_the_design_encoder_and_old_checkpoints_load():
     paper = preset("paper")
     assert not paper.model.difference_image and paper.model.pooled_size == 1
+    assert not paper.model.flow_input and not paper.model.aux_regression
     assert not paper.train.quarter_turns and not paper.train.reverse_windows
+    assert paper.diffusion.inference_steps == 10 and paper.diffusion.spacing == "leading"
     data = preset("tiny").to_dict()
-    for key in ("difference_image", "pooled_size"):  # a config written before these options existed
+    for key in ("difference_image", "pooled_size", "flow_input", "aux_regression"):  # written before these existed
         data["model"].pop(key)
     data["train"].pop("quarter_turns")
     data["train"].pop("reverse_windows")
     old = Config.from_dict(data)
     assert not old.model.difference_image and old.model.pooled_size == 1
+    assert not old.model.flow_input and not old.model.aux_regression
     torch.manual_seed(0)
     net = MotionPolicyNet(old.model)
     state = net.state_dict()

@@ -6,7 +6,9 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    container times);
 2. tracker time = capture time + ``time_offset_s`` (handeye.json); marker poses are interpolated at those times
    within contiguous OK segments only (``endocal.sync.interpolate_poses``: never across gaps, never extrapolated),
-   relative to the reference tool when the entry names one;
+   relative to the reference tool when the entry names one, after the tracker's white noise is smoothed out of
+   each OK segment (``endocal.sync.smooth_stream``, local-linear Gaussian kernel, sigma ``smooth_s``, 30 ms by
+   default; 0 turns it off);
 3. ``T_tracker_camera = T_tracker_marker @ T_marker_camera``, anchored to the first valid frame:
    ``T_anchor_camera(t) = inv(T_tracker_camera(t0)) @ T_tracker_camera(t)``; frames without a pose keep
    ``valid=False`` and a NaN pose;
@@ -72,6 +74,7 @@ class BuildConfig:
     size: int = 160
     horizon: int = 8
     max_gap_s: float = 0.05
+    smooth_s: float = 0.03  # sigma of the tracker-noise smoothing (endocal.sync.smooth_stream); 0 = off
     workers: int = 1
     force: bool = False
     skip_bad: bool = False
@@ -79,8 +82,8 @@ class BuildConfig:
 
     def shard_key_config(self) -> dict[str, Any]:
         """The part of the config a shard's content depends on (its change forces a rebuild)."""
-        return {"size": self.size, "max_gap_s": self.max_gap_s, "compression": self.compression,
-                "shard_schema_version": SHARD_SCHEMA_VERSION}
+        return {"size": self.size, "max_gap_s": self.max_gap_s, "smooth_s": self.smooth_s,
+                "compression": self.compression, "shard_schema_version": SHARD_SCHEMA_VERSION}
 
 
 @dataclass(frozen=True)
@@ -321,16 +324,18 @@ def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
 
 
 def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None,
-                   max_gap_s: float) -> tuple[list[str], PoseStream | None]:
+                   max_gap_s: float, smooth_s: float = 0.0) -> tuple[list[str], PoseStream | None]:
     """Problems of one sequence that need its files: video opens at the camera's size, tracker log readable with the
     tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video).
 
-    Returns the problems and the tool's pose stream (None when the log could not be used)."""
-    problems, stream, _ = _check_sequence(entry, camera, handeye, max_gap_s)
+    Returns the problems and the tool's pose stream, smoothed with ``smooth_s`` (None when the log could not be
+    used)."""
+    problems, stream, _ = _check_sequence(entry, camera, handeye, max_gap_s, smooth_s)
     return problems, stream
 
 
-def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None, max_gap_s: float
+def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None, max_gap_s: float,
+                    smooth_s: float
                     ) -> tuple[list[str], PoseStream | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """``check_sequence``, plus the interpolated poses at the sidecar's frame times (for the build to reuse)."""
     from endocal.video import VideoReader
@@ -347,7 +352,9 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
                         f"{camera.width}x{camera.height}; calibrate this endoscope/resolution")
     stream = None
     try:
-        stream = _tracker_stream(entry)
+        from endocal.sync import smooth_stream
+
+        stream = smooth_stream(_tracker_stream(entry), smooth_s, max_gap_s)
     except EndoError as err:
         problems.append(str(err))
     if reader is not None and stream is not None and handeye is not None:
@@ -489,8 +496,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     See the module docstring for the per-frame computation, the bad-input policy and resumability.
     """
     config = config or BuildConfig()
-    if config.size < 8 or config.horizon < 1 or config.max_gap_s <= 0:
-        raise EndoError("--size must be >= 8, --horizon >= 1 and the gap threshold > 0")
+    if config.size < 8 or config.horizon < 1 or config.max_gap_s <= 0 or config.smooth_s < 0:
+        raise EndoError("--size must be >= 8, --horizon >= 1, the gap threshold > 0 and the smoothing >= 0")
     if config.compression not in COMPRESSIONS:
         raise EndoError(f"unknown compression {config.compression!r}; use none, lzf or gzip")
     start = time_mod.perf_counter()
@@ -510,7 +517,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     good: list[SequenceEntry] = []
     checked: dict[str, tuple[PoseStream, tuple[np.ndarray, np.ndarray, np.ndarray] | None]] = {}
     for entry in session.sequences:
-        problems, stream, poses = _check_sequence(entry, camera, handeye, config.max_gap_s)
+        problems, stream, poses = _check_sequence(entry, camera, handeye, config.max_gap_s, config.smooth_s)
         entry_problems += [(entry.id, p) for p in problems]
         if not problems and stream is not None:
             good.append(entry)
@@ -539,6 +546,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
         attrs = {"sequence": entry.id, "specimen": entry.specimen, "split": split, "side": entry.side,
                  "phase": entry.phase, "tool": entry.tool, "reference_tool": entry.reference_tool or "",
                  "size": config.size, "time_offset_s": handeye.time_offset_s, "max_gap_s": config.max_gap_s,
+                 "smooth_s": config.smooth_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
         jobs.append(_Job(entry, split, shard, processor, *checked[entry.id], handeye, config, attrs))
     if jobs and (out_dir / "manifest.json").is_file():

@@ -1,7 +1,8 @@
 """Simulation presets: the lens models and the size of a synthetic session (``tiny``, ``fast``, ``demo``, ``bench``).
 
-``fast`` is ``endo demo --fast``: many short sequences, because the policy generalises with the number of scenes
-(specimens) it has seen, not with the length of one.
+``fast`` is ``endo demo --fast``. Both demo presets record many short sequences, because the policy generalises with
+the number of scenes it has seen, not with the length of one: trained on 8 scenes (~1,300 windows) the tiny policy
+memorised them and scored worse than the mean motion on new ones; on 28 scenes (~2,400 windows) it generalised.
 """
 
 from __future__ import annotations
@@ -71,9 +72,9 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", 192, "pinhole", 3, (("left", "pre"),), (60, 60), (1, 1, 1), 6.0, 45.0,
                    dropout_interval_s=6.0, workers=1),
-    "fast": Preset("fast", 192, "pinhole", 8, (("left", "pre"),), (100, 100), (6, 1, 1), 6.0, 45.0,
+    "fast": Preset("fast", 192, "pinhole", 14, (("left", "pre"),), (90, 90), (12, 1, 1), 6.0, 45.0,
                    dropout_interval_s=6.0),
-    "demo": Preset("demo", 256, "pinhole", 6, (("left", "pre"), ("right", "post")), (150, 210), (4, 1, 1), 24.0,
+    "demo": Preset("demo", 256, "pinhole", 16, (("left", "pre"), ("right", "post")), (90, 120), (12, 2, 2), 24.0,
                    65.0),
     "bench": Preset("bench", 320, "fisheye", 10, (("left", "pre"), ("right", "pre"), ("left", "post")),
                     (250, 350), (6, 2, 2), 30.0, 75.0),

@@ -113,7 +113,11 @@ class EndoscopeRenderer:
             t = np.clip(t + scene.sample_field(o + t[:, None] * dirs), 0.05, MAX_DEPTH_MM)
         p = o + t[:, None] * dirs
         normal = fine[:, 1:4]  # f grows into free space, so its gradient is the wall normal facing the camera
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-9
+        length = np.linalg.norm(normal, axis=1)
+        # The field's gradient vanishes (or is undefined) at a few ridge points; such a pixel faces the camera.
+        degenerate = ~(length > 1e-6)
+        normal[degenerate] = -dirs[degenerate]
+        normal /= np.where(degenerate, 1.0, length)[:, None]
         richness = np.clip(fine[:, 4], 0, 1)
         cos_inc = np.clip(-np.sum(normal * dirs, axis=1), 0.0, 1.0)
         albedo = self._albedo(scene, p, normal, richness, t, cos_inc)

@@ -25,6 +25,9 @@ from endocal import geometry
 
 SAMPLE_STEP_MM = 0.25
 RICHNESS_VOXEL_MM = 1.5
+# Smooth and rich wall regions alternate on about this scale (std of the Gaussian low-pass, mm), comparable to the
+# distance a handheld sequence travels, so most sequences pass through both.
+RICHNESS_SCALE_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -287,7 +290,7 @@ def build_scene(rng: np.random.Generator, length_mm: float = 70.0, base_radius_m
     # the specular highlights.
     gz, gy, gx = np.gradient(gaussian_filter(field, 0.8), voxel_mm)
     coarse_shape = tuple(max(8, int(np.ceil(n * voxel_mm / RICHNESS_VOXEL_MM)) + 1) for n in (nz, ny, nx))
-    richness_raw = _band_noise(rng, coarse_shape, [(10.0 / RICHNESS_VOXEL_MM, 1.0)])
+    richness_raw = _band_noise(rng, coarse_shape, [(RICHNESS_SCALE_MM / RICHNESS_VOXEL_MM, 1.0)])
     # A steep sigmoid: large connected regions are either clearly smooth or clearly rich, with short transitions.
     richness = (1.0 / (1.0 + np.exp(-5.0 * (richness_raw - 0.1)))).astype(np.float32)
     volume = np.stack([gx, gy, gz], -1).astype(np.float32)

@@ -152,7 +152,7 @@ def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int
                      workers: int | None = None) -> Path:
     """Write a complete synthetic session into ``out_dir`` and return the path of its ``session.toml``.
 
-    ``preset`` is ``tiny`` (tests: seconds), ``demo`` (the README's demo: 6 specimens x 2 sequences, < 3 min on two
+    ``preset`` is ``tiny`` (tests: seconds), ``demo`` (the README's demo: 16 specimens x 2 sequences, < 3 min on two
     cores) or ``bench``. ``noise=False`` turns off tracker noise, timestamp jitter and sensor noise (dropouts stay,
     they are part of the truth). ``progress(stage, done, total)`` is called as frames are rendered. Refuses a
     non-empty ``out_dir`` unless ``force``. ``workers`` processes render specimens in parallel (default: the

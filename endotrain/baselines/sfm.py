@@ -76,7 +76,7 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     finally:
         pycolmap.logging.minloglevel = loglevel
     # Rewrite every model as binary in models/N in a fixed order (largest first), whatever the mapper wrote.
-    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    ordered = sorted((r for r in models.values() if r.num_reg_images() > 0), key=lambda r: -r.num_reg_images())
     out = root / "models"
     for n, rec in enumerate(ordered):
         (out / str(n)).mkdir(parents=True, exist_ok=True)
@@ -88,6 +88,14 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     if own_tmp:
         shutil.rmtree(root, ignore_errors=True)
     return SfMResult(traj, used, runtime, len(ordered))
+
+
+def _deregister_weak_images(rec: Any, min_points: int) -> int:
+    """Deregister the images of ``rec`` seen by fewer than ``min_points`` 3-D points; returns how many."""
+    weak = [rec.images[i] for i in rec.reg_image_ids() if rec.images[i].num_points3D < min_points]
+    for image in weak:
+        rec.deregister_frame(image.frame_id)
+    return len(weak)
 
 
 def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K: np.ndarray, mapper: str,
@@ -123,6 +131,12 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
         options.mapper.bundle_adjustment.refine_extra_params = False
         options.mapper.global_positioning.use_gpu = False
         models = pycolmap.global_mapping(database, image_dir, sparse, options)
+        # The incremental mapper registers an image only on >= 30 pose inliers; the global one keeps every image of
+        # the view graph, also those with no triangulated feature at all (measured on a smooth-walled sequence:
+        # 0-29 points per image, against 140-260 on textured ones). An image counts as registered here only when
+        # it sees as many 3-D points as the pipeline asks matches of an image pair (min_num_matches, 15).
+        for rec in models.values():
+            _deregister_weak_images(rec, options.min_num_matches)
     else:
         used = "incremental"
         options = pycolmap.IncrementalPipelineOptions()

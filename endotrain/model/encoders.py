@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+FLOW_GRID = 4  # cells per side of the flow average that skips to the head
+
 
 def _norm(channels: int, groups: int) -> nn.GroupNorm:
     return nn.GroupNorm(groups, channels)
@@ -39,37 +41,52 @@ class PairEncoder(nn.Module):
     CVPR 2024): a shared stem per image (7x7/2 conv, 3x3/2 conv, two residual blocks), channel concatenation, a joint
     stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a linear head.
 
-    Two options for CPU-sized runs (off by default, as in DESIGN.md): ``difference`` feeds the stem
-    each image together with the difference image ``I_{t+k} - I_t`` (6 channels), so the first convolution sees the
-    motion directly; ``pooled_size > 1`` average-pools the joint features to that grid and flattens it instead of
-    global pooling, keeping where in the image a motion is (forward motion is a radial flow that a global mean of
-    local features averages away).
+    Three options for CPU-sized runs (off by default, as in DESIGN.md): ``difference`` feeds the stem each image
+    together with the difference image ``I_{t+k} - I_t`` (3 more channels), so the first convolution sees the motion
+    directly; ``flow`` adds the dense optical flow from ``I_t`` to ``I_{t+k}`` (2 more channels,
+    ``endotrain.model.flow``); ``pooled_size > 1`` average-pools the joint features to that grid and flattens it
+    instead of global pooling, keeping where in the image a motion is (forward motion is a radial flow that a global
+    mean of local features averages away).
     """
 
     def __init__(self, stem_widths: tuple[int, int], joint_width: int, out_dim: int, groups: int,
-                 difference: bool = False, pooled_size: int = 1) -> None:
+                 difference: bool = False, pooled_size: int = 1, flow: bool = False) -> None:
         super().__init__()
         w0, w1 = stem_widths
         self.difference = difference
-        self.stem = nn.Sequential(_conv(6 if difference else 3, w0, 7, groups), _conv(w0, w1, 3, groups),
+        self.flow = flow
+        self.stem = nn.Sequential(_conv(3 + 3 * difference + 2 * flow, w0, 7, groups), _conv(w0, w1, 3, groups),
                                   ResBlock(w1, groups), ResBlock(w1, groups))
         self.joint = nn.Sequential(ResBlock(2 * w1, groups), ResBlock(2 * w1, groups),
                                    _conv(2 * w1, joint_width, 3, groups),
                                    ResBlock(joint_width, groups), ResBlock(joint_width, groups))
         self.pool = nn.AdaptiveAvgPool2d(pooled_size)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(joint_width * pooled_size**2, out_dim), nn.GELU(),
-                                  nn.Linear(out_dim, out_dim))
+        # With the flow, its average over a FLOW_GRID x FLOW_GRID grid also skips straight to the head: camera motion
+        # is close to a linear function of it (rotation and sideways motion: a shift; advancing: an expansion).
+        head_in = joint_width * pooled_size**2 + (2 * FLOW_GRID**2 if flow else 0)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(head_in, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
 
     def forward(self, img_t: torch.Tensor, img_tk: torch.Tensor) -> torch.Tensor:
         """Images (B, 3, S, S) scaled to [-1, 1] -> (B, out_dim)."""
         both = torch.cat([img_t, img_tk], dim=0)
+        extra = []
         if self.difference:
-            diff = img_tk - img_t
-            both = torch.cat([both, torch.cat([diff, diff], dim=0)], dim=1)
+            extra.append(img_tk - img_t)
+        flow = None
+        if self.flow:
+            from endotrain.model.flow import flow_channels
+
+            flow = flow_channels(img_t, img_tk)
+            extra.append(flow)
+        if extra:
+            pair = torch.cat(extra, dim=1)
+            both = torch.cat([both, torch.cat([pair, pair], dim=0)], dim=1)
         both = self.stem(both)  # shared weights: one pass over both images
         source, target = both.chunk(2, dim=0)
-        x = self.joint(torch.cat([source, target], dim=1))
-        return self.head(self.pool(x))
+        features = self.pool(self.joint(torch.cat([source, target], dim=1))).flatten(1)
+        if flow is not None:
+            features = torch.cat([features, nn.functional.adaptive_avg_pool2d(flow, FLOW_GRID).flatten(1)], dim=1)
+        return self.head(features)
 
 
 class StateEncoder(nn.Module):

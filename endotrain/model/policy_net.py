@@ -19,11 +19,13 @@ class MotionPolicyNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.pair_encoder = PairEncoder(tuple(cfg.stem_widths), cfg.joint_width, cfg.visual_dim, cfg.n_groups,
-                                        cfg.difference_image, cfg.pooled_size)
+                                        cfg.difference_image, cfg.pooled_size, cfg.flow_input)
         self.state_encoder = StateEncoder(cfg.state_branch_dim)
         self.fusion = GatedFusion(2 * cfg.state_branch_dim, cfg.visual_dim)
         self.unet = ConditionalUnet1D(ACTION_DIM, 2 * cfg.state_branch_dim, tuple(cfg.down_dims), cfg.kernel_size,
                                       cfg.n_groups, cfg.step_embed_dim)
+        # Optional linear read-out of the condition trained to regress x0 directly (``ModelConfig.aux_regression``).
+        self.aux_head = nn.Linear(2 * cfg.state_branch_dim, cfg.horizon * ACTION_DIM) if cfg.aux_regression else None
 
     def condition(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Fused feature from images (B, 3, S, S) in [-1, 1] and the normalised state (B, 6)."""
@@ -34,9 +36,17 @@ class MotionPolicyNet(nn.Module):
         return self.unet(noisy_actions, t, cond)
 
     def forward(self, noisy_actions: torch.Tensor, t: torch.Tensor, img_t: torch.Tensor, img_tk: torch.Tensor,
-                state: torch.Tensor) -> torch.Tensor:
-        """x0 estimate from noisy actions, timesteps and the raw inputs (one call, as DDP needs in training)."""
-        return self.unet(noisy_actions, t, self.condition(img_t, img_tk, state))
+                state: torch.Tensor, with_aux: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+        """x0 estimate from noisy actions, timesteps and the raw inputs (one call, as DDP needs in training).
+
+        With ``with_aux`` also the auxiliary head's direct x0 regression from the condition (None without the head).
+        """
+        cond = self.condition(img_t, img_tk, state)
+        x0 = self.unet(noisy_actions, t, cond)
+        if not with_aux:
+            return x0
+        aux = None if self.aux_head is None else self.aux_head(cond).view(len(cond), self.cfg.horizon, ACTION_DIM)
+        return x0, aux
 
 
 def count_parameters(model: nn.Module) -> int:
