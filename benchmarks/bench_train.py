@@ -97,11 +97,11 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device) -> None
     t0 = time.perf_counter()
     policy.sample_normalised(big["img_t"].to(device), big["img_tk"].to(device), bs, 10, 0)
     batched = batch / (time.perf_counter() - t0)
+    own_latency = "" if own in (10, 100) else f"{latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
     print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "
           f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps) | loader {load:8.1f} windows/s "
           f"(ratio {load / rate:6.1f}, workers {cfg.train.num_workers}, cache {cfg.train.cache_images}) | "
-          f"latency/window {latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
-          f"{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
+          f"latency/window {own_latency}{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
           f"batched ({batch}) {batched:7.1f} windows/s @10", flush=True)
 
 

@@ -101,7 +101,9 @@ def main() -> None:
         md = ["# Benchmarks", "", f"Measured {dt.date.today()} with `python benchmarks/run_all.py` on: {host}.", "",
               "Timings come from a shared 2-core machine: read ratios measured in the same run, not absolute",
               "numbers across runs.", "", "| benchmark | figure |", "|---|---|"]
-        md += [f"| {name} | `{line.strip()}` |" for name, line in rows]
+        # A literal pipe would end the table cell, also inside a code span (GFM): escape it.
+        cells = [(name, line.strip().replace("|", "\\|")) for name, line in rows]
+        md += [f"| {name} | `{cell}` |" for name, cell in cells]
         md += ["", "| benchmark | wall s | exit |", "|---|---|---|"]
         md += [f"| {name} | {secs:.0f} | {code} |" for name, _, secs, code in results]
         args.markdown.write_text("\n".join(md) + "\n")

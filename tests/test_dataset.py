@@ -412,7 +412,7 @@ def test_cli_build_with_two_workers_equals_one_worker(built, tmp_path):
     dataset = tmp_path / "d2"
     result = runner.invoke(app, ["build-dataset", str(src / "session.toml"), "--camera", str(src / "camera.json"),
                                  "--handeye", str(src / "handeye.json"), "--out", str(dataset), "--size", "64",
-                                 "--horizon", "4", "--workers", "2"])
+                                 "--horizon", "4", "--workers", "2", "--smooth-ms", "0"])
     assert result.exit_code == 0, result.output
     assert "S01_L_pre" in result.output and "built" in result.output
     for shard in (out / "shards").rglob("*.h5"):

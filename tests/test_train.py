@@ -18,7 +18,7 @@ import torch
 from _synthetic import make_dataset
 from typer.testing import CliRunner
 
-from endotrain.config import Config, ModelConfig, TrainConfig, preset
+from endotrain.config import Config, ModelConfig, TrainConfig, load_config, preset
 from endotrain.data import WindowDataset
 from endotrain.policy import Policy
 from endotrain.train import mean_motion_rpe, train, train_ddp, validation_rpe
@@ -108,7 +108,9 @@ def test_sigkilled_cli_run_resumes_from_its_last_checkpoint(dataset_dir, tmp_pat
     assert resumed.returncode == 0, resumed.stderr
     with open(run / "metrics.csv") as f:
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == list(range(1, done + 3))
-    reference = train(dataset_dir, tmp_path / "ref", micro(epochs=done + 2), device="cpu")
+    cfg = load_config("tiny", tmp_path / "micro.toml")  # what the CLI resolved
+    cfg.train.epochs = done + 2
+    reference = train(dataset_dir, tmp_path / "ref", cfg, device="cpu")
     assert _losses(run) == pytest.approx(reference.step_losses, rel=1e-4, abs=1e-5)
 
 def test_ddp_two_gloo_processes_follow_the_single_process_curve(dataset_dir, tmp_path):
