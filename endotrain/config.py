@@ -24,7 +24,7 @@ with the grid, the auxiliary head and the state noise 0.72x. A model trained thi
 DDIM sample of that policy scored 1.18x at 10 "leading" steps, 0.96x at 5 trailing steps and 0.72x at one trailing
 step, whose output is the x0 prediction at the highest noise level, i.e. the posterior-mean estimate. Halving the
 encoder's widths (16/32/128 to 8/16/64) halved the step time; on the `demo` session it reached 0.71x in 16 epochs
-(0.79x after 12 epochs at the full widths).
+(0.82x after 12 epochs at the full widths).
 """
 
 from __future__ import annotations
