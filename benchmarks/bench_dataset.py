@@ -27,7 +27,7 @@ import numpy as np
 
 def decode_rate(session_path: Path) -> tuple[int, float, float]:
     """Frames, wall and CPU seconds to decode every sequence video of a session (with its frame times), nothing else."""
-    from endocal.dataset.manifest import load_session
+    from endocal.dataset.session import load_session
     from endocal.video import VideoReader
 
     frames = 0
@@ -53,7 +53,7 @@ def window_rate(dataset: Path, seconds: float = 3.0) -> tuple[int, float]:
     """Windows read (two images + state + actions) per second from one reader over the largest train shard."""
     import json
 
-    from endocal.dataset.shard import ShardWindows
+    from endocal.dataset.contract import ShardWindows
 
     doc = json.loads((dataset / "manifest.json").read_text())
     train = [s for s in doc["shards"] if s["split"] == "train"]

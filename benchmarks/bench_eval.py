@@ -44,8 +44,9 @@ def main() -> None:
     parser.add_argument("--no-sfm", action="store_true")
     args = parser.parse_args()
 
-    from endotrain.baselines.sfm import pycolmap_missing
-    from endotrain.evaluate import EvalConfig, evaluate, load_manifest, load_policy
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.baselines.sfm import pycolmap_missing
+    from endotrain.eval.evaluate import EvalConfig, evaluate, load_policy
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset or synthetic_dataset(Path(tmp) / "ds", args.frames, args.size)

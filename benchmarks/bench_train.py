@@ -23,8 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from _synthetic import make_dataset  # noqa: E402
 
+from endocal.dataset.contract import load_manifest  # noqa: E402
 from endotrain.config import preset  # noqa: E402
-from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor, load_manifest  # noqa: E402
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor  # noqa: E402
 from endotrain.diffusion import DDIM  # noqa: E402
 from endotrain.model import MotionPolicyNet, count_parameters  # noqa: E402
 from endotrain.policy import Policy  # noqa: E402

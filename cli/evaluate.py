@@ -37,9 +37,10 @@ def eval_command(
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
+    from endocal.dataset.contract import load_manifest
     from endocal.errors import EndoError
-    from endotrain.evaluate import EvalConfig, evaluate, load_manifest, split_shards
-    from endotrain.report import check_output_dir, write_report
+    from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
+    from endotrain.eval.report import check_output_dir, write_report
 
     if match not in ("auto", "time", "index"):
         raise EndoError(f"--match {match!r} is not one of auto, time, index")

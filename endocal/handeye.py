@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from endocal import geometry
+from endocal import geometry, sync
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
 
@@ -266,19 +266,10 @@ def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: floa
     return solutions
 
 
-def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, method: str = "auto",
-                  T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True,
-                  seed: int = 0) -> HandEyeResult:
-    """Hand-eye ``T_marker_camera`` from N paired poses (marker in tracker, board in camera).
-
-    ``method="auto"`` runs every OpenCV method and keeps the one with the smallest board-pose consistency residual
-    (rotation plus translation over scene depth, RMS over the inliers), flagging methods that disagree with it.
-    Before solving: near-duplicate pairs are dropped, motion is checked (EndoError with advice when degenerate), and
-    with ``robust`` outliers are flagged by the screw-angle invariant, by a LMedS consensus of minimal solves and, after
-    the solve, by a 2.5-robust-sigma test on each pair's residual (then everything is solved again without them).
-    With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
-    ``T_boardmarker_board``.
-    """
+def _prepare_pairs(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray,
+                   T_tracker_boardmarker: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Checked pose pairs ``(T_base_marker, T_camera_board)`` with rotations projected onto SO(3), and the median
+    board depth (mm) that makes translation residuals comparable with rotation ones."""
     T_tracker_marker = np.asarray(T_tracker_marker, dtype=np.float64)
     T_camera_board = np.asarray(T_camera_board, dtype=np.float64)
     if T_tracker_marker.ndim != 3 or T_tracker_marker.shape[1:] != (4, 4) or T_camera_board.shape != \
@@ -298,23 +289,27 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     # Files round their matrices: project every rotation block back onto SO(3) before solving.
     T_base_marker = geometry.from_rt(geometry.nearest_rotation(T_base_marker[:, :3, :3]), T_base_marker[:, :3, 3])
     T_camera_board = geometry.from_rt(geometry.nearest_rotation(T_camera_board[:, :3, :3]), T_camera_board[:, :3, 3])
-    if method != "auto" and method not in METHODS:
-        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
     n = T_base_marker.shape[0]
     if n < 3:
         raise EndoError(f"hand-eye needs at least 3 pose pairs (2 motions), got {n}: {MOTION_ADVICE}")
     depth = float(np.median(np.linalg.norm(T_camera_board[:, :3, 3], axis=1)))
     if not depth > 0:
         raise EndoError("the board is at the camera centre in every view; check the board poses")
-    flagged: list[dict[str, Any]] = []
-    keep = np.ones(n, bool)
-    for i, j in find_duplicates(T_base_marker, T_camera_board, depth):
+    return T_base_marker, T_camera_board, depth
+
+
+def _reject_outliers(G: np.ndarray, C: np.ndarray, depth: float, robust: bool, seed: int,
+                     flagged: list[dict[str, Any]]) -> np.ndarray:
+    """Indices of the pairs kept before solving: near-duplicates dropped, the motion checked and, with ``robust``,
+    pairs failing the screw-angle invariant or outside the LMedS consensus flagged (reasons go to ``flagged``)."""
+    keep = np.ones(G.shape[0], bool)
+    for i, j in find_duplicates(G, C, depth):
         keep[i] = False
         flagged.append({"index": i, "reason": f"near-duplicate of pair {j} (no new motion)"})
-    motion_check(T_base_marker[keep])
+    motion_check(G[keep])
     if robust and np.count_nonzero(keep) >= 5:
         idx = np.flatnonzero(keep)
-        scores = screw_scores(T_base_marker[idx], T_camera_board[idx])
+        scores = screw_scores(G[idx], C[idx])
         limit = max(4.0 * float(np.median(scores)), np.radians(SCREW_FLOOR_DEG))
         for k in np.flatnonzero(scores > limit):
             keep[idx[k]] = False
@@ -322,30 +317,36 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
                             f"> {np.degrees(limit):.2f} deg (inconsistent with the other motions)"})
         idx = np.flatnonzero(keep)
         if idx.size >= 6:
-            consensus = _ransac(T_base_marker[idx], T_camera_board[idx], depth, np.random.default_rng(seed))
+            consensus = _ransac(G[idx], C[idx], depth, np.random.default_rng(seed))
             for k in np.flatnonzero(~consensus):
                 keep[idx[k]] = False
                 flagged.append({"index": int(idx[k]), "reason": "outside the RANSAC consensus of minimal solves"})
     inliers = np.flatnonzero(keep)
     if inliers.size < 3:
         raise EndoError(f"only {inliers.size} consistent pose pairs remain; {MOTION_ADVICE}")
-    names = METHODS if method == "auto" else (method,)
-    solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
-    chosen = min(solutions, key=lambda k: solutions[k][2])
-    if robust and inliers.size >= 6:
-        # Residual test of the chosen solution: a pair more than 2.5 robust sigmas off is dropped and all re-solved.
-        rot, trans = pose_residuals(T_base_marker[inliers], T_camera_board[inliers], *solutions[chosen][:2])
-        error = np.sqrt(rot**2 + (trans / depth) ** 2)
-        limit = max(2.5 * 1.4826 * float(np.median(error)), np.radians(0.2))
-        if np.any(error > limit) and np.count_nonzero(error <= limit) >= 3:
-            for k in np.flatnonzero(error > limit):
-                flagged.append({"index": int(inliers[k]), "reason": f"residual {np.degrees(error[k]):.2f} deg-equiv "
-                                f"> {np.degrees(limit):.2f} (2.5 robust sigmas) after the {chosen} solve"})
-            inliers = inliers[error <= limit]
-            solutions = _solve_all(names, T_base_marker[inliers], T_camera_board[inliers], depth, flagged)
-            chosen = min(solutions, key=lambda k: solutions[k][2])
-    G, C = T_base_marker[inliers], T_camera_board[inliers]
-    X, Z, _ = solutions[chosen]
+    return inliers
+
+
+def _residual_refit(G: np.ndarray, C: np.ndarray, depth: float, names: tuple[str, ...], inliers: np.ndarray,
+                    solutions: dict[str, tuple[np.ndarray, np.ndarray, float]], chosen: str,
+                    flagged: list[dict[str, Any]]) -> tuple[np.ndarray, dict[str, Any], str]:
+    """Residual test of the chosen solution: a pair more than 2.5 robust sigmas off is dropped and all re-solved."""
+    rot, trans = pose_residuals(G[inliers], C[inliers], *solutions[chosen][:2])
+    error = np.sqrt(rot**2 + (trans / depth) ** 2)
+    limit = max(2.5 * 1.4826 * float(np.median(error)), np.radians(0.2))
+    if np.any(error > limit) and np.count_nonzero(error <= limit) >= 3:
+        for k in np.flatnonzero(error > limit):
+            flagged.append({"index": int(inliers[k]), "reason": f"residual {np.degrees(error[k]):.2f} deg-equiv "
+                            f"> {np.degrees(limit):.2f} (2.5 robust sigmas) after the {chosen} solve"})
+        inliers = inliers[error <= limit]
+        solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged)
+        chosen = min(solutions, key=lambda k: solutions[k][2])
+    return inliers, solutions, chosen
+
+
+def _method_summary(G: np.ndarray, C: np.ndarray, depth: float, X: np.ndarray,
+                    solutions: dict[str, tuple[np.ndarray, np.ndarray, float]]) -> dict[str, dict[str, Any]]:
+    """Each method's agreement with the chosen ``X`` and its own residuals over the inlier pairs ``G``, ``C``."""
     methods: dict[str, dict[str, Any]] = {}
     for name, (X_m, Z_m, score) in solutions.items():
         rot, trans = pose_residuals(G, C, X_m, Z_m)
@@ -355,7 +356,35 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
             np.sqrt(np.mean(rot**2)))), "residual_trans_mm": float(np.sqrt(np.mean(trans**2))), "score": score,
             "disagrees": bool(d_rot > DISAGREE_ROT_DEG or d_trans > DISAGREE_TRANS_FRAC * depth),
             "T_marker_camera": X_m}
-    rot, trans = pose_residuals(T_base_marker, T_camera_board, X, Z)
+    return methods
+
+
+def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, method: str = "auto",
+                  T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True,
+                  seed: int = 0) -> HandEyeResult:
+    """Hand-eye ``T_marker_camera`` from N paired poses (marker in tracker, board in camera).
+
+    ``method="auto"`` runs every OpenCV method and keeps the one with the smallest board-pose consistency residual
+    (rotation plus translation over scene depth, RMS over the inliers), flagging methods that disagree with it.
+    Before solving: near-duplicate pairs are dropped, motion is checked (EndoError with advice when degenerate), and
+    with ``robust`` outliers are flagged by the screw-angle invariant, by a LMedS consensus of minimal solves and, after
+    the solve, by a 2.5-robust-sigma test on each pair's residual (then everything is solved again without them).
+    With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
+    ``T_boardmarker_board``.
+    """
+    G, C, depth = _prepare_pairs(T_tracker_marker, T_camera_board, T_tracker_boardmarker)
+    if method != "auto" and method not in METHODS:
+        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+    flagged: list[dict[str, Any]] = []
+    inliers = _reject_outliers(G, C, depth, robust, seed, flagged)
+    names = METHODS if method == "auto" else (method,)
+    solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged)
+    chosen = min(solutions, key=lambda k: solutions[k][2])
+    if robust and inliers.size >= 6:
+        inliers, solutions, chosen = _residual_refit(G, C, depth, names, inliers, solutions, chosen, flagged)
+    X, Z, _ = solutions[chosen]
+    methods = _method_summary(G[inliers], C[inliers], depth, X, solutions)
+    rot, trans = pose_residuals(G, C, X, Z)
     residuals = {"rotation_deg": np.degrees(rot), "translation_mm": trans, "reprojection_px": None,
                  "rms_rotation_deg": float(np.degrees(np.sqrt(np.mean(rot[inliers] ** 2)))),
                  "rms_translation_mm": float(np.sqrt(np.mean(trans[inliers] ** 2)))}
@@ -424,11 +453,10 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
     1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
     (``endocal.sync.coarse_offset``). 3. ``solve_handeye`` on up to ``max_pairs`` evenly spread frames with the marker
     pose interpolated at frame time + offset. 4. Joint least-squares refinement of offset, ``T_marker_camera`` and
-    ``T_tracker_board`` over every frame (``endocal.sync.refine_offset_handeye``, weighted by tracker noise); the
+    ``T_tracker_board`` over every frame (``refine_offset_handeye``, weighted by tracker noise); the
     checkerboard reprojection error of the result is reported per frame. Returns the ``HandEyeResult`` (frame
     indices in ``inliers`` / ``flagged`` refer to the detections) and the coarse correlation curve.
     """
-    from endocal import sync
 
     if method != "auto" and method not in METHODS:
         raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
@@ -445,12 +473,12 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
         raise EndoError("fewer than 3 frames have a tracked marker pose; check --tool and that the marker was visible")
     pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
     linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
-    joint = sync.refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s,
+    joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s,
                                        linear.T_marker_camera, linear.T_tracker_board)
     used = joint.frames_used
     T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
     predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
-    reprojection = sync.reprojection_rms(predicted, image_points[used][ok], object_points, camera)
+    reprojection = reprojection_rms(predicted, image_points[used][ok], object_points, camera)
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
     residuals = dict(linear.residuals)
     residuals.update({"pairs": pick.tolist(), "reprojection_px": reprojection,
@@ -464,3 +492,89 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
                            {"coarse_offset_s": coarse.offset_s, "coarse_peak": coarse.peak, "refined": True,
                             "linear_T_marker_camera": linear.T_marker_camera})
     return result, coarse
+
+
+@dataclass
+class JointRefinement:
+    """Result of the joint least-squares refinement of offset, hand-eye and board pose."""
+
+    time_offset_s: float
+    time_offset_std_s: float
+    T_marker_camera: np.ndarray
+    T_base_board: np.ndarray
+    frames_used: np.ndarray
+    rot_residual_deg: np.ndarray
+    trans_residual_mm: np.ndarray
+
+
+def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_board: np.ndarray, offset0: float,
+                          T_marker_camera0: np.ndarray, T_base_board0: np.ndarray, rot_sigma_deg: float = 0.2,
+                          trans_sigma_mm: float = 0.25, max_gap_s: float = sync.DEFAULT_MAX_GAP_S,
+                          margin_s: float = 0.05) -> JointRefinement:
+    """Refine offset, ``T_marker_camera`` (X) and ``T_tracker_board`` (Z) together by nonlinear least squares.
+
+    The tracker is the noisy sensor (0.2 deg on a marker 150 mm behind the lens moves the camera by ~0.5 mm), while
+    checkerboard PnP poses are an order of magnitude more precise, so the residual is the tracker's own error: for
+    each frame, the marker pose predicted from the board, ``Z @ inv(T_camera_board_i) @ inv(X)``, against the
+    interpolated measurement ``T_tracker_marker(t_i + offset)``, as a rotation vector over ``rot_sigma_deg`` and a
+    translation over ``trans_sigma_mm`` (the AX = ZB cost of Strobl & Hirzinger, IROS 2006, with a time shift).
+    Minimising image reprojection error instead treats the tracker as exact; measured on simulated recordings that
+    biased the offset by half a tracker period and the hand-eye by ~0.6 deg. ``scipy.optimize.least_squares`` (TRF,
+    soft-L1 loss at 3 sigma); only frames whose interpolated pose stays valid over ``offset0 +- margin_s`` take part.
+    Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
+    """
+    from scipy.optimize import least_squares
+
+    t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
+    frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
+    interpolator = sync.PoseInterpolator(sync.rebased(stream, t_ref), max_gap_s)
+    usable = np.ones(frame_times.size, bool)
+    for shift in (-margin_s, 0.0, margin_s):
+        usable &= interpolator(frame_times + offset0 + shift)[1]
+    if np.count_nonzero(usable) < 3:
+        raise EndoError("fewer than 3 video frames have a tracked marker pose near them; check the offset range, "
+                        "the tool name and that the marker was visible while the board was filmed")
+    t_used = frame_times[usable]
+    T_board_camera = geometry.invert(np.asarray(T_camera_board, dtype=np.float64)[usable])
+    # The sigmas are RMS magnitudes of the 3-vector errors: per axis they are sqrt(3) smaller.
+    sigma = np.concatenate([np.full(3, np.radians(rot_sigma_deg)), np.full(3, trans_sigma_mm)]) / np.sqrt(3)
+
+    def unpack(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return float(x[0]), geometry.pose6d_to_matrix(x[1:7]), geometry.pose6d_to_matrix(x[7:13])
+
+    def errors(x: np.ndarray) -> np.ndarray:
+        offset, X, Z = unpack(x)
+        T_tracker_marker, ok = interpolator(t_used + offset)
+        T_tracker_marker[~ok] = np.eye(4)
+        predicted = Z @ T_board_camera @ geometry.invert(X)
+        error = geometry.relative(predicted, T_tracker_marker)
+        r = np.concatenate([geometry.matrix_to_rotvec(error[:, :3, :3]), error[:, :3, 3]], axis=1)
+        r[~ok] = 0.0
+        return r
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        return (errors(x) / sigma).ravel()
+
+    x0 = np.concatenate([[offset0], geometry.matrix_to_pose6d(T_marker_camera0),
+                         geometry.matrix_to_pose6d(T_base_board0)])
+    scale = np.concatenate([[1e-3], np.full(3, 1e-3), np.full(3, 0.1), np.full(3, 1e-3), np.full(3, 0.1)])
+    sol = least_squares(residual, x0, x_scale=scale, loss="soft_l1", f_scale=3.0, method="trf")
+    offset, X, Z = unpack(sol.x)
+    dof = max(sol.fun.size - sol.x.size, 1)
+    sigma2 = float(np.sum(sol.fun**2) / dof)
+    try:
+        offset_std = float(np.sqrt(max(np.linalg.inv(sol.jac.T @ sol.jac)[0, 0] * sigma2, 0.0)))
+    except np.linalg.LinAlgError:
+        offset_std = float("nan")
+    final = errors(sol.x)
+    return JointRefinement(offset, offset_std, X, Z, np.flatnonzero(usable),
+                           np.degrees(np.linalg.norm(final[:, :3], axis=1)), np.linalg.norm(final[:, 3:], axis=1))
+
+
+def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
+                     camera: CameraModel) -> np.ndarray:
+    """Per-frame RMS (px) of projecting ``object_points`` with ``T_camera_board`` (N,4,4) against (N,K,2) corners."""
+    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
+    p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)
+    r = camera.project(p_camera) - np.asarray(image_points, dtype=np.float64)
+    return np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -16,9 +15,6 @@ from scipy.spatial.transform import Rotation, RotationSpline
 from endocal import geometry
 from endocal.errors import EndoError
 from endocal.tracking.stream import PoseStream
-
-if TYPE_CHECKING:
-    from endocal.camera import CameraModel
 
 DEFAULT_MAX_GAP_S = 0.05
 DEFAULT_SMOOTH_S = 0.03
@@ -156,7 +152,7 @@ class CoarseOffset:
     correlation: np.ndarray
 
 
-def _rebased(stream: PoseStream, t_ref: float) -> PoseStream:
+def rebased(stream: PoseStream, t_ref: float) -> PoseStream:
     """The stream with ``t_ref`` subtracted from its times.
 
     Epoch times (~1.7e9 s) carry only ~0.2 us of float64 resolution, below which a finite-difference step in the
@@ -189,7 +185,7 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     """
     t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
     frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
-    stream = _rebased(stream, t_ref)
+    stream = rebased(stream, t_ref)
     frame_dt = float(np.median(np.diff(frame_times)))
     t_cam, w_cam = angular_speed(frame_times, R_camera_board, 1.5 * frame_dt)
     if t_cam.size < 10 or np.degrees(np.std(w_cam)) < 5.0:
@@ -233,89 +229,3 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
         raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that --tool is "
                         "the endoscope's marker and that the log covers the video, and record brisker rotations")
     return CoarseOffset(offset, peak, lags, correlation)
-
-
-@dataclass
-class JointRefinement:
-    """Result of the joint least-squares refinement of offset, hand-eye and board pose."""
-
-    time_offset_s: float
-    time_offset_std_s: float
-    T_marker_camera: np.ndarray
-    T_base_board: np.ndarray
-    frames_used: np.ndarray
-    rot_residual_deg: np.ndarray
-    trans_residual_mm: np.ndarray
-
-
-def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_board: np.ndarray, offset0: float,
-                          T_marker_camera0: np.ndarray, T_base_board0: np.ndarray, rot_sigma_deg: float = 0.2,
-                          trans_sigma_mm: float = 0.25, max_gap_s: float = DEFAULT_MAX_GAP_S,
-                          margin_s: float = 0.05) -> JointRefinement:
-    """Refine offset, ``T_marker_camera`` (X) and ``T_tracker_board`` (Z) together by nonlinear least squares.
-
-    The tracker is the noisy sensor (0.2 deg on a marker 150 mm behind the lens moves the camera by ~0.5 mm), while
-    checkerboard PnP poses are an order of magnitude more precise, so the residual is the tracker's own error: for
-    each frame, the marker pose predicted from the board, ``Z @ inv(T_camera_board_i) @ inv(X)``, against the
-    interpolated measurement ``T_tracker_marker(t_i + offset)``, as a rotation vector over ``rot_sigma_deg`` and a
-    translation over ``trans_sigma_mm`` (the AX = ZB cost of Strobl & Hirzinger, IROS 2006, with a time shift).
-    Minimising image reprojection error instead treats the tracker as exact; measured on simulated recordings that
-    biased the offset by half a tracker period and the hand-eye by ~0.6 deg. ``scipy.optimize.least_squares`` (TRF,
-    soft-L1 loss at 3 sigma); only frames whose interpolated pose stays valid over ``offset0 +- margin_s`` take part.
-    Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
-    """
-    from scipy.optimize import least_squares
-
-    t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
-    frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
-    interpolator = PoseInterpolator(_rebased(stream, t_ref), max_gap_s)
-    usable = np.ones(frame_times.size, bool)
-    for shift in (-margin_s, 0.0, margin_s):
-        usable &= interpolator(frame_times + offset0 + shift)[1]
-    if np.count_nonzero(usable) < 3:
-        raise EndoError("fewer than 3 video frames have a tracked marker pose near them; check the offset range, "
-                        "the tool name and that the marker was visible while the board was filmed")
-    t_used = frame_times[usable]
-    T_board_camera = geometry.invert(np.asarray(T_camera_board, dtype=np.float64)[usable])
-    # The sigmas are RMS magnitudes of the 3-vector errors: per axis they are sqrt(3) smaller.
-    sigma = np.concatenate([np.full(3, np.radians(rot_sigma_deg)), np.full(3, trans_sigma_mm)]) / np.sqrt(3)
-
-    def unpack(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        return float(x[0]), geometry.pose6d_to_matrix(x[1:7]), geometry.pose6d_to_matrix(x[7:13])
-
-    def errors(x: np.ndarray) -> np.ndarray:
-        offset, X, Z = unpack(x)
-        T_tracker_marker, ok = interpolator(t_used + offset)
-        T_tracker_marker[~ok] = np.eye(4)
-        predicted = Z @ T_board_camera @ geometry.invert(X)
-        error = geometry.relative(predicted, T_tracker_marker)
-        r = np.concatenate([geometry.matrix_to_rotvec(error[:, :3, :3]), error[:, :3, 3]], axis=1)
-        r[~ok] = 0.0
-        return r
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        return (errors(x) / sigma).ravel()
-
-    x0 = np.concatenate([[offset0], geometry.matrix_to_pose6d(T_marker_camera0),
-                         geometry.matrix_to_pose6d(T_base_board0)])
-    scale = np.concatenate([[1e-3], np.full(3, 1e-3), np.full(3, 0.1), np.full(3, 1e-3), np.full(3, 0.1)])
-    sol = least_squares(residual, x0, x_scale=scale, loss="soft_l1", f_scale=3.0, method="trf")
-    offset, X, Z = unpack(sol.x)
-    dof = max(sol.fun.size - sol.x.size, 1)
-    sigma2 = float(np.sum(sol.fun**2) / dof)
-    try:
-        offset_std = float(np.sqrt(max(np.linalg.inv(sol.jac.T @ sol.jac)[0, 0] * sigma2, 0.0)))
-    except np.linalg.LinAlgError:
-        offset_std = float("nan")
-    final = errors(sol.x)
-    return JointRefinement(offset, offset_std, X, Z, np.flatnonzero(usable),
-                           np.degrees(np.linalg.norm(final[:, :3], axis=1)), np.linalg.norm(final[:, 3:], axis=1))
-
-
-def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
-                     camera: CameraModel) -> np.ndarray:
-    """Per-frame RMS (px) of projecting ``object_points`` with ``T_camera_board`` (N,4,4) against (N,K,2) corners."""
-    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
-    p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)
-    r = camera.project(p_camera) - np.asarray(image_points, dtype=np.float64)
-    return np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))

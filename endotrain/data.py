@@ -16,25 +16,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from endocal.artifacts import read_json
-from endocal.dataset.shard import read_shard, window_starts
+from endocal.dataset.contract import load_manifest, window_starts, window_targets
+from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
-from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps, steps_from_poses
-
-DATASET_SCHEMA = "endo.dataset"
-DATASET_SCHEMA_VERSION = 1
-
-
-def load_manifest(root: str | os.PathLike) -> dict[str, Any]:
-    """Read ``root/manifest.json`` and check its schema (``endo.dataset`` v1) and the fields training needs."""
-    path = Path(root) / "manifest.json"
-    if not path.is_file():
-        raise EndoError(f"{root} is not a dataset (no manifest.json); build one with endo build-dataset")
-    manifest = read_json(path, schema=DATASET_SCHEMA, max_version=DATASET_SCHEMA_VERSION)
-    for key in ("splits", "stats", "shards", "horizon"):
-        if key not in manifest:
-            raise EndoError(f"{path} has no {key!r}; rebuild the dataset with endo build-dataset")
-    return manifest
+from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
 
 
 def resize_images(images: np.ndarray, size: int) -> np.ndarray:
@@ -135,15 +120,12 @@ class WindowDataset(torch.utils.data.Dataset):
             t0 = window_starts(seq.valid, horizon, stride)
             if len(t0) == 0:
                 continue
-            steps6d = np.zeros((len(seq), 6))
-            ok = seq.valid[1:] & seq.valid[:-1]
-            steps6d[1:][ok] = matrix_to_pose6d(steps_from_poses(seq.pose)[ok])
             self.shard_paths.append(self.root / entry["path"])
             self.sequences.append(entry["sequence"])
             seq_index.append(np.full(len(t0), len(self.shard_paths) - 1))
             starts.append(t0)
             states.append(matrix_to_pose6d(seq.pose[t0]))
-            actions.append(steps6d[t0[:, None] + np.arange(1, horizon + 1)[None]])
+            actions.append(window_targets(seq.pose, t0, horizon))
         if not starts:
             raise EndoError(f"split {split!r} of {self.root} has no window of {horizon + 1} valid frames; "
                             "check the dataset's valid flags or use a shorter horizon")

@@ -10,6 +10,7 @@ index), so CPU runs are reproducible, a resumed run continues exactly, and N DDP
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import time
@@ -23,15 +24,17 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from endocal.artifacts import atomic_path, header, write_json
+from endocal.dataset.contract import load_manifest
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
 from endotrain import distributed
 from endotrain.checkpoint import load_checkpoint, save_checkpoint
 from endotrain.config import Config, validate
-from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor, load_manifest
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset
 from endotrain.diffusion import DDIM
-from endotrain.metrics import window_rpe
+from endotrain.eval.metrics import window_rpe
 from endotrain.model import MotionPolicyNet, count_parameters
+from endotrain.model.objective import PolicyObjective
 from endotrain.policy import Policy
 
 METRICS_COLUMNS = ("epoch", "train_loss", "val_trans_mm", "val_rot_deg", "mean_motion_trans_mm", "mean_motion_rot_deg",
@@ -156,15 +159,35 @@ def _tensorboard(run_dir: Path) -> Any:
     return SummaryWriter(str(run_dir))
 
 
-def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",
-          resume: bool = False, force: bool = False, callbacks: Callbacks | None = None,
-          stop_after_steps: int | None = None) -> TrainResult:
-    """Train the policy on ``dataset_dir`` into ``run_dir`` (config.json, metrics.csv, steps.csv, last.pt, best.pt).
+@dataclass
+class _Run:
+    """Everything one training run carries from epoch to epoch."""
 
-    Joins a DDP group when started by ``torchrun`` (or :func:`train_ddp`). ``stop_after_steps`` ends the run after
-    that many optimiser steps in total without writing anything more (used to simulate a killed run in tests).
-    """
-    callbacks = callbacks or Callbacks()
+    cfg: Config
+    run_dir: Path
+    dev: torch.device
+    info: distributed.DistInfo
+    train_ds: WindowDataset
+    val_ds: Subset
+    normaliser: Normaliser
+    dataset_image_size: int
+    net: MotionPolicyNet
+    model: torch.nn.Module
+    optimiser: torch.optim.Optimizer
+    policy: Policy
+    mm_trans: float
+    mm_rot: float
+    steps_per_epoch: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    step_rows: list[tuple[int, int, float]] = field(default_factory=list)
+    best: dict[str, float] = field(default_factory=dict)
+    start_epoch: int = 0
+    total_steps: int = 0
+    seen: int = 0
+    train_time: float = 0.0
+
+
+def _device(device: str, cfg: Config) -> tuple[torch.device, distributed.DistInfo]:
     dev = resolve_device(device)
     if dev.type == "cpu" and cfg.train.cpu_threads > 0:
         torch.set_num_threads(cfg.train.cpu_threads)
@@ -172,16 +195,33 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     if dev.type == "cuda":
         dev = torch.device("cuda", info.local_rank)
         torch.cuda.set_device(dev)
-    run_dir = Path(run_dir)
+    return dev, info
+
+
+def _resume(run: _Run) -> None:
+    ckpt = load_checkpoint(run.run_dir / "last.pt", map_location=run.dev)
+    if ckpt["config"]["model"] != run.cfg.to_dict()["model"]:
+        raise EndoError(f"{run.run_dir}/last.pt was trained with another architecture (preset "
+                        f"{ckpt['config']['preset']!r}); resume with the same --preset/--config or use --force")
+    run.net.load_state_dict(ckpt["model"])
+    run.optimiser.load_state_dict(ckpt["optimizer"])
+    run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
+    run.step_rows = [tuple(r) for r in ckpt["steps"]]
+    torch.set_rng_state(ckpt["torch_rng"])
+
+
+def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: str, resume: bool,
+           force: bool) -> _Run:
+    """Device, DDP group, run folder, datasets, network, optimiser (and the resumed state): a run ready to train."""
+    dev, info = _device(device, cfg)
     manifest = load_manifest(dataset_dir)
-    cfg.model.horizon = int(manifest["horizon"])
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, horizon=int(manifest["horizon"])))
     validate(cfg)
     if cfg.train.batch_size % info.world:
         raise EndoError(f"batch size {cfg.train.batch_size} is not divisible by {info.world} processes")
     if info.is_main:
         _prepare_run_dir(run_dir, resume, force)
     distributed.barrier()
-
     k = cfg.model.horizon
     noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
                           cfg.diffusion.train_steps, cfg.train.seed, cfg.train.quarter_turns,
@@ -197,119 +237,129 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     net = MotionPolicyNet(cfg.model).to(dev)
     optimiser = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
                                   weight_decay=cfg.train.weight_decay)
-    start_epoch, history, step_rows = 0, [], []
-    best = {"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1}
+    objective = PolicyObjective(net, normaliser, DDIM(cfg.diffusion.train_steps, cfg.diffusion.spacing,
+                                                      cfg.diffusion.clip_sample), dev.type == "cuda" and cfg.train.amp)
+    model: torch.nn.Module = objective
+    if info.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(objective,
+                                                          device_ids=[dev.index] if dev.type == "cuda" else None)
+    local_batch = cfg.train.batch_size // info.world
+    steps_per_epoch = math.ceil(math.ceil(len(train_ds) / info.world) / local_batch)
+    run = _Run(cfg, run_dir, dev, info, train_ds, val_ds, normaliser, dataset_image_size, net, model, optimiser,
+               Policy(net, normaliser, cfg, dev), *mean_motion_rpe(val_ds, normaliser, k), steps_per_epoch,
+               best={"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1})
     if resume:
-        ckpt = load_checkpoint(run_dir / "last.pt", map_location=dev)
-        if ckpt["config"]["model"] != cfg.to_dict()["model"]:
-            raise EndoError(f"{run_dir}/last.pt was trained with another architecture (preset "
-                            f"{ckpt['config']['preset']!r}); resume with the same --preset/--config or use --force")
-        net.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimizer"])
-        start_epoch, history, best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
-        step_rows = [tuple(r) for r in ckpt["steps"]]
-        torch.set_rng_state(ckpt["torch_rng"])
+        _resume(run)
     if info.is_main:
         write_json(run_dir / "config.json", header("endo.train", 1, cfg.to_dict(),
                                                    {"manifest": Path(dataset_dir) / "manifest.json"}))
-    model: torch.nn.Module = net
-    if info.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
+    run.total_steps = run.start_epoch * steps_per_epoch
+    return run
 
-    ddim = DDIM(cfg.diffusion.train_steps, cfg.diffusion.spacing, cfg.diffusion.clip_sample)
-    policy = Policy(net, normaliser, cfg, dev)
-    mm_trans, mm_rot = mean_motion_rpe(val_ds, normaliser, k)
-    sampler = DistributedSampler(train_ds, num_replicas=info.world, rank=info.rank, shuffle=True,
+
+def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks,
+                 stop_after_steps: int | None) -> dict[str, float] | None:
+    """One pass over the training windows: mean loss, samples/s and seconds, or None when ``stop_after_steps`` ends
+    the run inside it."""
+    cfg = run.cfg
+    sampler = DistributedSampler(run.train_ds, num_replicas=run.info.world, rank=run.info.rank, shuffle=True,
                                  seed=cfg.train.seed)
-    local_batch = cfg.train.batch_size // info.world
-    steps_per_epoch = math.ceil(len(sampler) / local_batch)
-    amp = dev.type == "cuda" and cfg.train.amp
-    writer = _tensorboard(run_dir) if info.is_main else None
-    total_steps, seen, train_time = start_epoch * steps_per_epoch, 0, 0.0
-    for epoch in range(start_epoch, cfg.train.epochs):
-        sampler.set_epoch(epoch)
-        train_ds.set_epoch(epoch)
-        loader = DataLoader(train_ds, batch_size=local_batch, sampler=sampler, num_workers=cfg.train.num_workers,
-                            pin_memory=dev.type == "cuda")
-        net.train()
-        t0 = time.perf_counter()
-        loss_sum, loss_n, epoch_seen = 0.0, 0, 0
-        for step, batch in enumerate(loader):
-            if stop_after_steps is not None and total_steps >= stop_after_steps:
-                distributed.shutdown()
-                return _result(run_dir, cfg, net, history, best, mm_trans, mm_rot, train_ds, val_ds, step_rows,
-                               seen / max(train_time, 1e-9))
-            batch = {key: v.to(dev, non_blocking=True) for key, v in batch.items()}
-            if cfg.train.lr_schedule == "cosine":  # a function of the step alone, so a resumed run continues exactly
-                progress = total_steps / max(cfg.train.epochs * steps_per_epoch, 1)
-                for group in optimiser.param_groups:
-                    group["lr"] = cfg.train.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
-            x0 = normaliser.normalise("action", batch["action"])
-            x_t = ddim.add_noise(x0, batch["eps"], batch["t"])
-            state = normaliser.normalise("state", batch["state"])
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                pred, aux = model(x_t, batch["t"], images_to_tensor(batch["img_t"]),
-                                  images_to_tensor(batch["img_tk"]), state, with_aux=True)
-            loss = torch.nn.functional.mse_loss(pred.float(), x0)
-            if aux is not None:
-                # The diffusion loss reaches the encoder only at high noise levels (at low ones x_t already holds
-                # x0); a direct regression of x0 from the condition trains the encoder at every step.
-                loss = loss + torch.nn.functional.mse_loss(aux.float(), x0)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            n = len(x0)
-            global_loss = distributed.all_mean(float(loss.detach()) * n, n, dev)
-            loss_sum, loss_n = loss_sum + global_loss, loss_n + 1
-            epoch_seen += n * info.world
-            total_steps += 1
-            step_rows.append((epoch, step, global_loss))
-            if info.is_main and callbacks.on_step:
-                callbacks.on_step(epoch, step, steps_per_epoch, global_loss)
-        epoch_time = time.perf_counter() - t0
-        seen, train_time = seen + epoch_seen, train_time + epoch_time
-        if info.is_main:
-            net.eval()
-            v_trans, v_rot = validation_rpe(policy, val_ds, cfg.diffusion.inference_steps, cfg.train.val_seed)
-            row = {"epoch": epoch + 1, "train_loss": loss_sum / max(loss_n, 1), "val_trans_mm": v_trans,
-                   "val_rot_deg": math.degrees(v_rot), "mean_motion_trans_mm": mm_trans,
-                   "mean_motion_rot_deg": math.degrees(mm_rot), "samples_per_s": epoch_seen / epoch_time,
-                   "epoch_s": epoch_time}
-            history.append(row)
-            payload = {"config": cfg.to_dict(), "normaliser": normaliser.to_dict(),
-                       "dataset_image_size": dataset_image_size, "model": net.state_dict(),
-                       "optimizer": optimiser.state_dict(), "epoch": epoch + 1, "history": history,
-                       "steps": [list(r) for r in step_rows], "torch_rng": torch.get_rng_state(),
-                       "windows": [len(train_ds), len(val_ds)]}
-            if v_trans < best["trans_mm"]:
-                best = {"trans_mm": v_trans, "rot_rad": v_rot, "epoch": epoch + 1}
-                save_checkpoint(run_dir / "best.pt", {**payload, "best": best})
-            save_checkpoint(run_dir / "last.pt", {**payload, "best": best})
-            _write_metrics(run_dir, history)
-            _write_steps(run_dir, step_rows)
-            if writer is not None:
-                for key, value in row.items():
-                    writer.add_scalar(key, value, epoch + 1)
-                writer.flush()
-            if callbacks.on_epoch:
-                callbacks.on_epoch(row)
+    sampler.set_epoch(epoch)
+    run.train_ds.set_epoch(epoch)
+    loader = DataLoader(run.train_ds, batch_size=cfg.train.batch_size // run.info.world, sampler=sampler,
+                        num_workers=cfg.train.num_workers, pin_memory=run.dev.type == "cuda")
+    run.net.train()
+    t0 = time.perf_counter()
+    loss_sum, loss_n, epoch_seen = 0.0, 0, 0
+    for step, batch in enumerate(loader):
+        if stop_after_steps is not None and run.total_steps >= stop_after_steps:
+            return None
+        batch = {key: v.to(run.dev, non_blocking=True) for key, v in batch.items()}
+        if cfg.train.lr_schedule == "cosine":  # a function of the step alone, so a resumed run continues exactly
+            progress = run.total_steps / max(cfg.train.epochs * run.steps_per_epoch, 1)
+            for group in run.optimiser.param_groups:
+                group["lr"] = cfg.train.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+        loss = run.model(batch)
+        run.optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        run.optimiser.step()
+        n = len(batch["action"])
+        global_loss = distributed.all_mean(float(loss.detach()) * n, n, run.dev)
+        loss_sum, loss_n = loss_sum + global_loss, loss_n + 1
+        epoch_seen += n * run.info.world
+        run.total_steps += 1
+        run.step_rows.append((epoch, step, global_loss))
+        if run.info.is_main and callbacks.on_step:
+            callbacks.on_step(epoch, step, run.steps_per_epoch, global_loss)
+    epoch_time = time.perf_counter() - t0
+    run.seen, run.train_time = run.seen + epoch_seen, run.train_time + epoch_time
+    return {"train_loss": loss_sum / max(loss_n, 1), "samples_per_s": epoch_seen / epoch_time, "epoch_s": epoch_time}
+
+
+def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], writer: Any,
+                             callbacks: Callbacks) -> None:
+    """Sample the policy on the validation windows, write last.pt (and best.pt when it improved) and the logs."""
+    cfg = run.cfg
+    run.net.eval()
+    v_trans, v_rot = validation_rpe(run.policy, run.val_ds, cfg.diffusion.inference_steps, cfg.train.val_seed)
+    row = {"epoch": epoch + 1, "train_loss": done["train_loss"], "val_trans_mm": v_trans,
+           "val_rot_deg": math.degrees(v_rot), "mean_motion_trans_mm": run.mm_trans,
+           "mean_motion_rot_deg": math.degrees(run.mm_rot), "samples_per_s": done["samples_per_s"],
+           "epoch_s": done["epoch_s"]}
+    run.history.append(row)
+    payload = {"config": cfg.to_dict(), "normaliser": run.normaliser.to_dict(),
+               "dataset_image_size": run.dataset_image_size, "model": run.net.state_dict(),
+               "optimizer": run.optimiser.state_dict(), "epoch": epoch + 1, "history": run.history,
+               "steps": [list(r) for r in run.step_rows], "torch_rng": torch.get_rng_state(),
+               "windows": [len(run.train_ds), len(run.val_ds)]}
+    if v_trans < run.best["trans_mm"]:
+        run.best = {"trans_mm": v_trans, "rot_rad": v_rot, "epoch": epoch + 1}
+        save_checkpoint(run.run_dir / "best.pt", {**payload, "best": run.best})
+    save_checkpoint(run.run_dir / "last.pt", {**payload, "best": run.best})
+    _write_metrics(run.run_dir, run.history)
+    _write_steps(run.run_dir, run.step_rows)
+    if writer is not None:
+        for key, value in row.items():
+            writer.add_scalar(key, value, epoch + 1)
+        writer.flush()
+    if callbacks.on_epoch:
+        callbacks.on_epoch(row)
+
+
+def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",
+          resume: bool = False, force: bool = False, callbacks: Callbacks | None = None,
+          stop_after_steps: int | None = None) -> TrainResult:
+    """Train the policy on ``dataset_dir`` into ``run_dir`` (config.json, metrics.csv, steps.csv, last.pt, best.pt).
+
+    Joins a DDP group when started by ``torchrun`` (or :func:`train_ddp`). ``stop_after_steps`` ends the run after
+    that many optimiser steps in total without writing anything more (used to simulate a killed run in tests).
+    ``cfg`` is not modified (the horizon comes from the dataset).
+    """
+    callbacks = callbacks or Callbacks()
+    run = _setup(dataset_dir, Path(run_dir), cfg, device, resume, force)
+    writer = _tensorboard(run.run_dir) if run.info.is_main else None
+    for epoch in range(run.start_epoch, run.cfg.train.epochs):
+        done = _train_epoch(run, epoch, callbacks, stop_after_steps)
+        if done is None:
+            distributed.shutdown()
+            return _result(run)
+        if run.info.is_main:
+            _validate_and_checkpoint(run, epoch, done, writer, callbacks)
         distributed.barrier()
     if writer is not None:
         writer.close()
     distributed.shutdown()
-    return _result(run_dir, cfg, net, history, best, mm_trans, mm_rot, train_ds, val_ds, step_rows,
-                   seen / max(train_time, 1e-9))
+    return _result(run)
 
 
-def _result(run_dir: Path, cfg: Config, net: MotionPolicyNet, history: list[dict[str, float]],
-            best: dict[str, float], mm_trans: float, mm_rot: float, train_ds: WindowDataset, val_ds: Subset,
-            step_rows: list[tuple[int, int, float]], samples_per_s: float) -> TrainResult:
-    return TrainResult(run_dir=run_dir, epochs=len(history), parameters=count_parameters(net),
-                       samples_per_s=samples_per_s, best_epoch=int(best["epoch"]),
-                       best_trans_mm=float(best["trans_mm"]),
-                       best_rot_deg=math.degrees(best["rot_rad"]), mean_motion_trans_mm=mm_trans,
-                       mean_motion_rot_deg=math.degrees(mm_rot), train_windows=len(train_ds), val_windows=len(val_ds),
-                       history=history, step_losses=[r[2] for r in step_rows])
+def _result(run: _Run) -> TrainResult:
+    best = run.best
+    return TrainResult(run_dir=run.run_dir, epochs=len(run.history), parameters=count_parameters(run.net),
+                       samples_per_s=run.seen / max(run.train_time, 1e-9), best_epoch=int(best["epoch"]),
+                       best_trans_mm=float(best["trans_mm"]), best_rot_deg=math.degrees(best["rot_rad"]),
+                       mean_motion_trans_mm=run.mm_trans, mean_motion_rot_deg=math.degrees(run.mm_rot),
+                       train_windows=len(run.train_ds), val_windows=len(run.val_ds), history=run.history,
+                       step_losses=[r[2] for r in run.step_rows])
 
 
 def _ddp_worker(dataset_dir: str, run_dir: str, cfg_dict: dict[str, Any], device: str, resume: bool,

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from endocal.artifacts import header, sha256_file, write_json
-from endocal.dataset.shard import SequenceData, window_starts, write_shard
+from endocal.dataset.contract import window_starts
+from endocal.dataset.shard import SequenceData, write_shard
 from endocal.geometry import from_rt, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
 
 PX_PER_MM = 2.0  # image scale at the dataset size of 64 px

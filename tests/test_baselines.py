@@ -10,11 +10,11 @@ import pytest
 
 from endocal.errors import EndoError
 from endocal.geometry import Sim3, from_rt, invert, matrix_to_quat, poses_from_steps, rotvec_to_matrix
-from endotrain import metrics
-from endotrain.baselines import sanity
-from endotrain.baselines.trajectory import (
+from endotrain.eval import metrics
+from endotrain.eval.baselines import sanity
+from endotrain.eval.baselines.alignment import align_trajectory
+from endotrain.eval.baselines.trajectory_io import (
     Trajectory,
-    align_trajectory,
     discover,
     frame_index,
     load_trajectory,

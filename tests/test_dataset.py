@@ -19,8 +19,9 @@ from endocal import geometry as g
 from endocal.artifacts import header, write_json
 from endocal.camera import CameraModel, FovCircle
 from endocal.dataset.build import BuildConfig, build_dataset
-from endocal.dataset.manifest import load_session
-from endocal.dataset.shard import ShardWindows, read_shard, read_shard_arrays
+from endocal.dataset.contract import ShardWindows
+from endocal.dataset.session import load_session
+from endocal.dataset.shard import read_shard, read_shard_arrays
 from endocal.dataset.stats import dataset_stats, window_samples
 from endocal.dataset.validate import validate_dataset
 from endocal.errors import EndoError

@@ -11,11 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from endocal.dataset.shard import read_shard, window_starts
+from endocal.dataset.contract import load_manifest, window_starts
+from endocal.dataset.shard import read_shard
 from endocal.geometry import Sim3, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
-from endotrain.baselines.trajectory import write_tum
-from endotrain.evaluate import EvalConfig, evaluate, load_manifest, split_shards
-from endotrain.report import summarize, write_report
+from endotrain.eval.baselines.trajectory_io import write_tum
+from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
+from endotrain.eval.report import report_summary as summarize
+from endotrain.eval.report import write_report
 
 _spec = importlib.util.spec_from_file_location("eval_synth", Path(__file__).parent / "data" / "eval_synth" / "synth.py")
 synth = importlib.util.module_from_spec(_spec)
@@ -147,7 +149,7 @@ def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_pat
 
 
 def test_missing_pycolmap_is_one_note(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import endotrain.baselines.sfm as sfm
+    import endotrain.eval.baselines.sfm as sfm
 
     monkeypatch.setattr(sfm, "pycolmap_missing", lambda: sfm.MISSING_NOTE)
     result = evaluate(dataset, EvalConfig(), baselines=["sfm-sift"])

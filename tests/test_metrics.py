@@ -12,7 +12,7 @@ from endocal.geometry import (
     rotvec_to_matrix,
     steps_from_poses,
 )
-from endotrain import metrics
+from endotrain.eval import metrics
 
 
 def random_trajectory(rng: np.random.Generator, n: int, step_mm: float = 1.0, step_rad: float = 0.03) -> np.ndarray:
@@ -123,9 +123,9 @@ def test_quartile_bins_over_the_global_distribution() -> None:
 
 
 def test_summary_statistics() -> None:
-    s = metrics.summarize(np.array([1.0, 2.0, 3.0, 6.0]))
+    s = metrics.error_summary(np.array([1.0, 2.0, 3.0, 6.0]))
     assert (s.mean, s.std, s.n) == (3.0, pytest.approx(np.std([1, 2, 3, 6])), 4)
-    assert metrics.summarize(np.zeros(0)).n == 0
+    assert metrics.error_summary(np.zeros(0)).n == 0
 
 
 def test_absolute_trajectory_error_recovers_a_similarity() -> None:

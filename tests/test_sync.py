@@ -7,7 +7,8 @@ import pytest
 
 from endocal import geometry
 from endocal.errors import EndoError
-from endocal.sync import coarse_offset, interpolate_poses, refine_offset_handeye, smooth_stream
+from endocal.handeye import refine_offset_handeye
+from endocal.sync import coarse_offset, interpolate_poses, smooth_stream
 from endocal.tracking import PoseStream
 
 

@@ -11,10 +11,10 @@ import pytest
 from endocal import geometry
 from endocal.errors import EndoError
 from endocal.tracking import PoseStream, read_tracker
-from endocal.tracking.checks import normalise_status, short_tool_name, status_is_ok
 from endocal.tracking.ndi_track import read_ndi_track_csv, write_ndi_track_csv
 from endocal.tracking.plus import read_plus_sequence
 from endocal.tracking.read import detect_format
+from endocal.tracking.samples import normalise_status, short_tool_name, status_is_ok
 
 DATA = Path(__file__).parent / "data"
 PLUS = DATA / "plus_sequence_files"

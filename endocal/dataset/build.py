@@ -49,17 +49,16 @@ import numpy as np
 
 from endocal.artifacts import header, read_json, sha256_file, write_json
 from endocal.camera import CameraModel, UndistortMaps, undistort_maps
-from endocal.dataset.manifest import SPLITS, SequenceEntry, Session, format_problems, load_session
-from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_arrays, read_shard_attrs, window_starts
+from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, window_starts
+from endocal.dataset.session import SPLITS, SequenceEntry, Session, format_problems, load_session
+from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_arrays, read_shard_attrs
 from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
+from endocal.handeye import HandEyeResult
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 
-DATASET_SCHEMA = "endo.dataset"
-DATASET_SCHEMA_VERSION = 1
-HANDEYE_SCHEMA = "endo.handeye"
 COMPRESSIONS = (None, "lzf", "gzip")
 SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
 
@@ -84,26 +83,6 @@ class BuildConfig:
         """The part of the config a shard's content depends on (its change forces a rebuild)."""
         return {"size": self.size, "max_gap_s": self.max_gap_s, "smooth_s": self.smooth_s,
                 "compression": self.compression, "shard_schema_version": SHARD_SCHEMA_VERSION}
-
-
-@dataclass(frozen=True)
-class HandEye:
-    """What build-dataset uses of handeye.json."""
-
-    T_marker_camera: np.ndarray
-    time_offset_s: float
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> HandEye:
-        doc = read_json(path, HANDEYE_SCHEMA, 1)
-        try:
-            T = np.asarray(doc["T_marker_camera"], dtype=np.float64)
-            offset = float(doc["time_offset_s"])
-        except (KeyError, TypeError, ValueError):
-            raise EndoError(f"{path} lacks T_marker_camera (4x4) or time_offset_s; rerun endo calib handeye") from None
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise EndoError(f"{path}: T_marker_camera must be a finite 4x4 matrix; rerun endo calib handeye")
-        return cls(T, offset)
 
 
 @dataclass
@@ -259,7 +238,7 @@ class _Job:
     # The checks' interpolation at the sidecar's capture times (tracker times, T_tracker_marker, valid), reused when
     # the decoded frames carry exactly those times; None without a sidecar.
     poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None
-    handeye: HandEye
+    handeye: HandEyeResult
     config: BuildConfig
     attrs: dict[str, Any]
 
@@ -323,7 +302,7 @@ def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
 # ---- checks: every problem of the session in one pass -----------------------------------------------------------
 
 
-def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None,
+def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEyeResult | None,
                    max_gap_s: float, smooth_s: float = 0.0) -> tuple[list[str], PoseStream | None]:
     """Problems of one sequence that need its files: video opens at the camera's size, tracker log readable with the
     tool (and reference tool), and at least one frame with a tracked pose (tracking overlaps the video).
@@ -334,7 +313,7 @@ def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: Ha
     return problems, stream
 
 
-def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEye | None, max_gap_s: float,
+def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEyeResult | None, max_gap_s: float,
                     smooth_s: float
                     ) -> tuple[list[str], PoseStream | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """``check_sequence``, plus the interpolated poses at the sidecar's frame times (for the build to reuse)."""
@@ -511,7 +490,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     except EndoError as err:
         global_problems.append(("", f"camera: {err}"))
     try:
-        handeye = HandEye.load(handeye_path)
+        handeye = HandEyeResult.load(handeye_path)
     except EndoError as err:
         global_problems.append(("", f"hand-eye: {err}"))
     good: list[SequenceEntry] = []
@@ -571,7 +550,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
 
 
 def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_path: Path, camera: CameraModel,
-                   handeye: HandEye, config: BuildConfig, session_path: str | os.PathLike) -> Path:
+                   handeye: HandEyeResult, config: BuildConfig, session_path: str | os.PathLike) -> Path:
     """Write manifest.json (atomically, last): header, splits, horizon, train-only stats, shards, camera, hand-eye.
 
     Stats are computed from the shards as written (read back), exactly as ``validate_dataset`` recomputes them.

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from endocal.dataset.manifest import SPLITS
-from endocal.dataset.shard import read_shard_arrays, window_starts
-from endocal.dataset.validate import load_manifest
+from endocal.dataset.contract import load_manifest, window_starts
+from endocal.dataset.session import SPLITS
+from endocal.dataset.shard import read_shard_arrays
 from endocal.errors import EndoError
 
 

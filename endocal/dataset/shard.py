@@ -1,8 +1,7 @@
 """One sequence's HDF5 shard: the on-disk layout of DESIGN.md ("Dataset on disk"), written atomically.
 
 ``write_shard`` writes a whole in-memory ``SequenceData``; ``ShardWriter`` streams frames into the shard so a long
-sequence never has to fit in memory; ``ShardWindows`` reads training windows (two images and the poses) from one open
-shard.
+sequence never has to fit in memory; ``read_shard`` and friends read it back.
 """
 
 from __future__ import annotations
@@ -143,7 +142,8 @@ def write_shard(path: str | os.PathLike, seq: SequenceData, compression: str | N
     return Path(path)
 
 
-def _open(path: Path) -> Any:
+def open_shard(path: Path) -> Any:
+    """The shard at ``path`` open for reading (h5py), after checking it exists and its schema version."""
     import h5py
 
     if not path.is_file():
@@ -161,14 +161,14 @@ def _open(path: Path) -> Any:
 
 def read_shard_attrs(path: str | os.PathLike) -> dict[str, Any]:
     """The attributes of a shard (no arrays read)."""
-    with _open(Path(path)) as f:
+    with open_shard(Path(path)) as f:
         return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
 
 
 def read_shard_arrays(path: str | os.PathLike, names: tuple[str, ...] = ("pose", "pose6d", "valid")
                       ) -> dict[str, np.ndarray]:
     """Selected datasets of a shard, as stored (e.g. the float32 ``pose6d`` the stats are computed from)."""
-    with _open(Path(path)) as f:
+    with open_shard(Path(path)) as f:
         missing = [n for n in names if n not in f]
         if missing:
             raise EndoError(f"shard {path} lacks {', '.join(missing)}; rebuild it with endo build-dataset")
@@ -178,7 +178,7 @@ def read_shard_arrays(path: str | os.PathLike, names: tuple[str, ...] = ("pose",
 def read_shard(path: str | os.PathLike, images: bool = True) -> SequenceData:
     """Read a whole shard into memory (``images=False`` skips the pixels, for metadata-only passes)."""
     path = Path(path)
-    with _open(path) as f:
+    with open_shard(path) as f:
         n = int(f["time"].shape[0])
         s = int(f["mask"].shape[0])
         return SequenceData(
@@ -191,62 +191,3 @@ def read_shard(path: str | os.PathLike, images: bool = True) -> SequenceData:
             brightness=f["brightness"][()],
             attrs={k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()},
         )
-
-
-def window_starts(valid: np.ndarray, k: int, stride: int = 1) -> np.ndarray:
-    """Start indices t (t = 0, stride, 2 stride, ...) of windows whose k + 1 frames t..t+k are all valid."""
-    valid = np.asarray(valid, dtype=bool)
-    if len(valid) <= k:
-        return np.zeros(0, dtype=np.int64)
-    all_valid = np.convolve(valid.astype(np.int64), np.ones(k + 1, dtype=np.int64), mode="valid") == k + 1
-    starts = np.arange(0, len(all_valid), stride)
-    return starts[all_valid[starts]].astype(np.int64)
-
-
-@dataclass(frozen=True)
-class Window:
-    """One training window at t: source and target images, the anchored state and the k step actions (6D)."""
-
-    t: int
-    image_t: np.ndarray  # (S, S, 3) uint8 RGB
-    image_tk: np.ndarray  # (S, S, 3) uint8 RGB
-    state6d: np.ndarray  # (6,) float32, pose6d[t]
-    actions6d: np.ndarray  # (k, 6) float64, 6D of inv(pose[i-1]) @ pose[i], i = t+1..t+k
-
-
-class ShardWindows:
-    """Random access to the training windows of one shard, reading only the two images a window needs.
-
-    The per-frame arrays are loaded once; images are read one chunk (one frame) each from the open file.
-    """
-
-    def __init__(self, path: str | os.PathLike, k: int, stride: int = 1) -> None:
-        from endocal.dataset.stats import window_samples
-
-        self.path = Path(path)
-        self.k = int(k)
-        self._file = _open(self.path)
-        self.pose = self._file["pose"][()]
-        self.pose6d = self._file["pose6d"][()]
-        self.valid = self._file["valid"][()]
-        self.starts = window_starts(self.valid, self.k, stride)
-        # States and actions of every window at once (vectorised), exactly as the manifest's stats define them.
-        _, actions = window_samples(self.pose, self.pose6d, self.valid, self.k)
-        self._actions = actions[np.searchsorted(window_starts(self.valid, self.k), self.starts)]
-        self._images = self._file["images"]
-
-    def __len__(self) -> int:
-        return int(len(self.starts))
-
-    def __getitem__(self, i: int) -> Window:
-        t = int(self.starts[i])
-        return Window(t, self._images[t], self._images[t + self.k], self.pose6d[t], self._actions[i])
-
-    def close(self) -> None:
-        self._file.close()
-
-    def __enter__(self) -> ShardWindows:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()

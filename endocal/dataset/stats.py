@@ -11,25 +11,17 @@ from typing import Any
 
 import numpy as np
 
-from endocal.dataset.shard import window_starts
-from endocal.geometry import matrix_to_pose6d, relative
+from endocal.dataset.contract import window_starts, window_targets
 
 
 def window_samples(pose: np.ndarray, pose6d: np.ndarray, valid: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """States ``(W, 6)`` and actions ``(W, k, 6)`` (float64) of every training window of one sequence."""
     starts = window_starts(valid, k)
     states = np.asarray(pose6d, dtype=np.float64)[starts]
-    if len(starts) == 0:
-        return states.reshape(0, 6), np.zeros((0, k, 6))
-    # Only steps between two valid frames are ever used, so convert just those (NaN poses never reach scipy).
-    step_index = starts[:, None] + np.arange(k)[None, :]
-    needed = np.unique(step_index)
-    steps6d = np.zeros((len(valid) - 1, 6))
-    steps6d[needed] = matrix_to_pose6d(relative(pose[needed], pose[needed + 1]))
-    return states, steps6d[step_index]
+    return states.reshape(-1, 6), window_targets(pose, starts, k)
 
 
-def summarize(samples: np.ndarray) -> dict[str, Any]:
+def sample_stats(samples: np.ndarray) -> dict[str, Any]:
     """Per-dimension min, max, mean and (population) std of ``(n, 6)`` samples, and the count n."""
     samples = np.asarray(samples, dtype=np.float64).reshape(-1, 6)
     if len(samples) == 0:
@@ -50,7 +42,7 @@ def dataset_stats(sequences: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]
         actions.append(a.reshape(-1, 6))
     state = np.concatenate(states) if states else np.zeros((0, 6))
     action = np.concatenate(actions) if actions else np.zeros((0, 6))
-    return {"state": summarize(state), "action": summarize(action)}
+    return {"state": sample_stats(state), "action": sample_stats(action)}
 
 
 def stats_equal(a: dict[str, Any], b: dict[str, Any], rtol: float = 1e-9, atol: float = 1e-12) -> bool:

@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from endocal.artifacts import read_json, sha256_file
-from endocal.dataset.build import DATASET_SCHEMA, DATASET_SCHEMA_VERSION
-from endocal.dataset.manifest import SPLITS
-from endocal.dataset.shard import pose6d_of, read_shard_arrays, window_starts
+from endocal.artifacts import sha256_file
+from endocal.dataset.contract import load_manifest, window_starts
+from endocal.dataset.session import SPLITS
+from endocal.dataset.shard import pose6d_of, read_shard_arrays
 from endocal.dataset.stats import dataset_stats, stats_equal
-from endocal.errors import EndoError
 
-REQUIRED_KEYS = ("splits", "horizon", "stats", "shards", "camera", "handeye")
 PER_FRAME = ("time", "pose", "pose6d", "valid", "texture", "brightness")
 
 
@@ -35,18 +32,6 @@ class ValidationReport:
 
     def passed(self, name: str) -> None:
         self.checks[name] = self.checks.get(name, 0) + 1
-
-
-def load_manifest(dataset_dir: str | os.PathLike) -> dict[str, Any]:
-    """Read ``manifest.json`` of a dataset folder (schema ``endo.dataset``) and check its top-level keys."""
-    path = Path(dataset_dir) / "manifest.json"
-    if not path.is_file():
-        raise EndoError(f"{dataset_dir} has no manifest.json; build it with endo build-dataset")
-    doc = read_json(path, DATASET_SCHEMA, DATASET_SCHEMA_VERSION)
-    missing = [k for k in REQUIRED_KEYS if k not in doc]
-    if missing:
-        raise EndoError(f"{path} lacks {', '.join(missing)}; rebuild the dataset with endo build-dataset")
-    return doc
 
 
 def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], size: int, horizon: int
@@ -96,12 +81,12 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
     return arrays
 
 
-def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
+def validate_dataset(dataset_dir: str | Path) -> ValidationReport:
     """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame and window counts,
     NaN exactly at invalid frames, identity at the first valid frame (anchoring), pose6d == 6D(pose), every
     sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's."""
     root = Path(dataset_dir)
-    doc = load_manifest(root)
+    doc = load_manifest(root, require=("camera", "handeye"))
     report = ValidationReport(root)
     horizon, size = int(doc["horizon"]), int(doc.get("size", 0))
     splits = doc["splits"]

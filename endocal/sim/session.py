@@ -247,11 +247,23 @@ def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] |
     return results
 
 
-def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
-                   preview: bool, workers: int) -> None:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+@dataclass
+class _SessionPlan:
+    """The session-wide truth drawn before anything renders, and one job per specimen."""
 
+    camera: CameraModel
+    T_marker_camera: np.ndarray
+    time_offset_s: float
+    T_tracker_board: np.ndarray
+    calib_start: float
+    calib_seed: np.random.SeedSequence
+    specimens: list[str]
+    jobs: list[_SpecimenJob]
+    total_frames: int
+
+
+def _plan_session(root: Path, config: Preset, seed: int, noise: bool) -> _SessionPlan:
+    """Draw the camera, hand-eye, clock offset, board placement and every recording's start and length."""
     seeds = np.random.SeedSequence(seed)
     session_seed, calib_seed, texture_seed, *specimen_seeds = seeds.spawn(3 + config.specimens)
     rng = np.random.default_rng(session_seed)
@@ -273,36 +285,52 @@ def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress:
                          tuple(starts[k].tolist()), tuple(int(n) for n in frame_counts[k]), noise)
             for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True))]
     n_calib = int(round(config.calib_duration_s * config.fps)) + 1
-    total = n_calib + int(frame_counts.sum())
+    return _SessionPlan(camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start, calib_seed, specimens,
+                        jobs, n_calib + int(frame_counts.sum()))
+
+
+def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progress: ProgressFn | None,
+            workers: int) -> tuple[dict[str, Any], list[list[tuple]]]:
+    """Render the calibration video and every specimen (in ``workers`` processes): calibration truth and, per
+    specimen, ``(manifest entry, truth, thumbnails)`` per sequence."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     done = {"calibration": 0}
 
     def report(stage: str, k: int) -> None:
         done[stage] = k
         if progress is not None:
-            progress(stage, sum(done.values()), total)
+            progress(stage, sum(done.values()), plan.total_frames)
 
     def calibrate() -> dict[str, Any]:
-        return simulate_calibration(root / "calibration", camera, T_marker_camera, time_offset_s, config.board,
-                                    seed=calib_seed, noise=noise, duration_s=config.calib_duration_s, fps=config.fps,
-                                    T_tracker_board=T_tracker_board, capture_start_s=calib_start,
+        return simulate_calibration(root / "calibration", plan.camera, plan.T_marker_camera, plan.time_offset_s,
+                                    config.board, seed=plan.calib_seed, noise=noise,
+                                    duration_s=config.calib_duration_s, fps=config.fps,
+                                    T_tracker_board=plan.T_tracker_board, capture_start_s=plan.calib_start,
                                     progress=lambda _stage, k, _n: report("calibration", k))
 
-    if workers > 1:
-        # Specimens render in worker processes while this one renders the calibration video. Fork (where there is
-        # one) starts workers instantly and works from any __main__ (a notebook, stdin); the pool starts before
-        # this process runs any OpenCV work.
-        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
-            futures = [pool.submit(_simulate_specimen, job) for job in jobs]
-            calib = calibrate()
-            per_specimen = []
-            for future in futures:
-                per_specimen.append(future.result())
-                for entry, truth, _ in per_specimen[-1]:
-                    report(entry["id"], len(truth["frame_times_s"]))
-    else:
+    if workers <= 1:
         calib = calibrate()
-        per_specimen = [_simulate_specimen(job, report) for job in jobs]
+        return calib, [_simulate_specimen(job, report) for job in plan.jobs]
+    # Specimens render in worker processes while this one renders the calibration video. Fork (where there is
+    # one) starts workers instantly and works from any __main__ (a notebook, stdin); the pool starts before
+    # this process runs any OpenCV work.
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
+        futures = [pool.submit(_simulate_specimen, job) for job in plan.jobs]
+        calib = calibrate()
+        per_specimen = []
+        for future in futures:
+            per_specimen.append(future.result())
+            for entry, truth, _ in per_specimen[-1]:
+                report(entry["id"], len(truth["frame_times_s"]))
+    return calib, per_specimen
+
+
+def _write_manifests(root: Path, config: Preset, seed: int, noise: bool, plan: _SessionPlan,
+                     calib: dict[str, Any], per_specimen: list[list[tuple]]) -> list[tuple[str, np.ndarray]]:
+    """Write session.toml and truth.json; returns the sequences' thumbnails for the preview."""
     entries: list[dict[str, str]] = []
     truth_sequences: dict[str, Any] = {}
     thumbs: list[tuple[str, np.ndarray]] = []
@@ -312,15 +340,16 @@ def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress:
             truth_sequences[entry["id"]] = truth
             thumbs += [(f"{entry['id']} {n}", im) for n, im in zip(("start", "mid", "end"), images, strict=True)]
     n_train, n_val, _ = config.split
+    specimens = plan.specimens
     split = {"train": specimens[:n_train], "val": specimens[n_train:n_train + n_val],
              "test": specimens[n_train + n_val:]}
     (root / "session.toml").write_text(session_toml(f"sim-{config.name}-{seed}", config, split, entries))
     doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "seed": seed, "noise": noise})
     doc.update({
-        "camera": camera.to_dict(),
-        "T_marker_camera": T_marker_camera,
-        "time_offset_s": time_offset_s,
-        "T_tracker_board": T_tracker_board,
+        "camera": plan.camera.to_dict(),
+        "T_marker_camera": plan.T_marker_camera,
+        "time_offset_s": plan.time_offset_s,
+        "T_tracker_board": plan.T_tracker_board,
         "board": config.board.to_dict(),
         "tool": TOOL_NAME,
         "tracker_rate_hz": 60.0,
@@ -331,15 +360,27 @@ def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress:
                                                     "tracked")},
     })
     write_json(root / "truth.json", doc)
-    if preview:
-        import cv2
+    return thumbs
 
-        cap = cv2.VideoCapture(str(root / "calibration" / "calib.mp4"))
-        ok, first = cap.read()
-        cap.release()
-        sheet = _contact_sheet(([("calibration", first)] if ok else []) + thumbs)
-        if not cv2.imwrite(str(root / "preview.png"), sheet):
-            raise EndoError(f"cannot write {root / 'preview.png'}; check the folder is writable")
+
+def _write_preview(root: Path, thumbs: list[tuple[str, np.ndarray]]) -> None:
+    import cv2
+
+    cap = cv2.VideoCapture(str(root / "calibration" / "calib.mp4"))
+    ok, first = cap.read()
+    cap.release()
+    sheet = _contact_sheet(([("calibration", first)] if ok else []) + thumbs)
+    if not cv2.imwrite(str(root / "preview.png"), sheet):
+        raise EndoError(f"cannot write {root / 'preview.png'}; check the folder is writable")
+
+
+def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
+                   preview: bool, workers: int) -> None:
+    plan = _plan_session(root, config, seed, noise)
+    calib, per_specimen = _render(root, config, plan, noise, progress, workers)
+    thumbs = _write_manifests(root, config, seed, noise, plan, calib, per_specimen)
+    if preview:
+        _write_preview(root, thumbs)
 
 
 def load_truth(session_dir: str | os.PathLike) -> dict[str, Any]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.checks import finish_stream, poses_from_quat, status_is_ok
+from endocal.tracking.samples import finish_stream, poses_from_quat, status_is_ok
 from endocal.tracking.stream import PoseStream
 
 DEFAULT_RATE_HZ = 60.0

@@ -18,7 +18,7 @@ import numpy as np
 from endocal import geometry
 from endocal.artifacts import atomic_path
 from endocal.errors import EndoError
-from endocal.tracking.checks import (
+from endocal.tracking.samples import (
     NDI_INVALID,
     finish_stream,
     frame_timing,

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.checks import check_matrices, finish_stream, status_is_ok
+from endocal.tracking.samples import check_matrices, finish_stream, status_is_ok
 from endocal.tracking.stream import PoseStream
 
 _FIELD = re.compile(r"^Seq_Frame(\d+)_(\w+?)\s*(?::=|=)\s*(.*)$")

@@ -23,13 +23,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from endocal.artifacts import read_json
-from endocal.dataset.shard import SequenceData, read_shard, window_starts
+from endocal.dataset.contract import load_manifest, window_starts, window_targets
+from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError
-from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, steps_from_poses
-from endotrain import metrics
-from endotrain.baselines import sanity
-from endotrain.baselines.trajectory import Trajectory, align_trajectory, discover, load_trajectory
+from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
+from endotrain.eval import metrics
+from endotrain.eval.baselines import sanity
+from endotrain.eval.baselines.alignment import align_trajectory
+from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
 
 
 class Predictor(Protocol):
@@ -130,14 +131,6 @@ class EvaluationResult:
         return {"texture": tex, "illum": ill}
 
 
-def load_manifest(dataset: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's manifest.json (schema ``endo.dataset``)."""
-    path = Path(dataset) / "manifest.json"
-    if not path.is_file():
-        raise EndoError(f"{dataset} has no manifest.json; point endo eval at a folder made by endo build-dataset")
-    return read_json(path)
-
-
 def split_shards(manifest: dict[str, Any], dataset: Path, split: str) -> dict[str, Path]:
     """Shard path of each sequence of ``split``, in manifest order."""
     ids = manifest.get("splits", {}).get(split)
@@ -164,18 +157,6 @@ def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
         raise EndoError("manifest.json has no camera; rebuild the dataset so the SfM baseline knows the intrinsics")
     cam = cam.get("camera", cam)
     return undistort_maps(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K_out
-
-
-def true_steps6d(pose: np.ndarray, starts: np.ndarray, w: int) -> np.ndarray:
-    """True step actions (B, w, 6) of the windows at ``starts`` (whose frames t..t+w are all valid)."""
-    starts = np.asarray(starts, dtype=np.int64)
-    if len(starts) == 0:
-        return np.zeros((0, w, 6))
-    needed = np.unique(starts[:, None] + np.arange(w))
-    steps = np.zeros((len(pose) - 1, 6))
-    # NaN poses of untracked frames give NaN steps, but only steps inside valid windows are converted.
-    steps[needed] = matrix_to_pose6d(steps_from_poses(pose)[needed])
-    return steps[starts[:, None] + np.arange(w)]
 
 
 def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:
@@ -242,7 +223,7 @@ def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, 
     pred = predict_windows(predictor, seq, starts, cfg)
     result.runtime_s[seq_id] = time.perf_counter() - tic
     if len(starts):
-        trans, rot = metrics.window_rpe(pred, true_steps6d(seq.pose, starts, cfg.w), cfg.w)
+        trans, rot = metrics.window_rpe(pred, window_targets(seq.pose, starts, cfg.w), cfg.w)
     else:
         trans = rot = np.zeros(0)
     result.add(seq_id, starts, trans, rot)
@@ -299,6 +280,121 @@ def load_policy(path: str | os.PathLike) -> Predictor:
     return Policy.load(path)
 
 
+def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
+                       notes: list[str]) -> list[tuple[MethodResult, Predictor]]:
+    """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped."""
+    window_predictors: list[tuple[MethodResult, Predictor]] = []
+    for name, pred in predictors.items():
+        window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
+    for path in policies:
+        try:
+            pred = load_policy(path)
+        except EndoError as err:
+            notes.append(f"policy {path}: {err}; skipped")
+            continue
+        except Exception as err:  # a corrupt checkpoint must not stop the other methods
+            notes.append(f"policy {path}: could not be loaded ({type(err).__name__}: {err}); skipped")
+            continue
+        name, key = f"Policy ({Path(path).stem})", f"policy-{Path(path).stem}"
+        if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
+            name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
+            key = f"policy-{Path(path).parent.name}-{Path(path).stem}"
+        window_predictors.append((MethodResult(name, "policy", key), pred))
+    kept = []
+    for res, pred in window_predictors:
+        if int(pred.horizon) < w:
+            notes.append(f"{res.name}: horizon k={pred.horizon} is shorter than the window w={w}; skipped "
+                         f"(evaluate with --w {pred.horizon} or use a checkpoint with k >= {w})")
+        else:
+            kept.append((res, pred))
+    return kept
+
+
+def _sanity_rows(manifest: dict[str, Any], dataset: Path, k: int) -> list[tuple[MethodResult, Predictor]]:
+    """The identity and mean-motion predictors (the mean step from the manifest's stats, else from the train
+    shards)."""
+    train_steps = []
+    action_stats = manifest.get("stats", {}).get("action")
+    if not (action_stats and action_stats.get("mean") is not None):
+        for seq_id in manifest.get("splits", {}).get("train", []):
+            tr = read_shard(split_shards(manifest, dataset, "train")[seq_id], images=False)
+            train_steps.append(window_targets(tr.pose, window_starts(tr.valid, 1), 1).reshape(-1, 6))
+    mean_step = sanity.mean_train_step(action_stats, train_steps)
+    return [(MethodResult(sanity.IdentityPredictor.name, "sanity", "identity"), sanity.IdentityPredictor(k)),
+            (MethodResult(sanity.ConstantMotionPredictor.name, "sanity", "mean-motion"),
+             sanity.ConstantMotionPredictor(k, mean_step))]
+
+
+def _external(trajectories: Sequence[str | os.PathLike], manifest: dict[str, Any], shards: dict[str, Path],
+              split: str, notes: list[str]) -> list[tuple[MethodResult, dict[str, Path]]]:
+    """One method per folder of external trajectories, with the files it holds for each sequence."""
+    external = []
+    for folder in trajectories:
+        found = discover(folder)
+        res = MethodResult(Path(folder).name, "trajectory", f"traj-{Path(folder).name}")
+        for seq_id in sorted(set(found) - set(shards)):
+            where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
+                "not in the dataset"
+            res.notes.append(f"trajectory {found[seq_id]}: sequence {seq_id!r} is {where}; ignored")
+        if not set(found) & set(shards):
+            notes.append(f"trajectories {folder}: none names a sequence of split {split!r} "
+                         f"({', '.join(shards)}); name files <sequence id>.txt or folders <sequence id>/sparse/N")
+        external.append((res, found))
+    return external
+
+
+def _sfm_method(baselines: Sequence[str], manifest: dict[str, Any],
+                notes: list[str]) -> tuple[MethodResult | None, np.ndarray | None]:
+    """The SfM baseline's result row and the intrinsics it runs with (None when not asked for or pycolmap is
+    missing)."""
+    sfm_res, K_sfm = None, None
+    for name in baselines:
+        if name != "sfm-sift":
+            raise EndoError(f"unknown baseline {name!r}; the available baseline is sfm-sift")
+        from endotrain.eval.baselines.sfm import pycolmap_missing
+
+        missing = pycolmap_missing()
+        if missing:
+            notes.append(missing)
+        else:
+            sfm_res = MethodResult("SfM (SIFT)", "sfm", "sfm-sift")
+            K_sfm = undistorted_K(manifest)
+    return sfm_res, K_sfm
+
+
+def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
+                ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]], dict[str, metrics.QuartileBins]]:
+    """Candidate windows of every sequence, their scores and the score bins over the whole split."""
+    scores: dict[str, dict[str, np.ndarray]] = {}
+    candidates: dict[str, np.ndarray] = {}
+    for seq_id, path in shards.items():
+        meta = read_shard(path, images=False)
+        cand = window_starts(meta.valid, k, cfg.stride)
+        tex, ill = metrics.window_scores(meta.texture, meta.brightness, cand, cfg.w)
+        candidates[seq_id] = cand
+        scores[seq_id] = {"start": cand, "texture": tex, "illum": ill}
+    all_tex = np.concatenate([s["texture"] for s in scores.values()])
+    all_ill = np.concatenate([s["illum"] for s in scores.values()])
+    return candidates, scores, {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
+
+
+def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: SequenceData, cand: np.ndarray,
+             cfg: EvalConfig, workdir: str | os.PathLike | None) -> None:
+    from endotrain.eval.baselines.sfm import run_sfm
+
+    work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
+    frames = np.flatnonzero(seq.valid)
+    try:
+        out = run_sfm(seq.images, seq.mask, K_sfm, seq_id, frames=frames, workdir=work, mapper=cfg.sfm_mapper)
+        sfm_res.runtime_s[seq_id] = out.runtime_s
+        evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
+        if out.mapper != cfg.sfm_mapper:
+            sfm_res.notes.append(f"{seq_id}: mapper {out.mapper} used")
+    except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
+        sfm_res.notes.append(f"{seq_id}: SfM failed ({type(err).__name__}: {err}); scored as not covered")
+        evaluate_trajectory(sfm_res, None, seq_id, seq, cand, cfg)
+
+
 def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
              predictors: Mapping[str, Predictor] | None = None, policies: Sequence[str | os.PathLike] = (),
              trajectories: Sequence[str | os.PathLike] = (), baselines: Sequence[str] = (),
@@ -321,88 +417,14 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     if cfg.challenge is not None and cfg.challenge not in shards:
         raise EndoError(f"--challenge {cfg.challenge!r} is not a sequence of split {cfg.split!r}; "
                         f"choose one of {', '.join(shards)}")
-    horizon = int(manifest.get("horizon", cfg.w))
-    K_windows = max(horizon, cfg.w)
+    K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
-
-    window_predictors: list[tuple[MethodResult, Predictor]] = []
-    for name, pred in (predictors or {}).items():
-        window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
-    for path in policies:
-        try:
-            pred = load_policy(path)
-        except EndoError as err:
-            notes.append(f"policy {path}: {err}; skipped")
-            continue
-        except Exception as err:  # a corrupt checkpoint must not stop the other methods
-            notes.append(f"policy {path}: could not be loaded ({type(err).__name__}: {err}); skipped")
-            continue
-        name, key = f"Policy ({Path(path).stem})", f"policy-{Path(path).stem}"
-        if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
-            name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
-            key = f"policy-{Path(path).parent.name}-{Path(path).stem}"
-        window_predictors.append((MethodResult(name, "policy", key), pred))
-    kept = []
-    for res, pred in window_predictors:
-        if int(pred.horizon) < cfg.w:
-            notes.append(f"{res.name}: horizon k={pred.horizon} is shorter than the window w={cfg.w}; skipped "
-                         f"(evaluate with --w {pred.horizon} or use a checkpoint with k >= {cfg.w})")
-        else:
-            kept.append((res, pred))
-    window_predictors = kept
-
-    train_steps = []
-    action_stats = manifest.get("stats", {}).get("action")
-    if not (action_stats and action_stats.get("mean") is not None):
-        for seq_id in manifest.get("splits", {}).get("train", []):
-            tr = read_shard(split_shards(manifest, dataset, "train")[seq_id], images=False)
-            ok = tr.valid[:-1] & tr.valid[1:]
-            train_steps.append(matrix_to_pose6d(steps_from_poses(tr.pose))[ok] if len(tr) > 1 else np.zeros((0, 6)))
-    mean_step = sanity.mean_train_step(action_stats, train_steps)
-    sanity_rows = [(MethodResult(sanity.IdentityPredictor.name, "sanity", "identity"),
-                    sanity.IdentityPredictor(K_windows)),
-                   (MethodResult(sanity.ConstantMotionPredictor.name, "sanity", "mean-motion"),
-                    sanity.ConstantMotionPredictor(K_windows, mean_step))]
-
-    external: list[tuple[MethodResult, dict[str, Path]]] = []
-    for folder in trajectories:
-        found = discover(folder)
-        res = MethodResult(Path(folder).name, "trajectory", f"traj-{Path(folder).name}")
-        for seq_id in sorted(set(found) - set(shards)):
-            where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
-                "not in the dataset"
-            res.notes.append(f"trajectory {found[seq_id]}: sequence {seq_id!r} is {where}; ignored")
-        if not set(found) & set(shards):
-            notes.append(f"trajectories {folder}: none names a sequence of split {cfg.split!r} "
-                         f"({', '.join(shards)}); name files <sequence id>.txt or folders <sequence id>/sparse/N")
-        external.append((res, found))
-
-    sfm_res: MethodResult | None = None
-    K_sfm = None
-    for name in baselines:
-        if name != "sfm-sift":
-            raise EndoError(f"unknown baseline {name!r}; the available baseline is sfm-sift")
-        from endotrain.baselines.sfm import pycolmap_missing
-
-        missing = pycolmap_missing()
-        if missing:
-            notes.append(missing)
-        else:
-            sfm_res = MethodResult("SfM (SIFT)", "sfm", "sfm-sift")
-            K_sfm = undistorted_K(manifest)
-
+    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes)
+    sanity_rows = _sanity_rows(manifest, dataset, K_windows)
+    external = _external(trajectories, manifest, shards, cfg.split, notes)
+    sfm_res, K_sfm = _sfm_method(baselines, manifest, notes)
     # First pass: candidate windows and their scores over the whole split (the global bin distribution).
-    scores: dict[str, dict[str, np.ndarray]] = {}
-    candidates: dict[str, np.ndarray] = {}
-    for seq_id, path in shards.items():
-        meta = read_shard(path, images=False)
-        cand = window_starts(meta.valid, K_windows, cfg.stride)
-        tex, ill = metrics.window_scores(meta.texture, meta.brightness, cand, cfg.w)
-        candidates[seq_id] = cand
-        scores[seq_id] = {"start": cand, "texture": tex, "illum": ill}
-    all_tex = np.concatenate([s["texture"] for s in scores.values()])
-    all_ill = np.concatenate([s["illum"] for s in scores.values()])
-    bins = {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
+    candidates, scores, bins = _candidates(shards, K_windows, cfg)
 
     truth: dict[str, np.ndarray] = {}
     for seq_id, path in shards.items():
@@ -421,24 +443,10 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                     res.notes.append(f"{seq_id}: {err}")
             evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
         if sfm_res is not None:
-            from endotrain.baselines.sfm import run_sfm
-
             say(f"SfM on {seq_id}")
-            work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
-            frames = np.flatnonzero(seq.valid)
-            try:
-                out = run_sfm(seq.images, seq.mask, K_sfm, seq_id, frames=frames, workdir=work,
-                              mapper=cfg.sfm_mapper)
-                sfm_res.runtime_s[seq_id] = out.runtime_s
-                evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
-                if out.mapper != cfg.sfm_mapper:
-                    sfm_res.notes.append(f"{seq_id}: mapper {out.mapper} used")
-            except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
-                sfm_res.notes.append(f"{seq_id}: SfM failed ({type(err).__name__}: {err}); scored as not covered")
-                evaluate_trajectory(sfm_res, None, seq_id, seq, cand, cfg)
+            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir)
 
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []
     methods += [r for r, _ in sanity_rows]
     return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes)
-

@@ -95,7 +95,7 @@ class Summary:
         return {"mean": self.mean, "std": self.std, "n": self.n}
 
 
-def summarize(values: np.ndarray) -> Summary:
+def error_summary(values: np.ndarray) -> Summary:
     """Mean, std and count of ``values`` (NaN mean and std when empty)."""
     values = np.asarray(values, dtype=np.float64)
     if values.size == 0:
@@ -162,7 +162,7 @@ class BinComparison:
 def compare_bins(errors: np.ndarray, scores: np.ndarray, bins: QuartileBins) -> BinComparison:
     """Summaries of ``errors`` for the windows whose score falls in the low and the high bin."""
     errors = np.asarray(errors, dtype=np.float64)
-    return BinComparison(summarize(errors[bins.low(scores)]), summarize(errors[bins.high(scores)]))
+    return BinComparison(error_summary(errors[bins.low(scores)]), error_summary(errors[bins.high(scores)]))
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The evaluation report: the paper's Table 1 (window RPE, coverage, per sequence) and Table 2 (texture and
 illumination bins) as Markdown, CSV, JSON and LaTeX (booktabs), per-window errors, and plots.
 
-``summarize`` turns an ``EvaluationResult`` into plain numbers once; every writer formats that summary.
+``report_summary`` turns an ``EvaluationResult`` into plain numbers once; every writer formats that summary.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import numpy as np
 
 from endocal.artifacts import atomic_path, header, write_json
 from endocal.errors import EndoError
-from endotrain import metrics
-from endotrain.evaluate import EvaluationResult, MethodResult
+from endotrain.eval import metrics
+from endotrain.eval.evaluate import EvaluationResult, MethodResult
 
 REPORT_SCHEMA = "endo.eval"
 REPORT_SCHEMA_VERSION = 1
@@ -29,8 +29,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
     per_seq = {}
     for seq in result.sequences:
         sel = win["sequence"] == seq
-        per_seq[seq] = {"trans_mm": metrics.summarize(win["trans_mm"][sel]).to_dict(),
-                        "rot_deg": metrics.summarize(win["rot_deg"][sel]).to_dict(),
+        per_seq[seq] = {"trans_mm": metrics.error_summary(win["trans_mm"][sel]).to_dict(),
+                        "rot_deg": metrics.error_summary(win["rot_deg"][sel]).to_dict(),
                         "coverage_pct": m.coverage_pct([seq]), "windows": int(sel.sum())}
         if seq in m.scale:
             per_seq[seq]["sim3_scale"] = m.scale[seq]
@@ -44,8 +44,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
         for label, in_group in (("challenge", True), ("others", False)):
             sel = (win["sequence"] == challenge) == in_group
             members = [q for q in result.sequences if (q == challenge) == in_group]
-            groups[label] = {"sequences": members, "trans_mm": metrics.summarize(win["trans_mm"][sel]).to_dict(),
-                             "rot_deg": metrics.summarize(win["rot_deg"][sel]).to_dict(),
+            groups[label] = {"sequences": members, "trans_mm": metrics.error_summary(win["trans_mm"][sel]).to_dict(),
+                             "rot_deg": metrics.error_summary(win["rot_deg"][sel]).to_dict(),
                              "coverage_pct": m.coverage_pct(members), "windows": int(sel.sum())}
     bins = {}
     for score in ("texture", "illum"):
@@ -53,8 +53,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
                        "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict()}
     out: dict[str, Any] = {
         "id": m.key, "name": m.name, "kind": m.kind,
-        "trans_mm": metrics.summarize(win["trans_mm"]).to_dict(),
-        "rot_deg": metrics.summarize(win["rot_deg"]).to_dict(),
+        "trans_mm": metrics.error_summary(win["trans_mm"]).to_dict(),
+        "rot_deg": metrics.error_summary(win["rot_deg"]).to_dict(),
         "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
         "per_sequence": per_seq, "bins": bins, "notes": list(m.notes),
     }
@@ -76,7 +76,7 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
     return out
 
 
-def summarize(result: EvaluationResult) -> dict[str, Any]:
+def report_summary(result: EvaluationResult) -> dict[str, Any]:
     """All numbers of the report as plain JSON-able values (the content of report.json)."""
     cfg = result.config
     doc = header(REPORT_SCHEMA, REPORT_SCHEMA_VERSION, config=vars(cfg))
@@ -257,7 +257,7 @@ def plot_bins(result: EvaluationResult, path: Path) -> None:
             for m in result.methods:
                 win = m.windows()
                 sel = getattr(result.bins[score], which)(result.window_scores(m)[score])
-                s = metrics.summarize(win["trans_mm"][sel])
+                s = metrics.error_summary(win["trans_mm"][sel])
                 means.append(s.mean)
                 stds.append(s.std)
             ax.barh(y + offset, means, height=0.34, xerr=stds, color=colour, label=f"{which} 25%", alpha=0.8)
@@ -331,7 +331,7 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
         raise EndoError(f"--plot-sequence {seq!r} is not in split {result.config.split!r}; choose one of "
                         f"{', '.join(result.sequences)}")
     out.mkdir(parents=True, exist_ok=True)
-    summary = summarize(result)
+    summary = report_summary(result)
     write_json(out / "report.json", summary)
     c1, r1 = table1_rows(summary)
     c2, r2 = table2_rows(summary)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from endotrain.baselines.trajectory import Trajectory, read_colmap_trajectory
+from endotrain.eval.baselines.trajectory_io import Trajectory, read_colmap_trajectory
 
 MISSING_NOTE = "pycolmap is not installed, so the SfM baseline is skipped; pip install 'endo[baselines]' to run it"
 

@@ -15,7 +15,8 @@ from scipy.ndimage import gaussian_filter, map_coordinates
 
 from endocal.artifacts import header, sha256_file, write_json
 from endocal.camera import CameraModel
-from endocal.dataset.shard import SequenceData, window_starts, write_shard
+from endocal.dataset.contract import window_starts
+from endocal.dataset.shard import SequenceData, write_shard
 from endocal.geometry import anchor, from_rt, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
 from endocal.scores import brightness_score, texture_score
 

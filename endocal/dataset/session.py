@@ -95,21 +95,8 @@ def _file(root: Path, rel: str, key: str, problems: list[str]) -> Path:
     return path
 
 
-def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
-    """Parse and check a ``session.toml``: every sequence entry, the split, and that the files named exist.
-
-    With ``strict`` a session with any problem raises one EndoError listing them all; otherwise the problems are
-    returned in ``Session.problems`` and broken entries are left out of ``Session.sequences``.
-    """
-    path = Path(path)
-    doc = read_toml(path, "session manifest", "write one (docs/artifacts.md) or run endo simulate")
-    version = doc.get("schema_version", SESSION_SCHEMA_VERSION)
-    if not isinstance(version, int) or version > SESSION_SCHEMA_VERSION:
-        raise EndoError(f"{path} has schema_version {version!r}; this endo reads up to {SESSION_SCHEMA_VERSION}")
-    root = path.parent.resolve()
-    problems: list[tuple[str, str]] = []
-
-    raw_split = doc.get("split", {})
+def _parse_split(raw_split: Any, problems: list[tuple[str, str]]) -> tuple[dict[str, list[str]], dict[str, str]]:
+    """The ``[split]`` table: specimens per split and the split that owns each specimen."""
     split: dict[str, list[str]] = {}
     for name in SPLITS:
         specimens = raw_split.get(name, []) if isinstance(raw_split, dict) else []
@@ -126,6 +113,50 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
             if specimen in owner:
                 problems.append(("", f"specimen {specimen!r} is in both split {owner[specimen]} and {name}"))
             owner.setdefault(specimen, name)
+    return split, owner
+
+
+def _parse_entry(root: Path, entry: dict[str, Any], owner: dict[str, str], seen: set[str],
+                 errs: list[str]) -> SequenceEntry | None:
+    """One ``[[sequence]]`` table; its problems are appended to ``errs`` (then None is returned)."""
+    seq_id = _str(entry, "id", errs)
+    if seq_id in seen:
+        errs.append("id is used by another sequence; ids must be unique")
+    seen.add(seq_id)
+    specimen = _str(entry, "specimen", errs)
+    if specimen and specimen not in owner:
+        errs.append(f"specimen {specimen!r} is in no split; add it to [split] train, val or test")
+    video = _file(root, _str(entry, "video", errs), "video", errs)
+    tracker = _file(root, _str(entry, "tracker", errs), "tracker log", errs)
+    frame_times_rel = _str(entry, "frame_times", errs, required=False)
+    frame_times = _file(root, frame_times_rel, "frame times", errs) if frame_times_rel else None
+    tool = _str(entry, "tool", errs)
+    reference_tool = _str(entry, "reference_tool", errs, required=False) or None
+    side = _str(entry, "side", errs, required=False)
+    if side and side not in SIDES:
+        errs.append(f"side {side!r} is not one of {', '.join(SIDES)}")
+    phase = _str(entry, "phase", errs, required=False)
+    if phase and phase not in PHASES:
+        errs.append(f"phase {phase!r} is not one of {', '.join(PHASES)}")
+    if errs:
+        return None
+    return SequenceEntry(seq_id, specimen, video, tracker, tool, frame_times, reference_tool, side, phase)
+
+
+def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
+    """Parse and check a ``session.toml``: every sequence entry, the split, and that the files named exist.
+
+    With ``strict`` a session with any problem raises one EndoError listing them all; otherwise the problems are
+    returned in ``Session.problems`` and broken entries are left out of ``Session.sequences``.
+    """
+    path = Path(path)
+    doc = read_toml(path, "session manifest", "write one (docs/artifacts.md) or run endo simulate")
+    version = doc.get("schema_version", SESSION_SCHEMA_VERSION)
+    if not isinstance(version, int) or version > SESSION_SCHEMA_VERSION:
+        raise EndoError(f"{path} has schema_version {version!r}; this endo reads up to {SESSION_SCHEMA_VERSION}")
+    root = path.parent.resolve()
+    problems: list[tuple[str, str]] = []
+    split, owner = _parse_split(doc.get("split", {}), problems)
 
     raw_sequences = doc.get("sequence", [])
     if not isinstance(raw_sequences, list) or not raw_sequences:
@@ -134,36 +165,16 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
     sequences: list[SequenceEntry] = []
     seen: set[str] = set()
     for number, entry in enumerate(raw_sequences, start=1):
-        errs: list[str] = []
         seq_id = entry.get("id") if isinstance(entry, dict) else None
         label = seq_id if isinstance(seq_id, str) and seq_id.strip() else f"[[sequence]] #{number}"
         if not isinstance(entry, dict):
             problems.append((label, "is not a table"))
             continue
-        seq_id = _str(entry, "id", errs)
-        if seq_id in seen:
-            errs.append("id is used by another sequence; ids must be unique")
-        seen.add(seq_id)
-        specimen = _str(entry, "specimen", errs)
-        if specimen and specimen not in owner:
-            errs.append(f"specimen {specimen!r} is in no split; add it to [split] train, val or test")
-        video = _file(root, _str(entry, "video", errs), "video", errs)
-        tracker = _file(root, _str(entry, "tracker", errs), "tracker log", errs)
-        frame_times_rel = _str(entry, "frame_times", errs, required=False)
-        frame_times = _file(root, frame_times_rel, "frame times", errs) if frame_times_rel else None
-        tool = _str(entry, "tool", errs)
-        reference_tool = _str(entry, "reference_tool", errs, required=False) or None
-        side = _str(entry, "side", errs, required=False)
-        if side and side not in SIDES:
-            errs.append(f"side {side!r} is not one of {', '.join(SIDES)}")
-        phase = _str(entry, "phase", errs, required=False)
-        if phase and phase not in PHASES:
-            errs.append(f"phase {phase!r} is not one of {', '.join(PHASES)}")
-        if errs:
-            problems += [(label, e) for e in errs]
-            continue
-        sequences.append(SequenceEntry(seq_id, specimen, video, tracker, tool, frame_times, reference_tool, side,
-                                       phase))
+        errs: list[str] = []
+        parsed = _parse_entry(root, entry, owner, seen, errs)
+        problems += [(label, e) for e in errs]
+        if parsed is not None:
+            sequences.append(parsed)
 
     # A split is empty when no entry at all names one of its specimens (broken entries still count here: their
     # own problems are reported above).

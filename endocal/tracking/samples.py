@@ -1,4 +1,5 @@
-"""Shared sample checks for every tracker reader: status words, invalid values, quaternions, ordering, units."""
+"""From raw tracker samples to a ``PoseStream``, shared by every reader: status words, NDI invalid values,
+quaternion and matrix poses, ordering, units, tool names and frame timing."""
 
 from __future__ import annotations
 
