@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, progress, table
+from cli.common import console, handle_errors, progress, refuse_existing, stage_progress, table
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -38,37 +38,24 @@ def intrinsics(
     from endocal.checkerboard import BoardSpec
     from endocal.errors import EndoError
     from endocal.intrinsics import calibrate_recording, parse_fov
+    from endocal.plots import plot_intrinsics_report
 
     png = out.with_name(f"{out.stem}_report.png")
-    outputs = [out, png] + ([opencv_yaml] if opencv_yaml is not None else [])
-    existing = [str(p) for p in outputs if p.exists()]
-    if existing and not force:
-        raise EndoError(f"{', '.join(existing)} exists; pass --force to overwrite")
+    refuse_existing([out, png] + ([opencv_yaml] if opencv_yaml is not None else []), force)
     if not input_path.exists():
         raise EndoError(f"{input_path} does not exist; give a checkerboard video or a folder of images")
     spec = BoardSpec.parse(board, square)
-    fov_choice = parse_fov(fov)
-
     with progress() as bar:
-        tasks: dict[str, int] = {}
-
-        def on_progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=max(total, 1))
-            bar.update(tasks[stage], completed=done, total=max(total, done, 1))
-
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times,
-                                     fov=fov_choice, every=every, progress=on_progress)
-
-    camera, report = result.camera, result.report
+                                     fov=parse_fov(fov), every=every, progress=stage_progress(bar))
     config = {"board": spec.to_dict(), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = {"input": input_path} if input_path.is_file() else {}
     if frame_times is not None:
         inputs["frame_times"] = frame_times
-    _write_report_png(png, result)
-    camera.save(out, report=report.to_dict(), config=config, inputs=inputs, force=True)
+    plot_intrinsics_report(png, result)
+    result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     if opencv_yaml is not None:
-        _write_yaml(opencv_yaml, camera)
+        _write_yaml(opencv_yaml, result.camera)
     console.print(_summary(result))
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
 
@@ -105,40 +92,3 @@ def _summary(result: RecordingCalibration) -> Table:
     ]
     rows += [(f"held-out RMS {m} (px)", f"{v:.4f}") for m, v in report.heldout_rms_px.items()]
     return table("intrinsic calibration", ["quantity", "value"], rows)
-
-
-def _write_report_png(path: Path, result: RecordingCalibration) -> None:
-    """Per-view RMS bars (dropped views in red) and the image coverage of the used corners."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from endocal.artifacts import atomic_path
-
-    camera, report = result.camera, result.report
-    fig, (ax_err, ax_cov) = plt.subplots(1, 2, figsize=(12, 4.5))
-    labels = [str(v) for v in report.views] + [str(d["view"]) for d in report.dropped]
-    values = list(report.per_view_rms_px) + [d["rms_px"] for d in report.dropped]
-    colours = ["tab:blue"] * len(report.views) + ["tab:red"] * len(report.dropped)
-    ax_err.bar(range(len(values)), values, color=colours)
-    ax_err.axhline(report.rms_px, color="k", lw=1, ls="--", label=f"overall {report.rms_px:.3f} px")
-    ax_err.set_xticks(range(len(values)), labels, rotation=90, fontsize=6)
-    ax_err.set_ylabel("view RMS (px)")
-    ax_err.set_title(f"{camera.model}: {len(report.views)} views used, {len(report.dropped)} dropped (red)")
-    ax_err.legend()
-    used = {str(v) for v in report.views}
-    for k in result.selected:
-        det = result.detections[k]
-        if str(det.name or det.index) in used:
-            ax_cov.plot(det.corners[:, 0], det.corners[:, 1], ".", ms=2)
-    if camera.fov is not None:
-        ax_cov.add_patch(plt.Circle((camera.fov.cx, camera.fov.cy), camera.fov.radius, fill=False, color="k"))
-    ax_cov.set_xlim(0, camera.width)
-    ax_cov.set_ylim(camera.height, 0)
-    ax_cov.set_aspect("equal")
-    ax_cov.set_title("corner coverage of the image")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
@@ -47,3 +48,52 @@ def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> 
     for row in rows:
         t.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in row])
     return t
+
+
+def refuse_existing(paths: Iterable[Path], force: bool) -> None:
+    """Stop before any work when an output exists and ``--force`` was not given."""
+    existing = [str(p) for p in paths if p.exists()]
+    if existing and not force:
+        raise EndoError(f"{', '.join(existing)} exists; pass --force to overwrite it")
+
+
+def stage_progress(bar: Progress) -> Callable[[str, int, int], None]:
+    """A library ``progress(stage, done, total)`` callback drawing one bar per stage (total 0: unknown)."""
+    tasks: dict[str, Any] = {}
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total or None)
+        bar.update(tasks[stage], completed=done, total=max(total, done, 1) if total else None)
+
+    return on_progress
+
+
+def sequence_progress(bar: Progress) -> Callable[[str, int, int], None]:
+    """A ``progress(sequence, done, total)`` callback: one bar per sequence and one over all frames."""
+    tasks: dict[str, tuple[Any, int]] = {}
+
+    def report(sequence: str, done: int, total: int) -> None:
+        # The bars appear with the first report, i.e. only once the session passed its checks.
+        if not tasks:
+            tasks[""] = (bar.add_task("all frames", total=0), 0)
+        overall = tasks[""][0]
+        if sequence not in tasks:
+            tasks[sequence] = (bar.add_task(sequence, total=total), 0)
+            bar.update(overall, total=bar.tasks[overall].total + total)
+        task, before = tasks[sequence]
+        bar.update(task, completed=done, total=max(total, done))
+        tasks[sequence] = (task, done)
+        bar.update(overall, advance=done - before)
+
+    return report
+
+
+def single_bar_progress(bar: Progress, description: str) -> Callable[[str, int, int], None]:
+    """A ``progress(stage, done, total)`` callback drawing one bar whose label follows the stage."""
+    task = bar.add_task(description, total=None)
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        bar.update(task, description=stage, completed=done, total=total)
+
+    return on_progress

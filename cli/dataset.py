@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cli.common import console, handle_errors, progress, table
+from cli.common import console, handle_errors, progress, sequence_progress, table
 
 
 def register(app: typer.Typer) -> None:
@@ -45,22 +45,7 @@ def build_dataset_cmd(
                          workers=workers, force=force,
                          skip_bad=skip_bad, compression=None if compression == "none" else compression)
     with progress() as bar:
-        tasks: dict[str, tuple[int, int]] = {}
-
-        def report(sequence: str, done: int, total: int) -> None:
-            # The bars appear with the first report, i.e. only once the session passed its checks.
-            if not tasks:
-                tasks[""] = (bar.add_task("all frames", total=0), 0)
-            overall = tasks[""][0]
-            if sequence not in tasks:
-                tasks[sequence] = (bar.add_task(sequence, total=total), 0)
-                bar.update(overall, total=bar.tasks[overall].total + total)
-            task, before = tasks[sequence]
-            bar.update(task, completed=done, total=max(total, done))
-            tasks[sequence] = (task, done)
-            bar.update(overall, advance=done - before)
-
-        result = build_dataset(session, camera, handeye, out, config, progress=report)
+        result = build_dataset(session, camera, handeye, out, config, progress=sequence_progress(bar))
     rows = [(s.sequence, s.split, s.status, s.frames, s.valid, f"{100.0 * s.valid / max(s.frames, 1):.1f}",
              s.windows, f"{s.seconds:.1f}") for s in result.sequences]
     console.print(table(f"dataset {out} ({result.seconds:.1f} s)",

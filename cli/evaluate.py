@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -37,32 +38,27 @@ def eval_command(
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
-    from endocal.dataset.contract import load_manifest
-    from endocal.errors import EndoError
-    from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
-    from endotrain.eval.report import check_output_dir, write_report
+    from endotrain.eval.evaluate import EvalConfig, evaluate
+    from endotrain.eval.report import check_report_request, write_report
 
-    if match not in ("auto", "time", "index"):
-        raise EndoError(f"--match {match!r} is not one of auto, time, index")
-    if mapper not in ("global", "incremental"):
-        raise EndoError(f"--mapper {mapper!r} is not one of global, incremental")
-    check_output_dir(out, force)
-    if plot_sequence is not None:
-        sequences = split_shards(load_manifest(dataset), dataset, split)
-        if plot_sequence not in sequences:
-            raise EndoError(f"--plot-sequence {plot_sequence!r} is not in split {split!r}; choose one of "
-                            f"{', '.join(sequences)}")
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
                      match=match, sfm_mapper=mapper, challenge=challenge)
+    check_report_request(out, force, dataset, split, plot_sequence)
     with console.status("evaluating") as status:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
                           workdir=out, progress=lambda msg: status.update(msg))
     summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
+    _print_tables(summary, w, split, len(result.sequences))
+    for line in _notes(summary):
+        console.print(line)
+    console.print(f"report written to {out}")
 
+
+def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int) -> None:
     rows = [(m["name"], f"{m['trans_mm']['mean']:.3f} ± {m['trans_mm']['std']:.3f}",
              f"{m['rot_deg']['mean']:.3f} ± {m['rot_deg']['std']:.3f}", f"{m['coverage_pct']:.1f}", m["windows"])
             for m in summary["methods"]]
-    console.print(table(f"Window RPE, w={w}, split {split} ({len(result.sequences)} sequences)",
+    console.print(table(f"Window RPE, w={w}, split {split} ({n_sequences} sequences)",
                         ["method", "trans (mm)", "rot (deg)", "coverage %", "windows"], rows))
     seq_rows = [(m["name"], seq, f"{ps['trans_mm']['mean']:.3f}", f"{ps['rot_deg']['mean']:.3f}",
                  f"{ps['coverage_pct']:.1f}", ps["windows"])
@@ -76,6 +72,9 @@ def eval_command(
                       f"{i['low']['mean']:.3f}", f"{i['high']['mean']:.3f}", f"{i['delta']:.3f}"))
     console.print(table("Translation RPE (mm) by bin (bottom / top 25% of all windows)",
                         ["method", "tex low", "tex high", "|Δ|", "illum low", "illum high", "|Δ|"], rows2))
+
+
+def _notes(summary: dict[str, Any]) -> list[str]:
     extra = []
     for m in summary["methods"]:
         if "confidence" in m and m["kind"] == "policy":
@@ -94,7 +93,4 @@ def eval_command(
             extra.append(f"{m['name']}: {m['runtime_s']:.1f} s in all, "
                          f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence")
         extra += [f"[yellow]{m['name']}: {n}[/]" for n in m["notes"]]
-    extra += [f"[yellow]{n}[/]" for n in summary["notes"]]
-    for line in extra:
-        console.print(line)
-    console.print(f"report written to {out}")
+    return extra + [f"[yellow]{n}[/]" for n in summary["notes"]]

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
-from cli.common import console, handle_errors, progress, table
+from cli.common import console, handle_errors, progress, single_bar_progress, table
 
 
 def register(app: typer.Typer) -> None:
@@ -25,8 +26,6 @@ def simulate(
     """Simulate a session: checkerboard calibration video, endoscopy sequences, tracker logs, session.toml, truth."""
     import time
 
-    import numpy as np
-
     from endocal.sim.presets import get_preset
     from endocal.sim.session import check_out_dir, load_truth, simulate_session
 
@@ -34,15 +33,16 @@ def simulate(
     check_out_dir(out, force)
     start = time.perf_counter()
     with progress() as bar:
-        task = bar.add_task("simulating", total=None)
-
-        def on_progress(stage: str, done: int, total: int) -> None:
-            bar.update(task, description=stage, completed=done, total=total)
-
         toml = simulate_session(out, preset=preset, seed=seed, noise=not no_noise, force=force,
-                                progress=on_progress, preview=preview)
+                                progress=single_bar_progress(bar, "simulating"), preview=preview)
     elapsed = time.perf_counter() - start
-    truth = load_truth(out)
+    _print_truth(load_truth(out), preset, seed)
+    console.print(f"wrote {toml} in {elapsed:.1f} s" + (f" (and {Path(out) / 'preview.png'})" if preview else ""))
+
+
+def _print_truth(truth: dict[str, Any], preset: str, seed: int) -> None:
+    import numpy as np
+
     rows = [(sid, s["specimen"], s["side"], s["phase"], len(s["frame_times_s"]), f"{100 * s['tracked'].mean():.0f}%",
              f"{100 * s['rich_fraction'].mean():.0f}%") for sid, s in truth["sequences"].items()]
     calib = truth["calibration"]
@@ -54,4 +54,3 @@ def simulate(
     console.print(f"camera {camera.model} {camera.width}x{camera.height}, f = {camera.fx:.2f} px; "
                   f"clock offset {1000 * truth['time_offset_s']:+.1f} ms; "
                   f"marker {np.linalg.norm(truth['T_marker_camera'][:3, 3]):.0f} mm from the lens")
-    console.print(f"wrote {toml} in {elapsed:.1f} s" + (f" (and {Path(out) / 'preview.png'})" if preview else ""))

@@ -5,74 +5,88 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from cli.common import console, handle_errors, progress, table
 
+if TYPE_CHECKING:
+    from rich.progress import Progress
+
+    from endotrain.config import Config
+    from endotrain.train import Callbacks, TrainResult
+
 
 def register(app: typer.Typer) -> None:
     """Add ``train`` to the ``endo`` app."""
+    app.command("train")(handle_errors(train_cmd))
 
-    @app.command("train")
-    @handle_errors
-    def train_cmd(
-        dataset: Path = typer.Argument(..., help="dataset directory (manifest.json + shards/)"),
-        out: Path = typer.Option(..., "--out", help="run directory: config.json, metrics.csv, last.pt, best.pt"),
-        preset: str = typer.Option("paper", "--preset", help="paper (160x160, full widths) or tiny (CPU-sized)"),
-        config: Path | None = typer.Option(None, "--config", help="TOML overrides (tables model, diffusion, train)"),
-        device: str = typer.Option("auto", "--device", help="auto, cuda or cpu"),
-        epochs: int | None = typer.Option(None, "--epochs", help="number of epochs (default: the preset's)"),
-        resume: bool = typer.Option(False, "--resume", help="continue from RUN/last.pt"),
-        seed: int = typer.Option(0, "--seed", help="seed of initialisation, shuffling and noise"),
-        ddp: bool = typer.Option(False, "--ddp", help="DistributedDataParallel over --nproc local processes"),
-        nproc: int = typer.Option(0, "--nproc", help="processes for --ddp (default: CUDA devices, or 2 on CPU)"),
-        force: bool = typer.Option(False, "--force", help="overwrite an existing run directory"),
-    ) -> None:
-        """Train the policy (paper recipe); the best checkpoint is chosen by sampled validation RPE."""
-        import torch
 
-        from endotrain import distributed
-        from endotrain.config import load_config
-        from endotrain.train import Callbacks, resolve_device, train, train_ddp
+def train_cmd(
+    dataset: Path = typer.Argument(..., help="dataset directory (manifest.json + shards/)"),
+    out: Path = typer.Option(..., "--out", help="run directory: config.json, metrics.csv, last.pt, best.pt"),
+    preset: str = typer.Option("paper", "--preset", help="paper (160x160, full widths) or tiny (CPU-sized)"),
+    config: Path | None = typer.Option(None, "--config", help="TOML overrides (tables model, diffusion, train)"),
+    device: str = typer.Option("auto", "--device", help="auto, cuda or cpu"),
+    epochs: int | None = typer.Option(None, "--epochs", help="number of epochs (default: the preset's)"),
+    resume: bool = typer.Option(False, "--resume", help="continue from RUN/last.pt"),
+    seed: int = typer.Option(0, "--seed", help="seed of initialisation, shuffling and noise"),
+    ddp: bool = typer.Option(False, "--ddp", help="DistributedDataParallel over --nproc local processes"),
+    nproc: int = typer.Option(0, "--nproc", help="processes for --ddp (default: CUDA devices, or 2 on CPU)"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing run directory"),
+) -> None:
+    """Train the policy (paper recipe); the best checkpoint is chosen by sampled validation RPE."""
+    import torch
 
-        cfg = load_config(preset, config)
-        cfg.train.seed = seed
-        if epochs is not None:
-            cfg.train.epochs = epochs
-        dev = resolve_device(device)
-        if ddp and not distributed.under_torchrun():
-            n = nproc or (torch.cuda.device_count() if dev.type == "cuda" else 2)
-            console.print(f"training with {n} DDP processes ({'nccl' if dev.type == 'cuda' else 'gloo'})")
-            result = train_ddp(n, dataset, out, cfg, dev.type, resume, force)
-        else:
-            quiet = distributed.under_torchrun() and os.environ.get("RANK", "0") != "0"
-            bar = progress()
-            task = bar.add_task("epoch 1", total=None)
-            val = {"text": ""}
+    from endotrain import distributed
+    from endotrain.config import load_config
+    from endotrain.train import resolve_device, train, train_ddp
 
-            def on_step(epoch: int, step: int, steps: int, loss: float) -> None:
-                if not bar.live.is_started:  # started on the first step, so a setup error stays one line
-                    bar.start()
-                bar.update(task, total=steps, completed=step + 1,
-                           description=f"epoch {epoch + 1}/{cfg.train.epochs} loss {loss:.4f}{val['text']}")
+    cfg = load_config(preset, config, seed=seed, epochs=epochs)
+    dev = resolve_device(device)
+    if ddp and not distributed.under_torchrun():
+        n = nproc or (torch.cuda.device_count() if dev.type == "cuda" else 2)
+        console.print(f"training with {n} DDP processes ({'nccl' if dev.type == 'cuda' else 'gloo'})")
+        result = train_ddp(n, dataset, out, cfg, dev.type, resume, force)
+    else:
+        bar = progress()
+        try:
+            result = train(dataset, out, cfg, dev.type, resume, force, _progress_callbacks(bar, cfg))
+        finally:
+            bar.stop()
+        if distributed.under_torchrun() and os.environ.get("RANK", "0") != "0":
+            return
+    _print_result(result, cfg, out)
 
-            def on_epoch(row: dict[str, float]) -> None:
-                val["text"] = f" | val RPE {row['val_trans_mm']:.2f} mm {row['val_rot_deg']:.2f} deg"
 
-            try:
-                result = train(dataset, out, cfg, dev.type, resume, force, Callbacks(on_step, on_epoch))
-            finally:
-                bar.stop()
-            if quiet:
-                return
-        rows = [("epochs", result.epochs), ("parameters", result.parameters),
-                ("train / val windows", f"{result.train_windows} / {result.val_windows}"),
-                ("training samples/s", result.samples_per_s),
-                ("best epoch", result.best_epoch),
-                ("best val RPE (mm / deg)", f"{result.best_trans_mm:.3f} / {result.best_rot_deg:.3f}"),
-                ("mean-motion RPE (mm / deg)", f"{result.mean_motion_trans_mm:.3f} / {result.mean_motion_rot_deg:.3f}"),
-                ("translation vs mean-motion", result.best_trans_mm / result.mean_motion_trans_mm
-                 if result.mean_motion_trans_mm > 0 and math.isfinite(result.best_trans_mm) else "n/a"),
-                ("run directory", str(out))]
-        console.print(table(f"endo train ({cfg.preset})", ("", "value"), rows))
+def _progress_callbacks(bar: Progress, cfg: Config) -> Callbacks:
+    """A bar over each epoch's steps, labelled with the loss and the last validation RPE."""
+    from endotrain.train import Callbacks
+
+    task = bar.add_task("epoch 1", total=None)
+    val = {"text": ""}
+
+    def on_step(epoch: int, step: int, steps: int, loss: float) -> None:
+        if not bar.live.is_started:  # started on the first step, so a setup error stays one line
+            bar.start()
+        bar.update(task, total=steps, completed=step + 1,
+                   description=f"epoch {epoch + 1}/{cfg.train.epochs} loss {loss:.4f}{val['text']}")
+
+    def on_epoch(row: dict[str, float]) -> None:
+        val["text"] = f" | val RPE {row['val_trans_mm']:.2f} mm {row['val_rot_deg']:.2f} deg"
+
+    return Callbacks(on_step, on_epoch)
+
+
+def _print_result(result: TrainResult, cfg: Config, out: Path) -> None:
+    rows = [("epochs", result.epochs), ("parameters", result.parameters),
+            ("train / val windows", f"{result.train_windows} / {result.val_windows}"),
+            ("training samples/s", result.samples_per_s),
+            ("best epoch", result.best_epoch),
+            ("best val RPE (mm / deg)", f"{result.best_trans_mm:.3f} / {result.best_rot_deg:.3f}"),
+            ("mean-motion RPE (mm / deg)", f"{result.mean_motion_trans_mm:.3f} / {result.mean_motion_rot_deg:.3f}"),
+            ("translation vs mean-motion", result.best_trans_mm / result.mean_motion_trans_mm
+             if result.mean_motion_trans_mm > 0 and math.isfinite(result.best_trans_mm) else "n/a"),
+            ("run directory", str(out))]
+    console.print(table(f"endo train ({cfg.preset})", ("", "value"), rows))

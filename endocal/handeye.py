@@ -15,6 +15,7 @@ when the board is tracked (then ``T_base_marker = inv(T_tracker_boardmarker) @ T
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -266,6 +267,12 @@ def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: floa
     return solutions
 
 
+def check_method(method: str) -> None:
+    """Refuse a hand-eye method name that is neither ``auto`` nor one of ``METHODS``."""
+    if method != "auto" and method not in METHODS:
+        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+
+
 def _prepare_pairs(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray,
                    T_tracker_boardmarker: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
     """Checked pose pairs ``(T_base_marker, T_camera_board)`` with rotations projected onto SO(3), and the median
@@ -373,8 +380,7 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     ``T_boardmarker_board``.
     """
     G, C, depth = _prepare_pairs(T_tracker_marker, T_camera_board, T_tracker_boardmarker)
-    if method != "auto" and method not in METHODS:
-        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+    check_method(method)
     flagged: list[dict[str, Any]] = []
     inliers = _reject_outliers(G, C, depth, robust, seed, flagged)
     names = METHODS if method == "auto" else (method,)
@@ -578,3 +584,48 @@ def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, objec
     p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)
     r = camera.project(p_camera) - np.asarray(image_points, dtype=np.float64)
     return np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))
+
+
+def calibrate_recording(video: str | os.PathLike, tracker: str | os.PathLike, tool: str,
+                        camera_path: str | os.PathLike, board: str, square_mm: float,
+                        reference_tool: str | None = None, frame_times: str | os.PathLike | None = None,
+                        offset_range_s: float = 2.0, method: str = "auto",
+                        progress: Callable[[str, int, int], None] | None = None) -> tuple[HandEyeResult, CoarseOffset]:
+    """Hand-eye and clock offset from a checkerboard video and the tracker log recorded with it: detect the corners
+    in every frame, then ``calibrate_from_detections``. ``progress(stage, frames done, 0)`` follows the decoding."""
+    from endocal.camera import CameraModel
+    from endocal.checkerboard import BoardSpec, detect_corners
+    from endocal.tracking import read_tracker
+    from endocal.video import VideoReader
+
+    spec = BoardSpec.parse(board, square_mm)
+    if not spec.orientation_unique:
+        raise EndoError(f"a {board} board looks the same after a half turn, so its pose flips between frames; "
+                        "hand-eye needs a board whose inner-corner counts are one odd and one even (e.g. 9x6)")
+    camera = CameraModel.load(camera_path)
+    stream = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
+    stream = next(iter(stream.values()))
+    reader = VideoReader(video, frame_times=frame_times)
+    times, corners = [], []
+    for k, (_, time_s, frame) in enumerate(reader):
+        found = detect_corners(frame, spec, camera.fov)
+        if found is not None:
+            times.append(time_s)
+            corners.append(found)
+        if progress is not None:
+            progress("detecting corners", k + 1, 0)
+    return calibrate_from_detections(np.asarray(times), np.asarray(corners), spec.object_points(), camera, stream,
+                                     offset_range_s=offset_range_s, method=method)
+
+
+def solve_pose_files(marker_poses: str | os.PathLike, board_poses: str | os.PathLike,
+                     board_marker_poses: str | os.PathLike | None = None, method: str = "auto") -> HandEyeResult:
+    """``solve_handeye`` on pose files (``read_pose_lines``) whose lines pair by order."""
+    T_tracker_marker = read_pose_lines(marker_poses)
+    T_camera_board = read_pose_lines(board_poses)
+    T_tracker_boardmarker = None if board_marker_poses is None else read_pose_lines(board_marker_poses)
+    counts = {len(T_tracker_marker), len(T_camera_board)} | (
+        set() if T_tracker_boardmarker is None else {len(T_tracker_boardmarker)})
+    if len(counts) != 1:
+        raise EndoError(f"pose files hold different numbers of poses {sorted(counts)}; lines pair by order")
+    return solve_handeye(T_tracker_marker, T_camera_board, method=method, T_tracker_boardmarker=T_tracker_boardmarker)

@@ -152,8 +152,10 @@ def preset(name: str) -> Config:
     raise EndoError(f"unknown preset {name!r}; use paper or tiny")
 
 
-def load_config(preset_name: str, overrides: str | os.PathLike | None = None) -> Config:
-    """The preset with the TOML file's ``[model]``, ``[diffusion]`` and ``[train]`` values applied on top."""
+def load_config(preset_name: str, overrides: str | os.PathLike | None = None, seed: int | None = None,
+                epochs: int | None = None) -> Config:
+    """The preset with the TOML file's ``[model]``, ``[diffusion]`` and ``[train]`` values applied on top, then
+    ``seed`` and ``epochs`` when given."""
     cfg = preset(preset_name)
     if overrides is not None:
         path = Path(overrides)
@@ -162,6 +164,10 @@ def load_config(preset_name: str, overrides: str | os.PathLike | None = None) ->
             if section not in ("model", "diffusion", "train") or not isinstance(values, dict):
                 raise EndoError(f"{path}: unknown table [{section}]; use [model], [diffusion] or [train]")
             _apply(getattr(cfg, section), values, section)
+    if seed is not None:
+        cfg.train.seed = seed
+    if epochs is not None:
+        cfg.train.epochs = epochs
     validate(cfg)
     return cfg
 

@@ -106,6 +106,19 @@ def validation_rpe(policy: Policy, dataset: WindowDataset | Subset, steps: int, 
     return float(np.concatenate(trans).mean()), float(np.concatenate(rot).mean())
 
 
+def state_ablation(checkpoint: str | os.PathLike, dataset: str | os.PathLike, split: str = "test",
+                   seed: int = 0) -> tuple[float, float]:
+    """Mean window translation RPE (mm) of the policy on ``split`` with each window's own state, and with the states
+    permuted across windows: is the state input used at all?"""
+    policy = Policy.load(checkpoint)
+    windows = WindowDataset(dataset, split, policy.horizon, policy.config.model.image_size, cache=True)
+    steps = policy.config.diffusion.inference_steps
+    own, _ = validation_rpe(policy, windows, steps, seed)
+    perm = np.random.default_rng(seed).permutation(len(windows))
+    shuffled, _ = validation_rpe(policy, windows, steps, seed, state_permutation=perm)
+    return own, shuffled
+
+
 def mean_motion_rpe(dataset: WindowDataset | Subset, normaliser: Normaliser, horizon: int) -> tuple[float, float]:
     """Window RPE (mm, rad) of the constant predictor that repeats the train-set mean step action k times."""
     base = dataset.dataset if isinstance(dataset, Subset) else dataset

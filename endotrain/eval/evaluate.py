@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from endotrain.eval import metrics
 from endotrain.eval.baselines import sanity
 from endotrain.eval.baselines.alignment import align_trajectory
 from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
+
+MATCHES = ("auto", "time", "index")
+MAPPERS = ("global", "incremental")
 
 
 class Predictor(Protocol):
@@ -55,9 +58,15 @@ class EvalConfig:
     seed: int = 0
     batch: int = 64
     rollout: bool = False
-    match: str = "auto"
-    sfm_mapper: str = "global"
+    match: Literal["auto", "time", "index"] = "auto"  # how TUM stamps find their frames
+    sfm_mapper: Literal["global", "incremental"] = "global"  # GLOMAP or COLMAP's incremental mapper
     challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
+
+    def __post_init__(self) -> None:
+        if self.match not in MATCHES:
+            raise EndoError(f"trajectory matching {self.match!r} is not one of {', '.join(MATCHES)}")
+        if self.sfm_mapper not in MAPPERS:
+            raise EndoError(f"SfM mapper {self.sfm_mapper!r} is not one of {', '.join(MAPPERS)}")
 
 
 @dataclass

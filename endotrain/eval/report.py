@@ -16,6 +16,7 @@ import numpy as np
 
 from endocal.artifacts import atomic_path, header, write_json
 from endocal.errors import EndoError
+from endocal.plots import pyplot, save_figure
 from endotrain.eval import metrics
 from endotrain.eval.evaluate import EvaluationResult, MethodResult
 
@@ -221,10 +222,7 @@ def _write_text(path: Path, text: str) -> None:
 
 def plot_errors(result: EvaluationResult, path: Path) -> None:
     """Box plots of translation and rotation RPE per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.5 * len(result.methods) + 2.5))
     names = [m.name for m in result.methods]
@@ -237,17 +235,12 @@ def plot_errors(result: EvaluationResult, path: Path) -> None:
         ax.set_xlim(left=0)
     fig.suptitle(f"Window RPE, w = {result.config.w}, split {result.config.split}")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_bins(result: EvaluationResult, path: Path) -> None:
     """Translation RPE of each method in the low and high bin of each score (mean ± std bars)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(result.methods) + 2.5), sharey=True)
     y = np.arange(len(result.methods))
@@ -266,17 +259,12 @@ def plot_bins(result: EvaluationResult, path: Path) -> None:
         ax.set_title(title)
         ax.legend(loc="lower right")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_trajectory(result: EvaluationResult, sequence: str, path: Path) -> None:
     """Truth and every method's estimate of one sequence: top view (x-z) and each position axis over frames."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     truth = result.truth[sequence][:, :3, 3]
     fig, axes = plt.subplots(1, 4, figsize=(17, 4))
@@ -307,18 +295,31 @@ def plot_trajectory(result: EvaluationResult, sequence: str, path: Path) -> None
     fig.suptitle("Predicted vs true positions (window predictors: pose at t+w from the oracle state at t; "
                  "trajectories: after Sim(3) alignment; dashed: autoregressive rollout)", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def check_output_dir(out: str | os.PathLike, force: bool) -> None:
     """Refuse to write into a folder that already holds a report unless ``force`` (checked before evaluating)."""
     out = Path(out)
     if out.is_file():
-        raise EndoError(f"--out {out} is a file; give a folder for the report")
+        raise EndoError(f"{out} is a file; give a folder for the report")
     if out.exists() and (out / "report.json").exists() and not force:
         raise EndoError(f"{out} already holds a report; pass --force to overwrite it or choose another --out")
+
+
+def check_report_request(out: str | os.PathLike, force: bool, dataset: str | os.PathLike, split: str,
+                         plot_sequence: str | None) -> None:
+    """Refuse, before any evaluation, a report folder that would be overwritten without ``force`` or a plotted
+    sequence that is not in ``split``."""
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.evaluate import split_shards
+
+    check_output_dir(out, force)
+    if plot_sequence is not None:
+        sequences = split_shards(load_manifest(dataset), Path(dataset), split)
+        if plot_sequence not in sequences:
+            raise EndoError(f"plotted sequence {plot_sequence!r} is not in split {split!r}; choose one of "
+                            f"{', '.join(sequences)}")
 
 
 def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool = False,
@@ -328,7 +329,7 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
     check_output_dir(out, force)
     seq = plot_sequence or max(result.sequences, key=lambda s: len(result.truth[s]))
     if seq not in result.truth:
-        raise EndoError(f"--plot-sequence {seq!r} is not in split {result.config.split!r}; choose one of "
+        raise EndoError(f"plotted sequence {seq!r} is not in split {result.config.split!r}; choose one of "
                         f"{', '.join(result.sequences)}")
     out.mkdir(parents=True, exist_ok=True)
     summary = report_summary(result)
