@@ -1,30 +1,9 @@
 """Configuration of the diffusion motion policy and its training: dataclasses, the ``paper`` and ``tiny`` presets.
 
-``paper`` is the recipe of the paper's "Experimental Setup" (160x160 images, k = 8, AdamW 0.95/0.999, lr 1e-4,
-wd 1e-6, batch 32, 20 epochs, DDIM with 100 cosine steps and x0-prediction) with the architecture of DESIGN.md
-("The policy"). ``tiny`` keeps every component but narrows the widths and shrinks the images so that it trains on a
-laptop CPU in a few minutes. Overrides come from a TOML file with ``[model]``, ``[diffusion]`` and ``[train]``
-tables whose keys are the field names below.
-
-Options for CPU-sized runs, all off by default (the paper's recipe has none of them): the encoder can also see the
-difference image ``I_{t+k} - I_t`` or the dense optical flow between the frames, and keep a coarse spatial grid
-instead of global pooling (``[model] difference_image``, ``flow_input``, ``pooled_size``); a linear head can regress
-x0 from the condition beside the diffusion loss (``[model] aux_regression``); training can augment windows by exact
-90-degree rolls about the optical axis and by playing them backwards (``[train] quarter_turns``,
-``reverse_windows``) and decay the learning rate on a cosine (``[train] lr_schedule``). Written configs and
-checkpoints without these keys load as "off".
-
-``tiny`` (1.4 M parameters, 48x48) turns on the flow input, a 3x3 grid and the auxiliary regression, draws 5 mm / 5
-deg state noise and samples with one "trailing" DDIM step. Measured on a simulated session of 28 training scenes
-(~2,400 windows), validation translation RPE over the mean-motion predictor's after 3-7 minutes on one CPU thread: a
-plain regression from the images alone 1.09x, with the flow 0.65x; with the unperturbed state beside the flow 1.01x
-(the network memorised the training trajectories through the state), with 5 mm / 5 deg state noise 0.78x; the policy
-with the flow but global pooling and the diffusion loss alone 1.04x (its x0 estimate at the highest noise level),
-with the grid, the auxiliary head and the state noise 0.72x. A model trained this briefly has a wide posterior: one
-DDIM sample of that policy scored 1.18x at 10 "leading" steps, 0.96x at 5 trailing steps and 0.72x at one trailing
-step, whose output is the x0 prediction at the highest noise level, i.e. the posterior-mean estimate. Halving the
-encoder's widths (16/32/128 to 8/16/64) halved the step time; on the `demo` session it reached 0.71x in 16 epochs
-(0.82x after 12 epochs at the full widths).
+``paper`` is the recipe of the paper's "Experimental Setup" with the architecture of DESIGN.md ("The policy");
+``tiny`` keeps every component at narrower widths and 48x48 images so that it trains on a CPU. Overrides come from a
+TOML file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below. The options
+for CPU-sized runs are off by default; docs/tuning.md holds the measurements behind the ``tiny`` preset.
 """
 
 from __future__ import annotations
@@ -33,10 +12,19 @@ import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from endocal.artifacts import read_toml
 from endocal.errors import EndoError
+
+SPACINGS = ("leading", "trailing")
+LR_SCHEDULES = ("constant", "cosine")
+NORMALISATIONS = ("minmax", "zscore")
+
+
+def _check_choice(setting: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise EndoError(f"{setting} = {value!r}; use {' or '.join(repr(c) for c in choices)}")
 
 
 @dataclass
@@ -65,8 +53,11 @@ class DiffusionConfig:
 
     train_steps: int = 100
     inference_steps: int = 10
-    spacing: str = "leading"  # "leading" (diffusers' default, t = 90, 80, ..., 0) or "trailing" (99, 89, ..., 9)
+    spacing: Literal["leading", "trailing"] = "leading"  # diffusers' default (90, 80, ..., 0) or 99, 89, ..., 9
     clip_sample: bool = True  # clip x0 to [-1, 1]; requires min-max normalisation
+
+    def __post_init__(self) -> None:
+        _check_choice("[diffusion] spacing", self.spacing, SPACINGS)
 
 
 @dataclass
@@ -76,10 +67,10 @@ class TrainConfig:
     epochs: int = 20
     batch_size: int = 32
     lr: float = 1e-4
-    lr_schedule: str = "constant"  # "constant" or "cosine" (decays to 0 over the run's optimiser steps)
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine decays to 0 over the run's optimiser steps
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
-    normalisation: str = "minmax"  # "minmax" to [-1, 1] or "zscore" (only with clip_sample = false)
+    normalisation: Literal["minmax", "zscore"] = "minmax"  # to [-1, 1], or z-score (only with clip_sample = false)
     state_noise_rot_deg: float = 1.0  # std of the zero-mean Gaussian SE(3) noise on the input state, per axis
     state_noise_trans_mm: float = 1.0
     quarter_turns: bool = False  # augment each window by a random 90-degree roll (endotrain.data)
@@ -91,8 +82,12 @@ class TrainConfig:
     num_workers: int = 2
     cache_images: bool = False  # hold every (resized) image of the split in RAM
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
-    cpu_threads: int = 0  # torch intra-op threads on CPU; 0 = torch's default (1 is 4x faster on a shared 2-core box)
+    cpu_threads: int = 0  # torch intra-op threads on CPU; 0 = torch's default (1 avoids oversubscribing few cores)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_choice("[train] lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        _check_choice("[train] normalisation", self.normalisation, NORMALISATIONS)
 
 
 @dataclass
@@ -174,12 +169,8 @@ def load_config(preset_name: str, overrides: str | os.PathLike | None = None, se
 
 def validate(cfg: Config) -> None:
     """Reject combinations that cannot work, with the setting to change."""
-    if cfg.diffusion.spacing not in ("leading", "trailing"):
-        raise EndoError(f"[diffusion] spacing = {cfg.diffusion.spacing!r}; use 'leading' or 'trailing'")
-    if cfg.train.lr_schedule not in ("constant", "cosine"):
-        raise EndoError(f"[train] lr_schedule = {cfg.train.lr_schedule!r}; use 'constant' or 'cosine'")
-    if cfg.train.normalisation not in ("minmax", "zscore"):
-        raise EndoError(f"[train] normalisation = {cfg.train.normalisation!r}; use 'minmax' or 'zscore'")
+    cfg.diffusion.__post_init__()  # the TOML overrides are applied after construction
+    cfg.train.__post_init__()
     if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:
         raise EndoError("z-score normalisation with clip_sample = true clips real actions; set clip_sample = false")
     widths = (*cfg.model.stem_widths, cfg.model.joint_width, *cfg.model.down_dims)

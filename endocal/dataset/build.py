@@ -17,9 +17,8 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame).
 
 Decoding and the remap to S x S run in a background thread (the full frame is remapped while still in cache and
-only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default:
-LZF saves about a third (mostly the black outside the FOV: 77 -> 51 kB per 160 px frame on the simulator) but cost
-~2 ms per frame on this machine, which halves the build rate; ``compression="lzf"`` (or gzip) opts in.
+only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default
+because compression slows the build more than it saves space (BENCHMARKS.md); ``compression="lzf"`` (or gzip) opts in.
 
 Bad input policy: every problem of the session (missing files, unknown tools, no tracking overlap, empty split,
 camera size mismatch) is collected before anything is built and reported in one EndoError. By default the whole
@@ -247,9 +246,8 @@ def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSu
     """Decode, pose and write one sequence's shard (atomically)."""
     import cv2
 
-    # Per frame, OpenCV's calls are on 160 px images (tens of microseconds): farming them out to its thread pool
-    # costs more than it saves, and on a loaded machine the main thread waits for busy pool threads (0.76 vs 0.56 ms
-    # per frame measured). The decode thread is the overlap this build relies on.
+    # OpenCV's per-frame calls are on small images: its thread pool costs more than it saves; the decode thread is
+    # the overlap this build relies on.
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
