@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from endotrain.diffusion import DDIM, cosine_betas
+
+DIFFUSERS_DDIM = Path(__file__).parent / "data" / "diffusers_ddim" / "ddim.npz"
 
 
 def test_cosine_betas_follow_nichol_dhariwal():
@@ -59,20 +62,16 @@ def test_x0_is_clipped():
 
 @pytest.mark.parametrize("spacing", ["leading", "trailing"])
 def test_matches_diffusers_ddim(spacing):
-    diffusers = pytest.importorskip("diffusers")
-    ref = diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                                  set_alpha_to_one=True, steps_offset=0, prediction_type="sample",
-                                  timestep_spacing=spacing)
-    ref.set_timesteps(10)
+    # diffusers' DDIMScheduler output, recorded by tests/data/diffusers_ddim/record.py (PROVENANCE.md there).
+    ref = np.load(DIFFUSERS_DDIM)
     ours = DDIM(100, spacing, clip_sample=True)
-    assert ref.timesteps.tolist() == ours.timesteps(10)
-    assert np.allclose(ref.alphas_cumprod.numpy(), ours.alphas_cumprod.numpy(), rtol=1e-5)
+    assert ref[f"{spacing}_timesteps"].tolist() == ours.timesteps(10)
+    assert np.allclose(ref[f"{spacing}_alphas_cumprod"], ours.alphas_cumprod.numpy(), rtol=1e-5)
 
     def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:  # any deterministic, t-dependent model
         return torch.tanh(2 * x) * (1 - t.view(-1, 1, 1) / 100) + 0.3
 
     noise = torch.randn(3, 8, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    x = noise.clone()
-    for t in ref.timesteps:
-        x = ref.step(denoise(x, torch.full((3,), int(t))), t, x, eta=0.0).prev_sample
+    assert np.array_equal(noise.numpy(), ref["noise"])
+    x = torch.from_numpy(ref[f"{spacing}_sample"])
     assert torch.allclose(ours.sample(denoise, noise, 10), x, atol=1e-5)

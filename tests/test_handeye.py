@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
+import _handeye_data as bench
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -13,11 +13,6 @@ from typer.testing import CliRunner
 from endocal import geometry
 from endocal.errors import EndoError
 from endocal.handeye import AXXB_METHODS, HandEyeResult, read_pose_lines, solve_handeye, solve_method
-
-_spec = importlib.util.spec_from_file_location("bench_handeye",
-                                               Path(__file__).parents[1] / "benchmarks" / "bench_handeye.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 
 @pytest.mark.parametrize("method", AXXB_METHODS)

@@ -3,18 +3,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
+import _handeye_data as bench
 import pytest
 from typer.testing import CliRunner
 
 from endocal.handeye import HandEyeResult
-
-_spec = importlib.util.spec_from_file_location("bench_handeye",
-                                               Path(__file__).parents[1] / "benchmarks" / "bench_handeye.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 
 @pytest.mark.slow

@@ -83,8 +83,24 @@ def test_auxiliary_head_regresses_actions_from_the_condition():
     torch.manual_seed(0)
     cfg = preset("tiny").model
     x, t, a, b, s = _inputs(3, 48)
-    pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True)
+    net = MotionPolicyNet(cfg)
+    pred, aux = net(x, t, a, b, s, with_aux=True)
     assert pred.shape == aux.shape == (3, 8, 6)
+    # The head learns: trained on the (fixed) condition of three windows, its x0 regression through forward()
+    # reaches their actions.
+    target = torch.rand(3, 8, 6, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    before = float(torch.nn.functional.mse_loss(aux, target))
+    with torch.no_grad():
+        cond = net.condition(a, b, s)
+    optimiser = torch.optim.Adam(net.aux_head.parameters(), lr=1e-2)
+    for _ in range(300):
+        loss = torch.nn.functional.mse_loss(net.aux_head(cond).view(3, 8, 6), target)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    with torch.no_grad():
+        _, aux = net(x, t, a, b, s, with_aux=True)
+    assert float(torch.nn.functional.mse_loss(aux, target)) < 0.05 * before
     cfg.aux_regression = False
     pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True)
     assert aux is None and pred.shape == (3, 8, 6)
