@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 
 console = Console(stderr=False, highlight=False)
 err_console = Console(stderr=True, highlight=False)
@@ -28,10 +28,18 @@ def handle_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except EndoError as err:
-            err_console.print(f"[bold red]error:[/] {err}", soft_wrap=True)
+            err_console.print(f"[bold red]error:[/] {_in_flags(err)}", soft_wrap=True)
             raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _in_flags(err: EndoError) -> str:
+    """The message as the user typed it: a library setting is named by its flag (``plot_sequence`` ->
+    ``--plot-sequence``)."""
+    if isinstance(err, SettingError):
+        return f"--{err.setting.replace('_', '-')} {err.value!r} {err.problem}"
+    return str(err)
 
 
 def progress() -> Progress:

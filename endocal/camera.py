@@ -73,25 +73,10 @@ class CameraModel:
         """(width, height) in pixels."""
         return (self.width, self.height)
 
-    @property
-    def fx(self) -> float:
-        """Focal length along x (px)."""
-        return float(self.K[0, 0])
-
-    @property
-    def fy(self) -> float:
-        """Focal length along y (px)."""
-        return float(self.K[1, 1])
-
-    @property
-    def cx(self) -> float:
-        """Principal point x (px)."""
-        return float(self.K[0, 2])
-
-    @property
-    def cy(self) -> float:
-        """Principal point y (px)."""
-        return float(self.K[1, 2])
+    fx = property(lambda self: float(self.K[0, 0]), doc="Focal length along x (px).")
+    fy = property(lambda self: float(self.K[1, 1]), doc="Focal length along y (px).")
+    cx = property(lambda self: float(self.K[0, 2]), doc="Principal point x (px).")
+    cy = property(lambda self: float(self.K[1, 2]), doc="Principal point y (px).")
 
     def distort_normalized(self, xyz: np.ndarray) -> np.ndarray:
         """Distorted normalised image coordinates (..., 2) of camera-frame rays/points (..., 3), before K."""

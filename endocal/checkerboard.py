@@ -172,7 +172,7 @@ def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Boar
                     progress_callback: Callable[[int], None] | None = None, every: int = 1) -> list[Detection]:
     """Detect the board in every ``every``-th frame of a ``VideoReader``; ``progress_callback(index)`` per frame."""
     if every < 1:
-        raise EndoError(f"--every must be at least 1, got {every}")
+        raise EndoError(f"the frame step must be at least 1, got {every}")
     detections = []
     for index, time_s, frame in reader:
         if index % every == 0:

@@ -445,7 +445,7 @@ def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera:
             K, dist = camera.K, camera.dist
         found, rvec, tvec = cv2.solvePnP(obj, uv, K, dist, flags=cv2.SOLVEPNP_IPPE)
         if not found:
-            raise EndoError(f"PnP failed on detection {i}; check the board size (--board) and the camera model")
+            raise EndoError(f"PnP failed on detection {i}; check the board size (inner corners) and the camera model")
         rvec, tvec = cv2.solvePnPRefineLM(obj, uv, K, dist, rvec, tvec)
         out[i] = geometry.from_rt(geometry.rotvec_to_matrix(rvec.ravel()), tvec.ravel())
     return out
@@ -476,7 +476,8 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
     T_tracker_marker, valid = sync.interpolate_poses(stream, frame_times + coarse.offset_s)
     idx = np.flatnonzero(valid)
     if idx.size < 3:
-        raise EndoError("fewer than 3 frames have a tracked marker pose; check --tool and that the marker was visible")
+        raise EndoError("fewer than 3 frames have a tracked marker pose; check the tool name and that the marker "
+                        "was visible")
     pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
     linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
     joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s,

@@ -136,7 +136,7 @@ def _fit(model: str, objs: list, imgs: list, image_size: tuple[int, int], flags:
     except cv2.error as err:
         first = str(err).strip().splitlines()[-1][:160]
         raise EndoError(f"{model} calibration failed on these views ({first}); record more views of the whole board "
-                        "at varied tilts, or try --model fisheye/pinhole") from None
+                        "at varied tilts, or try the fisheye/pinhole model") from None
     camera = CameraModel(model, w, h, K, np.asarray(dist).ravel())
     if not (np.all(np.isfinite(camera.K)) and np.all(np.isfinite(camera.dist)) and camera.fx > 0 and camera.fy > 0):
         raise EndoError(f"{model} calibration diverged on these views; record more views at varied tilts and distances")
@@ -284,7 +284,7 @@ def calibrate_intrinsics(object_points: Sequence[np.ndarray], image_points: Sequ
         raise EndoError(f"{len(ids)} view ids for {len(objs)} views")
     if len(objs) < min_views:
         raise EndoError(f"only {len(objs)} usable board views (need >= {min_views}); record the whole board in more "
-                        "positions and tilts, or check --board matches its inner corners")
+                        "positions and tilts, or check that the board size matches its inner corners")
     args = (ids, image_size, flags, min_views, min_tilt_spread_deg, outlier_factor, outlier_min_px)
     heldout: dict[str, float] = {}
     notes: list[str] = []
@@ -418,8 +418,8 @@ def calibrate_recording(source: str | os.PathLike, board: BoardSpec, model: str 
                                      every=every)
         total = len(reader)
     if not detections:
-        raise EndoError(f"the {board.cols}x{board.rows} board was found in none of the {total} frames; check --board "
-                        "(INNER corners, cols x rows) and that the whole board is visible")
+        raise EndoError(f"the {board.cols}x{board.rows} board was found in none of the {total} frames; check the board "
+                        "size (INNER corners, cols x rows) and that the whole board is visible")
     selected = select_views(detections, image_size, max_views=max_views, board=board)
     obj = board.object_points()
     camera, report = calibrate_intrinsics([obj] * len(selected), [detections[k].corners for k in selected],

@@ -216,7 +216,7 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
         correlation[i] = np.sum(a * b) / denom if denom > 0 else np.nan
     if not np.any(np.isfinite(correlation)):
         raise EndoError("the tracker log does not overlap the video within the offset search range; check the clocks "
-                        f"or widen --offset-range (now {search_s} s)")
+                        f"or widen the offset search range (now +- {search_s} s)")
     k = int(np.nanargmax(correlation))
     offset = float(lags[k])
     if 0 < k < lags.size - 1 and np.all(np.isfinite(correlation[k - 1:k + 2])):
@@ -226,6 +226,6 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
             offset += float(0.5 * (c0 - c2) / curvature * step_s)
     peak = float(correlation[k])
     if peak < 0.3:
-        raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that --tool is "
-                        "the endoscope's marker and that the log covers the video, and record brisker rotations")
+        raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that the tool "
+                        "is the endoscope's marker and that the log covers the video, and record brisker rotations")
     return CoarseOffset(offset, peak, lags, correlation)

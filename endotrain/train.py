@@ -75,9 +75,9 @@ def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cuda" and not torch.cuda.is_available():
-        raise EndoError("--device cuda was asked but torch sees no CUDA device; use --device cpu or auto")
+        raise EndoError("device cuda was asked for but torch sees no CUDA device; use cpu or auto")
     if device not in ("cpu", "cuda"):
-        raise EndoError(f"--device {device!r} is unknown; use auto, cuda or cpu")
+        raise EndoError(f"device {device!r} is unknown; use auto, cuda or cpu")
     return torch.device(device)
 
 
@@ -215,7 +215,7 @@ def _resume(run: _Run) -> None:
     ckpt = load_checkpoint(run.run_dir / "last.pt", map_location=run.dev)
     if ckpt["config"]["model"] != run.cfg.to_dict()["model"]:
         raise EndoError(f"{run.run_dir}/last.pt was trained with another architecture (preset "
-                        f"{ckpt['config']['preset']!r}); resume with the same --preset/--config or use --force")
+                        f"{ckpt['config']['preset']!r}); resume with the same preset and config or use --force")
     run.net.load_state_dict(ckpt["model"])
     run.optimiser.load_state_dict(ckpt["optimizer"])
     run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])

@@ -395,7 +395,7 @@ def _prepare_out_dir(out_dir: Path, force: bool) -> None:
     if not out_dir.exists():
         return
     if not out_dir.is_dir():
-        raise EndoError(f"{out_dir} exists and is not a folder; choose another --out")
+        raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     manifest = out_dir / "manifest.json"
     if manifest.is_file():
         read_json(manifest, DATASET_SCHEMA)
@@ -403,7 +403,7 @@ def _prepare_out_dir(out_dir: Path, force: bool) -> None:
     others = [p.name for p in out_dir.iterdir() if p.name != "shards"]
     if others and not force:
         raise EndoError(f"{out_dir} is not empty and holds no endo dataset ({', '.join(sorted(others)[:3])}...); "
-                        "choose an empty --out or pass --force")
+                        "choose an empty folder or pass --force")
 
 
 def _remove_stale_temporaries(out_dir: Path) -> None:
@@ -474,7 +474,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     """
     config = config or BuildConfig()
     if config.size < 8 or config.horizon < 1 or config.max_gap_s <= 0 or config.smooth_s < 0:
-        raise EndoError("--size must be >= 8, --horizon >= 1, the gap threshold > 0 and the smoothing >= 0")
+        raise EndoError("the image size must be >= 8, the horizon >= 1, the gap threshold > 0 and the smoothing >= 0")
     if config.compression not in COMPRESSIONS:
         raise EndoError(f"unknown compression {config.compression!r}; use none, lzf or gzip")
     start = time_mod.perf_counter()
@@ -568,7 +568,7 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
     stats = dataset_stats(train, config.horizon)
     if stats["state"]["count"] == 0:
         raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "
-                        "lower --horizon or check the tracking of the train sequences")
+                        "lower the horizon or check the tracking of the train sequences")
     cfg = {k: v for k, v in asdict(config).items() if k not in ("workers", "force", "skip_bad")}
     doc = header(DATASET_SCHEMA, DATASET_SCHEMA_VERSION, cfg,
                  {"session": session_path, "camera": camera_path, "handeye": handeye_path})

@@ -73,7 +73,7 @@ class Session:
 
 def format_problems(path: Path | str, problems: list[tuple[str, str]], what: str = "session") -> str:
     """The message of the one EndoError that reports all problems of a session, one per line."""
-    lines = [f"{what} {path}: {len(problems)} problem(s); fix them (or pass --skip-bad to leave broken sequences out):"]
+    lines = [f"{what} {path}: {len(problems)} problem(s); fix them (or skip the bad sequences to leave them out):"]
     lines += [f"  - {seq + ': ' if seq else ''}{msg}" for seq, msg in problems]
     return "\n".join(lines)
 

@@ -113,5 +113,5 @@ def validate_dataset(dataset_dir: str | Path) -> ValidationReport:
         report.passed("stats")
     else:
         report.problems.append("stats recomputed from the train shards differ from manifest.json "
-                               "(a non-train sequence leaked in, or a shard changed); rebuild with --force")
+                               "(a non-train sequence leaked in, or a shard changed); rebuild it with force")
     return report

@@ -149,7 +149,7 @@ def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, kn
         centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
         if np.min(scene.sample_field(centres)) > clearance_mm:
             return motion
-    raise EndoError("the simulated passage is too narrow for the camera with this seed; choose another --seed")
+    raise EndoError("the simulated passage is too narrow for the camera with this seed; choose another seed")
 
 
 @dataclass(frozen=True)

@@ -38,9 +38,9 @@ _THUMB = 128
 def check_out_dir(out_dir: Path, force: bool) -> None:
     """Refuse an ``out_dir`` that is a file, or a non-empty folder unless ``force`` (EndoError, one line)."""
     if out_dir.exists() and not out_dir.is_dir():
-        raise EndoError(f"{out_dir} exists and is not a folder; choose another --out")
+        raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
-        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another --out")
+        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
 
 
 def _toml_str(value: str) -> str:

@@ -25,7 +25,7 @@ import numpy as np
 
 from endocal.dataset.contract import load_manifest, window_starts, window_targets
 from endocal.dataset.shard import SequenceData, read_shard
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
 from endotrain.eval import metrics
 from endotrain.eval.baselines import sanity
@@ -64,9 +64,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.match not in MATCHES:
-            raise EndoError(f"trajectory matching {self.match!r} is not one of {', '.join(MATCHES)}")
+            raise SettingError("match", "trajectory matching", self.match, f"is not one of {', '.join(MATCHES)}")
         if self.sfm_mapper not in MAPPERS:
-            raise EndoError(f"SfM mapper {self.sfm_mapper!r} is not one of {', '.join(MAPPERS)}")
+            raise SettingError("mapper", "SfM mapper", self.sfm_mapper, f"is not one of {', '.join(MAPPERS)}")
 
 
 @dataclass
@@ -146,7 +146,7 @@ def split_shards(manifest: dict[str, Any], dataset: Path, split: str) -> dict[st
     if ids is None:
         raise EndoError(f"the dataset has no split {split!r}; use one of {', '.join(manifest.get('splits', {}))}")
     if not ids:
-        raise EndoError(f"split {split!r} of the dataset is empty; evaluate another split with --split")
+        raise EndoError(f"split {split!r} of the dataset is empty; evaluate another split")
     by_seq = {s["sequence"]: dataset / s["path"] for s in manifest.get("shards", [])}
     missing = [i for i in ids if i not in by_seq]
     if missing:
@@ -313,7 +313,7 @@ def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[s
     for res, pred in window_predictors:
         if int(pred.horizon) < w:
             notes.append(f"{res.name}: horizon k={pred.horizon} is shorter than the window w={w}; skipped "
-                         f"(evaluate with --w {pred.horizon} or use a checkpoint with k >= {w})")
+                         f"(evaluate with w = {pred.horizon} or use a checkpoint with k >= {w})")
         else:
             kept.append((res, pred))
     return kept
@@ -419,13 +419,13 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     cfg = cfg or EvalConfig()
     say = progress or (lambda _msg: None)
     if cfg.w < 1 or cfg.stride < 1:
-        raise EndoError(f"--w ({cfg.w}) and --stride ({cfg.stride}) must be at least 1")
+        raise EndoError(f"the window w ({cfg.w}) and the stride ({cfg.stride}) must be at least 1")
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     shards = split_shards(manifest, dataset, cfg.split)
     if cfg.challenge is not None and cfg.challenge not in shards:
-        raise EndoError(f"--challenge {cfg.challenge!r} is not a sequence of split {cfg.split!r}; "
-                        f"choose one of {', '.join(shards)}")
+        raise SettingError("challenge", "challenge sequence", cfg.challenge,
+                           f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
     window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes)

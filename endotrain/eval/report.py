@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from endocal.artifacts import atomic_path, header, write_json
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 from endocal.plots import pyplot, save_figure
 from endotrain.eval import metrics
 from endotrain.eval.evaluate import EvaluationResult, MethodResult
@@ -304,7 +304,7 @@ def check_output_dir(out: str | os.PathLike, force: bool) -> None:
     if out.is_file():
         raise EndoError(f"{out} is a file; give a folder for the report")
     if out.exists() and (out / "report.json").exists() and not force:
-        raise EndoError(f"{out} already holds a report; pass --force to overwrite it or choose another --out")
+        raise EndoError(f"{out} already holds a report; pass --force to overwrite it or choose another folder")
 
 
 def check_report_request(out: str | os.PathLike, force: bool, dataset: str | os.PathLike, split: str,
@@ -318,8 +318,8 @@ def check_report_request(out: str | os.PathLike, force: bool, dataset: str | os.
     if plot_sequence is not None:
         sequences = split_shards(load_manifest(dataset), Path(dataset), split)
         if plot_sequence not in sequences:
-            raise EndoError(f"plotted sequence {plot_sequence!r} is not in split {split!r}; choose one of "
-                            f"{', '.join(sequences)}")
+            raise SettingError("plot_sequence", "plotted sequence", plot_sequence,
+                               f"is not in split {split!r}; choose one of {', '.join(sequences)}")
 
 
 def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool = False,
@@ -329,8 +329,8 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
     check_output_dir(out, force)
     seq = plot_sequence or max(result.sequences, key=lambda s: len(result.truth[s]))
     if seq not in result.truth:
-        raise EndoError(f"plotted sequence {seq!r} is not in split {result.config.split!r}; choose one of "
-                        f"{', '.join(result.sequences)}")
+        raise SettingError("plot_sequence", "plotted sequence", seq,
+                           f"is not in split {result.config.split!r}; choose one of {', '.join(result.sequences)}")
     out.mkdir(parents=True, exist_ok=True)
     summary = report_summary(result)
     write_json(out / "report.json", summary)
