@@ -1,1 +1,2 @@
-"""The anchored HDF5 dataset: session manifest, shard writer/reader, statistics, validation (``endo build-dataset``)."""
+"""The anchored HDF5 dataset: the dataset contract (manifest, windows), session.toml parsing, shard writer/reader,
+statistics, build and validation (``endo build-dataset``, ``endo dataset``)."""
