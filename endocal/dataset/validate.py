@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -81,7 +82,7 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
     return arrays
 
 
-def validate_dataset(dataset_dir: str | Path) -> ValidationReport:
+def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
     """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame and window counts,
     NaN exactly at invalid frames, identity at the first valid frame (anchoring), pose6d == 6D(pose), every
     sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's."""
