@@ -12,7 +12,6 @@ from cli.common import console, handle_errors, progress, refuse_existing, stage_
 if TYPE_CHECKING:
     from rich.table import Table
 
-    from endocal.camera import CameraModel
     from endocal.intrinsics import RecordingCalibration
 
 
@@ -55,17 +54,11 @@ def intrinsics(
     plot_intrinsics_report(png, result)
     result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     if opencv_yaml is not None:
-        _write_yaml(opencv_yaml, result.camera)
+        from endocal.export.camera import write_opencv_yaml
+
+        write_opencv_yaml(result.camera, opencv_yaml, force=True)
     console.print(_summary(result))
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
-
-
-def _write_yaml(path: Path, camera: CameraModel) -> None:
-    from endocal.artifacts import atomic_path
-
-    # FileStorage picks YAML / XML / JSON from the extension, so the temporary name keeps it.
-    with atomic_path(path, suffix=f".part{path.suffix}") as tmp:
-        camera.to_opencv_yaml(tmp)
 
 
 def _summary(result: RecordingCalibration) -> Table:

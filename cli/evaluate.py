@@ -22,8 +22,8 @@ def eval_command(
     policy: list[Path] = typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
     baseline: list[str] = typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])"),
     trajectories: list[Path] = typer.Option([], "--trajectories",
-                                            help="folder of <sequence>.txt (TUM) or <sequence>/sparse/N (COLMAP/"
-                                                 "GLOMAP) trajectories; repeatable, one method per folder"),
+                                            help="folder of <sequence>.txt (TUM, metres) or <sequence>/sparse/N (COLMAP"
+                                                 "/GLOMAP) trajectories; repeatable, one method per folder"),
     split: str = typer.Option("test", help="dataset split to evaluate"),
     w: int = typer.Option(8, "--w", help="window length in steps (paper: 8)"),
     stride: int = typer.Option(1, help="stride between window starts"),

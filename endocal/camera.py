@@ -179,12 +179,15 @@ class CameraModel:
             raise EndoError(f"{path}: the camera block is incomplete or malformed ({type(err).__name__}: {err}); "
                             "rerun endo calib intrinsics") from None
 
-    def to_opencv_yaml(self, path: str | Path) -> Path:
-        """Export as OpenCV FileStorage YAML (camera_matrix, distortion_coefficients, image_width/height, model)."""
+    def to_opencv_yaml(self, path: str | Path, comment: str | None = None) -> Path:
+        """Export as OpenCV FileStorage YAML (camera_matrix, distortion_coefficients, image_width/height, model),
+        with ``comment`` (e.g. where it came from) as a YAML comment at the top."""
         import cv2
 
         path = Path(path)
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        if comment:
+            fs.writeComment(comment)
         fs.write("image_width", self.width)
         fs.write("image_height", self.height)
         fs.write("distortion_model", "fisheye" if self.model == "fisheye" else "plumb_bob")
@@ -235,6 +238,12 @@ def undistort_maps(camera: CameraModel, size: int = 160, max_half_angle_deg: flo
     inside &= (src[..., 0] >= 0) & (src[..., 0] <= camera.width - 1) & (src[..., 1] >= 0)
     inside &= src[..., 1] <= camera.height - 1
     return UndistortMaps(src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), K_out, inside)
+
+
+def undistorted_camera(camera: CameraModel, size: int = 160) -> CameraModel:
+    """The distortion-free pinhole camera of the ``size`` x ``size`` images ``undistort_maps`` makes from ``camera``
+    (the ``camera_undistorted`` of a dataset's manifest.json)."""
+    return CameraModel("pinhole", size, size, undistort_maps(camera, size).K_out, np.zeros(5))
 
 
 def fov_brightness(images: np.ndarray | list[np.ndarray]) -> tuple[np.ndarray, float]:

@@ -25,3 +25,11 @@ endo train "$OUT/dataset" --out "$OUT/run" --preset paper --device cuda
 
 # 5. Evaluate against the sanity rows and the SfM baseline (pip install "endo[baselines]").
 endo eval "$OUT/dataset" --policy "$OUT/run/best.pt" --baseline sfm-sift --split test --out "$OUT/report"
+
+# 6. Everything in the formats of other tools: TUM / KITTI trajectories for evo (export.json names the evo command
+#    that reproduces each of endo's figures), one sequence as a COLMAP model for NeRF / splatting, ROS camera_info.
+endo export trajectories "$OUT/dataset" --policy "$OUT/run/best.pt" --rollout --format tum --format kitti \
+    --out "$OUT/exported"
+SEQ=S04_L_pre           # any sequence id of session.toml
+endo export colmap "$OUT/dataset" "$SEQ" --out "$OUT/colmap_$SEQ"
+endo export camera "$OUT/camera.json" --to ros --out "$OUT/camera_info.yaml"

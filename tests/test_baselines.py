@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from endocal.errors import EndoError
+from endocal.export.trajectory import write_tum
 from endocal.geometry import Sim3, from_rt, invert, matrix_to_quat, poses_from_steps, rotvec_to_matrix
 from endotrain.eval import metrics
 from endotrain.eval.baselines import sanity
@@ -21,7 +22,6 @@ from endotrain.eval.baselines.trajectory_io import (
     match_times,
     read_colmap_trajectory,
     read_tum,
-    write_tum,
 )
 
 
@@ -61,15 +61,19 @@ def write_images_bin(path: Path, names: list[str], T_world_camera: np.ndarray) -
 
 def test_tum_round_trip_and_scalar_last(tmp_path: Path) -> None:
     T = walk(10)
-    write_tum(tmp_path / "a.txt", np.arange(10) / 30.0, T)
-    times, back = read_tum(tmp_path / "a.txt")
-    np.testing.assert_allclose(back, T, atol=1e-9)
-    np.testing.assert_allclose(times, np.arange(10) / 30.0)
+    for unit in ("m", "mm"):
+        write_tum(tmp_path / f"a_{unit}.txt", np.arange(10) / 30.0, T, unit=unit)
+        times, back = read_tum(tmp_path / f"a_{unit}.txt", unit=unit)
+        np.testing.assert_allclose(back, T, atol=1e-9)
+        np.testing.assert_allclose(times, np.arange(10) / 30.0)
+    # The same poses in metres hold numbers 1000 times smaller than in millimetres.
+    first = [np.loadtxt(tmp_path / f"a_{unit}.txt")[:, 1:4] for unit in ("m", "mm")]
+    np.testing.assert_allclose(first[0] * 1000.0, first[1], atol=1e-9)
     # A 90 degree rotation about z written by hand, scalar LAST: (qx, qy, qz, qw) = (0, 0, sin 45, cos 45).
     (tmp_path / "b.txt").write_text("# t tx ty tz qx qy qz qw\n0.5 1 2 3 0 0 0.7071067811865476 0.7071067811865476\n")
     _, T_b = read_tum(tmp_path / "b.txt")
     np.testing.assert_allclose(T_b[0, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
-    np.testing.assert_allclose(T_b[0, :3, 3], [1, 2, 3])
+    np.testing.assert_allclose(T_b[0, :3, 3], [1000, 2000, 3000])  # TUM positions are metres, endo's mm
     (tmp_path / "c.txt").write_text("0 1 2 3 0 0 0\n")
     with pytest.raises(EndoError, match="has 7 values"):
         read_tum(tmp_path / "c.txt")
@@ -161,7 +165,7 @@ def test_match_times_by_time_or_index() -> None:
 
 def test_discover_and_load(tmp_path: Path) -> None:
     T = walk(12)
-    write_tum(tmp_path / "S1.txt", np.arange(12, dtype=float), T)
+    write_tum(tmp_path / "S1.txt", np.arange(12, dtype=float), T, unit="m")
     write_images_txt(tmp_path / "S2" / "sparse" / "0" / "images.txt", ["000001.png", "000002.png"], T[1:3])
     (tmp_path / "README.md").write_text("not a trajectory")
     found = discover(tmp_path)

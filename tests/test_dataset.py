@@ -481,3 +481,49 @@ def test_stored_scores_equal_scores_of_stored_images(built):
             bgr = seq.images[i][..., ::-1]
             assert seq.texture[i] == pytest.approx(texture_score(bgr, seq.mask), rel=1e-6)
             assert seq.brightness[i] == pytest.approx(brightness_score(bgr, seq.mask), rel=1e-6)
+
+
+def test_manifest_pinhole_K_projects_like_the_lens_and_the_truth(built, tmp_path):
+    """With plain json + h5py: a point known in the tracker frame, projected with manifest ``camera_undistorted.K``
+    and a shard's anchored pose, lands on the undistorted pixel whose source pixel (the undistortion model) is where
+    the true camera and true pose put it in the raw frame; ``T_tracker_anchor`` takes the poses to the tracker."""
+    out, _, truth = built
+    doc = json.loads((out / "manifest.json").read_text())
+    undist = doc["camera_undistorted"]
+    K = np.asarray(undist["K"])
+    assert undist["model"] == "pinhole" and undist["image_size"] == [64, 64] and not any(undist["dist"])
+    raw_camera = CameraModel.load(out.parent / "session" / "camera.json")  # distorted (k1 = -0.1)
+    item = next(i for i in doc["shards"] if i["sequence"] == "S01_L_pre")  # the sequence with a dropout
+    with h5py.File(out / item["path"], "r") as f:
+        pose, valid = f["pose"][()], f["valid"][()]
+        T_tracker_anchor = np.asarray(f.attrs["T_tracker_anchor"]).reshape(4, 4)
+    t = truth["S01_L_pre"]
+    np.testing.assert_allclose(T_tracker_anchor @ pose[valid], t["T_tracker_camera"][valid], atol=0.01)
+    p_tracker = T_tracker_anchor @ np.array([1.5, -2.0, 60.0, 1.0])  # 60 mm ahead of the anchor camera
+    checked = 0
+    for i in np.flatnonzero(valid):
+        p_cam = np.linalg.inv(pose[i]) @ np.linalg.inv(T_tracker_anchor) @ p_tracker
+        uv = (K @ p_cam[:3])[:2] / p_cam[2]
+        if not np.all((uv > 0) & (uv < 63)):
+            continue
+        raw_true = raw_camera.project(np.linalg.solve(t["T_tracker_camera"][i], p_tracker)[:3])
+        ray = np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])
+        np.testing.assert_allclose(raw_camera.project(ray), raw_true, atol=0.02)
+        checked += 1
+    assert checked > 20
+
+
+def test_colmap_export_in_the_tracker_frame_matches_the_truth(built, tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    from endotrain.eval.export import export_colmap
+
+    out, _, truth = built
+    export_colmap(out, "S01_L_pre", tmp_path / "colmap", frame="tracker", unit="m")
+    rec = pycolmap.Reconstruction(tmp_path / "colmap" / "sparse" / "0")
+    t = truth["S01_L_pre"]
+    assert len(rec.images) == int(t["tracked"].sum())
+    for image in rec.images.values():
+        T_camera_tracker = image.cam_from_world().matrix()
+        expected = np.linalg.inv(t["T_tracker_camera"][int(Path(image.name).stem)])
+        assert np.rad2deg(g.geodesic_angle(T_camera_tracker[:3, :3], expected[:3, :3])) < 0.01
+        np.testing.assert_allclose(T_camera_tracker[:3, 3] * 1000.0, expected[:3, 3], atol=0.01)

@@ -13,8 +13,8 @@ import pytest
 
 from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.shard import read_shard
+from endocal.export.trajectory import write_tum
 from endocal.geometry import Sim3, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
-from endotrain.eval.baselines.trajectory_io import write_tum
 from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
 from endotrain.eval.report import report_summary as summarize
 from endotrain.eval.report import write_report
@@ -128,13 +128,13 @@ def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_pat
     keep = seq.valid.copy()
     keep[40:44] = False  # unregistered frames: windows crossing them are not scored
     folder = tmp_path / "other_slam"
-    write_tum(folder / f"{seq_id}.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]))
-    write_tum(folder / "S99_unknown.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]))
+    write_tum(folder / f"{seq_id}.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]), unit="m")
+    write_tum(folder / "S99_unknown.txt", seq.time[keep], sim.apply_poses(seq.pose[keep]), unit="m")
     line = seq.pose[keep].copy()
     line[:, :3, 3] = np.arange(keep.sum())[:, None] * np.array([1.0, 2.0, 3.0])
     other = [s for s in paths if s != seq_id][0]
     other_seq = read_shard(paths[other], images=False)
-    write_tum(folder / f"{other}.txt", other_seq.time[keep], line)
+    write_tum(folder / f"{other}.txt", other_seq.time[keep], line, unit="m")
     result = evaluate(dataset, EvalConfig(), trajectories=[folder])
     m = method(result, "other_slam")
     win = m.windows()

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from endocal.artifacts import header, read_json, sha256_file, write_json
-from endocal.camera import CameraModel, UndistortMaps, undistort_maps
+from endocal.camera import CameraModel, UndistortMaps, undistort_maps, undistorted_camera
 from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, window_starts
 from endocal.dataset.session import SPLITS, SequenceEntry, Session, format_problems, load_session
 from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_arrays, read_shard_attrs
@@ -284,8 +284,12 @@ def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> Seq
             T_tracker_marker, valid = _interpolate(job.stream, tracker_times, job.config.max_gap_s)
         pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
         anchor_index = int(np.argmax(valid)) if valid.any() else -1
+        # The anchor's tracker pose, so the anchored poses can be taken back into the tracker frame.
+        T_tracker_anchor = (T_tracker_marker[anchor_index] @ job.handeye.T_marker_camera if anchor_index >= 0
+                            else np.full((4, 4), np.nan))
         fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else reader.fps
-        attrs = dict(job.attrs, fps=fps, anchor_index=anchor_index, valid_frames=int(valid.sum()))
+        attrs = dict(job.attrs, fps=fps, anchor_index=anchor_index, valid_frames=int(valid.sum()),
+                     T_tracker_anchor=T_tracker_anchor)
         writer.finish(job.processor.mask, time_arr, pose, valid, np.asarray(textures), np.asarray(brightness), attrs)
     report(len(times), len(times))
     return SequenceSummary(entry.id, entry.specimen, job.split, "built", len(times), int(valid.sum()),
@@ -581,6 +585,7 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
         "stats": stats,
         "shards": shards,
         "camera": camera.to_dict(),
+        "camera_undistorted": undistorted_camera(camera, config.size).to_dict(),
         "handeye": {"T_marker_camera": handeye.T_marker_camera.tolist(), "time_offset_s": handeye.time_offset_s,
                     "path": str(handeye_path), "sha256": sha256_file(handeye_path)},
         "scores": SCORES_NOTE,

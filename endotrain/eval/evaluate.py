@@ -156,8 +156,8 @@ def split_shards(manifest: dict[str, Any], dataset: Path, split: str) -> dict[st
 
 def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
     """Pinhole matrix of the shard images: ``camera_undistorted.K`` if the manifest stores it, else derived from
-    the source camera exactly as build-dataset made the images (``endocal.camera.undistort_maps``)."""
-    from endocal.camera import CameraModel, undistort_maps
+    the source camera exactly as build-dataset made the images (``endocal.camera.undistorted_camera``)."""
+    from endocal.camera import CameraModel, undistorted_camera
 
     if "camera_undistorted" in manifest:
         return np.asarray(manifest["camera_undistorted"]["K"], dtype=np.float64)
@@ -165,7 +165,7 @@ def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
     if not cam:
         raise EndoError("manifest.json has no camera; rebuild the dataset so the SfM baseline knows the intrinsics")
     cam = cam.get("camera", cam)
-    return undistort_maps(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K_out
+    return undistorted_camera(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K
 
 
 def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:

@@ -3,7 +3,7 @@
 File conventions converted here, at the edge:
 
 * TUM (Sturm et al. 2012): one pose per line ``t tx ty tz qx qy qz qw`` with the quaternion SCALAR-LAST, the pose
-  ``T_world_camera``; ``#`` starts a comment.
+  ``T_world_camera`` in metres; ``#`` starts a comment. The writer is ``endocal.export.trajectory.write_tum``.
 * COLMAP / GLOMAP ``images.txt`` / ``images.bin``: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` with the
   quaternion SCALAR-FIRST and the pose world-to-camera (``T_camera_world``), so it is inverted here. Unregistered
   images are simply absent. A frame's index is the last integer in its image name (``000123.png`` -> 123).
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
+from endocal.export.trajectory import unit_factor
 from endocal.geometry import from_rt, invert, quat_to_matrix
 
 
@@ -35,8 +36,12 @@ class Trajectory:
     source: str = ""
 
 
-def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory: times (M,) and ``T_world_camera`` (M, 4, 4) (quaternion converted to scalar-first)."""
+def read_tum(path: str | os.PathLike, unit: str = "m") -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: times (M,) and ``T_world_camera`` (M, 4, 4, mm) (quaternion converted to scalar-first).
+
+    ``unit`` is the unit of the file's positions: metres by the format's definition, ``mm`` for endo's ``--unit mm``.
+    """
+    scale = 1.0 / unit_factor(unit)
     path = Path(path)
     rows = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
@@ -58,21 +63,7 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         R = quat_to_matrix(data[:, [7, 4, 5, 6]])
     except ValueError:
         raise EndoError(f"{path} has a zero or non-finite quaternion; remove that pose") from None
-    return data[:, 0], from_rt(R, data[:, 1:4])
-
-
-def write_tum(path: str | os.PathLike, times: np.ndarray, T_world_camera: np.ndarray) -> Path:
-    """Write ``T_world_camera`` (M, 4, 4) at ``times`` (M,) as a TUM file (quaternion scalar-last)."""
-    from endocal.artifacts import atomic_path
-    from endocal.geometry import matrix_to_quat
-
-    q = matrix_to_quat(T_world_camera[:, :3, :3])
-    t = T_world_camera[:, :3, 3]
-    lines = [f"{ti:.9f} {x:.9f} {y:.9f} {z:.9f} {qx:.12f} {qy:.12f} {qz:.12f} {qw:.12f}"
-             for ti, (x, y, z), (qw, qx, qy, qz) in zip(times, t, q, strict=True)]
-    with atomic_path(path) as tmp:
-        tmp.write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
-    return Path(path)
+    return data[:, 0], from_rt(R, data[:, 1:4] * scale)
 
 
 def _colmap_pose(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:

@@ -1,0 +1,93 @@
+"""``endo export``: trajectories as TUM / KITTI, a sequence as a COLMAP text model, camera.json as ROS / OpenCV YAML."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from cli.common import console, handle_errors, table
+
+TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy run/best.pt --rollout --format kitti"
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``export`` command group to the ``endo`` app."""
+    group = typer.Typer(help="Write endo's poses and calibration in the formats of other tools (evo, COLMAP, ROS, "
+                             "OpenCV).", epilog=f"Example: {TRAJECTORIES_EXAMPLE}", no_args_is_help=True)
+    group.command("trajectories", epilog=f"Example: {TRAJECTORIES_EXAMPLE}")(trajectories_cmd)
+    group.command("colmap", epilog="Example: endo export colmap dataset S04_L_pre --out colmap_S04")(colmap_cmd)
+    group.command("camera", epilog="Example: endo export camera camera.json --to ros")(camera_cmd)
+    app.add_typer(group, name="export")
+
+
+@handle_errors
+def trajectories_cmd(
+    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
+    out: Path = typer.Option(..., "--out", help="export folder: <format>/truth|<method>/<kind>/<sequence>.txt"),
+    policy: list[Path] = typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
+    baseline: list[str] = typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])"),
+    trajectories: list[Path] = typer.Option([], "--trajectories", help="folder of external trajectories, as for "
+                                                                       "endo eval (repeatable)"),
+    fmt: list[str] = typer.Option(["tum"], "--format", help="tum | kitti (repeatable)"),
+    unit: str = typer.Option("m", "--unit", help="unit of the positions: m (TUM/KITTI's own) | mm"),
+    split: str = typer.Option("test", help="dataset split to export"),
+    w: int = typer.Option(8, "--w", help="window length in steps, as for endo eval (paper: 8)"),
+    stride: int = typer.Option(1, help="stride between window starts"),
+    steps: int = typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
+    seed: int = typer.Option(0, help="sampling seed of the policy"),
+    rollout: bool = typer.Option(False, "--rollout", help="also export the policy's autoregressive rollout"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing export in --out"),
+) -> None:
+    """Ground truth and every method's trajectories (oracle windows, rollout, aligned SfM) per sequence.
+
+    export.json lists each file with the evo command that reproduces endo's figure from it (evo_ape on a
+    windows file is endo's window RPE) and endo's figures themselves.
+    """
+    from endotrain.eval.evaluate import EvalConfig
+    from endotrain.eval.export import export_trajectories
+
+    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, rollout=rollout)
+    with console.status("evaluating") as status:
+        result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
+                                     trajectories=trajectories, baselines=baseline, force=force,
+                                     progress=lambda msg: status.update(msg))
+    rows = [(r["format"], r["method"], r["kind"], r["sequence"], r["poses"]) for r in result.files]
+    console.print(table(f"exported to {out} ({unit})", ["format", "method", "kind", "sequence", "poses"], rows))
+    for note in result.notes:
+        console.print(f"[yellow]{note}[/]")
+    console.print(f"files and the evo commands that reproduce endo's figures: {result.manifest}")
+
+
+@handle_errors
+def colmap_cmd(
+    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
+    sequence: str = typer.Argument(..., help="sequence id to export"),
+    out: Path = typer.Option(..., "--out", help="COLMAP project folder: images/ and sparse/0/"),
+    frame: str = typer.Option("anchor", "--frame", help="world frame of the poses: anchor | tracker"),
+    unit: str = typer.Option("mm", "--unit", help="unit of the positions: mm | m"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing export in --out"),
+) -> None:
+    """One sequence's tracked frames as a COLMAP text model (PINHOLE camera, known poses, no points) with the
+    undistorted frames as PNG: the start for triangulation, NeRF or Gaussian splatting.
+    """
+    from endotrain.eval.export import export_colmap
+
+    result = export_colmap(dataset, sequence, out, frame=frame, unit=unit, force=force)
+    console.print(f"wrote {result.files[-1]['images']} images and sparse/0 (poses in the {frame} frame, {unit}) to "
+                  f"{out}")
+
+
+@handle_errors
+def camera_cmd(
+    camera: Path = typer.Argument(..., help="camera.json from endo calib intrinsics"),
+    to: str = typer.Option(..., "--to", help="ros (camera_info YAML) | opencv (FileStorage YAML)"),
+    out: Path = typer.Option(None, "--out", help="output file (default: camera.json's name with .<to>.yaml)"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing file"),
+) -> None:
+    """A camera.json as a ROS camera_info YAML or an OpenCV FileStorage YAML.
+    """
+    from endocal.export.camera import export_camera
+
+    path = export_camera(camera, out or camera.with_name(f"{camera.stem}.{to}.yaml"), to, force=force)
+    console.print(f"wrote {path}")
