@@ -33,6 +33,9 @@ def eval_command(
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
     match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
     mapper: str = typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
+    sfm_size: str = typer.Option("source", "--sfm-size",
+                                 help="side (px) of SfM's undistorted frames: 'source' (the video's own resolution) "
+                                      "or a number, e.g. 160 for the policy's shard frames"),
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
     challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
@@ -42,7 +45,8 @@ def eval_command(
     from endotrain.eval.report import check_report_request, write_report
 
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, challenge=challenge)
+                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size),
+                     challenge=challenge)
     check_report_request(out, force, dataset, split, plot_sequence)
     with console.status("evaluating") as status:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
@@ -52,6 +56,16 @@ def eval_command(
     for line in _notes(summary):
         console.print(line)
     console.print(f"report written to {out}")
+
+
+def _sfm_size(text: str) -> int | None:
+    from endocal.errors import EndoError
+
+    if text == "source":
+        return None
+    if not text.isdigit():
+        raise EndoError(f"--sfm-size {text!r} is neither 'source' nor a whole number of pixels")
+    return int(text)
 
 
 def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int) -> None:
@@ -90,7 +104,9 @@ def _notes(summary: dict[str, Any]) -> list[str]:
             if scales:
                 extra.append(f"{m['name']}: Sim(3) scale per sequence " + ", ".join(f"{s:.4g}" for s in scales))
         if "runtime_s" in m and m["kind"] == "sfm":
+            inputs = sorted({ps["input"] for ps in m["per_sequence"].values() if "input" in ps})
             extra.append(f"{m['name']}: {m['runtime_s']:.1f} s in all, "
-                         f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence")
+                         f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence, on the "
+                         + "; ".join(inputs))
         extra += [f"[yellow]{m['name']}: {n}[/]" for n in m["notes"]]
     return extra + [f"[yellow]{n}[/]" for n in summary["notes"]]

@@ -79,3 +79,27 @@ def test_stats_from_train_shards_only_and_dataset_valid(sim):
     assert doc["stats"]["state"]["count"] < everything["state"]["count"]
     report = validate_dataset(out)
     assert report.ok, report.problems
+
+
+def test_sfm_source_frames_are_the_shard_view_at_source_resolution(sim, tmp_path):
+    """SfM's source-resolution frames (endo eval's default) show the same undistorted, FOV-cropped view as the
+    shards: at the shard size they reproduce the shard images; at the source size the pinhole focal length scales
+    with the side; a changed video is refused."""
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.baselines.source_frames import source_size, undistorted_source
+
+    out, _, truth = sim
+    manifest = load_manifest(out)
+    item = manifest["shards"][0]
+    seq = read_shard(out / item["path"])
+    small = undistorted_source(manifest, out, item["sequence"], seq.attrs, len(seq), 160, tmp_path / "small")
+    assert np.array_equal(small.mask, seq.mask)
+    diff = np.abs(np.asarray(small.images, np.int16) - seq.images.astype(np.int16))[:, seq.mask]
+    assert diff.mean() < 1.0, diff.mean()  # float vs fixed-point remap tables: rounding only
+    full = undistorted_source(manifest, out, item["sequence"], seq.attrs, len(seq), None, tmp_path / "full")
+    side = source_size(truth["camera"])
+    assert full.images.shape == (len(seq), side, side, 3) and side > 160
+    np.testing.assert_allclose(full.K[0, 0] / small.K[0, 0], side / 160, rtol=1e-9)
+    changed = dict(seq.attrs, inputs_sha256=json.dumps({"video": "0" * 64}))
+    with pytest.raises(Exception, match="not the video the shard was built from"):
+        undistorted_source(manifest, out, item["sequence"], changed, len(seq), None, tmp_path / "changed")

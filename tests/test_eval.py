@@ -222,6 +222,9 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) 
     assert low["n"] < high["n"]  # low-texture windows are the ones it cannot register
     assert sfm["trans_mm"]["mean"] < 0.5  # where it does register, the rendered views are reconstructed well
     assert (tmp_path / "sfm" / crossing / "models" / "0" / "images.bin").is_file()
+    # This dataset has no session to go back to: SfM says it ran on the shard frames instead of the source video.
+    assert all(ps["input"] == "shard frames, 128 px" for ps in sfm["per_sequence"].values())
+    assert any("SfM ran on the shard frames" in n for n in sfm["notes"])
 
 
 def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Path) -> None:

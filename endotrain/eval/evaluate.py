@@ -30,6 +30,7 @@ from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
 from endotrain.eval import metrics
 from endotrain.eval.baselines import sanity
 from endotrain.eval.baselines.alignment import align_trajectory
+from endotrain.eval.baselines.source_frames import SfMImages, undistorted_source
 from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
 
 MATCHES = ("auto", "time", "index")
@@ -60,6 +61,7 @@ class EvalConfig:
     rollout: bool = False
     match: Literal["auto", "time", "index"] = "auto"  # how TUM stamps find their frames
     sfm_mapper: Literal["global", "incremental"] = "global"  # GLOMAP or COLMAP's incremental mapper
+    sfm_size: int | None = None  # side (px) of SfM's undistorted images; None = the source video's own resolution
     challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
 
     def __post_init__(self) -> None:
@@ -67,6 +69,8 @@ class EvalConfig:
             raise SettingError("match", "trajectory matching", self.match, f"is not one of {', '.join(MATCHES)}")
         if self.sfm_mapper not in MAPPERS:
             raise SettingError("mapper", "SfM mapper", self.sfm_mapper, f"is not one of {', '.join(MAPPERS)}")
+        if self.sfm_size is not None and self.sfm_size < 32:
+            raise SettingError("sfm_size", "SfM image size", self.sfm_size, "is below 32 px")
 
 
 @dataclass
@@ -83,6 +87,7 @@ class MethodResult:
     covered: dict[str, tuple[int, int]] = field(default_factory=dict)
     scale: dict[str, float] = field(default_factory=dict)
     runtime_s: dict[str, float] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)  # seq -> what the method ran on (SfM: which frames, size)
     rollout: dict[str, dict[str, float]] = field(default_factory=dict)
     confidence: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (2, N) disagreement, error
     trajectory: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (N, 4, 4) estimate, NaN where missing
@@ -387,14 +392,31 @@ def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
     return candidates, scores, {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
 
 
+def _sfm_images(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: SequenceData, K_shard: np.ndarray,
+                cfg: EvalConfig, work: Path | None, notes: list[str]) -> SfMImages:
+    """The frames SfM runs on: the undistorted source video (``cfg.sfm_size`` px, default its own resolution),
+    or the shard frames when that size is the shard's or the source video cannot be read (said in ``notes``)."""
+    shard_images = SfMImages(seq.images, seq.mask, K_shard, f"shard frames, {seq.mask.shape[0]} px")
+    if cfg.sfm_size == seq.mask.shape[0]:
+        return shard_images
+    try:
+        return undistorted_source(manifest, dataset, seq_id, seq.attrs, len(seq), cfg.sfm_size, work)
+    except EndoError as err:
+        notes.append(f"{seq_id}: {err}; SfM ran on the {shard_images.source}")
+        return shard_images
+
+
 def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: SequenceData, cand: np.ndarray,
-             cfg: EvalConfig, workdir: str | os.PathLike | None) -> None:
+             cfg: EvalConfig, workdir: str | os.PathLike | None, manifest: dict[str, Any], dataset: Path) -> None:
     from endotrain.eval.baselines.sfm import run_sfm
 
     work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
     frames = np.flatnonzero(seq.valid)
     try:
-        out = run_sfm(seq.images, seq.mask, K_sfm, seq_id, frames=frames, workdir=work, mapper=cfg.sfm_mapper)
+        sfm_in = _sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, sfm_res.notes)
+        sfm_res.inputs[seq_id] = sfm_in.source
+        out = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=frames, workdir=work,
+                      mapper=cfg.sfm_mapper)
         sfm_res.runtime_s[seq_id] = out.runtime_s
         evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
         if out.mapper != cfg.sfm_mapper:
@@ -453,7 +475,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
             evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
         if sfm_res is not None:
             say(f"SfM on {seq_id}")
-            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir)
+            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir, manifest, dataset)
 
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []

@@ -37,6 +37,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
             per_seq[seq]["sim3_scale"] = m.scale[seq]
         if seq in m.runtime_s:
             per_seq[seq]["runtime_s"] = m.runtime_s[seq]
+        if seq in m.inputs:
+            per_seq[seq]["input"] = m.inputs[seq]
         if seq in m.rollout:
             per_seq[seq]["rollout"] = m.rollout[seq]
     challenge = result.config.challenge
