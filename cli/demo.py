@@ -120,7 +120,19 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     metrics.update(policy_own_state_mm=own, policy_shuffled_state_mm=shuffled)
     rows.append(("policy", "test RPE, states shuffled across windows (mm)", f"{shuffled:.3f}",
                  f"own states {own:.3f}", f"ratio {shuffled / own:.3f}"))
-    return {"rows": rows, "metrics": metrics, "timings": timings, "seconds": time.perf_counter() - started}
+    summary = {"rows": rows, "metrics": metrics, "timings": timings, "seconds": time.perf_counter() - started}
+    _write_summary(out, summary, fast, seed, epochs)
+    return summary
+
+
+def _write_summary(out: Path, summary: dict[str, Any], fast: bool, seed: int, epochs: int | None) -> None:
+    """demo_summary.json: every recovered-vs-truth row and metric, and the time per stage."""
+    from endocal.artifacts import header, write_json
+
+    doc = header("endo.demo", 1, {"fast": fast, "seed": seed, "epochs": epochs},
+                 {"report": out / "report" / "report.json"})
+    doc.update(summary)
+    write_json(out / "demo_summary.json", doc)
 
 
 def _has_pycolmap() -> bool:

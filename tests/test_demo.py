@@ -5,17 +5,20 @@ The full demo (about 8 minutes here), not `--fast`: the tiny policy needs its 16
 scenes to learn motion (with `--fast`'s 8 epochs over 12 scenes it scores like the mean motion).
 """
 
+import json
+
 import pytest
 from typer.testing import CliRunner
 
-from cli.demo import run_demo
 from cli.main import app
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "demo"
-    return out, run_demo(out, seed=0)
+    run = CliRunner().invoke(app, ["demo", "--out", str(out), "--seed", "0"])
+    assert run.exit_code == 0, run.output
+    return out, json.loads((out / "demo_summary.json").read_text())
 
 
 @pytest.mark.slow
