@@ -246,45 +246,119 @@ def undistorted_camera(camera: CameraModel, size: int = 160) -> CameraModel:
     return CameraModel("pinhole", size, size, undistort_maps(camera, size).K_out, np.zeros(5))
 
 
-def fov_brightness(images: np.ndarray | list[np.ndarray]) -> tuple[np.ndarray, float]:
-    """Per-pixel maximum grey level (H, W) over frames and the level above which a pixel is lit.
-
-    ``images`` is one frame (H, W) or (H, W, 3), a stack (N, H, W) or (N, H, W, 3), or a list of frames. The
-    level is 8% of the 99th-percentile of that maximum, and at least 8 grey levels.
-    """
+def _grey_stack(images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+    """Frames as one grey stack (N, H, W) from one frame, a stack or a list (colour frames averaged over channels)."""
     stack = np.asarray(images)
     single = stack.ndim == 2 or (stack.ndim == 3 and not isinstance(images, list) and stack.shape[-1] in (3, 4))
     if single:
         stack = stack[None]
-    if stack.ndim == 4:
-        stack = stack.mean(axis=-1)
-    peak = stack.max(axis=0).astype(np.float32)
+    return stack.mean(axis=-1) if stack.ndim == 4 else stack
+
+
+def fov_brightness(images: np.ndarray | list[np.ndarray], percentile: float = 100.0) -> tuple[np.ndarray, float]:
+    """Per-pixel brightness (H, W) over frames (maximum, or the given ``percentile``) and the level above which a
+    pixel is lit.
+
+    ``images`` is one frame (H, W) or (H, W, 3), a stack (N, H, W) or (N, H, W, 3), or a list of frames. The
+    level is 8% of the 99th-percentile of that brightness, and at least 8 grey levels.
+    """
+    stack = _grey_stack(images)
+    if percentile >= 100.0:
+        peak = stack.max(axis=0).astype(np.float32)
+    else:
+        peak = np.percentile(stack, percentile, axis=0, method="higher").astype(np.float32)
     return peak, max(8.0, 0.08 * float(np.percentile(peak, 99)))
 
 
-def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> FovCircle:
-    """Find the endoscope's bright circular field of view in a black frame.
+def fit_circle(points: np.ndarray) -> tuple[float, float, float]:
+    """Centre and radius of the circle through 2-D ``points`` (N, 2), N >= 3, by algebraic least squares (Kasa)."""
+    A = np.column_stack([2 * points[:, 0], 2 * points[:, 1], np.ones(len(points))])
+    b = (points**2).sum(1)
+    (cx, cy, c), *_ = np.linalg.lstsq(A, b, rcond=None)
+    return float(cx), float(cy), float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
 
-    ``images`` as for ``fov_brightness``. Thresholds the per-pixel maximum over the frames (``fov_brightness``, so
-    one dark frame cannot shrink the circle), keeps the largest connected region, and fits a circle to its boundary
-    by algebraic least squares (Kasa fit), shrunk by ``margin_px`` to drop the blurred rim.
-    """
+
+def _lit_region_circle(peak: np.ndarray, level: float) -> tuple[float, float, float]:
+    """First guess of the FOV circle: a circle fitted to the boundary of the largest region brighter than ``level``
+    (points on the image border belong to the frame edge and are left out)."""
     import cv2
 
-    peak, level = fov_brightness(images)
-    binary = (peak > level).astype(np.uint8)
-    binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
+    binary = cv2.morphologyEx((peak > level).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise EndoError("no bright field of view found in the frames; check the video or give the circle")
     pts = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
     h, w = peak.shape
-    # Boundary points on the image border belong to the frame edge, not the circle.
     on_border = (pts[:, 0] <= 0) | (pts[:, 1] <= 0) | (pts[:, 0] >= w - 1) | (pts[:, 1] >= h - 1)
     if np.count_nonzero(~on_border) >= 8:
         pts = pts[~on_border]
-    A = np.column_stack([2 * pts[:, 0], 2 * pts[:, 1], np.ones(len(pts))])
-    b = (pts**2).sum(1)
-    (cx, cy, c), *_ = np.linalg.lstsq(A, b, rcond=None)
-    radius = float(np.sqrt(c + cx * cx + cy * cy))
-    return FovCircle(float(cx), float(cy), radius - margin_px)
+    return fit_circle(pts)
+
+
+def _edge_points(peak: np.ndarray, cx: float, cy: float, r0: float, rays: int = 360) -> np.ndarray:
+    """Points (M, 2) where the brightness steps down most along rays from (cx, cy), searched over 0.6-1.1 ``r0``.
+
+    Along each ray the contrast of a step, mean brightness over ``w`` px inside minus over ``w`` px outside, is
+    evaluated every 0.25 px (``w`` = 2 % of the radius, >= 3 px) and its maximum refined by a parabola: the
+    disc's rim, not the first unlit pixel, so a faint halo ring outside the disc (a far smaller step) is passed
+    over. Rays whose window leaves the image (a disc cut by the frame) or whose step is weak (< 40 % of the
+    median ray's) give no point.
+    """
+    import cv2
+
+    h, w = peak.shape
+    win = max(3.0, 0.02 * r0)
+    step = 0.25
+    radii = np.arange(0.6 * r0 - win, 1.1 * r0 + win, step)
+    angles = np.linspace(0.0, 2 * np.pi, rays, endpoint=False)
+    u = (cx + np.cos(angles)[:, None] * radii[None]).astype(np.float32)
+    v = (cy + np.sin(angles)[:, None] * radii[None]).astype(np.float32)
+    profile = cv2.remap(peak, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    outside = (u < 0) | (v < 0) | (u > w - 1) | (v > h - 1)
+    profile[outside] = np.nan
+    n = int(round(win / step))
+    kernel = np.ones(n) / n
+    box = np.stack([np.convolve(p, kernel, mode="valid") for p in profile])  # box[:, j] = mean over [j, j + n)
+    contrast = box[:, :-n] - box[:, n:]  # step between [j, j + n) and [j + n, j + 2n), edge at radii[j + n]
+    edge_radii = radii[n:n + contrast.shape[1]]
+    finite = np.isfinite(contrast).all(axis=1)
+    if not finite.any():
+        return np.empty((0, 2))
+    contrast, angles = contrast[finite], angles[finite]
+    k = np.argmax(contrast, axis=1)
+    best = contrast[np.arange(len(k)), k]
+    inner = (k > 0) & (k < contrast.shape[1] - 1)
+    c0 = contrast[np.arange(len(k)), np.clip(k - 1, 0, None)]
+    c2 = contrast[np.arange(len(k)), np.clip(k + 1, None, contrast.shape[1] - 1)]
+    curvature = c0 - 2 * best + c2
+    shift = np.where(inner & (curvature < 0), 0.5 * (c0 - c2) / np.where(curvature < 0, curvature, -1.0), 0.0)
+    r = edge_radii[k] + shift * step
+    keep = best >= 0.4 * np.median(best)
+    return np.stack([cx + r[keep] * np.cos(angles[keep]), cy + r[keep] * np.sin(angles[keep])], 1)
+
+
+def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> FovCircle:
+    """Find the endoscope's bright circular field of view in a black frame.
+
+    ``images`` as for ``fov_brightness``. The per-pixel 90th percentile over the frames (the maximum for fewer than
+    10; so one dark frame cannot shrink the circle and a rare flare or halo cannot grow it) is thresholded
+    (``fov_brightness``) for a first circle; the rim is then located along rays where the brightness steps down
+    most (``_edge_points``), and a circle fitted to those points (Kasa fit, twice dropping points more than 3
+    median deviations off; kept only if the points lie on it within 1 % of the radius, else the first circle
+    stands), shrunk by ``margin_px`` to drop the blurred rim.
+    """
+    stack = _grey_stack(images)
+    peak, level = fov_brightness(list(stack), 90.0 if len(stack) >= 10 else 100.0)
+    cx, cy, radius = _lit_region_circle(peak, level)
+    points = _edge_points(peak, cx, cy, radius)
+    if len(points) >= 8:
+        fit = fit_circle(points)
+        for _ in range(2):
+            off = np.abs(np.hypot(points[:, 0] - fit[0], points[:, 1] - fit[1]) - fit[2])
+            points = points[off <= max(3.0 * float(np.median(off)), 0.5)]
+            fit = fit_circle(points)
+        off = np.abs(np.hypot(points[:, 0] - fit[0], points[:, 1] - fit[1]) - fit[2])
+        # A lit region that is not a disc (a board in a dark room) keeps its first circle, for callers to judge.
+        if float(np.median(off)) <= 0.01 * fit[2]:
+            cx, cy, radius = fit
+    return FovCircle(cx, cy, radius - margin_px)

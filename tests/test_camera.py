@@ -105,6 +105,45 @@ def test_detect_fov_circle_finds_a_drawn_circle():
     assert abs(single.cx - cx) < 1 and abs(single.radius - r) < 1, single
 
 
+
+def _disc(shape, cx, cy, r, value, rng):
+    """A textured disc of grey ``value`` drawn with sub-pixel accuracy (anti-aliased edge) on black."""
+    image = np.zeros(shape, np.uint8)
+    shift = 16  # sub-pixel circle drawing: coordinates in 1/2^4 px
+    cv2.circle(image, (round(cx * shift), round(cy * shift)), round(r * shift), value, -1, cv2.LINE_AA, 4)
+    texture = rng.integers(0, 60, image.shape, dtype=np.uint8)
+    return np.where(image > 0, np.clip(image.astype(int) - texture, 0, 255), 0).astype(np.uint8)
+
+
+def test_detect_fov_circle_ignores_a_faint_halo_ring():
+    # Real scopes show a faint optical halo outside the lit disc (per-pixel maximum over frames 20-35 grey levels,
+    # 90th percentile 4-8, then a black gap): the circle must end where the disc does, not where the halo does.
+    rng = np.random.default_rng(5)
+    cx, cy, r = 318.6, 241.2, 190.3
+    v, u = np.mgrid[0:480, 0:640]
+    ring = (np.hypot(u - cx, v - cy) > r + 6) & (np.hypot(u - cx, v - cy) < r + 30)
+    frames = []
+    for k in range(24):
+        image = _disc((480, 640), cx, cy, r, 160, rng)
+        halo = 25 if k < 2 else int(rng.integers(3, 8))  # bright in a couple of frames, faint in the rest
+        image[ring] = np.clip(halo + rng.integers(-3, 4, int(ring.sum())), 0, 255)
+        frames.append(image)
+    fov = detect_fov_circle(frames, margin_px=0.0)
+    assert abs(fov.radius - r) < 2 and abs(fov.cx - cx) < 1 and abs(fov.cy - cy) < 1, fov
+    # One frame with the halo at its brightest: no percentile can help, the step at the rim must.
+    single = detect_fov_circle(frames[0], margin_px=0.0)
+    assert abs(single.radius - r) < 2 and abs(single.cx - cx) < 1 and abs(single.cy - cy) < 1, single
+
+
+def test_detect_fov_circle_of_a_disc_cut_by_the_top_and_bottom_edges():
+    # HD scopes: the disc is taller than the frame, so only its left and right arcs are in view.
+    rng = np.random.default_rng(6)
+    cx, cy, r = 321.7, 179.4, 205.2
+    frames = [_disc((360, 640, 3), cx, cy, r, (150, 140, 170), rng) for _ in range(12)]
+    fov = detect_fov_circle(frames, margin_px=0.0)
+    assert abs(fov.radius - r) < 2 and abs(fov.cx - cx) < 1 and abs(fov.cy - cy) < 2, fov
+
+
 def test_undistortion_straightens_lines():
     # A board's rows of corners lie on straight 3-D lines: curved in the distorted image, straight once undistorted.
     camera = CameraModel("pinhole", 640, 480, [[420, 0, 321], [0, 420, 239], [0, 0, 1]], [-0.35, 0.15, 0, 0, -0.03])
