@@ -10,10 +10,14 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from endocal.errors import EndoError
+
+if TYPE_CHECKING:
+    from endocal.plus_video import PlusVideoReader
 
 FRAME_TIMES_HEADER = "frame,time"
 
@@ -174,3 +178,16 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
                 raise EndoError(f"{count} frames written but {len(times)} frame times given")
             write_frame_times(frame_times_path(path), np.arange(count), times)
     return path
+
+
+def open_video(path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None
+               ) -> VideoReader | PlusVideoReader:
+    """A frame reader for ``path``: ``PlusVideoReader`` for a PLUS ``.igs.mha`` buffer (its own frame times), else
+    ``VideoReader`` (with the optional frame-times sidecar)."""
+    from endocal.plus_video import PlusVideoReader, is_plus_video
+
+    if not is_plus_video(path):
+        return VideoReader(path, frame_times)
+    if frame_times is not None:
+        raise EndoError(f"{path} is a PLUS sequence file with its own frame times; drop its frame_times")
+    return PlusVideoReader(path)

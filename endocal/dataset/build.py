@@ -2,9 +2,10 @@
 
 Per sequence (DESIGN.md, "Dataset on disk"):
 
-1. decode frames with their capture-clock times (the sidecar ``frame,time`` CSV when the manifest names one, else
-   container times);
-2. tracker time = capture time + ``time_offset_s`` (handeye.json); marker poses are interpolated at those times
+1. decode frames with their capture-clock times (the sidecar ``frame,time`` CSV when the manifest names one, the
+   frames' own ``Timestamp`` in a PLUS ``.igs.mha`` tracked video buffer, else container times);
+2. tracker time = capture time + ``time_offset_s`` (handeye.json, or the sequence's ``time_offset`` in session.toml);
+   marker poses are interpolated at those times
    within contiguous OK segments only (``endocal.sync.interpolate_poses``: never across gaps, never extrapolated),
    relative to the reference tool when the entry names one, after the tracker's white noise is smoothed out of
    each OK segment (``endocal.sync.smooth_stream``, local-linear Gaussian kernel, sigma ``smooth_s``, 30 ms by
@@ -216,8 +217,14 @@ def _prefetched(frames: Iterator[Any], depth: int = 8, batch: int = 8) -> Iterat
 def _tracker_stream(entry: SequenceEntry) -> PoseStream:
     from endocal.tracking import read_tracker
 
-    streams = read_tracker(entry.tracker, tool=entry.tool, reference_tool=entry.reference_tool)
+    streams = read_tracker(entry.tracker, tool=entry.tool, reference_tool=entry.reference_tool,
+                           **entry.tracker_options())
     return next(iter(streams.values()))
+
+
+def time_offset_of(entry: SequenceEntry, handeye: HandEyeResult) -> float:
+    """The clock offset a sequence is built with: its session.toml ``time_offset``, else handeye.json's."""
+    return handeye.time_offset_s if entry.time_offset is None else entry.time_offset
 
 
 def _interpolate(stream: PoseStream, tracker_times: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -257,11 +264,11 @@ def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSu
 
 
 def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
-    from endocal.video import VideoReader
+    from endocal.video import open_video
 
     start = time_mod.perf_counter()
     entry, size = job.entry, job.config.size
-    reader = VideoReader(entry.video, entry.frame_times)
+    reader = open_video(entry.video, entry.frame_times)
     total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
@@ -277,7 +284,7 @@ def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> Seq
             if index % 16 == 15:
                 report(index + 1, total)
         time_arr = np.asarray(times, dtype=np.float64)
-        tracker_times = time_arr + job.handeye.time_offset_s
+        tracker_times = time_arr + time_offset_of(entry, job.handeye)
         if job.poses is not None and np.array_equal(job.poses[0], tracker_times):
             T_tracker_marker, valid = job.poses[1], job.poses[2]
         else:
@@ -319,13 +326,14 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
                     smooth_s: float
                     ) -> tuple[list[str], PoseStream | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """``check_sequence``, plus the interpolated poses at the sidecar's frame times (for the build to reuse)."""
-    from endocal.video import VideoReader
+    from endocal.plus_video import PlusVideoReader
+    from endocal.video import open_video
 
     poses = None
     problems: list[str] = []
     reader = None
     try:
-        reader = VideoReader(entry.video, entry.frame_times)
+        reader = open_video(entry.video, entry.frame_times)
     except EndoError as err:
         problems.append(str(err))
     if reader is not None and camera is not None and reader.size != camera.image_size:
@@ -343,13 +351,15 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
             from endocal.video import read_frame_times
 
             capture_times = read_frame_times(entry.frame_times)[1]
+        elif isinstance(reader, PlusVideoReader):
+            capture_times = reader.times
         else:
             # Container times start at 0; without decoding, the frame-count hint and fps bound them.
             n = max(reader.frame_count_hint, 1)
             capture_times = np.arange(n) / (reader.fps if reader.fps > 0 else 30.0)
-        tracker_times = capture_times + handeye.time_offset_s
+        tracker_times = capture_times + time_offset_of(entry, handeye)
         T_tracker_marker, valid = _interpolate(stream, tracker_times, max_gap_s)
-        if entry.frame_times is not None:
+        if entry.frame_times is not None or isinstance(reader, PlusVideoReader):
             poses = (tracker_times, T_tracker_marker, valid)
         if not valid.any():
             span = (f"{stream.times[0]:.3f}..{stream.times[-1]:.3f} s" if len(stream) else "empty")
@@ -360,11 +370,11 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
 
 def _frame_count_hint(entry: SequenceEntry) -> int:
     """Frames in a sequence: the sidecar's row count, else the container's (over-reporting) frame count."""
-    from endocal.video import VideoReader, read_frame_times
+    from endocal.video import open_video, read_frame_times
 
     if entry.frame_times is not None:
         return len(read_frame_times(entry.frame_times)[0])
-    return max(VideoReader(entry.video).frame_count_hint, 1)
+    return max(open_video(entry.video).frame_count_hint, 1)
 
 
 def _shard_path(out_dir: Path, entry: SequenceEntry) -> Path:
@@ -526,7 +536,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
             continue
         attrs = {"sequence": entry.id, "specimen": entry.specimen, "split": split, "side": entry.side,
                  "phase": entry.phase, "tool": entry.tool, "reference_tool": entry.reference_tool or "",
-                 "size": config.size, "time_offset_s": handeye.time_offset_s, "max_gap_s": config.max_gap_s,
+                 "size": config.size, "time_offset_s": time_offset_of(entry, handeye), "max_gap_s": config.max_gap_s,
                  "smooth_s": config.smooth_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
         jobs.append(_Job(entry, split, shard, processor, *checked[entry.id], handeye, config, attrs))

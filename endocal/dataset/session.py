@@ -12,11 +12,13 @@ from typing import Any
 
 from endocal.artifacts import read_toml
 from endocal.errors import EndoError
+from endocal.plus_video import is_plus_video
 
 SESSION_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
 SIDES = ("left", "right")
 PHASES = ("pre", "intra", "post")
+TRACKER_FORMATS = ("auto", "ndi_track", "ndi_capi", "plus", "csv", "tum")
 
 
 @dataclass(frozen=True)
@@ -32,11 +34,27 @@ class SequenceEntry:
     reference_tool: str | None = None
     side: str = ""
     phase: str = ""
+    format: str = "auto"  # tracker log format (endocal.tracking.read_tracker's fmt)
+    columns: str = ""  # generic CSV column order, e.g. "t tx ty tz qw qx qy qz"
+    position_scale: float = 1.0  # generic CSV / TUM positions to mm (1000 for metres)
+    time_scale: float = 1.0  # generic CSV / TUM times to s (1e-9 for nanoseconds)
+    time_offset: float | None = None  # s; this sequence's tracker = capture + offset, instead of handeye.json's
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "specimen": self.specimen, "video": str(self.video), "tracker": str(self.tracker),
                 "tool": self.tool, "frame_times": None if self.frame_times is None else str(self.frame_times),
-                "reference_tool": self.reference_tool, "side": self.side, "phase": self.phase}
+                "reference_tool": self.reference_tool, "side": self.side, "phase": self.phase,
+                "format": self.format, "columns": self.columns, "position_scale": self.position_scale,
+                "time_scale": self.time_scale, "time_offset": self.time_offset}
+
+    def tracker_options(self) -> dict[str, Any]:
+        """Keyword arguments of ``endocal.tracking.read_tracker`` for this sequence's log (besides the tools)."""
+        options: dict[str, Any] = {"fmt": self.format}
+        if self.format in ("csv", "tum"):
+            options.update(position_scale=self.position_scale, time_scale=self.time_scale)
+            if self.columns:
+                options["columns"] = self.columns
+        return options
 
 
 @dataclass
@@ -95,6 +113,37 @@ def _file(root: Path, rel: str, key: str, problems: list[str]) -> Path:
     return path
 
 
+def _number(entry: dict[str, Any], key: str, problems: list[str], default: float | None) -> float | None:
+    value = entry.get(key, default)
+    if value is default:
+        return default
+    if isinstance(value, bool) or not isinstance(value, int | float) or value != value or abs(value) == float("inf"):
+        problems.append(f"'{key}' must be a number, got {value!r}")
+        return default
+    return float(value)
+
+
+def _tracker_keys(entry: dict[str, Any], problems: list[str]) -> dict[str, Any]:
+    """The sequence's tracker-format keys and time offset, checked (``SequenceEntry`` fields)."""
+    fmt = _str(entry, "format", problems, required=False) or "auto"
+    if fmt not in TRACKER_FORMATS:
+        problems.append(f"format {fmt!r} is not one of {', '.join(TRACKER_FORMATS)}")
+    columns = _str(entry, "columns", problems, required=False)
+    position_scale = _number(entry, "position_scale", problems, 1.0)
+    time_scale = _number(entry, "time_scale", problems, 1.0)
+    generic = fmt in ("csv", "tum")
+    for key in ("columns", "position_scale", "time_scale"):
+        if key in entry and not generic:
+            problems.append(f"'{key}' applies to generic logs only; set format = \"csv\" (or \"tum\")")
+    if fmt == "csv" and not columns:
+        problems.append("format \"csv\" needs 'columns', e.g. \"t tx ty tz qw qx qy qz\"")
+    for key, value in (("position_scale", position_scale), ("time_scale", time_scale)):
+        if value is not None and value <= 0:
+            problems.append(f"'{key}' must be > 0, got {value:g}")
+    return {"format": fmt, "columns": columns, "position_scale": position_scale, "time_scale": time_scale,
+            "time_offset": _number(entry, "time_offset", problems, None)}
+
+
 def _parse_split(raw_split: Any, problems: list[tuple[str, str]]) -> tuple[dict[str, list[str]], dict[str, str]]:
     """The ``[split]`` table: specimens per split and the split that owns each specimen."""
     split: dict[str, list[str]] = {}
@@ -126,8 +175,11 @@ def _parse_entry(root: Path, entry: dict[str, Any], owner: dict[str, str], seen:
     specimen = _str(entry, "specimen", errs)
     if specimen and specimen not in owner:
         errs.append(f"specimen {specimen!r} is in no split; add it to [split] train, val or test")
-    video = _file(root, _str(entry, "video", errs), "video", errs)
-    tracker = _file(root, _str(entry, "tracker", errs), "tracker log", errs)
+    video_rel = _str(entry, "video", errs)
+    video = _file(root, video_rel, "video", errs)
+    # A PLUS tracked video buffer (.igs.mha) is its own tracker log.
+    tracker_rel = _str(entry, "tracker", errs, required=not is_plus_video(video_rel)) or video_rel
+    tracker = _file(root, tracker_rel, "tracker log", errs) if tracker_rel != video_rel else video
     frame_times_rel = _str(entry, "frame_times", errs, required=False)
     frame_times = _file(root, frame_times_rel, "frame times", errs) if frame_times_rel else None
     tool = _str(entry, "tool", errs)
@@ -138,9 +190,11 @@ def _parse_entry(root: Path, entry: dict[str, Any], owner: dict[str, str], seen:
     phase = _str(entry, "phase", errs, required=False)
     if phase and phase not in PHASES:
         errs.append(f"phase {phase!r} is not one of {', '.join(PHASES)}")
+    tracker_keys = _tracker_keys(entry, errs)
     if errs:
         return None
-    return SequenceEntry(seq_id, specimen, video, tracker, tool, frame_times, reference_tool, side, phase)
+    return SequenceEntry(seq_id, specimen, video, tracker, tool, frame_times, reference_tool, side, phase,
+                         **tracker_keys)
 
 
 def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
