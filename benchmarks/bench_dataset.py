@@ -8,8 +8,9 @@ the window read rate of one shard reader.
     python benchmarks/bench_dataset.py --session S.toml --camera C.json --handeye H.json
 
 Prints: decode frames/s (VideoReader alone over every sequence video), build frames/s with 1 and 2 workers
-(``force``, same files, same run), the build/decode ratio (target >= 0.7), the 2-worker speed-up (medians of
-per-round ratios, with the load average of each round), and windows/s read
+(``force``, same files, same run; without the per-sequence clock check), the build/decode ratio (target >= 0.7),
+the 2-worker speed-up (medians of per-round ratios, with the load average of each round), the build rate with the
+clock check (the default of ``endo build-dataset``) and its cost, and windows/s read
 by one ``ShardWindows`` (source + target image and the poses, random order).
 """
 
@@ -39,12 +40,13 @@ def decode_rate(session_path: Path) -> tuple[int, float, float]:
 
 
 def build_rate(session_path: Path, camera: Path, handeye: Path, out: Path, workers: int,
-               compression: str | None = None) -> tuple[int, float, float]:
-    """Frames, wall and CPU seconds (this process only) of a full (forced) build with ``workers`` processes."""
+               compression: str | None = None, clock_check: bool = False) -> tuple[int, float, float]:
+    """Frames, wall and CPU seconds (this process only) of a full (forced) build with ``workers`` processes
+    (without the per-sequence clock check unless ``clock_check``)."""
     from endocal.dataset.build import BuildConfig, build_dataset
 
     start, cpu = time.perf_counter(), time.process_time()
-    config = BuildConfig(workers=workers, force=True, compression=compression)
+    config = BuildConfig(workers=workers, force=True, compression=compression, clock_check=clock_check)
     result = build_dataset(session_path, camera, handeye, out, config)
     return sum(s.frames for s in result.sequences), time.perf_counter() - start, time.process_time() - cpu
 
@@ -99,13 +101,14 @@ def main() -> None:
             args.camera, args.handeye = _calibration_from_truth(args.session.parent)
         # Interleaved rounds: the machine is shared, so each round's build is compared with the decode measured right
         # before it (side by side), and the per-round ratios are summarised by their median.
-        runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "b1": [], "b2": [], "lzf": []}
+        runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "b1": [], "b2": [], "lzf": [], "clk": []}
         loads = []
         for _ in range(args.repeat):
             runs["dec"].append(decode_rate(args.session))
             runs["b1"].append(build_rate(args.session, args.camera, args.handeye, work / "d1", workers=1))
             runs["b2"].append(build_rate(args.session, args.camera, args.handeye, work / "d2", workers=2))
             runs["lzf"].append(build_rate(args.session, args.camera, args.handeye, work / "d3", 1, "lzf"))
+            runs["clk"].append(build_rate(args.session, args.camera, args.handeye, work / "d4", 1, clock_check=True))
             loads.append(os.getloadavg()[0])
         rate = {k: np.array([n / t for n, t, _ in v]) for k, v in runs.items()}
         cpu = {k: np.array([1e3 * c / n for n, _, c in v]) for k, v in runs.items()}
@@ -120,6 +123,8 @@ def main() -> None:
         print(f"build, 2 workers  {med['b2']:9.1f} frames/s   speed-up {np.median(rate['b2'] / rate['b1']):.2f}x   "
               f"build/decode {np.median(rate['b2'] / rate['dec']):.2f}")
         print(f"build, lzf shards {med['lzf']:9.1f} frames/s   build/decode {np.median(rate['lzf'] / rate['dec']):.2f}")
+        print(f"build + clock chk {med['clk']:9.1f} frames/s   build/decode {np.median(rate['clk'] / rate['dec']):.2f}"
+              f"   vs without {np.median(rate['clk'] / rate['b1']):.2f}x")
         print(f"reader            {n_win / t_win:9.1f} windows/s (two images + poses, one ShardWindows)")
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from cli.common import console, handle_errors, progress, sequence_progress, table
+
+if TYPE_CHECKING:
+    from endocal.clock import ClockEstimate
+    from endocal.dataset.build import BuildResult
 
 
 def register(app: typer.Typer) -> None:
@@ -33,6 +38,8 @@ def build_dataset_cmd(
     force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
     compression: str = typer.Option("none", "--compression", help="image compression in the shards: none, lzf, gzip"),
+    clock_check: bool = typer.Option(True, "--clock-check/--no-clock-check",
+                                     help="re-estimate each sequence's clock offset from its own video"),
 ) -> None:
     """Decode, synchronise, undistort and anchor every sequence of a session into HDF5 shards + manifest.json.
 
@@ -42,17 +49,31 @@ def build_dataset_cmd(
     from endocal.dataset.build import BuildConfig, build_dataset
 
     config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, smooth_s=smooth_ms / 1000.0,
-                         workers=workers, force=force,
-                         skip_bad=skip_bad, compression=None if compression == "none" else compression)
+                         workers=workers, force=force, skip_bad=skip_bad,
+                         compression=None if compression == "none" else compression, clock_check=clock_check)
     with progress() as bar:
         result = build_dataset(session, camera, handeye, out, config, progress=sequence_progress(bar))
+    _print_summary(result, out)
+    console.print(f"manifest: {result.manifest}")
+
+
+def _print_summary(result: BuildResult, out: Path) -> None:
+    """The build's per-sequence table (with each sequence's offset and its own, from its video), the sequences
+    left out, and the clock warnings."""
     rows = [(s.sequence, s.split, s.status, s.frames, s.valid, f"{100.0 * s.valid / max(s.frames, 1):.1f}",
-             s.windows, f"{s.seconds:.1f}") for s in result.sequences]
-    console.print(table(f"dataset {out} ({result.seconds:.1f} s)",
-                        ["sequence", "split", "status", "frames", "valid", "valid %", "windows", "s"], rows))
+             s.windows, f"{1e3 * s.time_offset_s:.1f}", _clock_cell(s.clock), f"{s.seconds:.1f}")
+            for s in result.sequences]
+    console.print(table(f"dataset {out} ({result.seconds:.1f} s)", ["sequence", "split", "status", "frames",
+                        "valid", "valid %", "windows", "offset ms", "own offset ms", "s"], rows))
     for seq, problem in result.skipped:
         console.print(f"[yellow]skipped[/] {seq}: {problem}")
-    console.print(f"manifest: {result.manifest}")
+    for warning in result.warnings:
+        console.print(f"[yellow]clock:[/] {warning}")
+
+
+def _clock_cell(clock: ClockEstimate | None) -> str:
+    """A sequence's own clock offset (ms) with its uncertainty, or why there is none."""
+    return "-" if clock is None else f"{1e3 * clock.offset_s:.1f} +- {1e3 * clock.std_s:.1f}"
 
 
 @handle_errors

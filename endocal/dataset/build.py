@@ -17,6 +17,11 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    (``endocal.camera.undistort_maps``), masked to the field of view and stored RGB; texture and brightness
    (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame).
 
+5. once the shards are written (or kept), each sequence's own clock offset is re-estimated from its shard's images
+   and tracker log (``endocal.clock``; ``clock_check=False`` turns it off), reported in the manifest and the build
+   summary, and a warning is returned when it disagrees with the offset the sequence was built with (by more than
+   5 ms and twice its uncertainty): the clocks drift over a session, and a restarted capture card shifts them.
+
 Decoding and the remap to S x S run in a background thread (the full frame is remapped while still in cache and
 only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default
 because compression slows the build more than it saves space (BENCHMARKS.md); ``compression="lzf"`` (or gzip) opts in.
@@ -43,7 +48,7 @@ import time as time_mod
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,7 +64,11 @@ from endocal.handeye import HandEyeResult
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 
+if TYPE_CHECKING:
+    from endocal.clock import ClockEstimate
+
 COMPRESSIONS = (None, "lzf", "gzip")
+CLOCK_WARN_S = 0.005  # a sequence's own offset further than this from the one it is built with is reported
 SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
 
 # (sequence id, frames done, frames total); total is a hint when the video has no frame-times file.
@@ -78,6 +87,7 @@ class BuildConfig:
     force: bool = False
     skip_bad: bool = False
     compression: str | None = None
+    clock_check: bool = True  # re-estimate each sequence's clock offset from its video (endocal.clock)
 
     def shard_key_config(self) -> dict[str, Any]:
         """The part of the config a shard's content depends on (its change forces a rebuild)."""
@@ -97,16 +107,20 @@ class SequenceSummary:
     valid: int
     windows: int
     seconds: float = 0.0
+    time_offset_s: float = 0.0  # the offset it was built with
+    clock: ClockEstimate | None = None  # its own offset, from its video (None: not checked or not measurable)
 
 
 @dataclass
 class BuildResult:
-    """The manifest written, one summary per sequence, and the broken entries left out (with ``skip_bad``)."""
+    """The manifest written, one summary per sequence, the broken entries left out (with ``skip_bad``), and
+    warnings (clock offsets that disagree)."""
 
     manifest: Path
     sequences: list[SequenceSummary]
     skipped: list[tuple[str, str]] = field(default_factory=list)
     seconds: float = 0.0
+    warnings: list[str] = field(default_factory=list)
 
 
 # ---- per-sequence computation (arrays in, arrays out) -----------------------------------------------------------
@@ -524,7 +538,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
 
     _prepare_out_dir(out_dir, config.force)
     _remove_stale_temporaries(out_dir)
-    processor = FrameProcessor.from_maps(undistort_maps(camera, config.size))
+    processor = FrameProcessor.from_maps(maps := undistort_maps(camera, config.size))
     jobs, kept = [], []
     for entry in good:
         shard = _shard_path(out_dir, entry)
@@ -543,9 +557,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     if jobs and (out_dir / "manifest.json").is_file():
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()
-    if progress:
-        for job in jobs:
-            progress(job.entry.id, 0, _frame_count_hint(job.entry))
+    for job in jobs if progress else []:
+        progress(job.entry.id, 0, _frame_count_hint(job.entry))
     summaries, failed = _run_jobs(jobs, config.workers, progress)
     if failed:
         raise EndoError(format_problems(session.path, failed, what="build of session"))
@@ -555,15 +568,51 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                                          int(len(window_starts(valid, config.horizon)))))
         if progress:
             progress(entry.id, len(valid), len(valid))
-    order = {e.id: i for i, e in enumerate(good)}
-    summaries.sort(key=lambda s: order[s.sequence])
-    manifest = write_manifest(out_dir, usable, camera_path, handeye_path, camera, handeye, config, session_path)
-    return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start)
+    summaries.sort(key=lambda s: [e.id for e in good].index(s.sequence))
+    warnings = _check_clocks(summaries, {e.id: e for e in good}, checked, out_dir, maps.K_out, handeye, config)
+    manifest = write_manifest(out_dir, usable, camera_path, handeye_path, camera, handeye, config, session_path,
+                              summaries)
+    return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings)
+
+
+def _clock_disagrees(clock: ClockEstimate, offset_s: float) -> bool:
+    """Whether a sequence's own offset is more than ``CLOCK_WARN_S`` from ``offset_s`` and further than twice its
+    uncertainty (a short or slow sequence's estimate scatters by more than 5 ms: that is no clock change)."""
+    difference = abs(clock.offset_s - offset_s)
+    return difference > CLOCK_WARN_S and not difference <= 2.0 * clock.std_s
+
+
+def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
+                  checked: dict[str, tuple[PoseStream, Any]], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
+                  config: BuildConfig) -> list[str]:
+    """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
+    (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset disagrees with the
+    one it was built with (``_clock_disagrees``)."""
+    from endocal.clock import check_sequence_clock
+
+    warnings = []
+    for summary in summaries:
+        entry = entries[summary.sequence]
+        summary.time_offset_s = time_offset_of(entry, handeye)
+        if not config.clock_check:
+            continue
+        summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id][0],
+                                             handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
+        if summary.clock is not None and _clock_disagrees(summary.clock, summary.time_offset_s):
+            source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
+            warnings.append(
+                f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} +- "
+                f"{1e3 * summary.clock.std_s:.1f} ms, {1e3 * (summary.clock.offset_s - summary.time_offset_s):+.1f} "
+                f"ms from {source} {1e3 * summary.time_offset_s:.1f} ms; if its clocks changed (capture restarted), "
+                f"set time_offset = {summary.clock.offset_s:.4f} for it in session.toml")
+    return warnings
 
 
 def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_path: Path, camera: CameraModel,
-                   handeye: HandEyeResult, config: BuildConfig, session_path: str | os.PathLike) -> Path:
-    """Write manifest.json (atomically, last): header, splits, horizon, train-only stats, shards, camera, hand-eye.
+                   handeye: HandEyeResult, config: BuildConfig, session_path: str | os.PathLike,
+                   summaries: list[SequenceSummary] | None = None) -> Path:
+    """Write manifest.json (atomically, last): header, splits, horizon, train-only stats, shards (with each one's
+    clock offset and clock check from ``summaries``), camera, hand-eye.
 
     Stats are computed from the shards as written (read back), exactly as ``validate_dataset`` recomputes them.
     """
@@ -579,6 +628,11 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
                        "specimen": entry.specimen, "split": split, "side": entry.side, "phase": entry.phase,
                        "frames": len(valid), "valid_frames": int(valid.sum()),
                        "windows": int(len(window_starts(valid, config.horizon))), "sha256": sha256_file(path)})
+        summary = next((s for s in summaries or [] if s.sequence == entry.id), None)
+        if summary is not None:
+            shards[-1]["time_offset_s"] = summary.time_offset_s
+            shards[-1]["clock_check"] = None if summary.clock is None else {
+                k: (v if np.isfinite(v) else None) for k, v in asdict(summary.clock).items()}
     stats = dataset_stats(train, config.horizon)
     if stats["state"]["count"] == 0:
         raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "

@@ -147,9 +147,9 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
     }
 
 
-def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int = 0, noise: bool = True,
+def simulate_session(out_dir: str | os.PathLike, preset: str | Preset = "demo", seed: int = 0, noise: bool = True,
                      force: bool = False, progress: ProgressFn | None = None, preview: bool = False,
-                     workers: int | None = None) -> Path:
+                     workers: int | None = None, clock_shifts: dict[str, float] | None = None) -> Path:
     """Write a complete synthetic session into ``out_dir`` and return the path of its ``session.toml``.
 
     ``preset`` is ``tiny`` (tests: seconds), ``demo`` (the README's demo: 16 specimens x 2 sequences, < 3 min on two
@@ -157,8 +157,17 @@ def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int
     they are part of the truth). ``progress(stage, done, total)`` is called as frames are rendered. Refuses a
     non-empty ``out_dir`` unless ``force``. ``workers`` processes render specimens in parallel (default: the
     preset's, capped by the CPU count); the result does not depend on it. Deterministic per machine for a seed.
+    ``preset`` may also be a ``Preset`` itself (e.g. ``dataclasses.replace`` of one with longer sequences).
+    ``clock_shifts`` maps sequence ids (``S02_L_pre``) to a change of that sequence's clock offset (s), as a
+    restarted capture card makes: its tracker log is written with ``time_offset_s + shift`` (truth.json keeps each
+    sequence's ``time_offset_s``).
     """
-    config = get_preset(preset)
+    config = preset if isinstance(preset, Preset) else get_preset(preset)
+    ids = [_sequence_id(f"S{k + 1:02d}", side, phase) for k in range(config.specimens) for side, phase in
+           config.sequences]
+    unknown = sorted(set(clock_shifts or {}) - set(ids))
+    if unknown:
+        raise EndoError(f"clock_shifts names unknown sequences {', '.join(unknown)}; this preset has {', '.join(ids)}")
     if not isinstance(seed, int | np.integer) or seed < 0:
         raise EndoError(f"seed must be a non-negative integer, got {seed!r}")
     out_dir = Path(out_dir)
@@ -167,7 +176,7 @@ def simulate_session(out_dir: str | os.PathLike, preset: str = "demo", seed: int
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
     try:
         n_workers = workers if workers is not None else min(config.workers, os.cpu_count() or 1)
-        _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)))
+        _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)), clock_shifts or {})
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
             os.replace(out_dir, old)
@@ -200,9 +209,15 @@ class _SpecimenJob:
     capture_starts_s: tuple[float, ...]
     frame_counts: tuple[int, ...]
     noise: bool
+    clock_shifts_s: tuple[float, ...]  # per sequence, added to time_offset_s
 
 
 _TEXTURES: dict[tuple, Any] = {}
+
+
+def _sequence_id(specimen: str, side: str, phase: str) -> str:
+    """A simulated sequence's id: specimen, side initial, phase (``S01_L_pre``)."""
+    return f"{specimen}_{side[0].upper()}_{phase}"
 
 
 def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] | None = None) -> list[tuple]:
@@ -221,18 +236,20 @@ def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] |
     renderer = EndoscopeRenderer(job.camera)
     scenes: dict[str, Any] = {}
     results = []
-    for (side, phase), start, n_frames in zip(config.sequences, job.capture_starts_s, job.frame_counts, strict=True):
+    for (side, phase), start, n_frames, shift in zip(config.sequences, job.capture_starts_s, job.frame_counts,
+                                                     job.clock_shifts_s, strict=True):
         if side not in scenes:
             scenes[side] = build_scene(spec_rng, length_mm=config.scene_length_mm * spec_rng.uniform(0.85, 1.15),
                                        base_radius_mm=spec_rng.uniform(3.2, 4.6),
                                        branches=int(spec_rng.integers(1, 3)), chambers=int(spec_rng.integers(1, 3)),
                                        textures=_TEXTURES[key])
-        seq_id = f"{job.specimen}_{side[0].upper()}_{phase}"
+        seq_id = _sequence_id(job.specimen, side, phase)
         folder = job.root / "sequences" / job.specimen
         folder.mkdir(parents=True, exist_ok=True)
         renderer.exposure = 1.0
         truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng, scenes[side],
-                                  job.camera, renderer, T_tracker_world, job.T_marker_camera, job.time_offset_s, start,
+                                  job.camera, renderer, T_tracker_world, job.T_marker_camera, job.time_offset_s + shift,
+                                  start,
                                   n_frames, config.fps, job.noise, config.dropout_interval_s,
                                   progress=None if progress is None else (lambda k, s=seq_id: progress(s, k)))
         thumbs = truth.pop("thumbnails")
@@ -243,7 +260,8 @@ def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] |
             "tracker": f"sequences/{job.specimen}/{seq_id}_tracker.csv",
             "tool": TOOL_NAME, "reference_tool": "", "side": side, "phase": phase,
         }
-        results.append((entry, dict(truth, specimen=job.specimen, side=side, phase=phase), thumbs))
+        results.append((entry, dict(truth, specimen=job.specimen, side=side, phase=phase,
+                                    time_offset_s=job.time_offset_s + shift), thumbs))
     return results
 
 
@@ -260,9 +278,10 @@ class _SessionPlan:
     specimens: list[str]
     jobs: list[_SpecimenJob]
     total_frames: int
+    clock_shifts: dict[str, float]  # sequence id -> change of its clock offset (s)
 
 
-def _plan_session(root: Path, config: Preset, seed: int, noise: bool) -> _SessionPlan:
+def _plan_session(root: Path, config: Preset, seed: int, noise: bool, clock_shifts: dict[str, float]) -> _SessionPlan:
     """Draw the camera, hand-eye, clock offset, board placement and every recording's start and length."""
     seeds = np.random.SeedSequence(seed)
     session_seed, calib_seed, texture_seed, *specimen_seeds = seeds.spawn(3 + config.specimens)
@@ -282,11 +301,12 @@ def _plan_session(root: Path, config: Preset, seed: int, noise: bool) -> _Sessio
             clock += frame_counts[k, j] / config.fps + float(rng.uniform(20, 120))
     specimens = [f"S{k + 1:02d}" for k in range(config.specimens)]
     jobs = [_SpecimenJob(root, config, specimen, spec_seed, texture_seed, camera, T_marker_camera, time_offset_s,
-                         tuple(starts[k].tolist()), tuple(int(n) for n in frame_counts[k]), noise)
+                         tuple(starts[k].tolist()), tuple(int(n) for n in frame_counts[k]), noise,
+                         tuple(clock_shifts.get(_sequence_id(specimen, *seq), 0.0) for seq in config.sequences))
             for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True))]
     n_calib = int(round(config.calib_duration_s * config.fps)) + 1
     return _SessionPlan(camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start, calib_seed, specimens,
-                        jobs, n_calib + int(frame_counts.sum()))
+                        jobs, n_calib + int(frame_counts.sum()), clock_shifts)
 
 
 def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progress: ProgressFn | None,
@@ -344,7 +364,8 @@ def _write_manifests(root: Path, config: Preset, seed: int, noise: bool, plan: _
     split = {"train": specimens[:n_train], "val": specimens[n_train:n_train + n_val],
              "test": specimens[n_train + n_val:]}
     (root / "session.toml").write_text(session_toml(f"sim-{config.name}-{seed}", config, split, entries))
-    doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "seed": seed, "noise": noise})
+    doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "seed": seed, "noise": noise,
+                                                      "clock_shifts": plan.clock_shifts})
     doc.update({
         "camera": plan.camera.to_dict(),
         "T_marker_camera": plan.T_marker_camera,
@@ -375,8 +396,8 @@ def _write_preview(root: Path, thumbs: list[tuple[str, np.ndarray]]) -> None:
 
 
 def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress: ProgressFn | None,
-                   preview: bool, workers: int) -> None:
-    plan = _plan_session(root, config, seed, noise)
+                   preview: bool, workers: int, clock_shifts: dict[str, float]) -> None:
+    plan = _plan_session(root, config, seed, noise, clock_shifts)
     calib, per_specimen = _render(root, config, plan, noise, progress, workers)
     thumbs = _write_manifests(root, config, seed, noise, plan, calib, per_specimen)
     if preview:
