@@ -60,7 +60,7 @@ def pair_indices(n_frames: int, pair_step: int, max_pairs: int) -> np.ndarray:
 
 
 def apparent_rotation(grey_a: np.ndarray, grey_b: np.ndarray, K: np.ndarray, mask: np.ndarray,
-                      max_corners: int = 200) -> np.ndarray:
+                      max_corners: int = 120) -> np.ndarray:
     """Rotation vector (3,) of the camera frame of ``grey_b`` relative to ``grey_a``'s (``R_b_a``: rays of a to
     rays of b) from tracked features (module docstring, steps 1-2); NaN with fewer than 8 good tracks."""
     import cv2
@@ -69,7 +69,7 @@ def apparent_rotation(grey_a: np.ndarray, grey_b: np.ndarray, K: np.ndarray, mas
     p0 = cv2.goodFeaturesToTrack(grey_a, max_corners, 0.01, 4, mask=mask.astype(np.uint8))
     if p0 is None or len(p0) < 8:
         return nothing
-    lk = {"winSize": (15, 15), "maxLevel": 2}
+    lk = {"winSize": (11, 11), "maxLevel": 2}
     p1, ok1, _ = cv2.calcOpticalFlowPyrLK(grey_a, grey_b, p0, None, **lk)
     back, ok2, _ = cv2.calcOpticalFlowPyrLK(grey_b, grey_a, p1, None, **lk)
     good = (ok1.ravel() == 1) & (ok2.ravel() == 1) & (np.linalg.norm(back - p0, axis=2).ravel() < 0.5)
@@ -107,18 +107,23 @@ def _tracker_motion(stream: PoseStream, T_marker_camera: np.ndarray, grid: np.nd
 
 def _explained(t_pairs: np.ndarray, rotvec: np.ndarray, grid: np.ndarray, motion: np.ndarray,
                lags: np.ndarray) -> np.ndarray:
-    """R^2 of the apparent rotations regressed on the tracker's motion at each lag (NaN: too little overlap)."""
-    r2 = np.full(lags.size, np.nan)
-    for i, lag in enumerate(lags):
-        X = np.stack([np.interp(t_pairs + lag, grid, motion[:, k], left=np.nan, right=np.nan) for k in range(6)], 1)
-        ok = np.isfinite(X).all(axis=1)
-        if np.count_nonzero(ok) < max(20, t_pairs.size // 3):
-            continue
-        design = np.concatenate([X[ok], np.ones((np.count_nonzero(ok), 1))], 1)
-        y = rotvec[ok]
-        beta, *_ = np.linalg.lstsq(design, y, rcond=None)
-        total = float(np.sum((y - y.mean(axis=0)) ** 2))
-        r2[i] = 1.0 - float(np.sum((y - design @ beta) ** 2)) / total if total > 0 else np.nan
+    """R^2 of the apparent rotations regressed on the tracker's motion at each lag (NaN: too little overlap).
+
+    All lags at once: per lag, the normal equations of the pairs whose tracker motion is known (weights 0/1).
+    """
+    times = t_pairs[None, :] + lags[:, None]
+    X = np.stack([np.interp(times, grid, motion[:, k], left=np.nan, right=np.nan) for k in range(6)], -1)
+    w = np.isfinite(X).all(axis=-1).astype(np.float64)  # (L, P)
+    design = np.concatenate([np.nan_to_num(X), np.ones(X.shape[:-1] + (1,))], -1) * w[..., None]
+    count = w.sum(axis=1)
+    normal = np.einsum("lpi,lpj->lij", design, design) + 1e-12 * np.eye(7)
+    beta = np.linalg.solve(normal, np.einsum("lpi,pj->lij", design, rotvec))
+    residual = (rotvec[None] - np.einsum("lpi,lij->lpj", design, beta)) * w[..., None]
+    mean = np.einsum("lp,pj->lj", w, rotvec) / np.maximum(count, 1)[:, None]
+    total = np.einsum("lp,lpj->l", w, (rotvec[None] - mean[:, None]) ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r2 = 1.0 - np.sum(residual**2, axis=(1, 2)) / total
+    r2[(count < max(20, t_pairs.size // 3)) | ~(total > 0)] = np.nan
     return r2
 
 
@@ -201,7 +206,14 @@ def shard_rotations(shard_path: str | os.PathLike, K: np.ndarray, pair_s: float 
             grey.update({start + k: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for k, im in enumerate(block)
                          if start + k in needed})
     inner = cv2.erode(mask.astype(np.uint8), np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8)) > 0
-    rotvec = np.array([apparent_rotation(grey[i], grey[i + step], K, inner) for i in first.tolist()]).reshape(-1, 3)
+    # Small images: OpenCV's thread pool costs more than it saves, and on a loaded machine much more.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        rotvec = np.array([apparent_rotation(grey[i], grey[i + step], K, inner) for i in first.tolist()])
+    finally:
+        cv2.setNumThreads(threads)
+    rotvec = rotvec.reshape(-1, 3)
     return times[first], times[first + step], rotvec
 
 

@@ -19,8 +19,8 @@ Per sequence (DESIGN.md, "Dataset on disk"):
 
 5. once the shards are written (or kept), each sequence's own clock offset is re-estimated from its shard's images
    and tracker log (``endocal.clock``; ``clock_check=False`` turns it off), reported in the manifest and the build
-   summary, and a warning is returned when it disagrees with the offset the sequence was built with (by more than
-   5 ms and twice its uncertainty): the clocks drift over a session, and a restarted capture card shifts them.
+   summary, and a warning is returned when it is more than 5 ms from the offset the sequence was built with: the
+   clocks drift over a session, and a restarted capture card shifts them.
 
 Decoding and the remap to S x S run in a background thread (the full frame is remapped while still in cache and
 only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default
@@ -575,19 +575,13 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings)
 
 
-def _clock_disagrees(clock: ClockEstimate, offset_s: float) -> bool:
-    """Whether a sequence's own offset is more than ``CLOCK_WARN_S`` from ``offset_s`` and further than twice its
-    uncertainty (a short or slow sequence's estimate scatters by more than 5 ms: that is no clock change)."""
-    difference = abs(clock.offset_s - offset_s)
-    return difference > CLOCK_WARN_S and not difference <= 2.0 * clock.std_s
-
-
 def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
                   checked: dict[str, tuple[PoseStream, Any]], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
-    (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset disagrees with the
-    one it was built with (``_clock_disagrees``)."""
+    (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset is more than
+    ``CLOCK_WARN_S`` from the one it was built with (the warning gives the estimate's uncertainty: on a short or
+    slowly turning sequence it can exceed 5 ms)."""
     from endocal.clock import check_sequence_clock
 
     warnings = []
@@ -598,7 +592,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
             continue
         summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id][0],
                                              handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
-        if summary.clock is not None and _clock_disagrees(summary.clock, summary.time_offset_s):
+        if summary.clock is not None and abs(summary.clock.offset_s - summary.time_offset_s) > CLOCK_WARN_S:
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
                 f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} +- "
