@@ -73,7 +73,7 @@ def _print_summary(result: BuildResult, out: Path) -> None:
 
 def _clock_cell(clock: ClockEstimate | None) -> str:
     """A sequence's own clock offset (ms) with its uncertainty, or why there is none."""
-    return "-" if clock is None else f"{1e3 * clock.offset_s:.1f} +- {1e3 * clock.std_s:.1f}"
+    return "-" if clock is None else f"{1e3 * clock.offset_s:.1f}±{1e3 * clock.std_s:.1f}"
 
 
 @handle_errors

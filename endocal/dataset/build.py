@@ -595,7 +595,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
         if summary.clock is not None and abs(summary.clock.offset_s - summary.time_offset_s) > CLOCK_WARN_S:
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
-                f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} +- "
+                f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} ± "
                 f"{1e3 * summary.clock.std_s:.1f} ms, {1e3 * (summary.clock.offset_s - summary.time_offset_s):+.1f} "
                 f"ms from {source} {1e3 * summary.time_offset_s:.1f} ms; if its clocks changed (capture restarted), "
                 f"set time_offset = {summary.clock.offset_s:.4f} for it in session.toml")
