@@ -15,8 +15,7 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    ``valid=False`` and a NaN pose;
 4. each frame is undistorted straight to the S x S output with maps computed once per camera
    (``endocal.camera.undistort_maps``), masked to the field of view and stored RGB; texture and brightness
-   (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame).
-
+   (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame);
 5. once the shards are written (or kept), each sequence's own clock offset is re-estimated from its shard's images
    and tracker log (``endocal.clock``; ``clock_check=False`` turns it off), reported in the manifest and the build
    summary, and a warning is returned when it is more than 5 ms from the offset the sequence was built with: the
