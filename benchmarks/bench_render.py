@@ -1,7 +1,7 @@
 """Frames per second of the simulator's pure-NumPy renderers (endoscope scene and checkerboard).
 
 Run: ``python benchmarks/bench_render.py [--frames 20]``. Prints one row per renderer and image size; the
-endoscope renderer is timed along a real passage motion (sphere tracing, shading, noise), the checkerboard
+endoscope renderer is timed along a sinus-endoscopy motion in a nasal cavity (sphere tracing, shading, noise), the checkerboard
 renderer with 2x2 supersampling as the calibration video uses it. Scene voxelisation is timed once.
 """
 
@@ -17,10 +17,11 @@ from endocal.camera import CameraModel, FovCircle
 from endocal.checkerboard import BoardSpec
 from endocal.sim.board_render import BoardRenderer
 from endocal.sim.calibration import board_distance_range
-from endocal.sim.motion import board_motion, passage_motion
+from endocal.sim.motion import board_motion, sinus_motion
+from endocal.sim.nasal import build_nasal_scene
 from endocal.sim.presets import make_camera
 from endocal.sim.render import EndoscopeRenderer
-from endocal.sim.scene import build_scene, make_textures
+from endocal.sim.scene import make_textures
 
 
 def _camera(width: int, height: int) -> CameraModel:
@@ -39,10 +40,10 @@ def main() -> None:
     textures = make_textures(rng)
     t_textures = time.perf_counter() - start
     start = time.perf_counter()
-    scene = build_scene(rng, textures=textures)
+    scene = build_nasal_scene(rng, textures=textures)
     t_scene = time.perf_counter() - start
     print(f"texture bank {t_textures:.2f} s, scene voxelisation {t_scene:.2f} s {scene.field.shape}")
-    motion = passage_motion(rng, scene, 4.0)
+    motion = sinus_motion(rng, scene, 4.0)
     board = BoardSpec(9, 6, 2.5)
     print(f"{'renderer':<12} {'size':>9} {'ms/frame':>9} {'frames/s':>9}")
     for width, height in ((160, 160), (256, 256), (320, 320), (640, 480)):

@@ -94,8 +94,10 @@ def validate_cmd(dataset: Path = typer.Argument(..., help="dataset folder with m
 def info_cmd(
     dataset: Path = typer.Argument(..., help="dataset folder with manifest.json"),
     contact_sheet: Path | None = typer.Option(None, "--contact-sheet", help="also write a PNG grid of frames"),
+    realism: bool = typer.Option(True, "--realism/--no-realism", help="also print the realism table (SIFT on "
+                                 "every frame: about 5 ms a frame)"),
 ) -> None:
-    """Per-split table: sequences, frames, valid %, windows, texture and brightness ranges."""
+    """Per-split table (sequences, frames, valid %, windows, texture and brightness ranges) and the realism table."""
     from endocal.dataset.info import contact_sheet as write_sheet
     from endocal.dataset.info import dataset_info
 
@@ -104,5 +106,12 @@ def info_cmd(
              f"{i.brightness_range[0]:.1f}-{i.brightness_range[1]:.1f}") for i in dataset_info(dataset)]
     console.print(table(f"dataset {dataset}", ["split", "sequences", "frames", "valid %", "windows", "texture",
                                                "brightness"], rows))
+    if realism:
+        from endocal.dataset.info import dataset_realism
+        from endocal.realism import realism_rows
+
+        figures = dataset_realism(dataset)
+        console.print(table("realism (issue 12 definitions) against real sinus endoscopy",
+                            ["figure", *figures, "real"], realism_rows(list(figures.values()))))
     if contact_sheet is not None:
         console.print(f"contact sheet: {write_sheet(dataset, contact_sheet)}")

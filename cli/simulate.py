@@ -44,12 +44,14 @@ def _print_truth(truth: dict[str, Any], preset: str, seed: int) -> None:
     import numpy as np
 
     rows = [(sid, s["specimen"], s["side"], s["phase"], len(s["frame_times_s"]), f"{100 * s['tracked'].mean():.0f}%",
-             f"{100 * s['rich_fraction'].mean():.0f}%") for sid, s in truth["sequences"].items()]
+             f"{100 * s['rich_fraction'].mean():.0f}%", "yes" if s.get("challenge") else "")
+            for sid, s in truth["sequences"].items()]
     calib = truth["calibration"]
     rows.insert(0, ("calibration", "-", "-", "-", len(calib["frame_times_s"]), f"{100 * calib['tracked'].mean():.0f}%",
-                    "-"))
+                    "-", ""))
     console.print(table(f"endo simulate --preset {preset} --seed {seed}",
-                        ["recording", "specimen", "side", "phase", "frames", "tracked", "rich texture"], rows))
+                        ["recording", "specimen", "side", "phase", "frames", "tracked", "rich texture",
+                         "challenge"], rows))
     camera = truth["camera"]
     console.print(f"camera {camera.model} {camera.width}x{camera.height}, f = {camera.fx:.2f} px; "
                   f"clock offset {1000 * truth['time_offset_s']:+.1f} ms; "

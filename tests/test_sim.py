@@ -10,26 +10,27 @@ from endocal import geometry
 from endocal.checkerboard import BoardSpec, detect_corners
 from endocal.errors import EndoError
 from endocal.sim.calibration import random_hand_eye, simulate_calibration
-from endocal.sim.motion import passage_motion
+from endocal.sim.motion import sinus_motion
+from endocal.sim.nasal import build_nasal_scene
 from endocal.sim.presets import PRESETS, get_preset, make_camera
 from endocal.sim.render import EndoscopeRenderer
-from endocal.sim.scene import build_scene, make_textures
+from endocal.sim.scene import make_textures
 from endocal.sim.tracker import POSITION_NOISE_MM, ROTATION_NOISE_DEG, simulate_tracker, tracked_at
 
 
 @pytest.fixture(scope="module")
 def scene():
     rng = np.random.default_rng(11)
-    return build_scene(rng, length_mm=45.0, textures=make_textures(rng, atlas_px=256))
+    return build_nasal_scene(rng, "left", "pre", length_mm=60.0, textures=make_textures(rng, atlas_px=256))
 
 
 def test_motion_is_smooth_and_stays_inside_the_passage(scene):
-    motion = passage_motion(np.random.default_rng(1), scene, 6.0)
+    motion = sinus_motion(np.random.default_rng(1), scene, 6.0)
     dt = 1e-3
     t = np.arange(0.0, 6.0, dt)
     T = motion.pose(t)
     p = T[:, :3, 3]
-    assert np.min(scene.sample_field(p)) > 1.0  # the lens keeps > 1 mm from the wall
+    assert np.min(scene.sample_field(p)) > 0.8  # the lens keeps > 0.8 mm from the mucosa
     acc = np.diff(p, 2, axis=0) / dt**2
     # C2: acceleration is continuous, so it changes little between neighbouring millisecond samples.
     assert np.max(np.linalg.norm(np.diff(acc, axis=0), axis=1)) < 5.0
@@ -79,7 +80,7 @@ def test_tracker_noise_dropouts_and_clock():
 def test_renderer_frame_truth(scene):
     camera = make_camera("fisheye", 128)
     renderer = EndoscopeRenderer(camera)
-    motion = passage_motion(np.random.default_rng(4), scene, 2.0)
+    motion = sinus_motion(np.random.default_rng(4), scene, 2.0)
     frame = renderer.render(scene, motion.pose(1.0)[0], np.random.default_rng(0))
     outside = ~renderer.in_fov
     assert frame.image.shape == (128, 128, 3) and frame.image.dtype == np.uint8
@@ -97,7 +98,7 @@ def test_renderer_frame_truth(scene):
 
 def test_render_is_deterministic_per_seed(scene):
     camera = make_camera("pinhole", 96)
-    T = passage_motion(np.random.default_rng(5), scene, 1.0).pose(0.5)[0]
+    T = sinus_motion(np.random.default_rng(5), scene, 1.0).pose(0.5)[0]
     a = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(9)).image.astype(int)
     b = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(9)).image.astype(int)
     c = EndoscopeRenderer(camera).render(scene, T, np.random.default_rng(10)).image.astype(int)
@@ -110,7 +111,8 @@ def test_camera_presets():
         camera = make_camera(lens, 200, np.random.default_rng(0))
         edge = camera.unproject(np.array([[camera.fov.cx + camera.fov.radius, camera.fov.cy]]))[0]
         half_angle = np.rad2deg(np.arctan2(np.hypot(edge[0], edge[1]), edge[2]))
-        assert (50 < half_angle < 62) if lens == "pinhole" else (60 < half_angle < 70)
+        # Sinus endoscopes see 70-90 deg across the field of view.
+        assert 35 < half_angle < 45
     with pytest.raises(EndoError, match="unknown lens"):
         make_camera("orthographic", 100)
     with pytest.raises(EndoError, match=f"unknown preset 'huge'; choose one of {', '.join(PRESETS)}$"):

@@ -1,5 +1,5 @@
-"""Realism checks of the simulated endoscopy video: feature-based motion estimation works on rich texture and
-fails on smooth mucosa, and the robustness scores spread over a wide range."""
+"""Realism of the simulated sinus endoscopy video against the real figures (endocal.realism.REAL): colour, shadow,
+glints, feature matching that mostly fails as on real frames, and texture that follows the vessel-richness truth."""
 
 from __future__ import annotations
 
@@ -8,117 +8,68 @@ import dataclasses
 import numpy as np
 import pytest
 
-from endocal import geometry
 from endocal.camera import FovCircle, undistort_maps
-from endocal.scores import brightness_score, texture_score
-from endocal.sim.motion import passage_motion
+from endocal.realism import realism_figures
+from endocal.scores import texture_score
+from endocal.sim.motion import image_motion_px, sinus_motion
+from endocal.sim.nasal import build_nasal_scene
 from endocal.sim.presets import make_camera
 from endocal.sim.render import EndoscopeRenderer
-from endocal.sim.scene import build_scene, make_textures
-
-GAP = 4  # frames between the two images of a pair (0.13 s at 30 fps)
-
-
-def _relative_rotation_errors(camera, frames, T_world_camera) -> tuple[list[float], int]:
-    """SIFT + ratio test + essential matrix (RANSAC) + recoverPose on undistorted frame pairs GAP apart: rotation
-    errors (deg) of the successful pairs and the number of failures (too few matches/inliers or error > 5 deg)."""
-    import cv2
-
-    maps = undistort_maps(camera, 256)
-    mask = maps.mask.astype(np.uint8)
-    sift = cv2.SIFT_create()
-    feats = [sift.detectAndCompute(cv2.cvtColor(maps.apply(f), cv2.COLOR_BGR2GRAY), mask) for f in frames]
-    errors, failures = [], 0
-    for a in range(len(frames) - 1):
-        (kp1, d1), (kp2, d2) = feats[a], feats[a + 1]
-        if d1 is None or d2 is None or len(kp1) < 8 or len(kp2) < 8:
-            failures += 1
-            continue
-        pairs = [m for m in cv2.BFMatcher().knnMatch(d1, d2, k=2) if len(m) == 2]
-        good = [m for m, n in pairs if m.distance < 0.75 * n.distance]
-        if len(good) < 15:
-            failures += 1
-            continue
-        p1 = np.float32([kp1[m.queryIdx].pt for m in good])
-        p2 = np.float32([kp2[m.trainIdx].pt for m in good])
-        try:
-            E, inliers = cv2.findEssentialMat(p1, p2, maps.K_out, cv2.RANSAC, 0.999, 1.0)
-        except cv2.error:
-            failures += 1
-            continue
-        if E is None or E.shape != (3, 3):
-            failures += 1
-            continue
-        n_in, R_b_a, _, _ = cv2.recoverPose(E, p1, p2, maps.K_out, mask=inliers)
-        R_a_b = geometry.relative(T_world_camera[a], T_world_camera[a + 1])[:3, :3]
-        error = float(np.rad2deg(geometry.geodesic_angle(R_b_a.T, R_a_b)))
-        if n_in < 15 or error > 5.0:
-            failures += 1
-        else:
-            errors.append(error)
-    return errors, failures
+from endocal.sim.scene import make_textures
 
 
 @pytest.fixture(scope="module")
-def controlled():
-    """One scene and one motion, rendered twice: all walls rich, then all walls smooth (same geometry)."""
+def rendered():
+    """Two short sequences (left pre-op, right post-op) of 20 consecutive frames at 30 fps, 192 px."""
     rng = np.random.default_rng(3)
-    camera = make_camera("pinhole", 256, rng)
-    scene = build_scene(rng, length_mm=60.0, textures=make_textures(rng))
-    motion = passage_motion(rng, scene, 3.0)
-    T = motion.pose(np.arange(0, 18 * GAP, GAP) / 30.0)
-    out = {}
-    for name, level in (("rich", 1.0), ("smooth", 0.0)):
+    camera = make_camera("pinhole", 192, rng)
+    textures = make_textures(rng, atlas_px=384)
+    sequences, scenes = [], []
+    for side, phase in (("left", "pre"), ("right", "post")):
+        scene = build_nasal_scene(rng, side, phase, textures=textures)
+        motion = sinus_motion(rng, scene, 3.0)
+        renderer = EndoscopeRenderer(camera)
+        frames = []
+        for t in 0.5 + np.arange(20) / 30.0:
+            before, after = motion.pose(np.array([t - 0.01, t + 0.01]))
+            frames.append(renderer.render(scene, motion.pose(t)[0], rng,
+                                          blur_px=image_motion_px(camera.K, before, after, 10.0)))
+        sequences.append(frames)
+        scenes.append((scene, motion))
+    return camera, sequences, scenes
+
+
+def test_frames_look_like_real_sinus_endoscopy(rendered):
+    camera, sequences, _ = rendered
+    maps = undistort_maps(camera, 160)
+    fig = realism_figures([np.stack([maps.apply(f.image) for f in frames]) for frames in sequences], maps.mask,
+                          rgb=False)
+    assert 1.4 < fig.red_green < 1.85  # salmon-red mucosa (real: 1.6)
+    assert 0.02 < fig.dark_share < 0.35  # shadowed crevices (real: 12.5 %)
+    assert fig.glint_frames > 0.2  # glints or saturated near tissue in many frames (real: 72 %)
+    assert fig.pairs_below_15 > 0.6  # SIFT mostly fails on consecutive pairs (real: 97 %)
+    assert 15 < fig.texture_p50 < 40 and fig.keypoints_p50 < 40  # real: 30.6 and 14
+
+
+def test_field_of_view_and_lumen(rendered):
+    camera, sequences, _ = rendered
+    edge = camera.unproject(np.array([[camera.fov.cx + camera.fov.radius, camera.fov.cy]]))[0]
+    assert 70 < 2 * np.rad2deg(np.arctan2(np.hypot(edge[0], edge[1]), edge[2])) < 90
+    # Close, oblique views: the wall straight ahead is within 25 mm in most frames (no lumen down the axis).
+    c = (camera.height // 2, camera.width // 2)
+    ahead = [f.depth[c[0] - 5:c[0] + 5, c[1] - 5:c[1] + 5].mean() for frames in sequences for f in frames]
+    assert np.mean(np.asarray(ahead) < 25.0) > 0.6
+
+
+def test_texture_follows_the_vessel_richness(rendered):
+    camera, _, scenes = rendered
+    scene, motion = scenes[0]
+    fov = camera.fov
+    mask = FovCircle(fov.cx, fov.cy, fov.radius - 3).mask(camera.width, camera.height)
+    scores = {}
+    for name, level in (("rich", 1.0), ("poor", 0.0)):
         variant = dataclasses.replace(scene, richness=np.full_like(scene.richness, level))
         renderer = EndoscopeRenderer(camera)
-        out[name] = [renderer.render(variant, T_i, np.random.default_rng(i)).image for i, T_i in enumerate(T)]
-    return camera, T, out
-
-
-def test_feature_motion_works_on_rich_and_fails_on_smooth_texture(controlled):
-    camera, T, frames = controlled
-    rich_errors, rich_failures = _relative_rotation_errors(camera, frames["rich"], T)
-    smooth_errors, smooth_failures = _relative_rotation_errors(camera, frames["smooth"], T)
-    pairs = len(T) - 1
-    assert rich_failures <= 0.25 * pairs
-    assert 0.05 < np.median(rich_errors) < 1.5
-    assert smooth_failures > 0.5 * pairs
-
-
-def test_texture_score_separates_rich_from_smooth(controlled):
-    camera, _, frames = controlled
-    fov = camera.fov
-    mask = FovCircle(fov.cx, fov.cy, fov.radius - 3).mask(camera.width, camera.height)
-    rich = np.mean([texture_score(f, mask) for f in frames["rich"]])
-    smooth = np.mean([texture_score(f, mask) for f in frames["smooth"]])
-    assert rich > 2.0 * smooth
-
-
-def test_scores_spread_across_natural_scenes():
-    """Across frames of several natural scenes the texture score's top-quartile mean is > 1.6x its bottom-quartile
-    mean and brightness's > 1.4x (measured on the demo preset: see docs/artifacts.md, truth.json)."""
-    rng = np.random.default_rng(8)
-    camera = make_camera("pinhole", 160, rng)
-    textures = make_textures(rng)
-    fov = camera.fov
-    mask = FovCircle(fov.cx, fov.cy, fov.radius - 3).mask(camera.width, camera.height)
-    texture, brightness, rich = [], [], []
-    for _ in range(3):
-        scene = build_scene(rng, length_mm=55.0, textures=textures)
-        motion = passage_motion(rng, scene, 8.0)
-        renderer = EndoscopeRenderer(camera)
-        light = np.exp(rng.normal(0, 0.45, 16))
-        for k, t in enumerate(np.linspace(0, 8.0, 16)):
-            frame = renderer.render(scene, motion.pose(t)[0], rng, light=float(light[k]))
-            texture.append(texture_score(frame.image, mask))
-            brightness.append(brightness_score(frame.image, mask))
-            rich.append(frame.rich_label[renderer.in_fov].mean())
-
-    def quartile_ratio(x):
-        x = np.asarray(x)
-        return x[x >= np.percentile(x, 75)].mean() / x[x <= np.percentile(x, 25)].mean()
-
-    assert quartile_ratio(texture) > 1.6
-    assert quartile_ratio(brightness) > 1.4
-    # The per-pixel richness label is what drives the texture score.
-    assert np.corrcoef(texture, rich)[0, 1] > 0.4
+        scores[name] = np.mean([texture_score(renderer.render(variant, T, np.random.default_rng(0), noise=False)
+                                              .image, mask) for T in motion.pose(np.linspace(0.5, 2.5, 6))])
+    assert scores["rich"] > 1.05 * scores["poor"]

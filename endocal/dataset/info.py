@@ -1,4 +1,5 @@
-"""``endo dataset info``: per-split summary of a built dataset, and an optional contact sheet of its frames."""
+"""``endo dataset info``: per-split summary of a built dataset, its realism table (``endocal.realism``), and an
+optional contact sheet of its frames."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.session import SPLITS
 from endocal.dataset.shard import read_shard_arrays
 from endocal.errors import EndoError
+from endocal.realism import RealismFigures
 
 
 @dataclass
@@ -95,3 +97,21 @@ def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_se
         _, data = cv2.imencode(".png", sheet)
         tmp.write_bytes(data.tobytes())
     return png
+
+
+def dataset_realism(dataset_dir: str | os.PathLike) -> dict[str, RealismFigures]:
+    """The realism table (``endocal.realism``) of every split's frames, computed on the shards' images as stored
+    (undistorted, cropped to the FOV, at the dataset's size; the issue's figures are defined at 160 x 160)."""
+    from endocal.realism import realism_figures
+
+    root = Path(dataset_dir)
+    doc = load_manifest(root)
+    by_sequence = {item["sequence"]: item for item in doc["shards"]}
+    out = {}
+    for name in SPLITS:
+        paths = [root / by_sequence[seq]["path"] for seq in doc["splits"].get(name, []) if seq in by_sequence]
+        if not paths:
+            continue
+        masks = [read_shard_arrays(p, ("mask",))["mask"] for p in paths]
+        out[name] = realism_figures((read_shard_arrays(p, ("images",))["images"] for p in paths), masks[0])
+    return out

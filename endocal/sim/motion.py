@@ -100,58 +100,6 @@ class PassageMotion:
         return geometry.from_rt(R, position)
 
 
-def passage_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot_s: float = 0.45,
-                   clearance_mm: float = 1.0) -> PassageMotion:
-    """A random handheld motion along ``scene.main``: mostly advancing/withdrawing, with turns, rolls, pauses and
-    occasional quick moves; the camera centre keeps ``clearance_mm`` from the wall at every instant (checked)."""
-    tube = scene.main
-    centerline = CenterlineSpline.of(tube)
-    n = max(6, int(round(duration_s / knot_s)) + 3)
-    s_lo, s_hi = 4.0, centerline.length_mm - 14.0
-    arc = np.empty(n)
-    arc[0] = rng.uniform(s_lo, s_lo + 0.3 * (s_hi - s_lo))
-    quick = np.zeros(n, bool)
-    direction = 1.0
-    i = 1
-    while i < n:
-        mode = rng.choice(["move", "pause", "quick"], p=[0.72, 0.18, 0.10])
-        if mode == "pause":
-            k = min(n - i, 4)
-            arc[i:i + k] = arc[i - 1]
-            i += k
-            continue
-        if rng.random() < 0.2:
-            direction = -direction
-        speed = rng.uniform(10.0, 22.0) if mode == "quick" else rng.uniform(1.5, 6.0)
-        step = direction * speed * knot_s
-        nxt = arc[i - 1] + step
-        if not s_lo <= nxt <= s_hi:
-            direction = -direction
-            nxt = arc[i - 1] - step
-        arc[i] = np.clip(nxt, s_lo, s_hi)
-        quick[i] = mode == "quick"
-        i += 1
-    s_grid = np.linspace(s_lo, s_hi + 10.0, 400)
-    narrowest = float(np.min(tube.radius_at(s_grid)))
-    # Gaze and roll drift slowly (mean-reverting random walks): a handheld scope turns at roughly 5-20 deg/s,
-    # so a w=8 window at 30 fps rotates a few degrees, with the quick moves well above that.
-    look = np.zeros((n, 2))
-    for j in range(1, n):
-        look[j] = 0.8 * look[j - 1] + rng.normal(0, 0.06, 2)
-    look[quick] += rng.normal(0, 0.15, (int(quick.sum()), 2))
-    look = np.clip(look, -0.45, 0.45)
-    roll = np.cumsum(rng.normal(0, 0.05, n)) + rng.uniform(0, 2 * np.pi)
-    roll[quick] += rng.normal(0, 0.15, int(quick.sum()))
-    for scale in (0.45, 0.3, 0.15, 0.0):
-        lateral = rng.uniform(-1, 1, (n, 2)) * scale * narrowest
-        motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),
-                               bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s)
-        centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
-        if np.min(scene.sample_field(centres)) > clearance_mm:
-            return motion
-    raise EndoError("the simulated passage is too narrow for the camera with this seed; choose another seed")
-
-
 @dataclass(frozen=True)
 class BoardMotion:
     """A calibration wiggle over a checkerboard: ``pose(t) -> T_board_camera``.
@@ -210,3 +158,56 @@ def image_motion_px(camera_K: np.ndarray, T_world_camera_a: np.ndarray, T_world_
         return (0.0, 0.0)
     f = 0.5 * (camera_K[0, 0] + camera_K[1, 1])
     return (float(f * point_b[0] / point_b[2]), float(f * point_b[1] / point_b[2]))
+
+
+def _sinus_arc(rng: np.random.Generator, n: int, knot_s: float, s_lo: float, s_hi: float,
+               bursts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc-length controls of a handheld sinus pass: enter near the nostril, advance (slowly, with pauses and
+    short back-and-forth explorations), then withdraw over the last quarter; ``bursts`` is the chance per knot of a
+    fast move. Returns the controls and the per-knot fast-move flags."""
+    arc = np.empty(n)
+    arc[0] = rng.uniform(s_lo, s_lo + 0.25 * (s_hi - s_lo))
+    fast = np.zeros(n, bool)
+    withdraw_from = int(n * rng.uniform(0.65, 0.85))
+    i = 1
+    while i < n:
+        mode = rng.choice(["move", "pause", "explore"], p=[0.6, 0.2, 0.2])
+        if mode == "pause":
+            k = min(n - i, int(rng.integers(2, 5)))
+            arc[i:i + k] = arc[i - 1]
+            i += k
+            continue
+        direction = -1.0 if i >= withdraw_from else (1.0 if mode == "move" else rng.choice([-1.0, 1.0]))
+        fast[i] = rng.random() < bursts
+        speed = rng.uniform(25.0, 45.0) if fast[i] else rng.uniform(3.0, 10.0)
+        arc[i] = np.clip(arc[i - 1] + direction * speed * knot_s, s_lo, s_hi)
+        i += 1
+    return arc, fast
+
+
+def sinus_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot_s: float = 0.35,
+                 clearance_mm: float = 0.8, bursts: float = 0.05) -> PassageMotion:
+    """A handheld sinus-endoscopy pass along ``scene.main``: enter, advance and explore close to the mucosa with
+    the optic looking obliquely at the walls (30-60 deg off the passage, so the cavity ahead is mostly out of
+    view), pause, withdraw; ``bursts`` is the share of fast moves (challenge sequences raise it). The lens keeps
+    ``clearance_mm`` from the wall at every instant (checked; the lateral offsets shrink until it does)."""
+    centerline = CenterlineSpline.of(scene.main)
+    n = max(6, int(round(duration_s / knot_s)) + 3)
+    arc, fast = _sinus_arc(rng, n, knot_s, 2.0, centerline.length_mm - 8.0, bursts)
+    # Gaze: a slowly drifting oblique direction (elevation toward the turbinates or floor, azimuth toward the
+    # septum or lateral wall); fast moves also swing the gaze.
+    heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0, 0.35, n))
+    tilt = np.clip(rng.uniform(0.55, 1.5) + np.cumsum(rng.normal(0, 0.12, n)), 0.45, 1.7)
+    heading[fast] += rng.normal(0, 0.8, int(fast.sum()))
+    look = np.stack([tilt * np.cos(heading), tilt * np.sin(heading)], 1)
+    roll = np.cumsum(rng.normal(0, 0.08, n)) + rng.uniform(0, 2 * np.pi)
+    roll[fast] += rng.normal(0, 0.3, int(fast.sum()))
+    narrowest = float(np.min(scene.main.radius))
+    for scale in (0.6, 0.4, 0.2, 0.0):
+        lateral = rng.uniform(-1, 1, (n, 2)) * scale * narrowest
+        motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),
+                               bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s)
+        centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
+        if np.min(scene.sample_field(centres)) > clearance_mm:
+            return motion
+    raise EndoError("the simulated nasal cavity is too narrow for the scope with this seed; choose another seed")

@@ -16,13 +16,15 @@ from endocal.checkerboard import BoardSpec
 from endocal.errors import EndoError
 
 LENSES = ("pinhole", "fisheye")
+# Half the field of view across the FOV circle: sinus endoscopes (0 deg, 4 mm) see about 70-90 deg.
+HALF_FOV_DEG = {"pinhole": 39.0, "fisheye": 44.0}
 
 
 def make_camera(lens: str, size: int, rng: np.random.Generator | None = None) -> CameraModel:
     """A square endoscope camera of ``size`` pixels with a circular FOV in a black frame.
 
-    ``pinhole``: radial-tangential (OpenCV ``[k1 k2 p1 p2 k3]``) barrel distortion, about 110 deg across the FOV
-    circle. ``fisheye``: Kannala-Brandt (``cv2.fisheye``) with about 130 deg across the circle. With ``rng`` the
+    ``pinhole``: radial-tangential (OpenCV ``[k1 k2 p1 p2 k3]``) barrel distortion, about 78 deg across the FOV
+    circle. ``fisheye``: Kannala-Brandt (``cv2.fisheye``) with about 88 deg across the circle. With ``rng`` the
     focal length (+-3 %), principal point (+-1.5 % of the size) and distortion (+-10 %) are perturbed, so every
     session needs its own calibration.
     """
@@ -31,10 +33,11 @@ def make_camera(lens: str, size: int, rng: np.random.Generator | None = None) ->
     c = (size - 1) / 2.0
     radius = 0.47 * size
     if lens == "pinhole":
-        f = 0.5 * size / np.tan(np.deg2rad(50.0))
-        dist = np.array([-0.26, 0.075, 0.0008, -0.0006, -0.008])
+        dist = np.array([-0.12, 0.03, 0.0008, -0.0006, -0.004])
+        r2 = np.tan(np.deg2rad(HALF_FOV_DEG["pinhole"])) ** 2
+        f = radius / (np.sqrt(r2) * (1 + r2 * (dist[0] + r2 * (dist[1] + r2 * dist[4]))))
     else:
-        theta_max = np.deg2rad(65.0)
+        theta_max = np.deg2rad(HALF_FOV_DEG["fisheye"])
         dist = np.array([0.03, -0.012, 0.004, -0.0008])
         t2 = theta_max**2
         f = radius / (theta_max * (1 + t2 * (dist[0] + t2 * (dist[1] + t2 * (dist[2] + t2 * dist[3])))))
@@ -52,7 +55,9 @@ def make_camera(lens: str, size: int, rng: np.random.Generator | None = None) ->
 
 @dataclass(frozen=True)
 class Preset:
-    """How big a synthetic session is. ``sequences`` lists (side, phase) recorded per specimen."""
+    """How big a synthetic session is. ``sequences`` lists (side, phase) recorded per specimen; with ``challenge``
+    the first sequence of the last test specimen is a challenge sequence (fluid film on the lens, washout, fast
+    moves: hard for feature matching the way the worst real videos are)."""
 
     name: str
     image_size: int
@@ -67,17 +72,18 @@ class Preset:
     dropout_interval_s: float = 10.0
     workers: int = 2
     board: BoardSpec = BoardSpec(9, 6, 2.5)
+    challenge: bool = False
 
 
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset("tiny", 192, "pinhole", 3, (("left", "pre"),), (60, 60), (1, 1, 1), 6.0, 45.0,
+    "tiny": Preset("tiny", 192, "pinhole", 3, (("left", "pre"),), (60, 60), (1, 1, 1), 6.0, 60.0,
                    dropout_interval_s=6.0, workers=1),
-    "fast": Preset("fast", 192, "pinhole", 14, (("left", "pre"),), (90, 90), (12, 1, 1), 6.0, 45.0,
+    "fast": Preset("fast", 192, "pinhole", 14, (("left", "pre"),), (90, 90), (12, 1, 1), 6.0, 60.0,
                    dropout_interval_s=6.0),
     "demo": Preset("demo", 256, "pinhole", 16, (("left", "pre"), ("right", "post")), (90, 120), (12, 2, 2), 24.0,
-                   65.0),
+                   70.0, challenge=True),
     "bench": Preset("bench", 320, "fisheye", 10, (("left", "pre"), ("right", "pre"), ("left", "post")),
-                    (250, 350), (6, 2, 2), 30.0, 75.0),
+                    (250, 350), (6, 2, 2), 30.0, 72.0, challenge=True),
 }
 
 

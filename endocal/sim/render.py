@@ -18,9 +18,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from endocal.camera import CameraModel
+from endocal.sim.lens import LensState
 from endocal.sim.scene import MIP_FOOTPRINTS_PX, Scene
 
 MAX_DEPTH_MM = 120.0
+# Linear radiance that the exposure control maps the 90th-percentile red channel to (1.0 = white).
+EXPOSURE_LEVEL = 0.75
+# Wet mucosa: a sharp mirror-like glint lobe (Blinn-Phong exponent) and a broad sheen, relative to the diffuse.
+GLINT_EXPONENT = 500.0
+GLINT_GAIN = 20.0
+SHEEN_EXPONENT = 12.0
+SHEEN_GAIN = 0.08
+# Share of the mean direct irradiance that reaches every wall after bouncing off the others.
+INTERREFLECTION = 0.015
 RICH_THRESHOLD = 0.5
 
 
@@ -62,10 +72,11 @@ class EndoscopeRenderer:
         self._map_x = np.broadcast_to((np.arange(w, dtype=np.float32) / s)[None, :], (h, w)).copy()
         self._map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / s)[:, None], (h, w)).copy()
         self._cv2 = cv2
-        self.exposure = 1.0
+        self.exposure: float | None = None  # None: the next frame sets it from scratch (a new video)
         self.pixel_angle = 2.0 / (camera.fx + camera.fy)
+        self._cone = np.float32(0.5 * self.stride * self.pixel_angle)
 
-    def trace(self, scene: Scene, origin: np.ndarray, dirs: np.ndarray, iterations: int = 40) -> np.ndarray:
+    def trace(self, scene: Scene, origin: np.ndarray, dirs: np.ndarray, iterations: int = 28) -> np.ndarray:
         """Sphere-trace rays ``origin + t * dirs`` (world frame) to the wall; returns t (mm), capped at MAX_DEPTH_MM."""
         t = np.full(len(dirs), 0.05, np.float32)
         active = np.arange(len(dirs))
@@ -75,7 +86,9 @@ class EndoscopeRenderer:
             f = scene.sample_field(p)
             # 0.8 of the field value: f over-estimates the distance where the radius changes quickly along s.
             t[active] += np.maximum(0.8 * f, 0.02)
-            keep = (f > 0.02) & (t[active] < MAX_DEPTH_MM)
+            # Cone tracing: a ray is done once the wall is within its coarse footprint (the full-resolution steps
+            # refine it), which stops grazing rays along narrow passages from crawling.
+            keep = (f > np.maximum(0.02, self._cone * t[active])) & (t[active] < MAX_DEPTH_MM)
             active = active[keep]
             if active.size == 0:
                 break
@@ -83,13 +96,14 @@ class EndoscopeRenderer:
 
     def render(self, scene: Scene, T_world_camera: np.ndarray, rng: np.random.Generator | None = None, *,
                light: float = 1.0, noise: bool = True, blur_px: tuple[float, float] = (0.0, 0.0),
-               auto_exposure: float = 0.45, refine_steps: int = 1) -> Frame:
+               auto_exposure: float = 0.8, refine_steps: int = 1, lens: LensState | None = None) -> Frame:
         """Render the view of a camera at pose ``T_world_camera`` (4x4, mm) in ``scene``.
 
         ``light`` scales the lamp power, ``blur_px`` is the image-plane motion (du, dv) during the exposure (motion
         blur), ``auto_exposure`` in [0, 1] how much of a brightness change the camera's exposure control cancels
         (it adapts smoothly from frame to frame, so a renderer instance belongs to one video); ``refine_steps``
-        full-resolution field steps after upsampling the coarse depth.
+        full-resolution field steps after upsampling the coarse depth; ``lens`` a fluid film or near-contact washout
+        over the optic (``endocal.sim.lens``).
         """
         cv2 = self._cv2
         R = T_world_camera[:3, :3].astype(np.float32)
@@ -108,11 +122,16 @@ class EndoscopeRenderer:
         dirs = self.rays[mask] @ R.T
         o = origin.astype(np.float32)
         t = fine[:, 0]
+        t_coarse = t
         for _ in range(refine_steps):
             # A field step at full resolution pulls interpolated depths onto the wall (matters at silhouettes).
             t = np.clip(t + scene.sample_field(o + t[:, None] * dirs), 0.05, MAX_DEPTH_MM)
         p = o + t[:, None] * dirs
         normal = fine[:, 1:4]  # f grows into free space, so its gradient is the wall normal facing the camera
+        # Where the refinement moved far (silhouettes), the interpolated normal belongs to another surface.
+        moved = np.flatnonzero(np.abs(t - t_coarse) > 0.3)
+        if moved.size:
+            normal[moved] = scene.sample_gradient(p[moved])
         length = np.linalg.norm(normal, axis=1)
         # The field's gradient vanishes (or is undefined) at a few ridge points; such a pixel faces the camera.
         degenerate = ~(length > 1e-6)
@@ -120,28 +139,29 @@ class EndoscopeRenderer:
         normal /= np.where(degenerate, 1.0, length)[:, None]
         richness = np.clip(fine[:, 4], 0, 1)
         cos_inc = np.clip(-np.sum(normal * dirs, axis=1), 0.0, 1.0)
-        albedo = self._albedo(scene, p, normal, richness, t, cos_inc)
-        far = t >= MAX_DEPTH_MM - 1e-3
-        # Radiometry in arbitrary units: 100 mm^2 puts a wall 10 mm away at about mid-grey before exposure.
-        falloff = (100.0 * light / np.maximum(t, 1.0) ** 2)[:, None]
-        diffuse = albedo * (cos_inc[:, None] * falloff)
-        specular = 0.8 * (cos_inc**30)[:, None] * falloff
-        radiance = (diffuse + specular) * self.vignette[mask][:, None]
-        radiance[far] = 0.0
-        mean = float(np.mean(radiance))
-        target = (0.28 / max(mean, 1e-4)) ** auto_exposure
-        self.exposure = float(np.clip(0.7 * self.exposure + 0.3 * target, 0.05, 20.0))
+        footprint = t * self.pixel_angle / (scene.textures.atlas_mm * np.maximum(cos_inc, 0.3))
+        albedo, slope = self._albedo(scene, p, normal, richness, footprint)
+        radiance = _shade(albedo, normal, slope, dirs, cos_inc, t, footprint, light) * self.vignette[mask][:, None]
+        radiance[t >= MAX_DEPTH_MM - 1e-3] = 0.0
+        # Exposure control keeps the bright (near) tissue at the top of the range, so the nearest mucosa and the
+        # glints saturate and distant walls fall into shadow, as an endoscope's auto-exposure does.
+        level = float(np.percentile(radiance[::7, 2], 90)) if len(radiance) else 1.0
+        target = (EXPOSURE_LEVEL / max(level, 1e-4)) ** auto_exposure
+        previous = target if self.exposure is None else self.exposure
+        self.exposure = float(np.clip(0.7 * previous + 0.3 * target, 0.02, 50.0))
         image = np.zeros((h, w, 3), np.float32)
         image[mask] = radiance * self.exposure
         image = cv2.GaussianBlur(image, (0, 0), 0.6)
         blur = float(np.hypot(*blur_px))
         if blur > 1.0:
             image = _motion_blur(image, blur_px)
+        if lens is not None:
+            image = lens.apply(image)
         if noise:
             rng = rng if rng is not None else np.random.default_rng()
             # Shot noise (variance ~ signal) plus read noise, in units of the 0..1 linear range.
             image = image + rng.standard_normal(image.shape, dtype=np.float32) * np.sqrt(
-                0.00004 * np.maximum(image, 0) + 0.000004)
+                0.001 * np.maximum(image, 0) + 0.00006)
         image = np.clip(image, 0, 1) ** (1 / 2.2)
         out = np.rint(image * 255).astype(np.uint8)
         out[~mask] = 0
@@ -151,25 +171,27 @@ class EndoscopeRenderer:
         depth_img[mask] = t
         return Frame(out, rich_img, depth_img)
 
-    def _albedo(self, scene: Scene, p: np.ndarray, normal: np.ndarray, richness: np.ndarray, t: np.ndarray,
-                cos_inc: np.ndarray) -> np.ndarray:
-        """BGR albedo (N, 3) from triplanar atlases: detail and vessels scaled by richness.
+    def _albedo(self, scene: Scene, p: np.ndarray, normal: np.ndarray, richness: np.ndarray,
+                footprint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """BGR albedo (N, 3) and the micro-relief slope (N, 3, world frame) from the triplanar atlases.
 
-        The atlas level is chosen per pixel from its footprint on the wall (depth / focal / cos(incidence), in atlas
-        pixels), blending the two nearest pyramid levels, so distant walls do not alias into false texture.
+        The atlas level is chosen per pixel from its ``footprint`` on the wall (depth / focal / cos(incidence), in
+        atlas pixels), blending the two nearest pyramid levels, so distant walls do not alias into false texture.
         """
         cv2 = self._cv2
         textures = scene.textures
         weights = np.abs(normal) ** 4
         weights /= weights.sum(1, keepdims=True)
         coords = (p / np.float32(textures.atlas_mm)).astype(np.float32)
-        footprint = t * self.pixel_angle / (textures.atlas_mm * np.maximum(cos_inc, 0.3))
         level = np.interp(np.log(footprint), np.log(MIP_FOOTPRINTS_PX), np.arange(len(MIP_FOOTPRINTS_PX)))
         size = textures.maps.shape[2]
         n = len(p)
         # cv2.remap wants 2-D maps narrower than 32767: lay the N look-ups out as rows of 1024.
         rows = -(-n // 1024)
         sampled = np.zeros((n, 2), np.float32)
+        slope = np.zeros((n, 3), np.float32)
+        level_weights = [np.clip(1.0 - np.abs(level - lvl), 0.0, 1.0).astype(np.float32)
+                         for lvl in range(textures.maps.shape[0])]
         for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
             mx = np.zeros(rows * 1024, np.float32)
             my = np.zeros(rows * 1024, np.float32)
@@ -177,19 +199,44 @@ class EndoscopeRenderer:
             my[:n] = np.mod(coords[:, b], size)
             mx, my = mx.reshape(rows, 1024), my.reshape(rows, 1024)
             for lvl in range(textures.maps.shape[0]):
-                w_level = np.clip(1.0 - np.abs(level - lvl), 0.0, 1.0) * weights[:, axis]
-                if not np.any(w_level > 0):
+                if not level_weights[lvl].any():
                     continue
+                w_level = level_weights[lvl] * weights[:, axis]
                 look = cv2.remap(textures.maps[lvl, axis], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-                sampled += look.reshape(-1, 2)[:n] * w_level[:, None]
+                look = look.reshape(-1, 4)[:n] * w_level[:, None]
+                sampled += look[:, :2]
+                slope[:, a] += look[:, 2]
+                slope[:, b] += look[:, 3]
         detail, vessel = sampled[:, 0], sampled[:, 1]
         rich = richness[:, None]
         base = scene.albedo_bgr[None, :]
-        # Smooth regions keep only a faint low-contrast mottling; rich regions get spots, grain and vessels.
-        shade = 1.0 + (0.015 + 0.7 * rich) * detail[:, None]
-        vessel_tint = np.array([0.55, 0.35, 0.75], np.float32)[None, :]
-        albedo = base * np.maximum(shade, 0.15) * (1.0 - 0.9 * rich * vessel[:, None] * (1.0 - vessel_tint))
-        return np.clip(albedo, 0.02, 1.0)
+        # Soft, slowly varying shading everywhere; vessels stand out where the richness field is high.
+        shade = 1.0 + 0.4 * detail[:, None]
+        vessel_tint = np.array([0.6, 0.35, 0.7], np.float32)[None, :]
+        strength = (0.4 + 0.8 * rich) * vessel[:, None]
+        albedo = base * np.maximum(shade, 0.5) * (1.0 - np.clip(strength, 0, 1) * (1.0 - vessel_tint))
+        return np.clip(albedo, 0.01, 1.0), slope
+
+
+def _shade(albedo: np.ndarray, normal: np.ndarray, slope: np.ndarray, dirs: np.ndarray, cos_inc: np.ndarray,
+           depth: np.ndarray, footprint: np.ndarray, light: float) -> np.ndarray:
+    """Linear BGR radiance (N, 3) under a point light at the optic: Lambertian diffuse (10 % on the micro-relief
+    normal) plus Blinn-Phong glints and sheen on the micro-relief normal (with the light at the eye the half vector
+    is the view ray), all ~ 1 / depth^2; ``footprint`` is the pixel's size on the wall in atlas pixels."""
+    micro = normal - (slope - np.sum(slope * normal, axis=1, keepdims=True) * normal)
+    micro /= np.linalg.norm(micro, axis=1, keepdims=True)
+    cos_micro = np.clip(-np.sum(micro * dirs, axis=1), 0.0, 1.0)
+    # Radiometry in arbitrary units: 100 mm^2 puts a wall 10 mm away at about mid-grey before exposure.
+    falloff = 100.0 * light / np.maximum(depth, 0.5) ** 2
+    # Where a pixel covers more than one atlas pixel the filtered relief lost slope variance: widen and dim the lobe
+    # by the same factor (Toksvig, "Mipmapping normal maps", 2005), so distant walls do not glitter.
+    widen = 1.0 + GLINT_EXPONENT * 0.002 * np.maximum(footprint**2 - 1.0, 0.0)
+    glint = (GLINT_GAIN / widen) * cos_micro ** (GLINT_EXPONENT / widen)
+    specular = glint + SHEEN_GAIN * cos_micro**SHEEN_EXPONENT
+    diffuse = (0.9 * cos_inc + 0.1 * cos_micro) * falloff
+    # Light scattered between the close walls reaches crevices the lamp does not: a weak ambient term.
+    ambient = INTERREFLECTION * float(np.mean(diffuse))
+    return albedo * (diffuse + ambient)[:, None] + (specular * falloff)[:, None]
 
 
 def _motion_blur(image: np.ndarray, blur_px: tuple[float, float]) -> np.ndarray:

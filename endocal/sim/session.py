@@ -23,10 +23,12 @@ from endocal.artifacts import header, write_json
 from endocal.camera import CameraModel
 from endocal.errors import EndoError
 from endocal.sim.calibration import CAPTURE_EPOCH_S, random_hand_eye, random_placement, simulate_calibration
-from endocal.sim.motion import bspline_curve, image_motion_px, passage_motion
+from endocal.sim.lens import lens_schedule
+from endocal.sim.motion import bspline_curve, image_motion_px, sinus_motion
+from endocal.sim.nasal import operated, sample_shape, voxelise_shape
 from endocal.sim.presets import Preset, get_preset, make_camera
 from endocal.sim.render import EndoscopeRenderer
-from endocal.sim.scene import build_scene, make_textures
+from endocal.sim.scene import make_textures
 from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
 
 TRUTH_SCHEMA = "endo.truth"
@@ -88,8 +90,11 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
                       camera: CameraModel, renderer: EndoscopeRenderer, T_tracker_world: np.ndarray,
                       T_marker_camera: np.ndarray, time_offset_s: float, capture_start_s: float, n_frames: int,
                       fps: float, noise: bool, dropout_interval_s: float,
-                      progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+                      progress: Callable[[int], None] | None = None, challenge: bool = False) -> dict[str, Any]:
     """Render one endoscopy sequence through ``scene`` and log its tracker; returns the sequence's truth.
+
+    A ``challenge`` sequence moves in fast bursts and carries a fluid film and washouts on the lens
+    (``endocal.sim.lens``); ordinary ones have them rarely.
 
     Truth: ``frame_times_s`` (capture clock), ``T_tracker_camera`` (N, 4, 4), ``tracked`` (N,), ``rich_fraction``
     (N,) the share of FOV pixels that see rich texture, ``T_tracker_world`` (the specimen's pose in tracker space).
@@ -100,7 +105,8 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
     rng_motion, rng_tracker, rng_render, rng_light = (np.random.default_rng(s) for s in
                                                       np.random.SeedSequence(scene_rng.integers(2**63)).spawn(4))
     duration = (n_frames - 1) / fps
-    motion = passage_motion(rng_motion, scene, duration)
+    motion = sinus_motion(rng_motion, scene, duration, bursts=0.3 if challenge else 0.05)
+    lens = lens_schedule(rng_light, n_frames, fps, camera.width, challenge)
     rel = np.arange(n_frames) / fps
     if noise:
         rel = rel + rng_render.normal(0.0, 5e-4, n_frames)
@@ -125,7 +131,7 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
             before, after = motion.pose(np.array([rel[i] - exposure_s / 2, rel[i] + exposure_s / 2]))
             blur = image_motion_px(camera.K, before, after, state["depth"])
             frame = renderer.render(scene, T_world_camera[i], rng_render, light=float(light(np.clip(rel[i], 0,
-                                    duration))), noise=noise, blur_px=blur)
+                                    duration))), noise=noise, blur_px=blur, lens=lens[i])
             inside = renderer.in_fov
             rich_fraction[i] = float(np.mean(frame.rich_label[inside]))
             state["depth"] = float(np.median(frame.depth[inside]))
@@ -143,6 +149,7 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
         "tracked": tracked_at(stream, frame_times + time_offset_s),
         "rich_fraction": rich_fraction,
         "T_tracker_world": T_tracker_world,
+        "challenge": challenge,
         "thumbnails": thumbs,
     }
 
@@ -210,6 +217,7 @@ class _SpecimenJob:
     frame_counts: tuple[int, ...]
     noise: bool
     clock_shifts_s: tuple[float, ...]  # per sequence, added to time_offset_s
+    challenge: tuple[bool, ...]
 
 
 _TEXTURES: dict[tuple, Any] = {}
@@ -234,24 +242,27 @@ def _simulate_specimen(job: _SpecimenJob, progress: Callable[[str, int], None] |
     spec_rng = np.random.default_rng(job.seed)
     T_tracker_world = random_placement(spec_rng)
     renderer = EndoscopeRenderer(job.camera)
-    scenes: dict[str, Any] = {}
+    shapes: dict[str, Any] = {}
+    scenes: dict[tuple[str, str], Any] = {}
     results = []
-    for (side, phase), start, n_frames, shift in zip(config.sequences, job.capture_starts_s, job.frame_counts,
-                                                     job.clock_shifts_s, strict=True):
-        if side not in scenes:
-            scenes[side] = build_scene(spec_rng, length_mm=config.scene_length_mm * spec_rng.uniform(0.85, 1.15),
-                                       base_radius_mm=spec_rng.uniform(3.2, 4.6),
-                                       branches=int(spec_rng.integers(1, 3)), chambers=int(spec_rng.integers(1, 3)),
-                                       textures=_TEXTURES[key])
+    for (side, phase), start, n_frames, shift, challenge in zip(config.sequences, job.capture_starts_s,
+                                                                job.frame_counts, job.clock_shifts_s, job.challenge,
+                                                                strict=True):
+        if side not in shapes:
+            shapes[side] = sample_shape(spec_rng, config.scene_length_mm)
+        if (side, phase) not in scenes:
+            scenes[side, phase] = voxelise_shape(spec_rng, operated(shapes[side], spec_rng, phase), side,
+                                                 textures=_TEXTURES[key])
         seq_id = _sequence_id(job.specimen, side, phase)
         folder = job.root / "sequences" / job.specimen
         folder.mkdir(parents=True, exist_ok=True)
-        renderer.exposure = 1.0
-        truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng, scenes[side],
-                                  job.camera, renderer, T_tracker_world, job.T_marker_camera, job.time_offset_s + shift,
-                                  start,
+        renderer.exposure = None
+        truth = simulate_sequence(folder / f"{seq_id}.mp4", folder / f"{seq_id}_tracker.csv", spec_rng,
+                                  scenes[side, phase], job.camera, renderer, T_tracker_world, job.T_marker_camera,
+                                  job.time_offset_s + shift, start,
                                   n_frames, config.fps, job.noise, config.dropout_interval_s,
-                                  progress=None if progress is None else (lambda k, s=seq_id: progress(s, k)))
+                                  progress=None if progress is None else (lambda k, s=seq_id: progress(s, k)),
+                                  challenge=challenge)
         thumbs = truth.pop("thumbnails")
         entry = {
             "id": seq_id, "specimen": job.specimen,
@@ -300,9 +311,13 @@ def _plan_session(root: Path, config: Preset, seed: int, noise: bool, clock_shif
             starts[k, j] = clock
             clock += frame_counts[k, j] / config.fps + float(rng.uniform(20, 120))
     specimens = [f"S{k + 1:02d}" for k in range(config.specimens)]
+    # The last test specimen's first sequence is the challenge sequence of the test split.
+    challenge = np.zeros(frame_counts.shape, bool)
+    challenge[-1, 0] = config.challenge and config.split[2] > 0
     jobs = [_SpecimenJob(root, config, specimen, spec_seed, texture_seed, camera, T_marker_camera, time_offset_s,
                          tuple(starts[k].tolist()), tuple(int(n) for n in frame_counts[k]), noise,
-                         tuple(clock_shifts.get(_sequence_id(specimen, *seq), 0.0) for seq in config.sequences))
+                         tuple(clock_shifts.get(_sequence_id(specimen, *seq), 0.0) for seq in config.sequences),
+                         tuple(bool(c) for c in challenge[k]))
             for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True))]
     n_calib = int(round(config.calib_duration_s * config.fps)) + 1
     return _SessionPlan(camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start, calib_seed, specimens,

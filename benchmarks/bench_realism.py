@@ -1,0 +1,80 @@
+"""The realism table of ``endo simulate --preset demo`` for several seeds, next to the real sinus figures (issue 12).
+
+Run: ``python benchmarks/bench_realism.py [--preset demo] [--seeds 0 1 2] [--work /tmp/bench_realism]``. Each seed's
+session is simulated into ``--work`` (kept and reused when it is already there; its wall time and the render time
+per frame are printed), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true camera as
+``endo build-dataset`` does, and the figures of ``endocal.realism`` are printed per seed, with the median and the
+worst seed (the one farthest from the target band, or from the real figure where there is no target).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from endocal.camera import undistort_maps
+from endocal.realism import LABELS, REAL, TARGETS, RealismFigures, format_value, realism_figures
+from endocal.sim.session import load_truth, simulate_session
+from endocal.video import VideoReader
+
+
+def _session(work: Path, preset: str, seed: int) -> tuple[Path, float | None]:
+    out = work / f"{preset}-{seed}"
+    if (out / "truth.json").is_file():
+        return out, None
+    start = time.perf_counter()
+    simulate_session(out, preset=preset, seed=seed, force=True)
+    return out, time.perf_counter() - start
+
+
+def _figures(session: Path, size: int) -> tuple[RealismFigures, int]:
+    truth = load_truth(session)
+    maps = undistort_maps(truth["camera"], size)
+    stacks = []
+    for seq_id, part in truth["sequences"].items():
+        video = session / "sequences" / part["specimen"] / f"{seq_id}.mp4"
+        stacks.append(np.stack([maps.apply(frame) for _, _, frame in VideoReader(video)]))
+    frames = sum(len(s) for s in stacks) + len(truth["calibration"]["frame_times_s"])
+    return realism_figures(stacks, maps.mask, rgb=False), frames
+
+
+def _distance(name: str, value: float) -> float:
+    if name in TARGETS:
+        lo, hi = TARGETS[name]
+        return max(lo - value, value - hi, 0.0)
+    return abs(value - getattr(REAL, name))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="demo")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--work", type=Path, default=Path("/tmp/bench_realism"))
+    parser.add_argument("--size", type=int, default=160)
+    args = parser.parse_args()
+    per_seed = []
+    for seed in args.seeds:
+        session, seconds = _session(args.work, args.preset, seed)
+        figures, frames = _figures(session, args.size)
+        per_seed.append(figures)
+        timing = "reused" if seconds is None else f"{seconds:.0f} s, {1000 * seconds / frames:.0f} ms per frame (wall)"
+        print(f"seed {seed}: {session} ({frames} frames incl. calibration; simulate {timing})")
+    header = ["figure", "real", *(f"seed {s}" for s in args.seeds), "median", "worst", "target"]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for name, label in LABELS.items():
+        values = [getattr(f, name) for f in per_seed]
+        worst = max(values, key=lambda v: _distance(name, v))
+        target = "-" if name not in TARGETS else " - ".join(format_value(name, b) for b in TARGETS[name])
+        cells = [label, format_value(name, getattr(REAL, name)), *(format_value(name, v) for v in values),
+                 format_value(name, float(np.median(values))), format_value(name, worst), target]
+        print("| " + " | ".join(cells) + " |")
+    met = {name: all(lo <= getattr(f, name) <= hi for f in per_seed) for name, (lo, hi) in TARGETS.items()}
+    print("targets met on every seed: " + ", ".join(f"{LABELS[n]}: {'yes' if ok else 'NO'}" for n, ok in met.items()))
+
+
+if __name__ == "__main__":
+    main()
