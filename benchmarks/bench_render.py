@@ -1,8 +1,8 @@
 """Frames per second of the simulator's pure-NumPy renderers (endoscope scene and checkerboard).
 
 Run: ``python benchmarks/bench_render.py [--frames 20]``. Prints one row per renderer and image size; the
-endoscope renderer is timed along a sinus-endoscopy motion in a nasal cavity (sphere tracing, shading, noise), the checkerboard
-renderer with 2x2 supersampling as the calibration video uses it. Scene voxelisation is timed once.
+endoscope renderer is timed along a sinus-endoscopy motion in a nasal cavity (sphere tracing, shading, noise), the
+checkerboard renderer with 2x2 supersampling as the calibration video uses it. Scene voxelisation is timed once.
 """
 
 from __future__ import annotations

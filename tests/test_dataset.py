@@ -424,6 +424,7 @@ def test_cli_build_with_two_workers_equals_one_worker(built, tmp_path):
     assert result.exit_code == 0 and "dataset is valid" in result.output
     result = runner.invoke(app, ["dataset", "info", str(dataset), "--contact-sheet", str(tmp_path / "sheet.png")])
     assert result.exit_code == 0 and "train" in result.output
+    assert "red / green mean ratio" in result.output and "pairs below 15 F-matrix inliers" in result.output
     assert cv2_image_shape(tmp_path / "sheet.png")[1] == 6 * 64
     bad = runner.invoke(app, ["build-dataset", str(src / "session.toml"), "--camera", str(src / "handeye.json"),
                               "--handeye", str(src / "handeye.json"), "--out", str(tmp_path / "d3")])
@@ -527,3 +528,19 @@ def test_colmap_export_in_the_tracker_frame_matches_the_truth(built, tmp_path):
         expected = np.linalg.inv(t["T_tracker_camera"][int(Path(image.name).stem)])
         assert np.rad2deg(g.geodesic_angle(T_camera_tracker[:3, :3], expected[:3, :3])) < 0.01
         np.testing.assert_allclose(T_camera_tracker[:3, 3] * 1000.0, expected[:3, 3], atol=0.01)
+
+
+def test_realism_table_of_each_split_is_that_of_its_shards(built):
+    from endocal.dataset.info import dataset_realism
+    from endocal.realism import realism_figures
+
+    out, _, _ = built
+    figures = dataset_realism(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    paths = {item["sequence"]: out / item["path"] for item in manifest["shards"]}
+    assert set(figures) == {name for name, seqs in manifest["splits"].items() if seqs}
+    for split, fig in figures.items():
+        shards = [read_shard(paths[seq]) for seq in manifest["splits"][split]]
+        assert fig == realism_figures([s.images for s in shards], shards[0].mask)
+        assert fig.frames == sum(len(s) for s in shards)
+        assert fig.pairs == sum(max(len(s) - 4, 0) for s in shards)

@@ -35,6 +35,9 @@ from endocal.sim.scene import (
 )
 
 PHASES = ("pre", "intra", "post")
+# Amplitude (std, mm) and correlation length (mm) of the mucosal folds on every wall.
+FOLD_MM = 0.2
+FOLD_SCALE_MM = 3.0
 SIDES = ("left", "right")
 
 
@@ -229,7 +232,9 @@ def voxelise_shape(rng: np.random.Generator, shape: NasalShape, side: str, voxel
         lo[1] = -(lo[1] + (ny - 1) * voxel_mm)
     z, y, x = (lo[::-1][a] + voxel_mm * np.arange(n, dtype=np.float32) for a, n in enumerate((nz, ny, nx)))
     field = nasal_field(shape, x[None, None, :], mirror * y[None, :, None], z[:, None, None]).astype(np.float32)
-    field = np.clip(field, -3.0, None)
+    # Mucosal folds and swellings: a smooth 3-D relief of a few mm added to the wall (kept mirror-symmetric).
+    folds = band_noise(rng, (nz, ny, nx), [(FOLD_SCALE_MM / voxel_mm, 1.0)])
+    field = np.clip(field + FOLD_MM * (folds if mirror > 0 else folds[:, ::-1]), -3.0, None)
     gz, gy, gx = np.gradient(gaussian_filter(field, 0.8), voxel_mm)
     coarse_shape = tuple(max(8, int(np.ceil(n * voxel_mm / RICHNESS_VOXEL_MM)) + 1) for n in (nz, ny, nx))
     richness_raw = band_noise(rng, coarse_shape, [(RICHNESS_SCALE_MM / RICHNESS_VOXEL_MM, 1.0)])

@@ -23,10 +23,10 @@ from endocal.sim.scene import MIP_FOOTPRINTS_PX, Scene
 
 MAX_DEPTH_MM = 120.0
 # Linear radiance that the exposure control maps the 90th-percentile red channel to (1.0 = white).
-EXPOSURE_LEVEL = 0.75
+EXPOSURE_LEVEL = 0.65
 # Wet mucosa: a sharp mirror-like glint lobe (Blinn-Phong exponent) and a broad sheen, relative to the diffuse.
 GLINT_EXPONENT = 500.0
-GLINT_GAIN = 20.0
+GLINT_GAIN = 40.0
 SHEEN_EXPONENT = 12.0
 SHEEN_GAIN = 0.08
 # Share of the mean direct irradiance that reaches every wall after bouncing off the others.
@@ -212,8 +212,8 @@ class EndoscopeRenderer:
         base = scene.albedo_bgr[None, :]
         # Soft, slowly varying shading everywhere; vessels stand out where the richness field is high.
         shade = 1.0 + 0.4 * detail[:, None]
-        vessel_tint = np.array([0.6, 0.35, 0.7], np.float32)[None, :]
-        strength = (0.4 + 0.8 * rich) * vessel[:, None]
+        vessel_tint = np.array([0.6, 0.45, 0.72], np.float32)[None, :]
+        strength = (0.5 + 0.3 * rich) * vessel[:, None]
         albedo = base * np.maximum(shade, 0.5) * (1.0 - np.clip(strength, 0, 1) * (1.0 - vessel_tint))
         return np.clip(albedo, 0.01, 1.0), slope
 
@@ -230,7 +230,7 @@ def _shade(albedo: np.ndarray, normal: np.ndarray, slope: np.ndarray, dirs: np.n
     falloff = 100.0 * light / np.maximum(depth, 0.5) ** 2
     # Where a pixel covers more than one atlas pixel the filtered relief lost slope variance: widen and dim the lobe
     # by the same factor (Toksvig, "Mipmapping normal maps", 2005), so distant walls do not glitter.
-    widen = 1.0 + GLINT_EXPONENT * 0.002 * np.maximum(footprint**2 - 1.0, 0.0)
+    widen = 1.0 + GLINT_EXPONENT * 0.004 * np.maximum(footprint**2 - 1.0, 0.0)
     glint = (GLINT_GAIN / widen) * cos_micro ** (GLINT_EXPONENT / widen)
     specular = glint + SHEEN_GAIN * cos_micro**SHEEN_EXPONENT
     diffuse = (0.9 * cos_inc + 0.1 * cos_micro) * falloff
