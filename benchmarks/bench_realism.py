@@ -1,8 +1,9 @@
 """The realism table of ``endo simulate --preset demo`` for several seeds, next to the real sinus figures (issue 12).
 
 Run: ``python benchmarks/bench_realism.py [--preset demo] [--seeds 0 1 2] [--work /tmp/bench_realism]``. Each seed's
-session is simulated into ``--work`` (kept and reused when it is already there; its wall time and the render time
-per frame are printed), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true camera as
+session is simulated into ``--work`` (kept and reused when it is already there; its time and the render time per
+frame are printed, in wall and CPU time: on a shared machine the CPU time over the core count is what the simulation
+takes on idle cores), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true camera as
 ``endo build-dataset`` does, and the figures of ``endocal.realism`` are printed per seed, with the median and the
 worst seed (the one farthest from the target band, or from the real figure where there is no target).
 """
@@ -21,13 +22,21 @@ from endocal.sim.session import load_truth, simulate_session
 from endocal.video import VideoReader
 
 
-def _session(work: Path, preset: str, seed: int) -> tuple[Path, float | None]:
+def _cpu_seconds() -> float:
+    import resource
+
+    return sum(resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
+               for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+
+
+def _session(work: Path, preset: str, seed: int) -> tuple[Path, tuple[float, float] | None]:
+    """The seed's session folder and, when it was simulated now, (wall seconds, CPU seconds of all processes)."""
     out = work / f"{preset}-{seed}"
     if (out / "truth.json").is_file():
         return out, None
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_seconds()
     simulate_session(out, preset=preset, seed=seed, force=True)
-    return out, time.perf_counter() - start
+    return out, (time.perf_counter() - start, _cpu_seconds() - cpu)
 
 
 def _figures(session: Path, size: int) -> tuple[RealismFigures, int]:
@@ -60,7 +69,9 @@ def main() -> None:
         session, seconds = _session(args.work, args.preset, seed)
         figures, frames = _figures(session, args.size)
         per_seed.append(figures)
-        timing = "reused" if seconds is None else f"{seconds:.0f} s, {1000 * seconds / frames:.0f} ms per frame (wall)"
+        timing = "reused" if seconds is None else (
+            f"{seconds[0]:.0f} s wall, {seconds[1]:.0f} CPU s = {1000 * seconds[1] / frames:.0f} CPU ms per frame; "
+            f"on 2 idle cores about {seconds[1] / 2:.0f} s")
         print(f"seed {seed}: {session} ({frames} frames incl. calibration; simulate {timing})")
     header = ["figure", "real", *(f"seed {s}" for s in args.seeds), "median", "worst", "target"]
     print("| " + " | ".join(header) + " |")

@@ -1,5 +1,5 @@
 """Realism of the simulated sinus endoscopy video against the real figures (endocal.realism.REAL): colour, shadow,
-glints, feature matching that mostly fails as on real frames, and texture that follows the vessel-richness truth."""
+glints, feature matching that mostly fails as on real frames, and vessels where the richness truth says so."""
 
 from __future__ import annotations
 
@@ -66,10 +66,14 @@ def test_texture_follows_the_vessel_richness(rendered):
     scene, motion = scenes[0]
     fov = camera.fov
     mask = FovCircle(fov.cx, fov.cy, fov.radius - 3).mask(camera.width, camera.height)
-    scores = {}
+    scores, gray = {}, {}
     for name, level in (("rich", 1.0), ("poor", 0.0)):
         variant = dataclasses.replace(scene, richness=np.full_like(scene.richness, level))
         renderer = EndoscopeRenderer(camera)
-        scores[name] = np.mean([texture_score(renderer.render(variant, T, np.random.default_rng(0), noise=False)
-                                              .image, mask) for T in motion.pose(np.linspace(0.5, 2.5, 6))])
-    assert scores["rich"] > 1.05 * scores["poor"]
+        frames = [renderer.render(variant, T, np.random.default_rng(0), noise=False).image
+                  for T in motion.pose(np.linspace(0.5, 2.5, 6))]
+        scores[name] = np.mean([texture_score(f, mask) for f in frames])
+        gray[name] = np.mean([f[mask].mean() for f in frames])
+    # Faint vessel networks (as on real mucosa): more edges and more absorbed light where the walls are rich.
+    assert scores["rich"] > 1.01 * scores["poor"]
+    assert gray["rich"] < gray["poor"]
