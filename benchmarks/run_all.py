@@ -25,6 +25,7 @@ HERE = Path(__file__).resolve().parent
 BENCHMARKS: list[tuple[str, str, list[str]]] = [
     ("render", "bench_render.py", []),
     ("handeye", "bench_handeye.py", []),
+    ("tracking", "bench_tracking.py", ["--repeat", "1"]),
     ("dataset", "bench_dataset.py", ["--repeat", "1"]),
     ("train", "bench_train.py", ["--threads", "1"]),
     ("eval", "bench_eval.py", []),

@@ -85,10 +85,12 @@ def handeye(
     """Hand-eye T_marker_camera (and clock offset) from a checkerboard video + tracker log, or from pose files."""
     from endocal.handeye import check_method
     from endocal.plots import plot_handeye_report
+    from endocal.writable import check_writable
 
     check_method(method)
     png = out.with_suffix(".png")
     refuse_existing((out, png), force)
+    check_writable(out.parent)
     result, coarse, inputs = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
                                     tool, reference_tool, board, square, frame_times, offset_range, method)
     config = {"tool": tool, "reference_tool": reference_tool, "board": board, "square_mm": square,

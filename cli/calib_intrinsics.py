@@ -38,12 +38,16 @@ def intrinsics(
     from endocal.errors import EndoError
     from endocal.intrinsics import calibrate_recording, parse_fov
     from endocal.plots import plot_intrinsics_report
+    from endocal.writable import check_writable
 
     png = out.with_name(f"{out.stem}_report.png")
-    refuse_existing([out, png] + ([opencv_yaml] if opencv_yaml is not None else []), force)
+    outputs = [out, png] + ([opencv_yaml] if opencv_yaml is not None else [])
+    refuse_existing(outputs, force)
     if not input_path.exists():
         raise EndoError(f"{input_path} does not exist; give a checkerboard video or a folder of images")
     spec = BoardSpec.parse(board, square)
+    for folder in {p.parent for p in outputs}:
+        check_writable(folder)
     with progress() as bar:
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times,
                                      fov=parse_fov(fov), every=every, progress=stage_progress(bar))

@@ -11,50 +11,73 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
-from endocal.errors import EndoError, SettingError
+from endocal.errors import EndoError
 
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+# Markup off: messages carry user text (ids, paths, tool names) whose square brackets must print as they are.
+console = Console(stderr=False, highlight=False, markup=False)
+err_console = Console(stderr=True, highlight=False, markup=False)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def handle_errors(fn: F) -> F:
-    """Turn an ``EndoError`` into one red line on stderr and exit code 2 (no traceback for user mistakes)."""
+def handle_errors(fn: F | None = None, *, interrupted: str = "interrupted") -> Any:
+    """Turn a failure the user can act on into one plain line on stderr and a non-zero exit (no traceback).
+
+    ``EndoError`` exits 2; an ``OSError`` (disk full, read-only folder, permission, symlink loop), a file that is not
+    UTF-8 and a symlink loop met while resolving a path exit 1; Ctrl-C exits 130 printing ``interrupted`` (what is
+    kept and how to continue, where the command can continue). Use as ``@handle_errors`` or
+    ``@handle_errors(interrupted="...")``.
+    """
+    if fn is None:
+        return functools.partial(handle_errors, interrupted=interrupted)
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from cli.failures import describe_failure
+
         try:
             return fn(*args, **kwargs)
-        except EndoError as err:
-            err_console.print(f"[bold red]error:[/] {_in_flags(err)}", soft_wrap=True)
-            raise typer.Exit(2) from None
+        except typer.Exit:
+            raise
+        except KeyboardInterrupt:
+            print_error(interrupted, label="")
+            raise typer.Exit(130) from None
+        except (EndoError, OSError, UnicodeError, RuntimeError) as err:
+            described = describe_failure(err)
+            if described is None:
+                raise
+            print_error(described[0])
+            raise typer.Exit(described[1]) from None
 
-    return wrapper  # type: ignore[return-value]
+    return wrapper
 
 
-def _in_flags(err: EndoError) -> str:
-    """The message as the user typed it: a library setting is named by its flag (``plot_sequence`` ->
-    ``--plot-sequence``)."""
-    if isinstance(err, SettingError):
-        return f"--{err.setting.replace('_', '-')} {err.value!r} {err.problem}"
-    return str(err)
+def print_error(message: str, label: str = "error: ") -> None:
+    """One line on stderr: ``label`` in bold red, then ``message`` as plain text (square brackets stay literal)."""
+    line = Text(label, style="bold red") + Text(plain(message))
+    err_console.print(line, soft_wrap=True)
+
+
+def plain(text: object) -> str:
+    """``text`` as a printable string: bytes a terminal cannot take (undecodable file names) shown as escapes."""
+    return str(text).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 def progress() -> Progress:
     """A progress bar with count, elapsed and remaining time (quiet when stdout is not a terminal)."""
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), console=console, transient=False)
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
 
 
 def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> Table:
     """A summary table; floats are printed with 4 significant digits."""
-    t = Table(title=title, title_justify="left")
+    t = Table(title=Text(plain(title)), title_justify="left")
     for c in columns:
-        t.add_column(c)
+        t.add_column(Text(c))
     for row in rows:
-        t.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in row])
+        t.add_row(*[Text(f"{v:.4g}" if isinstance(v, float) else plain(v)) for v in row])
     return t
 
 

@@ -18,13 +18,13 @@ def register(app: typer.Typer) -> None:
     """Add ``build-dataset`` and the ``dataset`` group (``validate``, ``info``) to the ``endo`` app."""
     app.command("build-dataset")(build_dataset_cmd)
     group = typer.Typer(help="Inspect a built dataset: validate it against its manifest, summarise its splits.",
-                        no_args_is_help=True)
+                        no_args_is_help=True, rich_markup_mode=None)
     group.command("validate")(validate_cmd)
     group.command("info")(info_cmd)
     app.add_typer(group, name="dataset")
 
 
-@handle_errors
+@handle_errors(interrupted="interrupted; finished shards are kept, rerun to continue")
 def build_dataset_cmd(
     session: Path = typer.Argument(..., help="session.toml (docs/artifacts.md)"),
     camera: Path = typer.Option(..., "--camera", help="camera.json from endo calib intrinsics"),
@@ -47,7 +47,9 @@ def build_dataset_cmd(
     left out instead); re-running finishes an interrupted build and keeps shards whose inputs are unchanged.
     """
     from endocal.dataset.build import BuildConfig, build_dataset
+    from endocal.writable import check_writable
 
+    check_writable(out)
     config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, smooth_s=smooth_ms / 1000.0,
                          workers=workers, force=force, skip_bad=skip_bad,
                          compression=None if compression == "none" else compression, clock_check=clock_check)
@@ -66,9 +68,9 @@ def _print_summary(result: BuildResult, out: Path) -> None:
     console.print(table(f"dataset {out} ({result.seconds:.1f} s)", ["sequence", "split", "status", "frames",
                         "valid", "valid %", "windows", "offset ms", "own offset ms", "s"], rows))
     for seq, problem in result.skipped:
-        console.print(f"[yellow]skipped[/] {seq}: {problem}")
+        console.print(f"skipped {seq}: {problem}", style="yellow")
     for warning in result.warnings:
-        console.print(f"[yellow]clock:[/] {warning}")
+        console.print(f"clock: {warning}", style="yellow")
 
 
 def _clock_cell(clock: ClockEstimate | None) -> str:
@@ -84,10 +86,10 @@ def validate_cmd(dataset: Path = typer.Argument(..., help="dataset folder with m
     report = validate_dataset(dataset)
     console.print(table(f"validate {dataset}", ["check", "passed"], sorted(report.checks.items())))
     for problem in report.problems:
-        console.print(f"[red]problem:[/] {problem}")
+        console.print(f"problem: {problem}", style="red")
     if not report.ok:
         raise typer.Exit(1)
-    console.print("[green]dataset is valid[/]")
+    console.print("dataset is valid", style="green")
 
 
 @handle_errors
@@ -100,7 +102,10 @@ def info_cmd(
     """Per-split table (sequences, frames, valid %, windows, texture and brightness ranges) and the realism table."""
     from endocal.dataset.info import contact_sheet as write_sheet
     from endocal.dataset.info import dataset_info
+    from endocal.writable import check_writable
 
+    if contact_sheet is not None:
+        check_writable(contact_sheet.parent, "--contact-sheet")
     rows = [(i.split, i.sequences, i.frames, f"{i.valid_percent:.1f}", i.windows,
              f"{i.texture_range[0]:.1f}-{i.texture_range[1]:.1f}",
              f"{i.brightness_range[0]:.1f}-{i.brightness_range[1]:.1f}") for i in dataset_info(dataset)]

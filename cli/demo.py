@@ -38,7 +38,7 @@ def demo(
     if out.exists() and any(out.iterdir()) and not force:
         raise EndoError(f"{out} exists and is not empty; pass --force to replace it or choose another --out")
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
-    console.rule("[bold]endo demo: recovered vs truth")
+    console.rule("endo demo: recovered vs truth", style="bold")
     console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",
                                                                       "error"], summary["rows"]))
     console.print(table("time per stage", ["command", "seconds"], summary["timings"]))
@@ -56,7 +56,7 @@ def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:
     from endocal.errors import EndoError
 
     console.rule()
-    console.print(f"[bold cyan]$ endo {shlex.join(args)}", soft_wrap=True)
+    console.print(f"$ endo {shlex.join(args)}", style="bold cyan", soft_wrap=True)
     started = time.perf_counter()
     try:
         code = get_command(app).main(args, prog_name="endo", standalone_mode=False)

@@ -41,6 +41,7 @@ def eval_command(
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
+    from endocal.writable import check_writable
     from endotrain.eval.evaluate import EvalConfig, evaluate
     from endotrain.eval.report import check_report_request, write_report
 
@@ -48,13 +49,14 @@ def eval_command(
                      match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size),
                      challenge=challenge)
     check_report_request(out, force, dataset, split, plot_sequence)
+    check_writable(out)
     with console.status("evaluating") as status:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
                           workdir=out, progress=lambda msg: status.update(msg))
     summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
     _print_tables(summary, w, split, len(result.sequences))
-    for line in _notes(summary):
-        console.print(line)
+    for line, style in _notes(summary):
+        console.print(line, style=style)
     console.print(f"report written to {out}")
 
 
@@ -88,8 +90,8 @@ def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int)
                         ["method", "tex low", "tex high", "|Δ|", "illum low", "illum high", "|Δ|"], rows2))
 
 
-def _notes(summary: dict[str, Any]) -> list[str]:
-    extra = []
+def _notes(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    extra, notes = [], []
     for m in summary["methods"]:
         if "confidence" in m and m["kind"] == "policy":
             extra.append(f"{m['name']}: Spearman(window disagreement, error) = "
@@ -108,5 +110,5 @@ def _notes(summary: dict[str, Any]) -> list[str]:
             extra.append(f"{m['name']}: {m['runtime_s']:.1f} s in all, "
                          f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence, on the "
                          + "; ".join(inputs))
-        extra += [f"[yellow]{m['name']}: {n}[/]" for n in m["notes"]]
-    return extra + [f"[yellow]{n}[/]" for n in summary["notes"]]
+        notes += [f"{m['name']}: {n}" for n in m["notes"]]
+    return [(line, "") for line in extra] + [(line, "yellow") for line in notes + summary["notes"]]

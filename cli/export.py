@@ -14,7 +14,8 @@ TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy
 def register(app: typer.Typer) -> None:
     """Add the ``export`` command group to the ``endo`` app."""
     group = typer.Typer(help="Write endo's poses and calibration in the formats of other tools (evo, COLMAP, ROS, "
-                             "OpenCV).", epilog=f"Example: {TRAJECTORIES_EXAMPLE}", no_args_is_help=True)
+                             "OpenCV).", epilog=f"Example: {TRAJECTORIES_EXAMPLE}", no_args_is_help=True,
+                        rich_markup_mode=None)
     group.command("trajectories", epilog=f"Example: {TRAJECTORIES_EXAMPLE}")(trajectories_cmd)
     group.command("colmap", epilog="Example: endo export colmap dataset S04_L_pre --out colmap_S04")(colmap_cmd)
     group.command("camera", epilog="Example: endo export camera camera.json --to ros")(camera_cmd)
@@ -44,9 +45,11 @@ def trajectories_cmd(
     export.json lists each file with the evo command that reproduces endo's figure from it (evo_ape on a
     windows file is endo's window RPE) and endo's figures themselves.
     """
+    from endocal.writable import check_writable
     from endotrain.eval.evaluate import EvalConfig
     from endotrain.eval.export import export_trajectories
 
+    check_writable(out)
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, rollout=rollout)
     with console.status("evaluating") as status:
         result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
@@ -55,7 +58,7 @@ def trajectories_cmd(
     rows = [(r["format"], r["method"], r["kind"], r["sequence"], r["poses"]) for r in result.files]
     console.print(table(f"exported to {out} ({unit})", ["format", "method", "kind", "sequence", "poses"], rows))
     for note in result.notes:
-        console.print(f"[yellow]{note}[/]")
+        console.print(note, style="yellow")
     console.print(f"files and the evo commands that reproduce endo's figures: {result.manifest}")
 
 
@@ -71,8 +74,10 @@ def colmap_cmd(
     """One sequence's tracked frames as a COLMAP text model (PINHOLE camera, known poses, no points) with the
     undistorted frames as PNG: the start for triangulation, NeRF or Gaussian splatting.
     """
+    from endocal.writable import check_writable
     from endotrain.eval.export import export_colmap
 
+    check_writable(out)
     result = export_colmap(dataset, sequence, out, frame=frame, unit=unit, force=force)
     console.print(f"wrote {result.files[-1]['images']} images and sparse/0 (poses in the {frame} frame, {unit}) to "
                   f"{out}")
@@ -88,6 +93,9 @@ def camera_cmd(
     """A camera.json as a ROS camera_info YAML or an OpenCV FileStorage YAML.
     """
     from endocal.export.camera import export_camera
+    from endocal.writable import check_writable
 
-    path = export_camera(camera, out or camera.with_name(f"{camera.stem}.{to}.yaml"), to, force=force)
+    out = out or camera.with_name(f"{camera.stem}.{to}.yaml")
+    check_writable(out.parent)
+    path = export_camera(camera, out, to, force=force)
     console.print(f"wrote {path}")

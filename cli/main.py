@@ -16,6 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts print as written: [baselines], [train, val or test] stay
 )
 
 # Each module registers its own commands; order is the order of the pipeline in --help.

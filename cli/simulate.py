@@ -12,7 +12,7 @@ from cli.common import console, handle_errors, progress, single_bar_progress, ta
 
 def register(app: typer.Typer) -> None:
     """Add the ``simulate`` command to the ``endo`` app."""
-    app.command("simulate")(handle_errors(simulate))
+    app.command("simulate")(handle_errors(simulate, interrupted="interrupted; nothing was written to --out"))
 
 
 def simulate(
@@ -28,9 +28,11 @@ def simulate(
 
     from endocal.sim.presets import get_preset
     from endocal.sim.session import check_out_dir, load_truth, simulate_session
+    from endocal.writable import check_writable
 
     get_preset(preset)
     check_out_dir(out, force)
+    check_writable(out.parent)
     start = time.perf_counter()
     with progress() as bar:
         toml = simulate_session(out, preset=preset, seed=seed, noise=not no_noise, force=force,

@@ -20,7 +20,8 @@ if TYPE_CHECKING:
 
 def register(app: typer.Typer) -> None:
     """Add ``train`` to the ``endo`` app."""
-    app.command("train")(handle_errors(train_cmd))
+    app.command("train")(handle_errors(train_cmd, interrupted="interrupted; rerun with --resume to continue from the "
+                                                              "last finished epoch"))
 
 
 def train_cmd(
@@ -39,10 +40,12 @@ def train_cmd(
     """Train the policy (paper recipe); the best checkpoint is chosen by sampled validation RPE."""
     import torch
 
+    from endocal.writable import check_writable
     from endotrain import distributed
     from endotrain.config import load_config
     from endotrain.train import resolve_device, train, train_ddp
 
+    check_writable(out)
     cfg = load_config(preset, config, seed=seed, epochs=epochs)
     dev = resolve_device(device)
     if ddp and not distributed.under_torchrun():

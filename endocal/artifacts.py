@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from endocal.errors import EndoError
+from endocal.textfile import read_text
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -29,7 +30,8 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 def header(schema: str, version: int, config: Mapping[str, Any] | None = None,
            inputs: Mapping[str, str | os.PathLike] | None = None) -> dict[str, Any]:
-    """Common artifact header: schema name and version, tool version, config, and each input's SHA-256."""
+    """Common artifact header: schema name and version, tool version, config, and each input's absolute path and
+    SHA-256."""
     from endocal import __version__
 
     return {
@@ -39,7 +41,9 @@ def header(schema: str, version: int, config: Mapping[str, Any] | None = None,
         "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "python": platform.python_version(),
         "config": dict(config or {}),
-        "inputs": {name: {"path": str(p), "sha256": sha256_file(p)} for name, p in (inputs or {}).items()},
+        # Absolute: the artifact is read from other working folders than the one it was made in.
+        "inputs": {name: {"path": str(Path(p).absolute()), "sha256": sha256_file(p)}
+                   for name, p in (inputs or {}).items()},
     }
 
 
@@ -95,7 +99,7 @@ def read_toml(path: str | os.PathLike, what: str, hint: str) -> dict[str, Any]:
     if not path.is_file():
         raise EndoError(f"{what} {path} does not exist; {hint}")
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(read_text(path, what))
     except tomllib.TOMLDecodeError as err:
         raise EndoError(f"{path} is not valid TOML ({err}); fix the syntax") from None
 
@@ -106,7 +110,7 @@ def read_json(path: str | os.PathLike, schema: str | None = None, max_version: i
     if not path.is_file():
         raise EndoError(f"{path} does not exist")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as err:
         raise EndoError(f"{path} is not valid JSON ({err}); regenerate it") from None
     if schema is not None and data.get("schema") != schema:

@@ -20,6 +20,7 @@ import numpy as np
 
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
+from endocal.textfile import cv_path
 
 CAMERA_SCHEMA = "endo.camera"
 CAMERA_SCHEMA_VERSION = 1
@@ -185,7 +186,7 @@ class CameraModel:
         import cv2
 
         path = Path(path)
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        fs = cv2.FileStorage(cv_path(path, "OpenCV YAML"), cv2.FILE_STORAGE_WRITE)
         if comment:
             fs.writeComment(comment)
         fs.write("image_width", self.width)

@@ -20,6 +20,7 @@ import numpy as np
 from endocal.camera import FovCircle
 from endocal.errors import EndoError
 from endocal.geometry import angle_between
+from endocal.textfile import cv_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -35,8 +36,8 @@ class BoardSpec:
     def __post_init__(self) -> None:
         if self.cols < 2 or self.rows < 2:
             raise EndoError(f"board {self.cols}x{self.rows} needs at least 2x2 inner corners")
-        if not self.square_mm > 0:
-            raise EndoError(f"board square size must be positive, got {self.square_mm} mm")
+        if not 0 < self.square_mm < 1e4:  # NaN and inf fail too; 10 m squares are no calibration board
+            raise EndoError(f"board square size must be a positive number of mm below 10000, got {self.square_mm}")
 
     @classmethod
     def parse(cls, text: str, square_mm: float) -> BoardSpec:
@@ -199,7 +200,7 @@ def read_image(path: Path) -> np.ndarray:
     """A BGR image from disk (EndoError if it cannot be read)."""
     import cv2
 
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    image = cv2.imread(cv_path(path, "image"), cv2.IMREAD_COLOR)
     if image is None:
         raise EndoError(f"cannot read image {path}; is it a PNG/JPEG/TIFF?")
     return image

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from endocal import geometry, sync
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
+from endocal.textfile import read_text
 
 if TYPE_CHECKING:
     from endocal.camera import CameraModel
@@ -408,7 +409,7 @@ def read_pose_lines(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise EndoError(f"pose file {path} does not exist")
     poses = []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text(path, "pose file").splitlines(), start=1):
         text = line.strip()
         if not text or text.startswith("#"):
             continue
@@ -604,9 +605,12 @@ def calibrate_recording(video: str | os.PathLike, tracker: str | os.PathLike, to
         raise EndoError(f"a {board} board looks the same after a half turn, so its pose flips between frames; "
                         "hand-eye needs a board whose inner-corner counts are one odd and one even (e.g. 9x6)")
     camera = CameraModel.load(camera_path)
+    reader = VideoReader(video, frame_times=frame_times)
+    if reader.size != camera.image_size:
+        raise EndoError(f"{video} is {reader.size[0]}x{reader.size[1]} but {camera_path} is for {camera.width}x"
+                        f"{camera.height}; give the camera.json of this endoscope at this resolution")
     stream = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
     stream = next(iter(stream.values()))
-    reader = VideoReader(video, frame_times=frame_times)
     times, corners = [], []
     for k, (_, time_s, frame) in enumerate(reader):
         found = detect_corners(frame, spec, camera.fov)

@@ -19,7 +19,7 @@ import numpy as np
 
 from endocal.camera import CameraModel, FovCircle
 from endocal.checkerboard import BoardSpec, Detection
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 from endocal.geometry import angle_between, pose6d_to_matrix
 
 CALIBRATION_MODELS = ("pinhole", "fisheye", "auto")
@@ -390,6 +390,8 @@ def calibrate_recording(source: str | os.PathLike, board: BoardSpec, model: str 
 
     if model not in CALIBRATION_MODELS:
         raise EndoError(f"unknown camera model {model!r}; choose one of {', '.join(CALIBRATION_MODELS)}")
+    if max_views < 3:
+        raise SettingError("max_views", "most views", max_views, "is too few: a calibration needs at least 3")
     source = Path(source)
     if not source.exists():
         raise EndoError(f"{source} does not exist; give a checkerboard video or a folder of images")

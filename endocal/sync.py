@@ -43,37 +43,15 @@ def smooth_stream(stream: PoseStream, sigma_s: float, max_gap_s: float = DEFAULT
     """
     if sigma_s <= 0:
         return stream
+    from endocal.smoothing import local_linear_smooth
+
     T_tracker_tool = stream.T_tracker_tool.copy()
-    for seg in ok_segments(stream, max_gap_s):
-        if seg.size >= 3:
-            T_tracker_tool[seg] = _local_linear_fit(stream.times[seg], stream.T_tracker_tool[seg], sigma_s)
+    segments = [seg for seg in ok_segments(stream, max_gap_s) if seg.size >= 3]
+    if segments:
+        idx = np.concatenate(segments)
+        label = np.repeat(np.arange(len(segments)), [seg.size for seg in segments])
+        T_tracker_tool[idx] = local_linear_smooth(stream.times[idx], stream.T_tracker_tool[idx], label, sigma_s)
     return dataclasses.replace(stream, T_tracker_tool=T_tracker_tool)
-
-
-def _local_linear_fit(times: np.ndarray, T_seg: np.ndarray, sigma_s: float) -> np.ndarray:
-    """``smooth_stream`` on one segment of >= 3 samples: the intercepts of the weighted line fits, as poses."""
-    n = times.size
-    half = min(n - 1, int(np.ceil(3.0 * sigma_s / max(float(np.median(np.diff(times))), 1e-9))))
-    R = T_seg[:, :3, :3]
-    position = T_seg[:, :3, 3]
-    sums = np.zeros((3, n))  # sum w, sum w dt, sum w dt^2
-    moments = np.zeros((2, n, 6))  # sum w y, sum w dt y
-    index = np.arange(n)
-    for d in range(-half, half + 1):
-        i = index[max(0, -d):n - max(0, d)]
-        j = i + d
-        dt = times[j] - times[i]
-        w = np.exp(-0.5 * (dt / sigma_s) ** 2)
-        y = np.concatenate([geometry.matrix_to_rotvec(np.swapaxes(R[i], 1, 2) @ R[j]), position[j] - position[i]], 1)
-        sums[:, i] += w * np.stack([np.ones_like(dt), dt, dt * dt])
-        moments[0, i] += w[:, None] * y
-        moments[1, i] += (w * dt)[:, None] * y
-    s0, s1, s2 = sums
-    det = s0 * s2 - s1 * s1
-    line = det > 1e-12 * s0 * s2
-    fit = moments[0] / s0[:, None]
-    fit[line] = ((s2[:, None] * moments[0] - s1[:, None] * moments[1])[line]) / det[line, None]
-    return geometry.from_rt(R @ geometry.rotvec_to_matrix(fit[:, :3]), position + fit[:, 3:])
 
 
 class PoseInterpolator:
@@ -111,8 +89,12 @@ class PoseInterpolator:
             return T_out, valid
         k = np.clip(np.searchsorted(self.starts, times, side="right") - 1, 0, len(self.segments) - 1)
         inside = np.isfinite(times) & (times >= self.starts[k]) & (times <= self.ends[k])
-        for seg_index in np.unique(k[inside]):
-            sel = inside & (k == seg_index)
+        # Queries grouped by segment with one sort (a mask per segment would cost queries x segments).
+        queries = np.flatnonzero(inside)
+        queries = queries[np.argsort(k[queries], kind="stable")]
+        segment_of, first = np.unique(k[queries], return_index=True)
+        for seg_index, sel in zip(segment_of.tolist(), np.split(queries, first[1:]) if queries.size else [],
+                                  strict=True):
             q = times[sel]
             t_seg, (rot_fn, trans_fn) = self.segments[seg_index]
             if t_seg.size == 1:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from endocal.errors import EndoError
+from endocal.textfile import cv_path, read_text
 
 if TYPE_CHECKING:
     from endocal.plus_video import PlusVideoReader
@@ -33,7 +34,7 @@ def read_frame_times(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarra
     csv_path = Path(csv_path)
     if not csv_path.is_file():
         raise EndoError(f"frame-times file {csv_path} does not exist; give the sidecar written by the capture program")
-    lines = [ln.strip() for ln in csv_path.read_text().splitlines() if ln.strip()]
+    lines = [ln.strip() for ln in read_text(csv_path, "frame-times file").splitlines() if ln.strip()]
     if not lines or lines[0].replace(" ", "").lower() != FRAME_TIMES_HEADER:
         raise EndoError(f"{csv_path} must start with the header line '{FRAME_TIMES_HEADER}'")
     frames, times = [], []
@@ -44,12 +45,20 @@ def read_frame_times(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarra
                 raise ValueError
             frames.append(int(parts[0]))
             times.append(float(parts[1]))
+            if abs(frames[-1]) >= 2**62:
+                raise ValueError
         except ValueError:
             raise EndoError(f"{csv_path}:{lineno}: expected 'frame,time' (integer, seconds), got {line!r}") from None
     frames_arr = np.asarray(frames, dtype=np.int64)
     times_arr = np.asarray(times, dtype=np.float64)
     if frames_arr.size and (np.any(np.diff(frames_arr) <= 0) or np.any(~np.isfinite(times_arr))):
         raise EndoError(f"{csv_path}: frame indices must increase and times must be finite numbers")
+    backwards = np.flatnonzero(np.diff(times_arr) <= 0)
+    if backwards.size:
+        k = int(backwards[0]) + 1
+        raise EndoError(f"{csv_path}:{k + 2}: frame {frames_arr[k]} is at {times_arr[k]!r} s, not after frame "
+                        f"{frames_arr[k - 1]} ({times_arr[k - 1]!r} s); {backwards.size} time(s) repeat or go back, "
+                        "so the frame rate is undefined: fix the capture clock or rewrite the file")
     return frames_arr, times_arr
 
 
@@ -80,7 +89,7 @@ class VideoReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise EndoError(f"video {self.path} does not exist")
-        cap = cv2.VideoCapture(str(self.path))
+        cap = cv2.VideoCapture(cv_path(self.path, "video"))
         ok = cap.isOpened()
         if ok:
             ok, _ = cap.read()
@@ -109,7 +118,7 @@ class VideoReader:
     def _decode(self) -> Iterator[tuple[float, np.ndarray]]:
         import cv2
 
-        cap = cv2.VideoCapture(str(self.path))
+        cap = cv2.VideoCapture(cv_path(self.path, "video"))
         try:
             while True:
                 ok, frame = cap.read()
@@ -159,7 +168,8 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
                     frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
                 if writer is None:
                     h, w = frame.shape[:2]
-                    writer = cv2.VideoWriter(str(tmp_path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                    writer = cv2.VideoWriter(cv_path(tmp_path, "video"), cv2.VideoWriter_fourcc(*"mp4v"), float(fps),
+                                             (w, h))
                     if not writer.isOpened():
                         raise EndoError(f"cannot write video {path}; check the folder is writable")
                     size = (w, h)

@@ -37,6 +37,7 @@ and of the build config; a shard whose key matches is kept. manifest.json is wri
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
@@ -62,6 +63,7 @@ from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
+from endocal.writable import check_room
 
 if TYPE_CHECKING:
     from endocal.clock import ClockEstimate
@@ -316,6 +318,32 @@ def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> Seq
                            int(len(window_starts(valid, job.config.horizon))), time_mod.perf_counter() - start)
 
 
+@contextlib.contextmanager
+def _children_ignore_interrupt() -> Iterator[None]:
+    """Ignore SIGINT while the block starts processes (they inherit it through exec), then restore the handler.
+
+    The terminal sends Ctrl-C to every process of the command; only this one must act on it (a child interrupted
+    while importing prints its own traceback). A Ctrl-C during the block itself is lost.
+    """
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _ignore_interrupt() -> None:
+    """Process-pool initialiser: Ctrl-C is the parent's to handle (it stops the workers), not each worker's."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
     """Process-pool entry point: each worker opens its own files and reports progress through a queue."""
     return _build_sequence(job, lambda done, total: progress_queue.put((job.entry.id, done, total)))
@@ -461,8 +489,13 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
         ctx.set_forkserver_preload(["endocal.dataset.build", "cv2", "h5py"])
     else:
         ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager, cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        progress_queue = manager.Queue()
+    with contextlib.ExitStack() as stack:
+        with _children_ignore_interrupt():
+            manager = stack.enter_context(ctx.Manager())
+            pool = stack.enter_context(cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                                              initializer=_ignore_interrupt))
+            progress_queue = manager.Queue()
+            futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
 
         def drain() -> None:
             while True:
@@ -473,7 +506,6 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
                 if progress:
                     progress(sid, d, t)
 
-        futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
         pending = set(futures)
         try:
             while pending:
@@ -486,10 +518,26 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
                         failed.append((futures[future].entry.id, str(err)))
         except BaseException:
             # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries).
+            # The workers ignore Ctrl-C: stop them here, leaving temporaries that the next build removes (the
+            # executor has no public call for this before Python 3.14).
+            workers_running = list((getattr(pool, "_processes", None) or {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
+            for process in workers_running:
+                process.terminate()
             raise
         drain()
     return done, failed
+
+
+def _check_room_and_announce(jobs: list[_Job], out_dir: Path, config: BuildConfig, progress: ProgressFn | None) -> None:
+    """Refuse a build whose shards would not fit on the disk (``check_room``); report each job's frame count."""
+    counts = [_frame_count_hint(job.entry) for job in jobs]
+    # Uncompressed images are the bulk of a shard (compression at least halves them on these masked frames).
+    check_room(out_dir, int(sum(counts) * 3 * config.size**2 * (1.0 if config.compression is None else 0.5)),
+               f"{len(jobs)} shard(s)")
+    if progress:
+        for job, count in zip(jobs, counts, strict=True):
+            progress(job.entry.id, 0, count)
 
 
 def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLike, handeye_path: str | os.PathLike,
@@ -556,8 +604,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     if jobs and (out_dir / "manifest.json").is_file():
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()
-    for job in jobs if progress else []:
-        progress(job.entry.id, 0, _frame_count_hint(job.entry))
+    _check_room_and_announce(jobs, out_dir, config, progress)
     summaries, failed = _run_jobs(jobs, config.workers, progress)
     if failed:
         raise EndoError(format_problems(session.path, failed, what="build of session"))
@@ -644,7 +691,7 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
         "camera": camera.to_dict(),
         "camera_undistorted": undistorted_camera(camera, config.size).to_dict(),
         "handeye": {"T_marker_camera": handeye.T_marker_camera.tolist(), "time_offset_s": handeye.time_offset_s,
-                    "path": str(handeye_path), "sha256": sha256_file(handeye_path)},
+                    "path": str(handeye_path.absolute()), "sha256": sha256_file(handeye_path)},
         "scores": SCORES_NOTE,
     })
     return write_json(out_dir / "manifest.json", doc)

@@ -9,7 +9,9 @@ so an interrupted run leaves nothing that looks finished.
 
 from __future__ import annotations
 
+import glob
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -30,6 +32,7 @@ from endocal.sim.presets import Preset, get_preset, make_camera
 from endocal.sim.render import EndoscopeRenderer
 from endocal.sim.scene import make_textures
 from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
+from endocal.textfile import cv_path
 
 TRUTH_SCHEMA = "endo.truth"
 TRUTH_SCHEMA_VERSION = 1
@@ -43,6 +46,29 @@ def check_out_dir(out_dir: Path, force: bool) -> None:
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
         raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
+
+
+def remove_stale_parts(out_dir: Path) -> list[Path]:
+    """Delete the hidden ``.<name>.*.part`` folders that a killed ``simulate`` of ``out_dir`` left beside it; returns
+    them. A folder whose name carries the id of a process still running is another simulate's, and is kept."""
+    removed = []
+    for part in out_dir.parent.glob(f".{glob.escape(out_dir.name)}.*.part"):
+        owner = re.search(r"\.pid(\d+)\.", part.name[len(out_dir.name) + 1:])
+        if not part.is_dir() or (owner is not None and _process_alive(int(owner.group(1)))):
+            continue
+        shutil.rmtree(part, ignore_errors=True)
+        removed.append(part)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process
+        return True
+    return True
 
 
 def _toml_str(value: str) -> str:
@@ -180,7 +206,8 @@ def simulate_session(out_dir: str | os.PathLike, preset: str | Preset = "demo", 
     out_dir = Path(out_dir)
     check_out_dir(out_dir, force)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
+    remove_stale_parts(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))
     try:
         n_workers = workers if workers is not None else min(config.workers, os.cpu_count() or 1)
         _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)), clock_shifts or {})
@@ -402,11 +429,11 @@ def _write_manifests(root: Path, config: Preset, seed: int, noise: bool, plan: _
 def _write_preview(root: Path, thumbs: list[tuple[str, np.ndarray]]) -> None:
     import cv2
 
-    cap = cv2.VideoCapture(str(root / "calibration" / "calib.mp4"))
+    cap = cv2.VideoCapture(cv_path(root / "calibration" / "calib.mp4", "video"))
     ok, first = cap.read()
     cap.release()
     sheet = _contact_sheet(([("calibration", first)] if ok else []) + thumbs)
-    if not cv2.imwrite(str(root / "preview.png"), sheet):
+    if not cv2.imwrite(cv_path(root / "preview.png", "preview"), sheet):
         raise EndoError(f"cannot write {root / 'preview.png'}; check the folder is writable")
 
 

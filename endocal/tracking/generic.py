@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.samples import finish_stream, poses_from_quat, status_is_ok
+from endocal.tracking.samples import finish_stream, poses_from_quat, statuses_ok
 from endocal.tracking.stream import PoseStream
 
 KNOWN_COLUMNS = ("t", "tx", "ty", "tz", "qw", "qx", "qy", "qz", "status", "frame", "rms", "_")
@@ -63,7 +63,7 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
     t = np.stack([numbers(n) for n in ("tx", "ty", "tz")], 1) * position_scale
     q = np.stack([numbers(n) for n in ("qw", "qx", "qy", "qz")], 1)
     status = np.array([r[col["status"]] for r in rows] if "status" in col else ["OK"] * len(rows), dtype=object)
-    T, ok = poses_from_quat(q, t, np.array([status_is_ok(s) for s in status]))
+    T, ok = poses_from_quat(q, t, statuses_ok(status), source=str(path))
     frame = numbers("frame") if "frame" in col else np.full(len(rows), -1.0)
     rms = numbers("rms") if "rms" in col else np.full(len(rows), np.nan)
     meta = {"label": tool, "format": "generic", "source": str(path), "columns": names}

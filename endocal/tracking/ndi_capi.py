@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.samples import finish_stream, poses_from_quat, status_is_ok
+from endocal.tracking.samples import finish_stream, poses_from_quat, statuses_ok
 from endocal.tracking.stream import PoseStream
 
 DEFAULT_RATE_HZ = 60.0
@@ -36,6 +36,12 @@ def _number(text: str) -> float:
         return float(text)
     except ValueError:
         return float("nan")
+
+
+def _count(text: str) -> int:
+    """A whole number >= 0 written in ``text`` (truncated), else -1."""
+    value = _number(text)
+    return int(value) if 0 <= value < 2**62 else -1
 
 
 def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ) -> dict[str, PoseStream]:
@@ -61,7 +67,13 @@ def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ)
 def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseStream]:
     cols = {name.lower(): k for k, name in enumerate(head)}
     suffixes = [m.group(1) for name in head if (m := re.fullmatch(r"X(\w+)", name))]
-    needed = {s: [cols[f"{c}{s}".lower()] for c in ("X", "Y", "Z", "qo", "qx", "qy", "qz")] for s in suffixes}
+    wanted = {s: [f"{c}{s}".lower() for c in ("X", "Y", "Z", "qo", "qx", "qy", "qz")] for s in suffixes}
+    absent = sorted({c for names in wanted.values() for c in names if c not in cols})
+    if absent or len(head) < 5:
+        lacking = ", ".join(absent) or "the time columns"
+        raise EndoError(f"{path}: the 'Sample:,Hour,Minutes,Seconds,ms,...' header lacks {lacking}; every tool "
+                        "needs X, Y, Z, qo, qx, qy, qz columns")
+    needed = {s: [cols[c] for c in names] for s, names in wanted.items()}
     rows = [_split(line) for line in lines if line.strip()]
     truncated = [k for k, r in enumerate(rows) if len(r) < len(head)]
     if truncated:
@@ -72,14 +84,15 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
     finite = np.isfinite(times)
     days = np.concatenate([[0], np.cumsum(np.diff(times[finite]) < -43200.0)])
     times[finite] += 86400.0 * days
-    frame = np.array([int(_number(r[0])) if r and np.isfinite(_number(r[0])) else -1 for r in rows], np.int64)
+    frame = np.array([_count(r[0]) if r else -1 for r in rows], np.int64)
     keep = np.isfinite(times)
     streams = {}
     for suffix, idx in needed.items():
         # The last field of a truncated row may itself be cut short: only blocks ending before it are whole.
         whole = np.array([len(r) == len(head) or max(idx) < len(r) - 1 for r in rows])
-        values = np.array([[_number(r[k]) if w else np.nan for k in idx] for r, w in zip(rows, whole, strict=True)])
-        T, ok = poses_from_quat(values[:, 3:7], values[:, 0:3], whole.copy())
+        values = np.array([[_number(r[k]) if w else np.nan for k in idx] for r, w in zip(rows, whole, strict=True)],
+                          dtype=np.float64).reshape(len(rows), len(idx))
+        T, ok = poses_from_quat(values[:, 3:7], values[:, 0:3], whole.copy(), source=f"{path} tool_{suffix}")
         status = np.where(ok, "OK", np.where(whole, "Missing", "Truncated")).astype(object)
         name = f"tool_{suffix}"
         meta = {"label": name, "format": "ndi_capi_fork", "source": str(path), "truncated_rows": len(truncated),
@@ -91,21 +104,23 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
 
 def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, PoseStream]:
     samples: dict[str, list[dict]] = {}
-    truncated = 0
+    truncated = bad_counts = 0
     for line in lines:
         fields = _split(line)
-        if not fields or not np.isfinite(_number(fields[0])):
+        if not fields or np.isnan(_number(fields[0])):
             continue
         pos, frame_of_row = 1, None
         seen = set()
-        for _ in range(int(_number(fields[0]))):
+        n_tools = _count(fields[0])
+        bad_counts += n_tools < 0
+        for _ in range(n_tools):
             if pos + _N_BLOCK > len(fields):
                 truncated += 1
                 break
             block = fields[pos:pos + _N_BLOCK]
-            n_markers = _number(block[-1])
-            end = pos + _N_BLOCK + 4 * int(n_markers if np.isfinite(n_markers) else 0)
-            if not np.isfinite(n_markers) or end > len(fields):
+            n_markers = _count(block[-1])
+            end = pos + _N_BLOCK + 4 * n_markers
+            if n_markers < 0 or end > len(fields) or _count(block[1]) < 0:
                 truncated += 1
                 break
             label, frame = block[0] or block[2], _number(block[1])
@@ -121,12 +136,14 @@ def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, Po
         raise EndoError(f"{path}: no CAPI tool blocks found under the '#Tools' header")
     if truncated:
         warnings.warn(f"{path}: dropped {truncated} incomplete tool block(s)", stacklevel=3)
+    if bad_counts:
+        warnings.warn(f"{path}: skipped {bad_counts} row(s) whose tool count is not a whole number >= 0", stacklevel=3)
     streams = {}
     for label, rows in samples.items():
         frame = np.array([r["frame"] for r in rows])
         values = np.array([r["values"] for r in rows])
         status = np.array([r["state"] for r in rows], dtype=object)
-        T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], np.array([status_is_ok(s) for s in status]))
+        T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], statuses_ok(status), source=f"{path} {label}")
         meta = {"label": label, "format": "ndi_capi", "source": str(path), "truncated_blocks": truncated,
                 "time_source": "frame"}
         streams[label] = finish_stream(label, frame / float(rate_hz), T, ok, status,

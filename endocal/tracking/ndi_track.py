@@ -18,6 +18,7 @@ import numpy as np
 from endocal import geometry
 from endocal.artifacts import atomic_path
 from endocal.errors import EndoError
+from endocal.tracking.ndi_track_rows import parse_rows
 from endocal.tracking.samples import (
     NDI_INVALID,
     finish_stream,
@@ -25,6 +26,7 @@ from endocal.tracking.samples import (
     poses_from_quat,
     short_tool_name,
     status_is_ok,
+    statuses_ok,
 )
 from endocal.tracking.stream import PoseStream
 
@@ -37,14 +39,6 @@ _T_FMT = "{:.6f}"
 _TIME_FMT = "{:.7f}"
 _ERR_FMT = "{:.4f}"
 _N_POSE = 7
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def tool_label(stream: PoseStream, port: int) -> str:
@@ -96,29 +90,6 @@ def write_ndi_track_csv(path: str | os.PathLike, streams: list[PoseStream], with
     return Path(path)
 
 
-def _parse_block(fields: list[str], pos: int, has_time: bool | None) -> tuple[dict | None, int]:
-    """Parse one tool block starting at ``fields[pos]``; returns (block or None if incomplete, next position)."""
-    if has_time is None:
-        # Without a header: State (a word) sits at +3 without the Time column, Face (a number) with it.
-        has_time = pos + 3 < len(fields) and _is_number(fields[pos + 3])
-    state_at = pos + (4 if has_time else 3)
-    pose_end = state_at + 1 + _N_POSE + 2
-    if pose_end > len(fields) or not _is_number(fields[pos + 1]) or not _is_number(fields[pose_end - 1]):
-        return None, len(fields)
-    try:
-        n_markers = int(float(fields[pose_end - 1]))
-        values = [float(v) for v in fields[state_at + 1:pose_end - 1]]
-        frame = int(float(fields[pos + 1]))
-        time = float(fields[pos + 2]) if has_time else np.nan
-    except ValueError:
-        return None, len(fields)
-    end = pose_end + 4 * n_markers
-    if end > len(fields):
-        return None, len(fields)
-    return {"label": fields[pos].strip(), "frame": frame, "time": time, "state": fields[state_at].strip(),
-            "q": values[0:4], "t": values[4:7], "rms": values[7]}, end
-
-
 def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ,
                        timing: str = "time") -> dict[str, PoseStream]:
     """Read an NDI Track CSV into one ``PoseStream`` per tool, keyed by short tool name (``meta['label']`` = full).
@@ -135,52 +106,30 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
         raise EndoError(f"{path} does not exist")
     if timing not in ("time", "frame"):
         raise EndoError(f"timing must be 'time' or 'frame', got {timing!r}")
-    lines = path.read_text(errors="replace").splitlines()
-    has_time: bool | None = None
-    blocks: list[tuple[int, dict]] = []
-    dropped: list[int] = []
-    for line_no, line in enumerate(lines, start=1):
-        fields = [f.strip() for f in line.split(",")]
-        while fields and fields[-1] == "":
-            fields.pop()
-        if not fields:
-            continue
-        if not _is_number(fields[0]):
-            if any(f.lower().startswith("time") for f in fields):
-                has_time = True
-            elif any(f.lower() == "face" for f in fields):
-                has_time = False
-            continue
-        n_tools = int(float(fields[0]))
-        pos, found = 1, 0
-        while found < n_tools:
-            block, pos = _parse_block(fields, pos, has_time)
-            if block is None:
-                dropped.append(line_no)
-                break
-            blocks.append((line_no, block))
-            found += 1
-    if not blocks:
-        raise EndoError(f"{path}: no NDI Track tool blocks found; is this an NDI Track CSV export?")
-    if dropped:
-        warnings.warn(f"{path}: dropped {len(dropped)} incomplete tool block(s) (lines {dropped[:5]}...)",
+    blocks = parse_rows(path.read_text(errors="replace").splitlines())
+    if not len(blocks.row):
+        what = "is empty" if path.stat().st_size == 0 else "holds no NDI Track tool blocks"
+        raise EndoError(f"{path} {what}; give an NDI Track CSV export with tracking data")
+    if blocks.dropped:
+        warnings.warn(f"{path}: dropped {len(blocks.dropped)} incomplete tool block(s) (lines "
+                      f"{blocks.dropped[:5]}...)", stacklevel=2)
+    if blocks.bad_count:
+        warnings.warn(f"{path}: skipped {len(blocks.bad_count)} row(s) whose tool count is not a whole number >= 0 "
+                      f"(lines {blocks.bad_count[:5]}...; NDI writes -1 when the tracker reported nothing)",
                       stacklevel=2)
-    labels = list(dict.fromkeys(b["label"] for _, b in blocks))
-    by_row: dict[int, dict[str, dict]] = {}
-    for line_no, block in blocks:
-        by_row.setdefault(line_no, {})[block["label"]] = block
+    rows, first = np.unique(blocks.row, return_index=True)
+    labels, label_at = np.unique(blocks.label, return_index=True)
     streams: dict[str, PoseStream] = {}
-    for label in labels:
-        samples = []
-        for row in by_row.values():
-            if label in row:
-                samples.append(row[label])
-            else:
-                other = next(iter(row.values()))
-                samples.append({"label": label, "frame": other["frame"], "time": other["time"], "state": "Missing",
-                                "q": [np.nan] * 4, "t": [np.nan] * 3, "rms": np.nan})
-        frame = np.array([s["frame"] for s in samples], np.int64)
-        times = np.array([s["time"] for s in samples], np.float64)
+    for label in labels[np.argsort(label_at)].tolist():
+        mine = blocks.label == label
+        at = np.searchsorted(rows, blocks.row[mine])
+        # A tool absent from a row gets a missing sample at that row's frame and time (those of its first block).
+        frame, times = blocks.frame[first].astype(np.int64), blocks.time[first].copy()
+        frame[at], times[at] = blocks.frame[mine], blocks.time[mine]
+        status = np.full(len(rows), "Missing", dtype=object)
+        status[at] = blocks.state[mine]
+        values = np.full((len(rows), 8), np.nan)
+        values[at] = blocks.values[mine]
         if np.all(np.isnan(times)):
             times, time_source = frame / float(rate_hz), "frame"
         elif timing == "frame":
@@ -188,12 +137,11 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
             time_source = "frame_fit_to_time_column" if by_frame else "time_column"
         else:
             time_source = "time_column"
-        status = np.array([s["state"] for s in samples], dtype=object)
-        ok = np.array([status_is_ok(s) for s in status])
-        T, ok = poses_from_quat(np.array([s["q"] for s in samples]), np.array([s["t"] for s in samples]), ok)
-        rms = np.array([s["rms"] if o else np.nan for s, o in zip(samples, ok, strict=True)])
+        T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], statuses_ok(status), source=f"{path} {label}")
         name = short_tool_name(label)
-        meta = {"label": label, "format": "ndi_track", "source": str(path), "dropped_blocks": len(dropped),
-                "dropped_lines": dropped, "time_source": time_source}
-        streams[name] = finish_stream(name, times, T, ok, status, rms, frame, meta, str(path))
+        meta = {"label": label, "format": "ndi_track", "source": str(path), "dropped_blocks": len(blocks.dropped),
+                "dropped_lines": blocks.dropped, "bad_tool_count_lines": blocks.bad_count,
+                "time_source": time_source}
+        streams[name] = finish_stream(name, times, T, ok, status, np.where(ok, values[:, 7], np.nan), frame, meta,
+                                      str(path))
     return streams

@@ -37,6 +37,14 @@ def _header_lines(path: Path) -> list[str]:
     return lines
 
 
+def _number(text: str) -> float:
+    """A field's number, NaN where it holds none (a damaged header line is a missing value, not a crash)."""
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
 def read_plus_sequence(path: str | os.PathLike) -> dict[str, PoseStream]:
     """Read every ``<Tool>To<Frame>Transform`` of a PLUS sequence file into one ``PoseStream`` per tool.
 
@@ -58,8 +66,9 @@ def read_plus_sequence(path: str | os.PathLike) -> dict[str, PoseStream]:
         return {}
     order = sorted(frames)
     time_key = "Timestamp" if any("Timestamp" in f for f in frames.values()) else "UnfilteredTimestamp"
-    times = np.array([float(frames[i].get(time_key, "nan")) for i in order])
-    frame_no = np.array([int(float(frames[i].get("FrameNumber", -1))) for i in order], np.int64)
+    times = np.array([_number(frames[i].get(time_key, "nan")) for i in order])
+    numbers = np.array([_number(frames[i].get("FrameNumber", "-1")) for i in order])
+    frame_no = np.where((numbers >= 0) & (numbers < 2**62), np.nan_to_num(numbers), -1).astype(np.int64)
     if np.all(np.isnan(times)):
         raise EndoError(f"{path}: frames carry no Timestamp; cannot time the tracker samples")
     streams: dict[str, PoseStream] = {}

@@ -23,6 +23,8 @@ def detect_format(path: str | os.PathLike) -> str:
     with open(path, errors="replace") as f:
         head = [f.readline() for _ in range(12)]
     text = "".join(head)
+    if not text.strip(" \t\r\n,;\ufeff"):
+        raise EndoError(f"{path} is empty; give the tracker log the recording wrote")
     lowered = text.lower()
     if "seq_frame" in lowered or lowered.startswith("objecttype"):
         return "plus"

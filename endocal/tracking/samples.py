@@ -16,6 +16,12 @@ from endocal.tracking.stream import PoseStream
 NDI_INVALID = -3.697314e28
 NDI_INVALID_BELOW = -3e28
 
+# A pose further than this from the tracker (mm) is outside every tracker's working volume (Polaris Vega: ~3 m, Aurora
+# ~0.7 m, a motion-capture room ~10 m): an impossible value, read as a missing sample. A quaternion this far from
+# unit length is no rotation.
+MAX_DISTANCE_MM = 20_000.0
+MAX_QUAT_NORM_ERROR = 0.5
+
 # Status words (normalised: lower case, no spaces / underscores / hyphens) that mean "this pose is valid".
 OK_STATUSES = frozenset({"ok", "valid", "enabled", "tracked"})
 _STATUS_ALIASES = {"poov": "partiallyoutofvolume", "oov": "outofvolume"}
@@ -32,18 +38,43 @@ def status_is_ok(status: str) -> bool:
     return normalise_status(status) in OK_STATUSES
 
 
-def poses_from_quat(q_wxyz: np.ndarray, t: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def statuses_ok(status: np.ndarray) -> np.ndarray:
+    """``status_is_ok`` of every element (each distinct word normalised once)."""
+    status = np.asarray(status, dtype=object).ravel()
+    verdict = {word: status_is_ok(word) for word in set(status.tolist())}
+    return np.fromiter((verdict[word] for word in status.tolist()), dtype=bool, count=status.size)
+
+
+def warn_impossible(count: int, source: str | None) -> None:
+    """One warning for a log's samples read as missing because their values are impossible."""
+    if count and source:
+        warnings.warn(f"{source}: {count} sample(s) with impossible values (non-finite, further than "
+                      f"{MAX_DISTANCE_MM / 1000:.0f} m from the tracker, or a quaternion far from unit length) read "
+                      "as missing", stacklevel=3)
+
+
+def poses_from_quat(q_wxyz: np.ndarray, t: np.ndarray, ok: np.ndarray,
+                    source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Transforms (N,4,4) from scalar-first quaternions and translations where ``ok``; NaN elsewhere.
 
     Zero, non-finite or NDI-invalid quaternions and translations turn the sample missing (a zero quaternion is a
-    missing tool in several loggers, never the identity). Returns the transforms and the updated ``ok``.
+    missing tool in several loggers, never the identity), and so do impossible ones (further than
+    ``MAX_DISTANCE_MM`` from the tracker, quaternion norm off 1 by more than ``MAX_QUAT_NORM_ERROR``); with a
+    ``source`` those are counted in one warning. Returns the transforms and the updated ``ok``.
     """
     q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1, 4)
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     ok = np.asarray(ok, dtype=bool).copy()
     values = np.concatenate([q, t], axis=1)
-    ok &= np.all(np.isfinite(values), axis=1) & np.all(values > NDI_INVALID_BELOW, axis=1)
-    ok &= np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1) > 1e-6
+    finite = np.all(np.isfinite(values), axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        q_norm = np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1)
+        distance = np.linalg.norm(np.where(np.isfinite(t), t, 0.0), axis=1)
+    # NDI's sentinel and a zero quaternion are how loggers write a missing tool: missing, not worth a warning.
+    written_missing = np.any(values <= NDI_INVALID_BELOW, axis=1) | (q_norm <= 1e-6)
+    possible = finite & (np.abs(q_norm - 1.0) <= MAX_QUAT_NORM_ERROR) & (distance <= MAX_DISTANCE_MM)
+    warn_impossible(int(np.count_nonzero(ok & ~written_missing & ~possible)), source)
+    ok &= ~written_missing & possible
     T = np.full((q.shape[0], 4, 4), np.nan)
     if np.any(ok):
         T[ok] = geometry.from_rt(geometry.quat_to_matrix(q[ok]), t[ok])
@@ -51,7 +82,8 @@ def poses_from_quat(q_wxyz: np.ndarray, t: np.ndarray, ok: np.ndarray) -> tuple[
 
 
 def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """Validate 4x4 samples given as matrices: non-finite / NDI-invalid ones become missing; reflections refused.
+    """Validate 4x4 samples given as matrices: non-finite, NDI-invalid and impossible ones (further than
+    ``MAX_DISTANCE_MM``, rotation entries beyond 1.5) become missing, with one warning; reflections refused.
 
     Rotation blocks are re-orthonormalised (files round them). A left-handed block (det < 0) means the file uses a
     different convention: raise ``EndoError`` rather than guess.
@@ -59,7 +91,13 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
     T = np.array(T, dtype=np.float64, copy=True).reshape(-1, 4, 4)
     ok = np.asarray(ok, dtype=bool).copy()
     flat = T.reshape(-1, 16)
-    ok &= np.all(np.isfinite(flat), axis=1) & np.all(flat > NDI_INVALID_BELOW, axis=1)
+    written_missing = np.any(flat <= NDI_INVALID_BELOW, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        possible = (np.all(np.isfinite(flat), axis=1) & (np.linalg.norm(np.nan_to_num(T[:, :3, 3]), axis=1)
+                                                          <= MAX_DISTANCE_MM)
+                    & np.all(np.abs(np.nan_to_num(T[:, :3, :3])) <= 1.0 + MAX_QUAT_NORM_ERROR, axis=(1, 2)))
+    warn_impossible(int(np.count_nonzero(ok & ~written_missing & ~possible)), source)
+    ok &= ~written_missing & possible
     R = T[ok, :3, :3]
     if R.shape[0]:
         det = np.linalg.det(R)
@@ -78,13 +116,19 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
 
 def finish_stream(tool: str, times: np.ndarray, T: np.ndarray, ok: np.ndarray, status: np.ndarray,
                   rms: np.ndarray, frame: np.ndarray, meta: dict, source: str) -> PoseStream:
-    """Build a ``PoseStream``: sorted by time, duplicate frames / times dropped (first kept), units sanity-checked.
+    """Build a ``PoseStream``: sorted by time (with a warning when the file was not), duplicate frames / times dropped
+    (first kept), units sanity-checked.
 
     Duplicate frame numbers come from polling faster than the tracker updates (scikit-surgerynditracker); they carry
     no new measurement. A warning with the evidence is issued when positions look like metres.
     """
     times = np.asarray(times, dtype=np.float64)
     order = np.argsort(times, kind="stable")
+    backwards = int(np.count_nonzero(np.diff(times[np.isfinite(times)]) < 0))
+    if backwards:
+        meta = dict(meta, reordered=backwards)
+        warnings.warn(f"{source}: tool {tool!r}: time goes backwards {backwards} time(s) in the file; samples sorted "
+                      "by time (check the logger's clock)", stacklevel=3)
     stream = PoseStream(tool, times[order], np.asarray(T)[order], np.asarray(ok, bool)[order],
                         np.asarray(status, dtype=object)[order], np.asarray(rms, np.float64)[order],
                         np.asarray(frame, np.int64)[order], dict(meta))

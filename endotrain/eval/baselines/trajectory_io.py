@@ -23,6 +23,7 @@ import numpy as np
 from endocal.errors import EndoError
 from endocal.export.trajectory import unit_factor
 from endocal.geometry import from_rt, invert, quat_to_matrix
+from endocal.textfile import read_text
 
 
 @dataclass
@@ -44,7 +45,7 @@ def read_tum(path: str | os.PathLike, unit: str = "m") -> tuple[np.ndarray, np.n
     scale = 1.0 / unit_factor(unit)
     path = Path(path)
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "trajectory").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -74,7 +75,7 @@ def _colmap_pose(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 def _read_images_txt(path: Path) -> list[tuple[str, np.ndarray]]:
     out = []
     # Two lines per image, strictly alternating: the pose line and the 2-D points line (empty when no points).
-    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+    lines = [ln for ln in read_text(path, "COLMAP file").splitlines() if not ln.startswith("#")]
     i = 0
     while i < len(lines):
         parts = lines[i].split()

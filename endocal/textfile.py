@@ -1,0 +1,33 @@
+"""Text files read as UTF-8 (a byte-order mark allowed), with one clear error when a file is not."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from endocal.errors import EndoError
+
+
+def read_text(path: str | os.PathLike, what: str = "file") -> str:
+    """The text of ``path`` decoded as UTF-8 (a leading BOM dropped); EndoError naming the file, the first byte that
+    is not UTF-8 and its offset (Latin-1 or Windows-1252 exports are the usual cause)."""
+    data = Path(path).read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        start = err.start + (3 if data.startswith(b"\xef\xbb\xbf") else 0)
+        raise EndoError(f"{what} {path} is not UTF-8 text: byte 0x{data[start]:02x} at offset {start}; save it as "
+                        "UTF-8 (it looks like Latin-1 / Windows-1252)") from None
+
+
+def cv_path(path: str | os.PathLike, what: str = "file") -> str:
+    """``path`` as the string OpenCV takes; EndoError when its name holds bytes that are not UTF-8 (OpenCV's Python
+    binding crashes the interpreter on those rather than raising)."""
+    text = os.fspath(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = text.encode("utf-8", "backslashreplace").decode("utf-8")
+        raise EndoError(f"{what} {shown}: the path holds bytes that are not UTF-8, which OpenCV cannot open; rename "
+                        "the file or folder") from None
+    return text
