@@ -35,7 +35,6 @@ def intrinsics(
 ) -> None:
     """Calibrate the endoscope's intrinsics from a checkerboard recording; writes camera.json and a report PNG."""
     from endocal.checkerboard import BoardSpec
-    from endocal.errors import EndoError
     from endocal.intrinsics import calibrate_recording, parse_fov
     from endocal.plots import plot_intrinsics_report
     from endocal.writable import check_writable
@@ -43,8 +42,6 @@ def intrinsics(
     png = out.with_name(f"{out.stem}_report.png")
     outputs = [out, png] + ([opencv_yaml] if opencv_yaml is not None else [])
     refuse_existing(outputs, force)
-    if not input_path.exists():
-        raise EndoError(f"{input_path} does not exist; give a checkerboard video or a folder of images")
     spec = BoardSpec.parse(board, square)
     for folder in {p.parent for p in outputs}:
         check_writable(folder)
