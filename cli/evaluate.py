@@ -46,8 +46,7 @@ def eval_command(
     from endotrain.eval.report import check_report_request, write_report
 
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size),
-                     challenge=challenge)
+                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), challenge=challenge)
     check_report_request(out, force, dataset, split, plot_sequence)
     check_writable(out)
     with console.status("evaluating") as status:
@@ -55,8 +54,7 @@ def eval_command(
                           workdir=out, progress=lambda msg: status.update(msg))
     summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
     _print_tables(summary, w, split, len(result.sequences))
-    for line, style in _notes(summary):
-        console.print(line, style=style)
+    _print_notes(summary)
     console.print(f"report written to {out}")
 
 
@@ -90,7 +88,8 @@ def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int)
                         ["method", "tex low", "tex high", "|Δ|", "illum low", "illum high", "|Δ|"], rows2))
 
 
-def _notes(summary: dict[str, Any]) -> list[tuple[str, str]]:
+def _print_notes(summary: dict[str, Any]) -> None:
+    """Each method's extra figures, then its notes and the report's in yellow (as plain text: no markup)."""
     extra, notes = [], []
     for m in summary["methods"]:
         if "confidence" in m and m["kind"] == "policy":
@@ -111,4 +110,7 @@ def _notes(summary: dict[str, Any]) -> list[tuple[str, str]]:
                          f"{m['runtime_s'] / max(len(m['per_sequence']), 1):.1f} s per sequence, on the "
                          + "; ".join(inputs))
         notes += [f"{m['name']}: {n}" for n in m["notes"]]
-    return [(line, "") for line in extra] + [(line, "yellow") for line in notes + summary["notes"]]
+    for line in extra:
+        console.print(line)
+    for line in notes + summary["notes"]:
+        console.print(line, style="yellow")
