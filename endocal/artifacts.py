@@ -113,9 +113,14 @@ def read_json(path: str | os.PathLike, schema: str | None = None, max_version: i
         data = json.loads(read_text(path))
     except json.JSONDecodeError as err:
         raise EndoError(f"{path} is not valid JSON ({err}); regenerate it") from None
+    if not isinstance(data, dict):
+        raise EndoError(f"{path} holds a JSON {type(data).__name__}, not an endo artifact; regenerate it")
     if schema is not None and data.get("schema") != schema:
         raise EndoError(f"{path} is a {data.get('schema')!r} file, expected {schema!r}")
-    if max_version is not None and int(data.get("schema_version", 0)) > max_version:
+    version = data.get("schema_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise EndoError(f"{path}: schema_version {version!r} is not an integer; regenerate it")
+    if max_version is not None and version > max_version:
         raise EndoError(
             f"{path} has schema version {data.get('schema_version')}, this endo reads up to {max_version}; upgrade endo"
         )

@@ -21,6 +21,7 @@ import numpy as np
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
 from endocal.textfile import cv_path
+from endocal.validation import check_camera
 
 CAMERA_SCHEMA = "endo.camera"
 CAMERA_SCHEMA_VERSION = 1
@@ -175,10 +176,12 @@ class CameraModel:
         """Read the camera of a camera.json."""
         doc = read_json(path, CAMERA_SCHEMA, CAMERA_SCHEMA_VERSION)
         try:
-            return cls.from_dict(doc["camera"])
-        except (KeyError, TypeError, ValueError, IndexError) as err:
+            camera = cls.from_dict(doc["camera"])
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError) as err:
             raise EndoError(f"{path}: the camera block is incomplete or malformed ({type(err).__name__}: {err}); "
                             "rerun endo calib intrinsics") from None
+        check_camera(camera.to_dict(), path)
+        return camera
 
     def to_opencv_yaml(self, path: str | Path, comment: str | None = None) -> Path:
         """Export as OpenCV FileStorage YAML (camera_matrix, distortion_coefficients, image_width/height, model),

@@ -27,6 +27,7 @@ from endocal import geometry, sync
 from endocal.artifacts import header, read_json, write_json
 from endocal.errors import EndoError
 from endocal.textfile import read_text
+from endocal.validation import POSE_FILE_TOL, check_handeye, rigid_problem
 
 if TYPE_CHECKING:
     from endocal.camera import CameraModel
@@ -106,13 +107,11 @@ class HandEyeResult:
         def matrix(key: str) -> np.ndarray | None:
             return None if doc.get(key) is None else np.asarray(doc[key], dtype=np.float64)
 
-        T_marker_camera = matrix("T_marker_camera")
-        if T_marker_camera is None or T_marker_camera.shape != (4, 4) or not geometry.is_rigid(T_marker_camera, 1e-6):
-            raise EndoError(f"{path}: T_marker_camera is missing or not a rigid 4x4; rerun endo calib handeye")
+        check_handeye(doc, path)
         std = doc.get("time_offset_std_s")
-        return cls(T_marker_camera, matrix("T_tracker_board"), matrix("T_boardmarker_board"), doc.get("method", ""),
-                   doc.get("methods", {}), list(doc.get("inliers", [])), list(doc.get("flagged", [])),
-                   doc.get("residuals", {}), float(doc.get("time_offset_s", 0.0)),
+        return cls(matrix("T_marker_camera"), matrix("T_tracker_board"), matrix("T_boardmarker_board"),
+                   doc.get("method", ""), doc.get("methods", {}), list(doc.get("inliers", [])),
+                   list(doc.get("flagged", [])), doc.get("residuals", {}), float(doc.get("time_offset_s", 0.0)),
                    None if std is None else float(std), doc.get("extra", {}))
 
 
@@ -421,7 +420,12 @@ def read_pose_lines(path: str | os.PathLike) -> np.ndarray:
             values = np.concatenate([values, [0.0, 0.0, 0.0, 1.0]])
         if values.size != 16:
             raise EndoError(f"{path}:{line_no}: expected 12 or 16 numbers (one 3x4 or 4x4 per line), got {values.size}")
-        poses.append(values.reshape(4, 4))
+        T = values.reshape(4, 4)
+        problem = "it has non-finite values" if not np.all(np.isfinite(T)) else rigid_problem(T, POSE_FILE_TOL)
+        if problem:
+            raise EndoError(f"{path}:{line_no}: not a rigid transform ({problem}); give rotations as they are, "
+                            "endo does not re-orthonormalise them")
+        poses.append(T)
     if not poses:
         raise EndoError(f"{path} holds no poses; write one 4x4 (16 numbers, row-major) per line")
     return np.stack(poses)

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from endocal.artifacts import read_toml
 from endocal.errors import EndoError
+from endocal.validation import config_problem, setting
 
 SPACINGS = ("leading", "trailing")
 LR_SCHEDULES = ("constant", "cosine")
@@ -125,8 +126,7 @@ def _apply(section: Any, values: dict[str, Any], name: str) -> None:
     for key, value in values.items():
         if key not in known:
             raise EndoError(f"unknown setting [{name}] {key}; known: {', '.join(sorted(known))}")
-        current = getattr(section, key)
-        setattr(section, key, tuple(value) if isinstance(current, tuple) else type(current)(value))
+        setattr(section, key, setting(value, getattr(section, key), f"[{name}] {key}"))
 
 
 def preset(name: str) -> Config:
@@ -169,6 +169,9 @@ def load_config(preset_name: str, overrides: str | os.PathLike | None = None, se
 
 def validate(cfg: Config) -> None:
     """Reject combinations that cannot work, with the setting to change."""
+    problem = config_problem(cfg.to_dict())
+    if problem:
+        raise EndoError(f"{problem}; fix the config")
     cfg.diffusion.__post_init__()  # the TOML overrides are applied after construction
     cfg.train.__post_init__()
     if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:

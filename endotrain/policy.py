@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from endotrain.config import Config
+from endocal.validation import check_checkpoint, check_inference_steps, check_weights
+from endotrain.config import Config, validate
 from endotrain.data import Normaliser, images_to_tensor, resize_images
 from endotrain.diffusion import DDIM
 from endotrain.model import MotionPolicyNet
@@ -40,7 +41,11 @@ class Policy:
         from endotrain.checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(path)
+        check_checkpoint(ckpt, path)
         config = Config.from_dict(ckpt["config"])
+        validate(config)
+        with torch.device("meta"):  # the network's names and shapes, without allocating its weights
+            check_weights(MotionPolicyNet(config.model).state_dict(), ckpt["model"], path)
         model = MotionPolicyNet(config.model)
         model.load_state_dict(ckpt["model"])
         return cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
@@ -74,6 +79,7 @@ class Policy:
             raise ValueError("predict expects uint8 images (B, S, S, 3) twice and states (B, 6) with the same B")
         size = self.config.model.image_size
         steps = self.config.diffusion.inference_steps if steps is None else steps
+        check_inference_steps(steps, self.config.diffusion.train_steps)
         out = []
         for lo in range(0, len(state6d), batch_size):
             hi = lo + batch_size

@@ -26,7 +26,9 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 from endocal.artifacts import atomic_path, header, write_json
 from endocal.dataset.contract import load_manifest
 from endocal.dataset.shard import read_shard
+from endocal.dataset.validate import require_valid
 from endocal.errors import EndoError
+from endocal.validation import check_resume, manifest_fingerprint
 from endotrain import distributed
 from endotrain.checkpoint import load_checkpoint, save_checkpoint
 from endotrain.config import Config, validate
@@ -198,6 +200,7 @@ class _Run:
     total_steps: int = 0
     seen: int = 0
     train_time: float = 0.0
+    dataset: str = ""  # manifest_fingerprint of the dataset, saved in every checkpoint for --resume to compare
 
 
 def _device(device: str, cfg: Config) -> tuple[torch.device, distributed.DistInfo]:
@@ -216,6 +219,8 @@ def _resume(run: _Run) -> None:
     if ckpt["config"]["model"] != run.cfg.to_dict()["model"]:
         raise EndoError(f"{run.run_dir}/last.pt was trained with another architecture (preset "
                         f"{ckpt['config']['preset']!r}); resume with the same preset and config or use --force")
+    check_resume(Config.from_dict(ckpt["config"]).to_dict(), ckpt.get("dataset"), run.cfg.to_dict(), run.dataset,
+                 run.run_dir / "last.pt")
     run.net.load_state_dict(ckpt["model"])
     run.optimiser.load_state_dict(ckpt["optimizer"])
     run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
@@ -228,6 +233,7 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     """Device, DDP group, run folder, datasets, network, optimiser (and the resumed state): a run ready to train."""
     dev, info = _device(device, cfg)
     manifest = load_manifest(dataset_dir)
+    require_valid(dataset_dir)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, horizon=int(manifest["horizon"])))
     validate(cfg)
     if cfg.train.batch_size % info.world:
@@ -260,7 +266,8 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     steps_per_epoch = math.ceil(math.ceil(len(train_ds) / info.world) / local_batch)
     run = _Run(cfg, run_dir, dev, info, train_ds, val_ds, normaliser, dataset_image_size, net, model, optimiser,
                Policy(net, normaliser, cfg, dev), *mean_motion_rpe(val_ds, normaliser, k), steps_per_epoch,
-               best={"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1})
+               best={"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1},
+               dataset=manifest_fingerprint(manifest))
     if resume:
         _resume(run)
     if info.is_main:
@@ -324,7 +331,7 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], writ
                "dataset_image_size": run.dataset_image_size, "model": run.net.state_dict(),
                "optimizer": run.optimiser.state_dict(), "epoch": epoch + 1, "history": run.history,
                "steps": [list(r) for r in run.step_rows], "torch_rng": torch.get_rng_state(),
-               "windows": [len(run.train_ds), len(run.val_ds)]}
+               "windows": [len(run.train_ds), len(run.val_ds)], "dataset": run.dataset}
     if v_trans < run.best["trans_mm"]:
         run.best = {"trans_mm": v_trans, "rot_rad": v_rot, "epoch": epoch + 1}
         save_checkpoint(run.run_dir / "best.pt", {**payload, "best": run.best})

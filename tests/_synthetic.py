@@ -16,7 +16,8 @@ import numpy as np
 from endocal.artifacts import header, sha256_file, write_json
 from endocal.dataset.contract import window_starts
 from endocal.dataset.shard import SequenceData, write_shard
-from endocal.geometry import from_rt, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
+from endocal.dataset.stats import dataset_stats
+from endocal.geometry import from_rt, rotvec_to_matrix
 
 PX_PER_MM = 2.0  # image scale at the dataset size of 64 px
 
@@ -75,7 +76,7 @@ def make_dataset(root: str | Path, frames: dict[str, int] | None = None, horizon
             specimen = f"S{len(layout) + 1:02d}"
             layout.append((specimen, f"{specimen}_L_pre", split))
     shards, splits = [], {"train": [], "val": [], "test": []}
-    train_states, train_actions = [], []
+    train = []
     for specimen, sequence, split in layout:
         n = frames[split]
         T = _trajectory(rng, n)
@@ -97,26 +98,20 @@ def make_dataset(root: str | Path, frames: dict[str, int] | None = None, horizon
         )
         rel = f"shards/{specimen}/{sequence}.h5"
         write_shard(root / rel, seq)
-        shards.append({"path": rel, "sequence": sequence, "specimen": specimen, "frames": n,
-                       "sha256": sha256_file(root / rel)})
+        shards.append({"path": rel, "sequence": sequence, "specimen": specimen, "split": split, "frames": n,
+                       "windows": len(window_starts(valid, horizon)), "sha256": sha256_file(root / rel)})
         splits[split].append(sequence)
         if split == "train":
-            t0 = window_starts(valid, horizon)
-            steps = np.zeros((n, 6))
-            steps[1:] = matrix_to_pose6d(steps_from_poses(T))
-            train_states.append(matrix_to_pose6d(T[t0]))
-            train_actions.append(steps[t0[:, None] + np.arange(1, horizon + 1)].reshape(-1, 6))
-
-    def stats(x: np.ndarray) -> dict:
-        if len(x) == 0:  # no train window at all: what a builder writes for an unusable split
-            return {"min": [0.0] * 6, "max": [0.0] * 6, "mean": [0.0] * 6, "std": [0.0] * 6, "count": 0}
-        return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
-                "std": x.std(0).tolist(), "count": len(x)}
+            train.append((pose, seq.pose6d, valid))
 
     manifest = header("endo.dataset", 1, config={"synthetic": True, "seed": seed})
-    manifest.update({"splits": splits, "horizon": horizon,
-                     "stats": {"state": stats(np.concatenate(train_states)),
-                               "action": stats(np.concatenate(train_actions))},
-                     "shards": shards})
+    # validate wants the camera and hand-eye blocks a builder records; the orthographic renderer has no lens, so
+    # these are placeholders. Stats as the builder computes them (from the stored float32 pose6d).
+    manifest.update({"splits": splits, "horizon": horizon, "size": size, "stats": dataset_stats(train, horizon),
+                     "shards": shards,
+                     "camera": {"model": "pinhole", "image_size": [size, size],
+                                "K": [[PX_PER_MM, 0, (size - 1) / 2], [0, PX_PER_MM, (size - 1) / 2], [0, 0, 1]],
+                                "dist": [0.0] * 5, "fov_circle": None},
+                     "handeye": {"T_marker_camera": np.eye(4).tolist(), "time_offset_s": 0.0}})
     write_json(root / "manifest.json", manifest)
     return root

@@ -13,6 +13,7 @@ import pytest
 
 from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.shard import read_shard
+from endocal.errors import EndoError
 from endocal.export.trajectory import write_tum
 from endocal.geometry import Sim3, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
 from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
@@ -100,12 +101,13 @@ def test_sanity_rows_score_the_true_motion(dataset: Path) -> None:
     assert const["trans_mm"].mean() < ident["trans_mm"].mean()
 
 
-def test_short_horizon_checkpoint_and_missing_checkpoint_are_skipped(dataset: Path, tmp_path: Path) -> None:
-    result = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset, horizon=4)},
-                      policies=[tmp_path / "missing.pt"])
+def test_short_horizon_checkpoint_is_skipped_and_a_missing_one_refused(dataset: Path, tmp_path: Path) -> None:
+    result = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset, horizon=4)})
     assert [m.name for m in result.methods] == ["Identity (no motion)", "Constant mean motion"]
     assert any("horizon k=4 is shorter than the window w=8" in n for n in result.notes)
-    assert any("missing.pt" in n and "skipped" in n for n in result.notes)
+    # A mistyped --policy path must not give a report without the policy (issue 14, item 13).
+    with pytest.raises(EndoError, match="missing.pt does not exist"):
+        evaluate(dataset, EvalConfig(), policies=[tmp_path / "missing.pt"])
 
 
 def test_rollout_of_the_oracle_has_no_drift(dataset: Path) -> None:
@@ -187,6 +189,7 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "rep"
     manifest = load_manifest(dataset)
     challenge = manifest["splits"]["test"][0]
+    (tmp_path / "nope.pt").write_bytes(b"not a checkpoint")  # unreadable: a note, the other methods still run
     args = ["eval", str(dataset), "--out", str(out), "--policy", str(tmp_path / "nope.pt"), "--stride", "2",
             "--challenge", challenge]
     res = runner.invoke(app, args)

@@ -56,13 +56,20 @@ from endocal.artifacts import header, read_json, sha256_file, write_json
 from endocal.camera import CameraModel, UndistortMaps, undistort_maps, undistorted_camera
 from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, window_starts
 from endocal.dataset.session import SPLITS, SequenceEntry, Session, format_problems, load_session
-from endocal.dataset.shard import SHARD_SCHEMA_VERSION, ShardWriter, read_shard_arrays, read_shard_attrs
+from endocal.dataset.shard import (
+    SHARD_SCHEMA_VERSION,
+    ShardWriter,
+    read_shard_arrays,
+    read_shard_attrs,
+    recorded_sha256,
+)
 from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
+from endocal.validation import check_build_options
 from endocal.writable import check_room
 
 if TYPE_CHECKING:
@@ -437,12 +444,16 @@ def _build_key(hashes: dict[str, str], entry: SequenceEntry, config: BuildConfig
 
 
 def _shard_is_current(path: Path, key: str) -> bool:
+    """The shard was built from these inputs and its bytes are those its writer recorded (a shard changed after
+    the build, e.g. corrupted on disk, is rebuilt rather than kept with its new hash)."""
     if not path.is_file():
         return False
     try:
-        return read_shard_attrs(path).get("build_key") == key
+        if read_shard_attrs(path).get("build_key") != key:
+            return False
     except EndoError:
         return False
+    return recorded_sha256(path) == sha256_file(path)
 
 
 def _prepare_out_dir(out_dir: Path, force: bool) -> None:
@@ -548,8 +559,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     See the module docstring for the per-frame computation, the bad-input policy and resumability.
     """
     config = config or BuildConfig()
-    if config.size < 8 or config.horizon < 1 or config.max_gap_s <= 0 or config.smooth_s < 0:
-        raise EndoError("the image size must be >= 8, the horizon >= 1, the gap threshold > 0 and the smoothing >= 0")
+    check_build_options(config.size, config.horizon, config.max_gap_s, config.smooth_s, config.workers)
     if config.compression not in COMPRESSIONS:
         raise EndoError(f"unknown compression {config.compression!r}; use none, lzf or gzip")
     start = time_mod.perf_counter()
@@ -667,7 +677,8 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
         shards.append({"path": path.relative_to(out_dir).as_posix(), "sequence": entry.id,
                        "specimen": entry.specimen, "split": split, "side": entry.side, "phase": entry.phase,
                        "frames": len(valid), "valid_frames": int(valid.sum()),
-                       "windows": int(len(window_starts(valid, config.horizon))), "sha256": sha256_file(path)})
+                       "windows": int(len(window_starts(valid, config.horizon))),
+                       "sha256": recorded_sha256(path) or sha256_file(path)})
         summary = next((s for s in summaries or [] if s.sequence == entry.id), None)
         if summary is not None:
             shards[-1]["time_offset_s"] = summary.time_offset_s

@@ -18,6 +18,7 @@ from endocal.artifacts import read_json
 from endocal.dataset.shard import open_shard
 from endocal.errors import EndoError
 from endocal.geometry import matrix_to_pose6d, relative
+from endocal.validation import check_manifest
 
 DATASET_SCHEMA = "endo.dataset"
 DATASET_SCHEMA_VERSION = 1
@@ -35,6 +36,7 @@ def load_manifest(root: str | os.PathLike, require: tuple[str, ...] = ()) -> dic
     missing = [k for k in (*MANIFEST_KEYS, *require) if k not in doc]
     if missing:
         raise EndoError(f"{path} lacks {', '.join(missing)}; rebuild the dataset with endo build-dataset")
+    check_manifest(doc, path)
     return doc
 
 

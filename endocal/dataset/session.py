@@ -13,6 +13,7 @@ from typing import Any
 from endocal.artifacts import read_toml
 from endocal.errors import EndoError
 from endocal.plus_video import is_plus_video
+from endocal.validation import sequence_problems, session_problems
 
 SESSION_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -209,7 +210,7 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
     if not isinstance(version, int) or version > SESSION_SCHEMA_VERSION:
         raise EndoError(f"{path} has schema_version {version!r}; this endo reads up to {SESSION_SCHEMA_VERSION}")
     root = path.parent.resolve()
-    problems: list[tuple[str, str]] = []
+    problems: list[tuple[str, str]] = [("", p) for p in session_problems(doc)]
     split, owner = _parse_split(doc.get("split", {}), problems)
 
     raw_sequences = doc.get("sequence", [])
@@ -224,7 +225,7 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
         if not isinstance(entry, dict):
             problems.append((label, "is not a table"))
             continue
-        errs: list[str] = []
+        errs = sequence_problems(entry)  # an entry with an unknown key or an unsafe name is broken
         parsed = _parse_entry(root, entry, owner, seen, errs)
         problems += [(label, e) for e in errs]
         if parsed is not None:
@@ -232,13 +233,14 @@ def load_session(path: str | os.PathLike, strict: bool = True) -> Session:
 
     # A split is empty when no entry at all names one of its specimens (broken entries still count here: their
     # own problems are reported above).
-    named = {e.get("specimen") for e in raw_sequences if isinstance(e, dict)}
+    named = {e.get("specimen") for e in raw_sequences if isinstance(e, dict) and isinstance(e.get("specimen"), str)}
     for name in SPLITS:
         if not any(s in named for s in split[name]):
             problems.append(("", f"split {name!r} has no sequences; list a specimen that has recordings"))
 
     session = Session(path=path, name=str(doc.get("name", path.stem)), split=split, sequences=sequences,
-                      calibration=dict(doc.get("calibration", {})), problems=problems)
+                      calibration=doc["calibration"] if isinstance(doc.get("calibration"), dict) else {},
+                      problems=problems)
     if strict:
         session.raise_problems()
     return session

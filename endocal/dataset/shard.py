@@ -7,14 +7,16 @@ sequence never has to fit in memory; ``read_shard`` and friends read it back.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from endocal.artifacts import atomic_path
+from endocal.artifacts import atomic_path, sha256_file
 from endocal.errors import EndoError
 
 SHARD_SCHEMA_VERSION = 1
@@ -52,6 +54,21 @@ class SequenceData:
         return int(self.time.shape[0])
 
 
+def sha256_record(path: str | os.PathLike) -> Path:
+    """Where the writer records a shard's SHA-256 when it finishes it: ``<shard>.h5.sha256`` beside it."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def recorded_sha256(path: str | os.PathLike) -> str | None:
+    """The SHA-256 recorded when the shard at ``path`` was written, or None when there is no readable record."""
+    try:
+        text = sha256_record(path).read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return text if re.fullmatch(r"[0-9a-f]{64}", text) else None
+
+
 def _attr_value(value: Any) -> Any:
     # HDF5 attributes hold no None; an absent optional value is stored as "".
     return "" if value is None else value
@@ -78,11 +95,19 @@ class ShardWriter:
         import h5py
 
         tmp = self._stack.enter_context(atomic_path(self.path))
+        # Runs once the HDF5 file is closed and before the rename: a finished shard always has its record.
+        self._stack.push(functools.partial(self._record_sha256, tmp))
         self._file = self._stack.enter_context(h5py.File(tmp, "w"))
         s = self.size
         self._images = self._file.create_dataset("images", shape=(0, s, s, 3), maxshape=(None, s, s, 3),
                                                  dtype=np.uint8, chunks=(1, s, s, 3), compression=self.compression)
         return self
+
+    def _record_sha256(self, tmp: Path, exc_type: Any, exc: Any, tb: Any) -> bool:
+        if exc_type is None:
+            with atomic_path(sha256_record(self.path)) as record:
+                record.write_text(sha256_file(tmp) + "\n")
+        return False
 
     def append(self, image_rgb: np.ndarray) -> None:
         """Add the next frame, (S, S, 3) uint8 RGB."""

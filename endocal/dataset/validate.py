@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,9 +12,11 @@ import numpy as np
 
 from endocal.artifacts import sha256_file
 from endocal.dataset.contract import load_manifest, window_starts
+from endocal.dataset.hashcache import HashCache
 from endocal.dataset.session import SPLITS
 from endocal.dataset.shard import pose6d_of, read_shard_arrays
 from endocal.dataset.stats import dataset_stats, stats_equal
+from endocal.errors import EndoError
 
 PER_FRAME = ("time", "pose", "pose6d", "valid", "texture", "brightness")
 
@@ -35,8 +38,8 @@ class ValidationReport:
         self.checks[name] = self.checks.get(name, 0) + 1
 
 
-def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], size: int, horizon: int
-                 ) -> dict[str, np.ndarray] | None:
+def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], size: int, horizon: int,
+                 sha256: Callable[[Path], str] = sha256_file) -> dict[str, np.ndarray] | None:
     import h5py
 
     path = root / item["path"]
@@ -44,7 +47,7 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
     if not path.is_file():
         report.problems.append(f"{name}: shard {path} is missing")
         return None
-    if sha256_file(path) != item.get("sha256"):
+    if sha256(path) != item.get("sha256"):
         report.problems.append(f"{name}: SHA-256 of {path} differs from the manifest (changed after the build)")
     else:
         report.passed("hash")
@@ -82,11 +85,15 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
     return arrays
 
 
-def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
+def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False) -> ValidationReport:
     """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame and window counts,
     NaN exactly at invalid frames, identity at the first valid frame (anchoring), pose6d == 6D(pose), every
-    sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's."""
+    sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's.
+
+    With ``cache_hashes`` a shard is re-hashed only when its size or mtime changed since the last check
+    (``endocal.dataset.hashcache``); a shard that cannot be read is a problem of the report, not an exception."""
     root = Path(dataset_dir)
+    cache = HashCache(root) if cache_hashes else None
     doc = load_manifest(root, require=("camera", "handeye"))
     report = ValidationReport(root)
     horizon, size = int(doc["horizon"]), int(doc.get("size", 0))
@@ -106,9 +113,16 @@ def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
     for item in doc["shards"]:
         if item.get("sequence") not in owner:
             report.problems.append(f"shard {item.get('path')} belongs to no split")
-        arrays = _check_shard(report, root, item, size, horizon)
+        try:
+            arrays = _check_shard(report, root, item, size, horizon, cache.sha256 if cache else sha256_file)
+        except (OSError, EndoError) as err:  # truncated or overwritten: h5py cannot open it
+            report.problems.append(f"{item['sequence']}: shard {root / item['path']} is unreadable ({err}); "
+                                   "rebuild it")
+            arrays = None
         if arrays is not None and owner.get(item.get("sequence")) == "train":
             train.append((arrays["pose"], arrays["pose6d"], arrays["valid"]))
+    if cache is not None:
+        cache.save()
     recomputed = dataset_stats(train, horizon)
     if stats_equal(recomputed, doc["stats"]):
         report.passed("stats")
@@ -116,3 +130,13 @@ def validate_dataset(dataset_dir: str | os.PathLike) -> ValidationReport:
         report.problems.append("stats recomputed from the train shards differ from manifest.json "
                                "(a non-train sequence leaked in, or a shard changed); rebuild it with force")
     return report
+
+
+def require_valid(dataset_dir: str | os.PathLike) -> None:
+    """Raise one EndoError unless ``validate_dataset`` passes (hashes cached: cheap on reruns); what training runs
+    first, so it never trains on a leaked split, edited stats or a changed shard."""
+    report = validate_dataset(dataset_dir, cache_hashes=True)
+    if not report.ok:
+        more = f" (and {len(report.problems) - 1} more)" if len(report.problems) > 1 else ""
+        raise EndoError(f"dataset {dataset_dir} is not valid: {report.problems[0]}{more}; see endo dataset validate "
+                        f"{dataset_dir}")

@@ -71,6 +71,10 @@ class EvalConfig:
             raise SettingError("mapper", "SfM mapper", self.sfm_mapper, f"is not one of {', '.join(MAPPERS)}")
         if self.sfm_size is not None and self.sfm_size < 32:
             raise SettingError("sfm_size", "SfM image size", self.sfm_size, "is below 32 px")
+        if self.batch < 1:
+            raise SettingError("batch", "batch of windows", self.batch, "must be at least 1")
+        if self.steps is not None and self.steps < 1:
+            raise SettingError("steps", "DDIM step count", self.steps, "must be at least 1 (or the checkpoint's own)")
 
 
 @dataclass
@@ -387,6 +391,9 @@ def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
         tex, ill = metrics.window_scores(meta.texture, meta.brightness, cand, cfg.w)
         candidates[seq_id] = cand
         scores[seq_id] = {"start": cand, "texture": tex, "illum": ill}
+    if not any(len(c) for c in candidates.values()):
+        raise EndoError(f"no sequence of split {cfg.split!r} has {k + 1} consecutive tracked frames, so no window "
+                        f"of w = {cfg.w} can be scored; evaluate a shorter window")
     all_tex = np.concatenate([s["texture"] for s in scores.values()])
     all_ill = np.concatenate([s["illum"] for s in scores.values()])
     return candidates, scores, {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
@@ -442,6 +449,9 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     say = progress or (lambda _msg: None)
     if cfg.w < 1 or cfg.stride < 1:
         raise EndoError(f"the window w ({cfg.w}) and the stride ({cfg.stride}) must be at least 1")
+    missing = [str(p) for p in policies if not Path(p).is_file()]
+    if missing:  # a mistyped path must not give a report without the policy
+        raise EndoError(f"policy checkpoint {missing[0]} does not exist; check its path")
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     shards = split_shards(manifest, dataset, cfg.split)

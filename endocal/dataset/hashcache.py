@@ -1,0 +1,57 @@
+"""SHA-256 of dataset shards remembered by (path, size, mtime), so a check that runs before every training run
+re-reads only the shards that changed since it last hashed them."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from endocal.artifacts import sha256_file, write_json
+
+CACHE_NAME = ".sha256-cache.json"
+
+
+class HashCache:
+    """Hashes of the files under ``root``, kept in ``root/.sha256-cache.json``.
+
+    An entry is reused only while the file's size and modification time (ns) are those it was hashed at; any write
+    to the file changes its mtime, so a changed shard is always re-hashed. A folder that cannot be written (a
+    read-only copy of a dataset) just hashes every time.
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.path = Path(root) / CACHE_NAME
+        self.root = Path(root)
+        self.entries: dict[str, list] = {}
+        self.changed = False
+        try:
+            entries = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            entries = {}
+        if isinstance(entries, dict):
+            self.entries = {k: v for k, v in entries.items() if isinstance(v, list) and len(v) == 3}
+
+    def sha256(self, path: str | os.PathLike) -> str:
+        """The file's SHA-256 (hex), from the cache when its size and mtime are unchanged."""
+        path = Path(path)
+        stat = path.stat()
+        key = path.relative_to(self.root).as_posix() if path.is_relative_to(self.root) else str(path.resolve())
+        stamp = [stat.st_size, stat.st_mtime_ns]
+        entry = self.entries.get(key)
+        if entry is not None and entry[:2] == stamp and isinstance(entry[2], str):
+            return entry[2]
+        digest = sha256_file(path)
+        self.entries[key] = [*stamp, digest]
+        self.changed = True
+        return digest
+
+    def save(self) -> None:
+        """Write the cache (atomically) if an entry changed; a folder that cannot be written is left as it is."""
+        if not self.changed:
+            return
+        try:
+            write_json(self.path, self.entries)
+        except OSError:
+            return
+        self.changed = False
