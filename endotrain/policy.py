@@ -44,10 +44,10 @@ class Policy:
         check_checkpoint(ckpt, path)
         config = Config.from_dict(ckpt["config"])
         validate(config)
-        with torch.device("meta"):  # the network's names and shapes, without allocating its weights
-            check_weights(MotionPolicyNet(config.model).state_dict(), ckpt["model"], path)
-        model = MotionPolicyNet(config.model)
-        model.load_state_dict(ckpt["model"])
+        with torch.device("meta"):  # names and shapes only: a config of another size allocates nothing
+            model = MotionPolicyNet(config.model)
+        check_weights(model.state_dict(), ckpt["model"], path)
+        model.load_state_dict(ckpt["model"], assign=True)  # the checkpoint's tensors become the weights
         return cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
 
     @torch.no_grad()
