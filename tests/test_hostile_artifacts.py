@@ -371,9 +371,8 @@ def test_11_config_toml_values_are_not_coerced(tmp_path: Path, line: str, text: 
 
 def test_11_cli_train_with_a_coerced_config_writes_nothing(dataset: Path, tmp_path: Path) -> None:
     (tmp_path / "over.toml").write_text('[train]\namp = "no"\n')
-    # (Square brackets are left out of CLI asserts: the printer's markup handling is issue 14 item 19.)
     fails(cli("train", dataset, "--out", tmp_path / "run", "--config", tmp_path / "over.toml", "--device", "cpu"),
-          "amp must be true or false")
+          "[train] amp must be true or false")
     assert not (tmp_path / "run").exists()
 
 
@@ -391,7 +390,7 @@ def test_12_unknown_session_keys_are_errors_naming_the_known_ones(session: Path,
     with pytest.raises(EndoError, match=text.replace("[", r"\[").replace("]", r"\]")):
         load_session(bad)
     result = build_cli(bad, tmp_path / "out")
-    assert result.exit_code == 2 and text.split(" in ")[0] in result.output and "Traceback" not in result.output
+    assert result.exit_code == 2 and text in result.output and "Traceback" not in result.output
     assert not (tmp_path / "out").exists()
 
 
@@ -400,7 +399,7 @@ def test_12_unknown_session_keys_are_errors_naming_the_known_ones(session: Path,
 
 def test_13_train_epochs_zero_is_one_line(dataset: Path, tmp_path: Path) -> None:
     fails(cli("train", dataset, "--out", tmp_path / "run", "--epochs", "0", "--device", "cpu"),
-          "epochs = 0 must be positive")
+          "[train] epochs = 0 must be positive")
     assert not (tmp_path / "run").exists()
 
 
