@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endocal import geometry
-from endocal.sync import PoseInterpolator
+from endocal.sync import PoseInterpolator, peak_lag
 from endocal.tracking.stream import PoseStream
 
 JACKKNIFE_BLOCKS = 5
@@ -127,20 +127,6 @@ def _explained(t_pairs: np.ndarray, rotvec: np.ndarray, grid: np.ndarray, motion
     return r2
 
 
-def _best_lag(lags: np.ndarray, r2: np.ndarray) -> float | None:
-    """The lag of the largest R^2, refined by a parabola through its neighbours; None when nothing overlaps."""
-    if not np.any(np.isfinite(r2)):
-        return None
-    k = int(np.nanargmax(r2))
-    best = float(lags[k])
-    if 0 < k < lags.size - 1 and np.all(np.isfinite(r2[k - 1:k + 2])):
-        c0, c1, c2 = r2[k - 1:k + 2]
-        curvature = c0 - 2 * c1 + c2
-        if curvature < 0:
-            best += float(0.5 * (c0 - c2) / curvature * (lags[1] - lags[0]))
-    return best
-
-
 def estimate_offset(t_first: np.ndarray, t_second: np.ndarray, rotvec: np.ndarray, stream: PoseStream,
                     T_marker_camera: np.ndarray, offset0_s: float, search_s: float = 0.5, step_s: float = 0.001,
                     max_gap_s: float = 0.05, min_rotation_deg: float = 0.2) -> ClockEstimate | None:
@@ -163,12 +149,12 @@ def estimate_offset(t_first: np.ndarray, t_second: np.ndarray, rotvec: np.ndarra
     motion = _tracker_motion(rebased, T_marker_camera, grid, pair_dt, max_gap_s)
     # A 4 ms grid over the search range, then 1 ms steps around its best lag.
     coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * step_s)
-    start = _best_lag(coarse, _explained(t_pairs, rotvec, grid, motion, coarse))
+    start = peak_lag(coarse, _explained(t_pairs, rotvec, grid, motion, coarse))
     if start is None:
         return None
     fine = start + np.arange(-10 * step_s, 10 * step_s + 1e-9, step_s)
     r2 = _explained(t_pairs, rotvec, grid, motion, fine)
-    offset = _best_lag(fine, r2)
+    offset = peak_lag(fine, r2)
     if offset is None:
         return None
     # Leave-one-block-out offsets, searched within 0.1 s of the full-data optimum in 2 ms steps.
@@ -177,7 +163,7 @@ def estimate_offset(t_first: np.ndarray, t_second: np.ndarray, rotvec: np.ndarra
     for block in np.array_split(np.arange(t_pairs.size), JACKKNIFE_BLOCKS):
         keep = np.ones(t_pairs.size, bool)
         keep[block] = False
-        lag = _best_lag(near, _explained(t_pairs[keep], rotvec[keep], grid, motion, near))
+        lag = peak_lag(near, _explained(t_pairs[keep], rotvec[keep], grid, motion, near))
         if lag is not None:
             partial.append(lag)
     n = len(partial)

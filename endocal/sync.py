@@ -156,6 +156,21 @@ def angular_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> tuple[np
     return 0.5 * (times[:-1] + times[1:])[keep], angle[keep] / dt[keep]
 
 
+def peak_lag(lags: np.ndarray, score: np.ndarray) -> float | None:
+    """The lag (evenly spaced ``lags``) of the largest finite ``score``, refined to sub-step precision by the vertex
+    of the parabola through it and its two neighbours; None when no score is finite."""
+    if not np.any(np.isfinite(score)):
+        return None
+    k = int(np.nanargmax(score))
+    best = float(lags[k])
+    if 0 < k < lags.size - 1 and np.all(np.isfinite(score[k - 1:k + 2])):
+        c0, c1, c2 = score[k - 1:k + 2]
+        curvature = c0 - 2 * c1 + c2
+        if curvature < 0:
+            best += float(0.5 * (c0 - c2) / curvature * (lags[1] - lags[0]))
+    return best
+
+
 def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: PoseStream,
                   search_s: float = 2.0, step_s: float = 0.001, max_gap_s: float = DEFAULT_MAX_GAP_S) -> CoarseOffset:
     """Clock offset (tracker = capture + offset) by cross-correlating angular-speed magnitudes.
@@ -199,14 +214,8 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     if not np.any(np.isfinite(correlation)):
         raise EndoError("the tracker log does not overlap the video within the offset search range; check the clocks "
                         f"or widen the offset search range (now +- {search_s} s)")
-    k = int(np.nanargmax(correlation))
-    offset = float(lags[k])
-    if 0 < k < lags.size - 1 and np.all(np.isfinite(correlation[k - 1:k + 2])):
-        c0, c1, c2 = correlation[k - 1:k + 2]
-        curvature = c0 - 2 * c1 + c2
-        if curvature < 0:
-            offset += float(0.5 * (c0 - c2) / curvature * step_s)
-    peak = float(correlation[k])
+    offset = peak_lag(lags, correlation)
+    peak = float(np.nanmax(correlation))
     if peak < 0.3:
         raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that the tool "
                         "is the endoscope's marker and that the log covers the video, and record brisker rotations")

@@ -38,7 +38,6 @@ PHASES = ("pre", "intra", "post")
 # Amplitude (std, mm) and correlation length (mm) of the mucosal folds on every wall.
 FOLD_MM = 0.2
 FOLD_SCALE_MM = 3.0
-SIDES = ("left", "right")
 
 
 @dataclass(frozen=True)
