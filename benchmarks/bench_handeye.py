@@ -1,7 +1,8 @@
 """Hand-eye and clock-offset benchmark: prints the numbers of issue 3's acceptance list.
 
-Run: ``python benchmarks/bench_handeye.py`` (about a minute on 2 cores). The data loaders and the simulated
-recording live in tests/_handeye_data.py, shared with the tests.
+Run: ``python benchmarks/bench_handeye.py`` (about a minute on 2 cores; ``... cache`` runs only the
+detection-cache timing). The data loaders and the simulated recording live in tests/_handeye_data.py, shared with
+the tests.
 """
 
 from __future__ import annotations
@@ -84,6 +85,44 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         peer_recording(Path(tmp))
+    with tempfile.TemporaryDirectory() as tmp:
+        cache_timing(Path(tmp))
+
+
+def cache_timing(folder: Path, seed: int = 3) -> None:
+    """``endo calib handeye`` after ``endo calib intrinsics`` on the same video: with the detection cache that
+    intrinsics left beside camera.json, and with ``--no-cache``, side by side."""
+    from endocal.checkerboard import BoardSpec
+    from endocal.handeye import HandEyeResult
+    from endocal.sim.calibration import random_hand_eye, simulate_calibration
+    from endocal.sim.presets import make_camera
+
+    rng = np.random.default_rng(seed)
+    camera = make_camera("pinhole", 256, rng)
+    simulate_calibration(folder, camera, random_hand_eye(rng), 0.05, BoardSpec.parse("9x6", 2.5), seed=seed,
+                         duration_s=12.0)
+    video, times = str(folder / "calib.mp4"), str(folder / "calib.frames.csv")
+    camera_json = str(folder / "camera.json")
+    start = time.perf_counter()
+    proc = run_cli(["calib", "intrinsics", video, "--frame-times", times, "--board", "9x6", "--square", "2.5",
+                    "--out", camera_json])
+    if proc.returncode:
+        raise SystemExit(proc.stdout + proc.stderr)
+    intrinsics_s = time.perf_counter() - start
+    timings, results = {}, {}
+    for name, extra in (("without cache", ["--no-cache"]), ("with cache", [])):
+        out = folder / f"handeye_{len(timings)}.json"
+        start = time.perf_counter()
+        proc = run_cli(["calib", "handeye", video, "--frame-times", times, "--tracker", str(folder / "tracker.csv"),
+                        "--camera", camera_json, "--out", str(out), *extra])
+        if proc.returncode:
+            raise SystemExit(proc.stdout + proc.stderr)
+        timings[name] = time.perf_counter() - start
+        results[name] = HandEyeResult.load(out).T_marker_camera
+    same = np.array_equal(results["without cache"], results["with cache"])
+    print(f"hand-eye after intrinsics ({intrinsics_s:.0f} s) on a 12 s 256 px video: without cache "
+          f"{timings['without cache']:.1f} s, with cache {timings['with cache']:.1f} s "
+          f"({timings['without cache'] / timings['with cache']:.1f}x), same result: {same}")
 
 
 def peer_recording(folder: Path, offset_s: float = 0.121, seed: int = 1) -> None:
@@ -102,7 +141,7 @@ def peer_recording(folder: Path, offset_s: float = 0.121, seed: int = 1) -> None
                          duration_s=12.0)
     proc = run_cli(["calib", "handeye", str(folder / "calib.mp4"), "--tracker", str(folder / "tracker.csv"),
                     "--camera", str(folder / "camera.json"), "--frame-times", str(folder / "calib.frames.csv"),
-                    "--out", str(folder / "handeye.json")])
+                    "--board", "9x6", "--square", "2.5", "--out", str(folder / "handeye.json")])
     if proc.returncode:
         raise SystemExit(proc.stdout + proc.stderr)
     result = HandEyeResult.load(folder / "handeye.json")
@@ -113,4 +152,8 @@ def peer_recording(folder: Path, offset_s: float = 0.121, seed: int = 1) -> None
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["cache"]:
+        with tempfile.TemporaryDirectory() as tmp:
+            cache_timing(Path(tmp))
+    else:
+        main()

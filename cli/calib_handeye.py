@@ -11,6 +11,7 @@ from cli.common import console, handle_errors, progress, refuse_existing, stage_
 
 if TYPE_CHECKING:
     from endocal.handeye import HandEyeResult
+    from endocal.handeye_recording import RecordingHandEye
     from endocal.sync import CoarseOffset
 
 
@@ -38,13 +39,26 @@ def _inputs(**paths: Path | None) -> dict[str, Path]:
     return {name: path for name, path in paths.items() if path is not None}
 
 
+def _video_mode(video: Path, tracker: Path, camera: Path, tool: str, reference_tool: str, board: str | None,
+                square: float | None, frame_times: Path | None, offset_range: float, method: str,
+                use_cache: bool) -> RecordingHandEye:
+    """Hand-eye from a board video or image folder and its tracker log (``handeye_from_recording``)."""
+    from endocal.handeye_recording import handeye_from_recording
+
+    with progress() as bar:
+        return handeye_from_recording(video, tracker, camera, tool=tool, reference_tool=reference_tool, board=board,
+                                      square_mm=square, frame_times=frame_times, offset_range_s=offset_range,
+                                      method=method, use_cache=use_cache, progress=stage_progress(bar))
+
+
 def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker_poses: Path | None,
-           board_poses: Path | None, board_marker_poses: Path | None, tool: str, reference_tool: str, board: str,
-           square: float, frame_times: Path | None, offset_range: float,
-           method: str) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path]]:
-    """The mode the flags ask for (pose files, or a video with its tracker log): result, offset curve, inputs."""
+           board_poses: Path | None, board_marker_poses: Path | None, tool: str, reference_tool: str,
+           board: str | None, square: float | None, frame_times: Path | None, offset_range: float,
+           method: str, use_cache: bool) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path], dict]:
+    """The mode the flags ask for (pose files, or a video with its tracker log): result, offset curve, inputs and
+    the board used."""
     from endocal.errors import EndoError
-    from endocal.handeye import calibrate_recording, solve_pose_files
+    from endocal.handeye import solve_pose_files
 
     coarse = None
     if marker_poses is not None or board_poses is not None:
@@ -54,25 +68,27 @@ def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker
             raise EndoError("give a video with --tracker, or --marker-poses and --board-poses, not both")
         result = solve_pose_files(marker_poses, board_poses, board_marker_poses, method)
         inputs = _inputs(marker_poses=marker_poses, board_poses=board_poses, board_marker_poses=board_marker_poses)
-    else:
-        if video is None or tracker is None or camera is None:
-            raise EndoError("give a video with --tracker and --camera, or --marker-poses and --board-poses")
-        with progress() as bar:
-            result, coarse = calibrate_recording(video, tracker, tool, camera, board, square, reference_tool,
-                                                 frame_times, offset_range, method, stage_progress(bar))
-        inputs = _inputs(video=video, tracker=tracker, camera=camera, frame_times=frame_times)
-    return result, coarse, inputs
+        return result, coarse, inputs, {}
+    if video is None or tracker is None or camera is None:
+        raise EndoError("give a video with --tracker and --camera, or --marker-poses and --board-poses")
+    run = _video_mode(video, tracker, camera, tool, reference_tool, board, square, frame_times, offset_range, method,
+                      use_cache)
+    inputs = _inputs(video=video if video.is_file() else None, tracker=tracker, camera=camera,
+                     frame_times=frame_times)
+    return run.result, run.coarse, inputs, {"board": run.board.text, "square_mm": run.board.square_mm}
 
 
 def handeye(
-    video: Path = typer.Argument(None, help="checkerboard video (video + tracker log mode)"),
+    video: Path = typer.Argument(None, help="board video or image folder (video + tracker log mode)"),
     tracker: Path = typer.Option(None, "--tracker", help="tracker log (NDI Track / CAPI CSV, PLUS .igs.mha ...)"),
     tool: str = typer.Option("Endoscope", "--tool", help="tool on the endoscope (short name or full label)"),
     reference_tool: str = typer.Option("", "--reference-tool", help="optional reference tool"),
     camera: Path = typer.Option(None, "--camera", help="camera.json from endo calib intrinsics"),
-    board: str = typer.Option("9x6", "--board", help="inner corners COLSxROWS"),
-    square: float = typer.Option(2.5, "--square", help="square size (mm)"),
-    frame_times: Path = typer.Option(None, "--frame-times", help="sidecar frame,time CSV (capture clock)"),
+    board: str = typer.Option(None, "--board", help="board (default: camera.json's; must agree with it): inner "
+                              "corners COLSxROWS or charuco:SQUARESxSQUARES:SQUARE_MM:MARKER_MM:DICT"),
+    square: float = typer.Option(None, "--square", help="checkerboard square size (mm; default: camera.json's)"),
+    frame_times: Path = typer.Option(None, "--frame-times", help="sidecar frame,time CSV (capture clock); required "
+                                     "for an image folder (row k: the k-th image by name)"),
     offset_range: float = typer.Option(2.0, "--offset-range", help="clock offset search range +- (s)"),
     marker_poses: Path = typer.Option(None, "--marker-poses", help="T_tracker_marker, one 4x4 per line"),
     board_poses: Path = typer.Option(None, "--board-poses", help="T_camera_board, one 4x4 per line"),
@@ -80,9 +96,12 @@ def handeye(
                                             help="T_tracker_boardmarker for a tracked board, one 4x4 per line"),
     method: str = typer.Option("auto", "--method", help="auto or tsai/park/horaud/andreff/daniilidis/shah/li"),
     out: Path = typer.Option(Path("handeye.json"), "--out", help="output handeye.json"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="detect corners again, not from the cache beside "
+                                  "camera.json"),
     force: bool = typer.Option(False, "--force", help="overwrite existing outputs"),
 ) -> None:
-    """Hand-eye T_marker_camera (and clock offset) from a checkerboard video + tracker log, or from pose files."""
+    """Hand-eye T_marker_camera (and clock offset) from a board video or image folder + tracker log, or from pose
+    files."""
     from endocal.handeye import check_method
     from endocal.plots import plot_handeye_report
     from endocal.writable import check_writable
@@ -91,10 +110,11 @@ def handeye(
     png = out.with_suffix(".png")
     refuse_existing((out, png), force)
     check_writable(out.parent)
-    result, coarse, inputs = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
-                                    tool, reference_tool, board, square, frame_times, offset_range, method)
-    config = {"tool": tool, "reference_tool": reference_tool, "board": board, "square_mm": square,
-              "offset_range_s": offset_range, "method": method}
+    result, coarse, inputs, board_used = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
+                                                tool, reference_tool, board, square, frame_times, offset_range, method,
+                                                not no_cache)
+    config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
+              "method": method}
     result.save(out, config=config, inputs=inputs, force=True)
     plot_handeye_report(png, result, coarse)
     _summary(result)

@@ -1,4 +1,4 @@
-"""``endo calib intrinsics``: camera intrinsics (and FOV circle) from a checkerboard video or image folder."""
+"""``endo calib intrinsics``: camera intrinsics (and FOV circle) from a board video or image folder."""
 
 from __future__ import annotations
 
@@ -21,9 +21,11 @@ def register(calib_app: typer.Typer) -> None:
 
 
 def intrinsics(
-    input_path: Path = typer.Argument(..., metavar="INPUT", help="Checkerboard video file, or a folder of images."),
-    board: str = typer.Option("9x6", "--board", help="INNER corners of the board, COLSxROWS (OpenCV's patternSize)."),
-    square: float = typer.Option(..., "--square", help="Square side in mm."),
+    input_path: Path = typer.Argument(..., metavar="INPUT", help="Board video file, or a folder of images."),
+    board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS (OpenCV's patternSize), "
+                              "or charuco:SQUARESxSQUARES:SQUARE_MM:MARKER_MM:DICT, e.g. "
+                              "charuco:11x8:3.0:2.2:DICT_5X5_100."),
+    square: float | None = typer.Option(None, "--square", help="Checkerboard square side in mm."),
     out: Path = typer.Option(Path("camera.json"), "--out", help="camera.json to write."),
     model: str = typer.Option("pinhole", "--model", help="Lens model: pinhole, fisheye or auto."),
     max_views: int = typer.Option(40, "--max-views", help="Most views used in the calibration."),
@@ -33,8 +35,8 @@ def intrinsics(
     opencv_yaml: Path | None = typer.Option(None, "--opencv-yaml", help="Also export OpenCV FileStorage YAML."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
 ) -> None:
-    """Calibrate the endoscope's intrinsics from a checkerboard recording; writes camera.json and a report PNG."""
-    from endocal.checkerboard import BoardSpec
+    """Calibrate the endoscope's intrinsics from a board recording; writes camera.json and a report PNG."""
+    from endocal.boards import board_dict, parse_board
     from endocal.intrinsics import calibrate_recording, parse_fov
     from endocal.plots import plot_intrinsics_report
     from endocal.writable import check_writable
@@ -42,13 +44,14 @@ def intrinsics(
     png = out.with_name(f"{out.stem}_report.png")
     outputs = [out, png] + ([opencv_yaml] if opencv_yaml is not None else [])
     refuse_existing(outputs, force)
-    spec = BoardSpec.parse(board, square)
+    spec = parse_board(board, square)
     for folder in {p.parent for p in outputs}:
         check_writable(folder)
     with progress() as bar:
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times,
-                                     fov=parse_fov(fov), every=every, progress=stage_progress(bar))
-    config = {"board": spec.to_dict(), "model": model, "max_views": max_views, "fov": fov, "every": every}
+                                     fov=parse_fov(fov), every=every, progress=stage_progress(bar),
+                                     cache_beside=out)
+    config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = {"input": input_path} if input_path.is_file() else {}
     if frame_times is not None:
         inputs["frame_times"] = frame_times
@@ -59,6 +62,8 @@ def intrinsics(
 
         write_opencv_yaml(result.camera, opencv_yaml, force=True)
     console.print(_summary(result))
+    for warning in result.report.warnings:
+        console.print(f"[bold yellow]warning:[/] {warning}")
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
 
 
@@ -83,6 +88,7 @@ def _summary(result: RecordingCalibration) -> Table:
         ("board found in", f"{len(result.detections)} of {result.frames_seen} frames"),
         ("tilt spread (deg)", f"{report.tilt_spread_deg:.1f}"),
         ("FOV circle", "none" if fov is None else f"({fov.cx:.1f}, {fov.cy:.1f}) r {fov.radius:.1f}"),
+        ("corners cover FOV / rim", f"{100 * report.coverage['fov']:.0f} % / {100 * report.coverage['rim']:.0f} %"),
     ]
     rows += [(f"held-out RMS {m} (px)", f"{v:.4f}") for m, v in report.heldout_rms_px.items()]
     return table("intrinsic calibration", ["quantity", "value"], rows)

@@ -14,6 +14,7 @@ import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,9 @@ from endocal.camera import FovCircle
 from endocal.errors import EndoError
 from endocal.geometry import angle_between
 from endocal.textfile import cv_path
+
+if TYPE_CHECKING:
+    from endocal.boards import Board
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -57,10 +61,22 @@ class BoardSpec:
         """Number of inner corners, ``cols * rows``."""
         return self.cols * self.rows
 
-    def object_points(self) -> np.ndarray:
-        """Corner positions (cols*rows, 3) float64 in the board frame (mm, z = 0), row by row along x."""
+    @property
+    def text(self) -> str:
+        """The ``--board`` string of this board (inner corners; the square side is given apart)."""
+        return f"{self.cols}x{self.rows}"
+
+    def object_points(self, ids: np.ndarray | None = None) -> np.ndarray:
+        """Corner positions (cols*rows, 3) float64 in the board frame (mm, z = 0), row by row along x; with ``ids``
+        only those corners."""
         j, i = np.mgrid[0 : self.rows, 0 : self.cols]
-        return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], 1)
+        points = np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], 1)
+        return points if ids is None else points[np.asarray(ids, dtype=np.int64)]
+
+    def detect(self, image: np.ndarray, fov: FovCircle | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(ids, corners)`` of the whole board in an image (``detect_corners``; ids 0..n-1), or None."""
+        corners = detect_corners(image, self, fov)
+        return None if corners is None else (np.arange(self.n_corners), corners)
 
     @property
     def orientation_unique(self) -> bool:
@@ -75,13 +91,20 @@ class BoardSpec:
 
 @dataclass(frozen=True)
 class Detection:
-    """The board's inner corners found in one frame: ``corners`` (N, 2) float32 pixels in ``object_points`` order."""
+    """The board's corners found in one frame: ``corners`` (N, 2) float32 pixels of the board's corners ``ids``
+    (None: all of them, in ``object_points`` order)."""
 
     index: int
     time_s: float
     corners: np.ndarray
     sharpness: float
     name: str = ""
+    ids: np.ndarray | None = None
+
+    @property
+    def corner_ids(self) -> np.ndarray:
+        """The ids of ``corners`` (indices into the board's ``object_points``)."""
+        return np.arange(len(self.corners)) if self.ids is None else self.ids
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -169,7 +192,7 @@ def corner_sharpness(image: np.ndarray, corners: np.ndarray) -> float:
     return float(cv2.Laplacian(roi, cv2.CV_64F).var())
 
 
-def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: BoardSpec, fov: FovCircle | None,
+def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Board, fov: FovCircle | None,
                     progress_callback: Callable[[int], None] | None = None, every: int = 1) -> list[Detection]:
     """Detect the board in every ``every``-th frame of a ``VideoReader``; ``progress_callback(index)`` per frame."""
     if every < 1:
@@ -177,9 +200,10 @@ def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Boar
     detections = []
     for index, time_s, frame in reader:
         if index % every == 0:
-            corners = detect_corners(frame, board, fov)
-            if corners is not None:
-                detections.append(Detection(index, float(time_s), corners, corner_sharpness(frame, corners)))
+            found = board.detect(frame, fov)
+            if found is not None:
+                ids, corners = found
+                detections.append(Detection(index, float(time_s), corners, corner_sharpness(frame, corners), "", ids))
         if progress_callback is not None:
             progress_callback(index)
     return detections
@@ -206,7 +230,7 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
-def detect_in_images(paths: Sequence[Path], board: BoardSpec, fov: FovCircle | None,
+def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
                      progress_callback: Callable[[int], None] | None = None) -> tuple[list[Detection], tuple[int, int]]:
     """Detect the board in image files (all the same size); returns the detections and the image size (w, h)."""
     detections = []
@@ -217,9 +241,11 @@ def detect_in_images(paths: Sequence[Path], board: BoardSpec, fov: FovCircle | N
             size = (image.shape[1], image.shape[0])
         elif (image.shape[1], image.shape[0]) != size:
             raise EndoError(f"{path.name} is {image.shape[1]}x{image.shape[0]}, the others {size[0]}x{size[1]}")
-        corners = detect_corners(image, board, fov)
-        if corners is not None:
-            detections.append(Detection(index, float("nan"), corners, corner_sharpness(image, corners), path.name))
+        found = board.detect(image, fov)
+        if found is not None:
+            ids, corners = found
+            detections.append(Detection(index, float("nan"), corners, corner_sharpness(image, corners), path.name,
+                                        ids))
         if progress_callback is not None:
             progress_callback(index)
     if size is None:
@@ -227,17 +253,19 @@ def detect_in_images(paths: Sequence[Path], board: BoardSpec, fov: FovCircle | N
     return detections, size
 
 
-def board_normal_from_corners(board: BoardSpec, corners: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+def board_normal_from_corners(board: Board, corners: np.ndarray, image_size: tuple[int, int],
+                              ids: np.ndarray | None = None) -> np.ndarray:
     """Approximate unit board normal (3,) in the camera frame, from the plane homography and a nominal K.
 
     Zhang (2000), section 3.1: with H = K [r1 r2 t], r1 x r2 is the normal. The nominal K (focal = image width,
-    centre = image centre) is only used to rank views by orientation, not for calibration.
+    centre = image centre) is only used to rank views by orientation, not for calibration. ``ids``: the corners'
+    ids (default: all, in order).
     """
     import cv2
 
     w, h = image_size
     K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1.0]])
-    H, _ = cv2.findHomography(board.object_points()[:, :2], corners.astype(np.float64), 0)
+    H, _ = cv2.findHomography(board.object_points(ids)[:, :2], corners.astype(np.float64), 0)
     if H is None:
         return np.array([0.0, 0.0, 1.0])
     B = np.linalg.solve(K, H)
@@ -248,14 +276,23 @@ def board_normal_from_corners(board: BoardSpec, corners: np.ndarray, image_size:
     return n if n[2] >= 0 else -n
 
 
+def _dense_corners(detections: Sequence[Detection]) -> np.ndarray:
+    """Corners of every detection (n, max id + 1, 2) by id, NaN where a view lacks a corner."""
+    size = 1 + max(int(d.corner_ids.max()) for d in detections)
+    dense = np.full((len(detections), size, 2), np.nan)
+    for k, d in enumerate(detections):
+        dense[k, d.corner_ids] = d.corners
+    return dense
+
+
 def select_views(detections: Sequence[Detection], image_size: tuple[int, int], max_views: int = 40,
-                 board: BoardSpec | None = None, grid: tuple[int, int] = (8, 6),
+                 board: Board | None = None, grid: tuple[int, int] = (8, 6),
                  min_relative_sharpness: float = 0.3, duplicate_px: float | None = None) -> list[int]:
     """Indices (into ``detections``) of at most ``max_views`` views worth calibrating with; deterministic.
 
     1. Sharp: drop views whose Laplacian variance is below ``min_relative_sharpness`` x the median (motion blur).
-    2. Not duplicated: a view whose mean corner distance to a sharper kept view is under ``duplicate_px``
-       (default 1% of the image diagonal) is the same view again.
+    2. Not duplicated: a view whose mean distance over the corners it shares with a sharper kept view is under
+       ``duplicate_px`` (default 1% of the image diagonal) is the same view again.
     3. Spread: greedily add the view that covers most still-empty cells of a ``grid`` over the image, plus the most
        new board orientation (angle of its normal to the nearest chosen one, in units of 20 degrees), with the
        sharpness as tie-break. The result is sorted by frame order.
@@ -267,11 +304,13 @@ def select_views(detections: Sequence[Detection], image_size: tuple[int, int], m
     keep = np.flatnonzero(sharp >= min_relative_sharpness * np.median(sharp))
     threshold = duplicate_px if duplicate_px is not None else 0.01 * float(np.hypot(w, h))
     order = keep[np.lexsort((keep, -sharp[keep]))]
-    all_corners = np.stack([d.corners for d in detections]).astype(np.float64)
+    all_corners = _dense_corners(detections)
     unique: list[int] = []
     for i in order:
-        distance = np.linalg.norm(all_corners[unique] - all_corners[i], axis=2).mean(axis=1)
-        if not np.any(distance < threshold):
+        gap = np.linalg.norm(all_corners[unique] - all_corners[i], axis=2)
+        shared = np.isfinite(gap)
+        distance = np.where(shared, gap, 0.0).sum(1) / np.maximum(shared.sum(1), 1)
+        if not np.any((distance < threshold) & (shared.sum(1) >= 4)):
             unique.append(int(i))
     if len(unique) <= max_views:
         return sorted(unique)
@@ -285,7 +324,8 @@ def select_views(detections: Sequence[Detection], image_size: tuple[int, int], m
     if board is None:
         normals = np.tile([0.0, 0.0, 1.0], (len(unique), 1))
     else:
-        normals = np.array([board_normal_from_corners(board, detections[i].corners, image_size) for i in unique])
+        normals = np.array([board_normal_from_corners(board, detections[i].corners, image_size,
+                                                      detections[i].corner_ids) for i in unique])
     sharp_u = sharp[unique] / sharp[unique].max()
     chosen = [0]
     covered = set(cells[0])

@@ -15,7 +15,7 @@ when the board is tracked (then ``T_base_marker = inv(T_tracker_boardmarker) @ T
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -431,17 +431,29 @@ def read_pose_lines(path: str | os.PathLike) -> np.ndarray:
     return np.stack(poses)
 
 
-def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """``T_camera_board`` (N,4,4) per frame from checkerboard corners (N,K,2) by PnP.
+def per_view(object_points: np.ndarray | Sequence[np.ndarray], n_views: int) -> list[np.ndarray]:
+    """Board points (K_i, 3) of each of ``n_views`` views from one shared (K, 3) set or a sequence of per-view sets."""
+    if isinstance(object_points, np.ndarray) and object_points.ndim == 2:
+        return [np.asarray(object_points, dtype=np.float64)] * n_views
+    objs = [np.asarray(o, dtype=np.float64).reshape(-1, 3) for o in object_points]
+    if len(objs) != n_views:
+        raise EndoError(f"{len(objs)} board-point sets for {n_views} views; give one per view")
+    return objs
+
+
+def board_poses_pnp(image_points: np.ndarray | Sequence[np.ndarray], object_points: np.ndarray | Sequence[np.ndarray],
+                    camera: CameraModel) -> np.ndarray:
+    """``T_camera_board`` (N,4,4) per frame from board corners (N views of (K_i, 2)) and their board points (one
+    shared (K, 3) set or one per view) by PnP.
 
     IPPE (Collins & Bartoli 2014, exact for planar targets) then Levenberg-Marquardt refinement on reprojection
     error; a fisheye camera's corners are undistorted to normalised coordinates first.
     """
     import cv2
 
-    obj = np.asarray(object_points, dtype=np.float64)
+    objs = per_view(object_points, len(image_points))
     out = np.empty((len(image_points), 4, 4))
-    for i, uv in enumerate(image_points):
+    for i, (uv, obj) in enumerate(zip(image_points, objs, strict=True)):
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
         if camera.model == "fisheye":
             uv = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist)
@@ -456,23 +468,30 @@ def board_poses_pnp(image_points: np.ndarray, object_points: np.ndarray, camera:
     return out
 
 
-def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
-                              camera: CameraModel, stream: PoseStream, offset_range_s: float = 2.0,
-                              method: str = "auto", max_pairs: int = 80) -> tuple[HandEyeResult, CoarseOffset]:
-    """Hand-eye and clock offset from a checkerboard video's corners and the endoscope marker's tracker stream.
+def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray | Sequence[np.ndarray],
+                              object_points: np.ndarray | Sequence[np.ndarray], camera: CameraModel,
+                              stream: PoseStream, offset_range_s: float = 2.0, method: str = "auto",
+                              max_pairs: int = 80, weight_by_board: bool = True) -> tuple[HandEyeResult, CoarseOffset]:
+    """Hand-eye and clock offset from a board video's corners and the endoscope marker's tracker stream.
+
+    ``image_points`` holds each frame's corners (K_i, 2); ``object_points`` their board points, one (K, 3) set for
+    every frame (a whole checkerboard) or one set per frame (ChArUco views, partial).
 
     1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
     (``endocal.sync.coarse_offset``). 3. ``solve_handeye`` on up to ``max_pairs`` evenly spread frames with the marker
     pose interpolated at frame time + offset. 4. Joint least-squares refinement of offset, ``T_marker_camera`` and
-    ``T_tracker_board`` over every frame (``refine_offset_handeye``, weighted by tracker noise); the
-    checkerboard reprojection error of the result is reported per frame. Returns the ``HandEyeResult`` (frame
-    indices in ``inliers`` / ``flagged`` refer to the detections) and the coarse correlation curve.
+    ``T_tracker_board`` over every frame (``refine_offset_handeye``, weighted by tracker noise and, with
+    ``weight_by_board``, by each frame's PnP pose covariance); the board reprojection error of the result is
+    reported per frame. Returns the ``HandEyeResult`` (frame indices in ``inliers`` / ``flagged`` refer to the
+    detections) and the coarse correlation curve.
     """
+    from endocal.pose_uncertainty import pnp_covariance
 
     if method != "auto" and method not in METHODS:
         raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
     frame_times = np.asarray(frame_times, dtype=np.float64)
-    image_points = np.asarray(image_points, dtype=np.float64)
+    image_points = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in image_points]
+    object_points = per_view(object_points, len(image_points))
     if frame_times.size < 10:
         raise EndoError(f"the board was found in only {frame_times.size} frames; at least 10 are needed: "
                         f"{MOTION_ADVICE}")
@@ -485,12 +504,15 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray,
                         "was visible")
     pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
     linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
-    joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s,
-                                       linear.T_marker_camera, linear.T_tracker_board)
+    board_cov = pnp_covariance(T_camera_board, image_points, object_points, camera) if weight_by_board else None
+    joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s, linear.T_marker_camera,
+                                  linear.T_tracker_board, board_cov=board_cov)
     used = joint.frames_used
     T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
     predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
-    reprojection = reprojection_rms(predicted, image_points[used][ok], object_points, camera)
+    frames = used[ok]
+    reprojection = reprojection_rms(predicted, [image_points[k] for k in frames], [object_points[k] for k in frames],
+                                    camera)
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
     residuals = dict(linear.residuals)
     residuals.update({"pairs": pick.tolist(), "reprojection_px": reprojection,
@@ -522,7 +544,7 @@ class JointRefinement:
 def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_board: np.ndarray, offset0: float,
                           T_marker_camera0: np.ndarray, T_base_board0: np.ndarray, rot_sigma_deg: float = 0.2,
                           trans_sigma_mm: float = 0.25, max_gap_s: float = sync.DEFAULT_MAX_GAP_S,
-                          margin_s: float = 0.05) -> JointRefinement:
+                          margin_s: float = 0.05, board_cov: np.ndarray | None = None) -> JointRefinement:
     """Refine offset, ``T_marker_camera`` (X) and ``T_tracker_board`` (Z) together by nonlinear least squares.
 
     The tracker is the noisy sensor (0.2 deg on a marker 150 mm behind the lens moves the camera by ~0.5 mm), while
@@ -533,9 +555,14 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
     Minimising image reprojection error instead treats the tracker as exact; measured on simulated recordings that
     biased the offset by half a tracker period and the hand-eye by ~0.6 deg. ``scipy.optimize.least_squares`` (TRF,
     soft-L1 loss at 3 sigma); only frames whose interpolated pose stays valid over ``offset0 +- margin_s`` take part.
-    Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance.
+    Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance. With ``board_cov`` (N, 6, 6), the
+    covariance of each board pose (``endocal.pose_uncertainty.pnp_covariance``), each frame's residual is whitened
+    by its full covariance, the board pose's carried to the marker added to the tracker's
+    (``marker_residual_whitening``), so frames with an uncertain board pose count less.
     """
     from scipy.optimize import least_squares
+
+    from endocal.pose_uncertainty import marker_residual_whitening
 
     t_ref = float(np.asarray(frame_times, dtype=np.float64)[0])
     frame_times = np.asarray(frame_times, dtype=np.float64) - t_ref
@@ -550,6 +577,8 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
     T_board_camera = geometry.invert(np.asarray(T_camera_board, dtype=np.float64)[usable])
     # The sigmas are RMS magnitudes of the 3-vector errors: per axis they are sqrt(3) smaller.
     sigma = np.concatenate([np.full(3, np.radians(rot_sigma_deg)), np.full(3, trans_sigma_mm)]) / np.sqrt(3)
+    whiten = None if board_cov is None else marker_residual_whitening(
+        T_marker_camera0 @ np.asarray(T_camera_board, dtype=np.float64)[usable], np.asarray(board_cov)[usable], sigma)
 
     def unpack(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         return float(x[0]), geometry.pose6d_to_matrix(x[1:7]), geometry.pose6d_to_matrix(x[7:13])
@@ -565,7 +594,9 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
         return r
 
     def residual(x: np.ndarray) -> np.ndarray:
-        return (errors(x) / sigma).ravel()
+        if whiten is None:
+            return (errors(x) / sigma).ravel()
+        return np.einsum("nij,nj->ni", whiten, errors(x)).ravel()
 
     x0 = np.concatenate([[offset0], geometry.matrix_to_pose6d(T_marker_camera0),
                          geometry.matrix_to_pose6d(T_base_board0)])
@@ -583,48 +614,16 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
                            np.degrees(np.linalg.norm(final[:, :3], axis=1)), np.linalg.norm(final[:, 3:], axis=1))
 
 
-def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray, object_points: np.ndarray,
-                     camera: CameraModel) -> np.ndarray:
-    """Per-frame RMS (px) of projecting ``object_points`` with ``T_camera_board`` (N,4,4) against (N,K,2) corners."""
-    obj_h = np.concatenate([object_points, np.ones((object_points.shape[0], 1))], axis=1)
-    p_camera = np.einsum("nij,kj->nki", np.asarray(T_camera_board)[:, :3, :], obj_h)
-    r = camera.project(p_camera) - np.asarray(image_points, dtype=np.float64)
-    return np.sqrt(np.mean(np.sum(r**2, axis=2), axis=1))
-
-
-def calibrate_recording(video: str | os.PathLike, tracker: str | os.PathLike, tool: str,
-                        camera_path: str | os.PathLike, board: str, square_mm: float,
-                        reference_tool: str | None = None, frame_times: str | os.PathLike | None = None,
-                        offset_range_s: float = 2.0, method: str = "auto",
-                        progress: Callable[[str, int, int], None] | None = None) -> tuple[HandEyeResult, CoarseOffset]:
-    """Hand-eye and clock offset from a checkerboard video and the tracker log recorded with it: detect the corners
-    in every frame, then ``calibrate_from_detections``. ``progress(stage, frames done, 0)`` follows the decoding."""
-    from endocal.camera import CameraModel
-    from endocal.checkerboard import BoardSpec, detect_corners
-    from endocal.tracking import read_tracker
-    from endocal.video import VideoReader
-
-    spec = BoardSpec.parse(board, square_mm)
-    if not spec.orientation_unique:
-        raise EndoError(f"a {board} board looks the same after a half turn, so its pose flips between frames; "
-                        "hand-eye needs a board whose inner-corner counts are one odd and one even (e.g. 9x6)")
-    camera = CameraModel.load(camera_path)
-    reader = VideoReader(video, frame_times=frame_times)
-    if reader.size != camera.image_size:
-        raise EndoError(f"{video} is {reader.size[0]}x{reader.size[1]} but {camera_path} is for {camera.width}x"
-                        f"{camera.height}; give the camera.json of this endoscope at this resolution")
-    stream = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
-    stream = next(iter(stream.values()))
-    times, corners = [], []
-    for k, (_, time_s, frame) in enumerate(reader):
-        found = detect_corners(frame, spec, camera.fov)
-        if found is not None:
-            times.append(time_s)
-            corners.append(found)
-        if progress is not None:
-            progress("detecting corners", k + 1, 0)
-    return calibrate_from_detections(np.asarray(times), np.asarray(corners), spec.object_points(), camera, stream,
-                                     offset_range_s=offset_range_s, method=method)
+def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray | Sequence[np.ndarray],
+                     object_points: np.ndarray | Sequence[np.ndarray], camera: CameraModel) -> np.ndarray:
+    """Per-frame RMS (px) of projecting board points with ``T_camera_board`` (N,4,4) against the corners: (N,K,2)
+    with one (K,3) board-point set, or per frame (K_i,2) corners with (K_i,3) board points."""
+    objs = per_view(object_points, len(T_camera_board))
+    rms = np.empty(len(T_camera_board))
+    for i, (T, uv, obj) in enumerate(zip(np.asarray(T_camera_board), image_points, objs, strict=True)):
+        r = camera.project(obj @ T[:3, :3].T + T[:3, 3]) - np.asarray(uv, dtype=np.float64)
+        rms[i] = np.sqrt(np.mean(np.sum(r**2, axis=1)))
+    return rms
 
 
 def solve_pose_files(marker_poses: str | os.PathLike, board_poses: str | os.PathLike,

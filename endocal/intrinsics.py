@@ -17,8 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from endocal.boards import Board, describe
 from endocal.camera import CameraModel, FovCircle
-from endocal.checkerboard import BoardSpec, Detection
+from endocal.checkerboard import Detection
+from endocal.coverage import add_coverage
 from endocal.errors import EndoError, SettingError
 from endocal.geometry import angle_between, pose6d_to_matrix
 
@@ -34,7 +36,8 @@ class IntrinsicsReport:
     ``per_view_rms_px`` and ``views`` list the views used (same order); ``dropped`` the outlier views with their RMS
     and the reason; ``uncertainties`` 1-sigma standard deviations of the parameters (pixels for K, unitless for
     distortion); ``heldout_rms_px`` the leave-views-out error per model tried (``auto``); ``T_camera_board`` the
-    board pose of each used view (4x4, mm; not written to JSON).
+    board pose of each used view (4x4, mm; not written to JSON); ``coverage`` the used corners' coverage of the FOV
+    and its rim (``endocal.coverage``); ``warnings`` what the user should act on.
     """
 
     model: str
@@ -49,6 +52,8 @@ class IntrinsicsReport:
     heldout_rms_px: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     T_camera_board: list[np.ndarray] = field(default_factory=list, repr=False)
+    coverage: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (plain floats and lists)."""
@@ -65,6 +70,8 @@ class IntrinsicsReport:
             "uncertainties": {k: float(v) for k, v in self.uncertainties.items()},
             "heldout_rms_px": {k: float(v) for k, v in self.heldout_rms_px.items()},
             "notes": list(self.notes),
+            "coverage": dict(self.coverage),
+            "warnings": list(self.warnings),
         }
 
 
@@ -369,24 +376,42 @@ def parse_fov(text: str) -> str | FovCircle | None:
     return FovCircle(cx, cy, r)
 
 
-def calibrate_recording(source: str | os.PathLike, board: BoardSpec, model: str = "pinhole", *, max_views: int = 40,
+def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: int,
+              progress: Callable[[str, int, int], None]) -> FovCircle | None:
+    """``estimate_fov`` on ``fov_samples`` frames spread over a video or a folder of images."""
+    from endocal.checkerboard import list_images, read_image
+    from endocal.video import VideoReader
+
+    if source.is_dir():
+        paths = list_images(source)
+        picks = np.unique(np.linspace(0, len(paths) - 1, min(fov_samples, len(paths))).round().astype(int))
+        return estimate_fov([read_image(paths[k]) for k in picks])
+    reader = VideoReader(source, frame_times)
+    total = len(reader) if frame_times is not None else reader.frame_count_hint
+    step = max(1, total // fov_samples)
+    samples = []
+    for index, _, frame in reader:
+        if index % step == 0:
+            samples.append(frame.max(axis=2))
+        progress("finding field of view", index + 1, total)
+    return estimate_fov(samples)
+
+
+def calibrate_recording(source: str | os.PathLike, board: Board, model: str = "pinhole", *, max_views: int = 40,
                         frame_times: str | os.PathLike | None = None, fov: str | FovCircle | None = "auto",
                         every: int = 1, progress: Callable[[str, int, int], None] | None = None,
-                        fov_samples: int = 24) -> RecordingCalibration:
-    """Calibrate from a checkerboard video file or a folder of images (the work of ``endo calib intrinsics``).
+                        fov_samples: int = 24, cache_beside: str | os.PathLike | None = None) -> RecordingCalibration:
+    """Calibrate from a board video file or a folder of images (the work of ``endo calib intrinsics``).
 
     ``fov="auto"`` finds the endoscope's FOV circle in ``fov_samples`` frames spread over the recording (None when
-    the image has no dark surround) and rejects detections with a corner outside it. ``progress(stage, done,
-    total)`` is called per frame (``total`` may be a container's estimate).
+    the image has no dark surround); a checkerboard view with a corner outside it is rejected, ChArUco corners
+    outside it are dropped. The used corners' coverage of the FOV is stored in the report (a warning when they miss
+    its rim). With ``cache_beside`` (the camera.json to write) the detections are cached beside it for hand-eye
+    (``endocal.detections``). ``progress(stage, done, total)`` is called per frame (``total`` may be a container's
+    estimate).
     """
-    from endocal.checkerboard import (
-        detect_in_images,
-        detect_in_video,
-        list_images,
-        read_image,
-        select_views,
-    )
-    from endocal.video import VideoReader
+    from endocal.checkerboard import select_views
+    from endocal.detections import detect_recording
 
     if model not in CALIBRATION_MODELS:
         raise EndoError(f"unknown camera model {model!r}; choose one of {', '.join(CALIBRATION_MODELS)}")
@@ -394,38 +419,24 @@ def calibrate_recording(source: str | os.PathLike, board: BoardSpec, model: str 
         raise SettingError("max_views", "most views", max_views, "is too few: a calibration needs at least 3")
     source = Path(source)
     if not source.exists():
-        raise EndoError(f"{source} does not exist; give a checkerboard video or a folder of images")
+        raise EndoError(f"{source} does not exist; give a board video or a folder of images")
     report_progress = progress if progress is not None else (lambda stage, done, total: None)
-    if source.is_dir():
-        paths = list_images(source)
-        total = len(paths)
-        if fov == "auto":
-            picks = np.unique(np.linspace(0, total - 1, min(fov_samples, total)).round().astype(int))
-            fov = estimate_fov([read_image(paths[k]) for k in picks])
-        detections, image_size = detect_in_images(
-            paths, board, fov, lambda i: report_progress("detecting corners", i + 1, total))
-    else:
-        reader = VideoReader(source, frame_times)
-        image_size = reader.size
-        total = len(reader) if frame_times is not None else reader.frame_count_hint
-        if fov == "auto":
-            step = max(1, total // fov_samples)
-            samples = []
-            for index, _, frame in reader:
-                if index % step == 0:
-                    samples.append(frame.max(axis=2))
-                report_progress("finding field of view", index + 1, total)
-            fov = estimate_fov(samples)
-        detections = detect_in_video(reader, board, fov, lambda i: report_progress("detecting corners", i + 1, total),
-                                     every=every)
-        total = len(reader)
+    if fov == "auto":
+        fov = _auto_fov(source, frame_times, fov_samples, report_progress)
+    found = detect_recording(source, board, fov, frame_times=None if source.is_dir() else frame_times, every=every,
+                             cache_beside=cache_beside,
+                             progress=lambda done, total: report_progress("detecting corners", done, total))
+    detections, image_size, total = found.detections, found.image_size, found.frames_seen
     if not detections:
-        raise EndoError(f"the {board.cols}x{board.rows} board was found in none of the {total} frames; check the board "
-                        "size (INNER corners, cols x rows) and that the whole board is visible")
+        raise EndoError(f"the {describe(board)} was found in none of the {total} frames; check the board (a "
+                        "checkerboard's INNER corners, cols x rows) and that the board is visible")
     selected = select_views(detections, image_size, max_views=max_views, board=board)
-    obj = board.object_points()
-    camera, report = calibrate_intrinsics([obj] * len(selected), [detections[k].corners for k in selected],
-                                          image_size, model, view_ids=[detections[k].name or detections[k].index
-                                                                       for k in selected], fov=fov)
+    camera, report = calibrate_intrinsics([board.object_points(detections[k].corner_ids) for k in selected],
+                                          [detections[k].corners for k in selected], image_size, model,
+                                          view_ids=[detections[k].name or detections[k].index for k in selected],
+                                          fov=fov)
     report.notes.append(f"board found in {len(detections)} of {total} frames; {len(selected)} views selected")
+    used = set(report.views)
+    add_coverage(report, camera, [detections[k].corners for k in selected
+                                  if (detections[k].name or detections[k].index) in used])
     return RecordingCalibration(camera, report, detections, selected, total)

@@ -58,7 +58,9 @@ def plot_intrinsics_report(path: str | os.PathLike, result: RecordingCalibration
     ax_cov.set_xlim(0, camera.width)
     ax_cov.set_ylim(camera.height, 0)
     ax_cov.set_aspect("equal")
-    ax_cov.set_title("corner coverage of the image")
+    cov = report.coverage
+    ax_cov.set_title(f"corners cover {100 * cov['fov']:.0f} % of the FOV, {100 * cov['rim']:.0f} % of its rim"
+                     if cov else "corner coverage of the image")
     fig.tight_layout()
     return save_figure(fig, path, dpi=100)
 

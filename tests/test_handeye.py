@@ -150,8 +150,14 @@ def test_cli_pose_file_mode_errors(tmp_path: Path) -> None:
                                    "--out", str(tmp_path / "h.json")])
     assert run.exit_code == 2 and "not both" in run.output
     # An 8x6 board looks the same after a half turn: its PnP poses would flip between frames.
+    from endocal.boards import board_dict
+    from endocal.camera import CameraModel
+    from endocal.checkerboard import BoardSpec
+
     camera = tmp_path / "camera.json"
+    CameraModel("pinhole", 64, 64, np.diag([60.0, 60.0, 1.0]), np.zeros(5)).save(
+        camera, config={"board": board_dict(BoardSpec(8, 6, 2.5))})
     run = CliRunner().invoke(app, ["calib", "handeye", str(A), "--tracker", str(A), "--camera", str(camera),
-                                   "--board", "8x6", "--out", str(tmp_path / "h.json")])
+                                   "--out", str(tmp_path / "h.json")])
     assert run.exit_code == 2 and "half turn" in run.output
     assert not (tmp_path / "h.json").exists()

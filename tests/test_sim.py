@@ -174,3 +174,27 @@ def test_calibration_is_deterministic_per_seed(tmp_path):
     frames_b = [f for _, _, f in VideoReader(tmp_path / "b" / "calib.mp4")]
     assert max(np.abs(a.astype(int) - b).mean() for a, b in zip(frames_a, frames_b, strict=True)) < 0.5
     assert (tmp_path / "a" / "tracker.csv").read_text() == (tmp_path / "b" / "tracker.csv").read_text()
+
+
+def test_calibration_wiggle_sweeps_the_board_to_the_rim():
+    """The swept wiggle brings the corners of whole-board views to the FOV rim (demo camera and board, 10 seeds):
+    without it the board stays near the image centre, the rim is extrapolated and the principal point, hence the
+    hand-eye rotation, is off (demo seed 7: a quarter of the rim covered, 0.35 deg)."""
+    from endocal.coverage import fov_coverage
+    from endocal.sim.calibration import board_distance_range, board_sweep
+    from endocal.sim.motion import board_motion
+
+    board = BoardSpec(9, 6, 2.5)
+    obj = board.object_points()
+    rim = np.zeros((10, 2))
+    for seed in range(10):
+        camera = make_camera("pinhole", 256, np.random.default_rng(seed))
+        for k, sweep in enumerate((None, board_sweep(camera, board))):
+            motion = board_motion(np.random.default_rng(seed), 24.0, obj.mean(0), np.ptp(obj[:, :2], 0),
+                                  board_distance_range(camera, board), sweep=sweep)
+            T = geometry.invert(motion.pose(np.arange(0, 24, 1 / 15)))
+            uv = camera.project(obj[None] @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3])
+            whole = np.hypot(uv[..., 0] - camera.fov.cx, uv[..., 1] - camera.fov.cy).max(1) < camera.fov.radius - 4
+            assert whole.mean() > 0.85  # the board stays in view in nearly every frame
+            rim[seed, k] = fov_coverage(list(uv[whole]), camera.fov, camera.image_size).rim
+    assert rim[:, 1].min() > 0.3 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.1, rim

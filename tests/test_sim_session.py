@@ -139,3 +139,14 @@ def test_parallel_workers_give_the_same_session(tiny, tmp_path):
         video = f"sequences/{part['specimen']}/{seq_id}.mp4"
         for (_, _, a), (_, _, b) in zip(VideoReader(tiny / video), VideoReader(out / video), strict=True):
             assert np.abs(a.astype(int) - b).mean() < 0.5
+
+
+def test_calibration_alone_is_the_sessions(tiny, tmp_path):
+    """``simulate_session_calibration`` writes the very calibration recording that the whole session holds."""
+    truth = load_truth(tiny)
+    alone = sim_session.simulate_session_calibration(tmp_path, "tiny", seed=3, noise=False)
+    np.testing.assert_array_equal(alone["frame_times_s"], truth["calibration"]["frame_times_s"])
+    np.testing.assert_allclose(alone["T_tracker_camera"], truth["calibration"]["T_tracker_camera"], atol=1e-9)
+    np.testing.assert_allclose(alone["T_marker_camera"], truth["T_marker_camera"], atol=1e-12)
+    assert alone["time_offset_s"] == truth["time_offset_s"]
+    assert (tmp_path / "tracker.csv").read_bytes() == (tiny / "calibration" / "tracker.csv").read_bytes()

@@ -18,10 +18,47 @@ from __future__ import annotations
 import numpy as np
 
 from endocal.camera import CameraModel
+from endocal.charuco import CharucoSpec
 from endocal.checkerboard import BoardSpec
 
 WHITE_LEVEL = 215.0
 BLACK_LEVEL = 25.0
+
+
+def checkerboard_pattern(board: BoardSpec, x_board: np.ndarray, y_board: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(black, on_board)`` masks of board-frame points (mm): the checkerboard layout of the module docstring."""
+    sq = np.float32(board.square_mm)
+    ix = np.floor(x_board / sq).astype(np.int64)
+    iy = np.floor(y_board / sq).astype(np.int64)
+    on_pattern = (ix >= -1) & (ix <= board.cols - 1) & (iy >= -1) & (iy <= board.rows - 1)
+    on_board = (ix >= -2) & (ix <= board.cols) & (iy >= -2) & (iy <= board.rows)
+    return on_pattern & ((ix + iy) % 2 != 0), on_board
+
+
+def charuco_pattern(board: CharucoSpec, x_board: np.ndarray, y_board: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(black, on_board)`` masks of board-frame points (mm) on a ChArUco board (``endocal.charuco`` layout): black
+    squares where ``i + j`` is even, each white square's marker cells from the dictionary, a white margin one
+    square wide."""
+    sq = np.float32(board.square_mm)
+    ix = np.floor(x_board / sq).astype(np.int64)
+    iy = np.floor(y_board / sq).astype(np.int64)
+    nx, ny = board.squares_x, board.squares_y
+    on_pattern = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    on_board = (ix >= -1) & (ix <= nx) & (iy >= -1) & (iy <= ny)
+    black = on_pattern & ((ix + iy) % 2 == 0)
+    cells = board.marker_bits()
+    k = cells.shape[1]
+    margin = np.float32(0.5 * (board.square_mm - board.marker_mm))
+    cell = np.float32(board.marker_mm / k)
+    # Column and row of the cell inside the square's marker; outside the marker they fall outside 0..k-1.
+    cx = np.floor((x_board - ix * sq - margin) / cell).astype(np.int64)
+    cy = np.floor((y_board - iy * sq - margin) / cell).astype(np.int64)
+    in_marker = on_pattern & ~black & (cx >= 0) & (cx < k) & (cy >= 0) & (cy < k)
+    # White squares are numbered row by row: square (ix, iy) is white when ix + iy is odd.
+    marker_id = (iy * nx + ix) // 2
+    ids = marker_id[in_marker]
+    black[in_marker] = ~cells[ids, cy[in_marker], cx[in_marker]]
+    return black, on_board
 
 
 class BoardRenderer:
@@ -48,10 +85,10 @@ class BoardRenderer:
         else:
             self._in_fov = None
 
-    def render(self, board: BoardSpec, T_camera_board: np.ndarray, *, blur_sigma_px: float = 0.0,
+    def render(self, board: BoardSpec | CharucoSpec, T_camera_board: np.ndarray, *, blur_sigma_px: float = 0.0,
                noise_std: float = 0.0, rng: np.random.Generator | None = None, gain: float = 1.0,
                background: int = 40) -> np.ndarray:
-        """BGR uint8 (H, W, 3) image of ``board`` at pose ``T_camera_board`` (4x4, mm).
+        """BGR uint8 (H, W, 3) image of ``board`` (a checkerboard or a ChArUco board) at ``T_camera_board`` (mm).
 
         ``gain`` scales the board's brightness (illumination), ``background`` is the grey level where rays miss the
         board, ``blur_sigma_px`` a Gaussian blur (pixels) and ``noise_std`` additive Gaussian noise (grey levels).
@@ -73,12 +110,8 @@ class BoardRenderer:
         origin_board = (-R_camera_board.T @ t_camera_board).astype(np.float32)
         x_board = depth * (self._rays @ R_board_camera[0]) + origin_board[0]
         y_board = depth * (self._rays @ R_board_camera[1]) + origin_board[1]
-        sq = np.float32(board.square_mm)
-        ix = np.floor(x_board / sq).astype(np.int64)
-        iy = np.floor(y_board / sq).astype(np.int64)
-        on_pattern = (ix >= -1) & (ix <= board.cols - 1) & (iy >= -1) & (iy <= board.rows - 1)
-        on_board = (ix >= -2) & (ix <= board.cols) & (iy >= -2) & (iy <= board.rows)
-        black = on_pattern & ((ix + iy) % 2 != 0)
+        pattern = charuco_pattern if isinstance(board, CharucoSpec) else checkerboard_pattern
+        black, on_board = pattern(board, x_board, y_board)
         level = np.where(black, BLACK_LEVEL * gain, WHITE_LEVEL * gain).astype(np.float32)
         level = np.where(hit & on_board, level, np.float32(background))
         if self._in_fov is not None:

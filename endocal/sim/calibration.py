@@ -1,9 +1,10 @@
-"""A simulated calibration recording: a checkerboard fixed in tracker space, filmed by the tracked endoscope.
+"""A simulated calibration recording: a board (checkerboard or ChArUco) fixed in tracker space, filmed by the tracked
+endoscope.
 
 The endoscope wiggles over the board (``endocal.sim.motion.board_motion``: distance, tilt about varied axes, roll,
-the board wandering across the image) while the tracker logs the marker on its own clock. Frames are rendered
-exactly through the lens by ``endocal.sim.board_render.BoardRenderer``, so corner positions, the camera poses and
-the hand-eye transform are all known.
+optionally the board swept across the whole field of view) while the tracker logs the marker on its own clock.
+Frames are rendered exactly through the lens by ``endocal.sim.board_render.BoardRenderer``, so corner positions, the
+camera poses and the hand-eye transform are all known.
 """
 
 from __future__ import annotations
@@ -17,41 +18,63 @@ import numpy as np
 
 from endocal import geometry
 from endocal.camera import CameraModel
+from endocal.charuco import CharucoSpec
 from endocal.checkerboard import BoardSpec
 from endocal.errors import EndoError
 from endocal.sim.motion import board_motion, image_motion_px
 from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
 
 CAPTURE_EPOCH_S = 1.7e9
+CHARUCO_SQUARE_PX = 24.0
 ProgressFn = Callable[[str, int, int], None]
 
 
-def board_distance_range(camera: CameraModel, board: BoardSpec, min_square_px: float = 9.0) -> tuple[float, float]:
-    """Distances (mm) at which the whole board fits well inside the FOV and a square spans ``min_square_px``."""
+def board_distance_range(camera: CameraModel, board: BoardSpec | CharucoSpec,
+                         min_square_px: float = 9.0) -> tuple[float, float]:
+    """Distances (mm): a checkerboard fits well inside the FOV and a square spans ``min_square_px``; a ChArUco
+    board, held close as its partial views allow, has squares of ``CHARUCO_SQUARE_PX`` to twice that, so that its
+    markers can be read."""
     fov_radius = camera.fov.radius if camera.fov is not None else 0.5 * min(camera.width, camera.height)
     cx = camera.fov.cx if camera.fov is not None else camera.cx
     cy = camera.fov.cy if camera.fov is not None else camera.cy
     edge = camera.unproject(np.array([[cx + 0.8 * fov_radius, cy]]))[0]
     half_angle = np.arctan2(np.hypot(edge[0], edge[1]), edge[2])
+    focal = 0.5 * (camera.fx + camera.fy)
+    if isinstance(board, CharucoSpec):
+        far = focal * board.square_mm / CHARUCO_SQUARE_PX
+        return float(0.5 * far), float(far)
     half_diagonal = 0.5 * np.hypot(board.cols + 1, board.rows + 1) * board.square_mm
     near = half_diagonal / np.tan(min(half_angle, np.deg2rad(60.0))) * 1.1
-    far = 0.5 * (camera.fx + camera.fy) * board.square_mm / min_square_px
+    far = focal * board.square_mm / min_square_px
     return float(near), float(max(far, 1.5 * near))
 
 
+def board_sweep(camera: CameraModel, board: BoardSpec, rim: float = 0.92) -> tuple[float, float]:
+    """``(half_angle_rad, board_radius_mm)`` for ``board_motion``'s sweep: the ray angle at ``rim`` of the FOV
+    radius and the radius of the checkerboard's outer ring of squares, which must stay in view."""
+    fov = camera.fov
+    cx, cy, radius = (fov.cx, fov.cy, fov.radius) if fov is not None else (
+        camera.cx, camera.cy, 0.5 * min(camera.width, camera.height))
+    edge = camera.unproject(np.array([[cx + rim * radius, cy]]))[0]
+    return float(np.arctan2(np.hypot(edge[0], edge[1]), edge[2])), float(
+        0.5 * np.hypot(board.cols + 1, board.rows + 1) * board.square_mm)
+
+
 def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_marker_camera: np.ndarray,
-                         time_offset_s: float, board: BoardSpec, seed: int | np.random.SeedSequence = 0,
+                         time_offset_s: float, board: BoardSpec | CharucoSpec, seed: int | np.random.SeedSequence = 0,
                          noise: bool = True, duration_s: float = 24.0, fps: float = 30.0, tracker_hz: float = 60.0,
                          *, T_tracker_board: np.ndarray | None = None, capture_start_s: float | None = None,
-                         dropout_interval_s: float = 12.0, supersample: int = 2,
+                         dropout_interval_s: float = 12.0, supersample: int = 2, sweep: bool = False,
                          progress: ProgressFn | None = None) -> dict[str, Any]:
-    """Write a checkerboard calibration recording into ``out_dir`` and return its exact truth.
+    """Write a board calibration recording into ``out_dir`` and return its exact truth.
 
     Files: ``calib.mp4`` (BGR video of the board through ``camera``), ``calib.frames.csv`` (capture-clock frame
     times) and ``tracker.csv`` (NDI Track CSV of tool ``Endoscope`` on the tracker clock, tracker time = capture
     time + ``time_offset_s``). The truth dict holds ``camera``, ``T_marker_camera``, ``time_offset_s``,
     ``T_tracker_board``, ``board``, ``frame_times_s`` (N,), ``T_tracker_camera`` (N, 4, 4), ``tracked`` (N,) and
-    ``T_board_camera`` (N, 4, 4). Deterministic for a given seed on a given machine.
+    ``T_board_camera`` (N, 4, 4). With ``sweep`` a checkerboard is also swept over the whole FOV
+    (``board_sweep``), so that its corners reach the rim; on small images (under ~256 px) that costs many
+    detections, since the whole board must stay inside the circle. Deterministic for a given seed on a given machine.
     """
     from endocal.sim.board_render import BoardRenderer
     from endocal.tracking.ndi_track import write_ndi_track_csv
@@ -70,9 +93,13 @@ def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_mark
         T_tracker_board = random_placement(rng_place)
     if capture_start_s is None:
         capture_start_s = CAPTURE_EPOCH_S + float(rng_place.uniform(0, 1e7))
-    extent = np.array([(board.cols - 1) * board.square_mm, (board.rows - 1) * board.square_mm])
-    centre = np.array([extent[0] / 2, extent[1] / 2, 0.0])
-    motion = board_motion(rng_motion, duration_s, centre, extent, board_distance_range(camera, board))
+    corners = board.object_points()
+    extent = np.ptp(corners[:, :2], axis=0)
+    centre = corners.mean(0)
+    # ChArUco views held close fill the FOV anyway; a whole checkerboard must be swept there.
+    fov_sweep = board_sweep(camera, board) if sweep and not isinstance(board, CharucoSpec) else None
+    motion = board_motion(rng_motion, duration_s, centre, extent, board_distance_range(camera, board),
+                          sweep=fov_sweep)
     n = int(np.floor(duration_s * fps)) + 1
     rel = np.arange(n) / fps
     if noise:

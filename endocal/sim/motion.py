@@ -106,7 +106,10 @@ class BoardMotion:
 
     The camera sits on a spherical cap in front of the board (distance, tilt and azimuth splines), looks at a moving
     point near the board centre, and rolls; tilts about varied axes and rolls give the rotation diversity that
-    hand-eye calibration and time-offset estimation need.
+    hand-eye calibration and time-offset estimation need. With ``gaze`` the camera also turns away from that point
+    (pan and tilt, the controls a fraction of the room left: ``half_angle_rad`` less the board's angular radius
+    ``board_radius_mm / distance``), so the board is swept over the whole field of view, as a calibration protocol
+    asks: corners then reach the rim, where the distortion and the principal point are decided.
     """
 
     distance: BSpline
@@ -115,6 +118,9 @@ class BoardMotion:
     roll: BSpline
     centre: np.ndarray
     duration_s: float
+    gaze: BSpline | None = None
+    half_angle_rad: float = 0.0
+    board_radius_mm: float = 0.0
 
     def pose(self, t: np.ndarray) -> np.ndarray:
         """Camera poses ``T_board_camera`` (N, 4, 4) at times ``t`` (s from the start of the wiggle)."""
@@ -130,21 +136,38 @@ class BoardMotion:
                                                      -np.cos(tilt)], 1)
         roll = _evaluate(self.roll, t, self.duration_s)[:, None]
         up = np.concatenate([np.cos(roll), np.sin(roll), np.zeros_like(roll)], 1)
-        return geometry.from_rt(look_rotation(target - position, up), position)
+        R = look_rotation(target - position, up)
+        if self.gaze is not None:
+            room = np.clip(self.half_angle_rad - np.arctan(self.board_radius_mm / d), 0.0, None)
+            pan_tilt = _evaluate(self.gaze, t, self.duration_s) * room
+            turn = np.concatenate([pan_tilt[:, 1:2], pan_tilt[:, :1], np.zeros((len(t), 1))], 1)
+            R = R @ geometry.rotvec_to_matrix(turn)
+        return geometry.from_rt(R, position)
 
 
 def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray, board_extent_mm: np.ndarray,
-                 distance_mm: tuple[float, float], knot_s: float = 0.7, max_tilt_deg: float = 55.0) -> BoardMotion:
-    """A random calibration wiggle (see ``BoardMotion``) between the given distances from the board centre."""
+                 distance_mm: tuple[float, float], knot_s: float = 0.7, max_tilt_deg: float = 55.0,
+                 sweep: tuple[float, float] | None = None) -> BoardMotion:
+    """A random calibration wiggle (see ``BoardMotion``) between the given distances from the board centre.
+
+    ``sweep = (half_angle_rad, board_radius_mm)`` adds the gaze sweep over the field of view (controls uniform in
+    the unit disc, drawn after every other control so the rest of the wiggle is the same with or without it).
+    """
     n = max(6, int(round(duration_s / knot_s)) + 3)
     distance = rng.uniform(*distance_mm, n)
     tilt = np.deg2rad(rng.uniform(5.0, max_tilt_deg, n))
     azimuth = np.cumsum(rng.uniform(0.6, 1.6, n) * rng.choice([-1, 1], n)) + rng.uniform(0, 2 * np.pi)
     target = rng.uniform(-0.5, 0.5, (n, 2)) * np.asarray(board_extent_mm)[None, :2]
     roll = np.cumsum(rng.normal(0, 0.5, n)) + rng.uniform(0, 2 * np.pi)
+    gaze = None
+    if sweep is not None:
+        # Half as many controls as the wiggle (a slower sweep, little added motion blur), mostly far out.
+        m = max(4, n // 2)
+        angle, radius = rng.uniform(0, 2 * np.pi, m), np.sqrt(rng.uniform(0.3, 1, m))
+        gaze = bspline_curve(np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1), duration_s)
     return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
                        bspline_curve(target, duration_s), bspline_curve(roll, duration_s),
-                       np.asarray(centre, dtype=np.float64), duration_s)
+                       np.asarray(centre, dtype=np.float64), duration_s, gaze, *(sweep or (0.0, 0.0)))
 
 
 def image_motion_px(camera_K: np.ndarray, T_world_camera_a: np.ndarray, T_world_camera_b: np.ndarray,

@@ -57,7 +57,9 @@ def make_camera(lens: str, size: int, rng: np.random.Generator | None = None) ->
 class Preset:
     """How big a synthetic session is. ``sequences`` lists (side, phase) recorded per specimen; with ``challenge``
     the first sequence of the last test specimen is a challenge sequence (fluid film on the lens, washout, fast
-    moves: hard for feature matching the way the worst real videos are)."""
+    moves: hard for feature matching the way the worst real videos are); ``calib_sweep`` sweeps the calibration
+    board over the whole FOV (``endocal.sim.calibration.board_sweep``; images of 256 px and more, where the
+    principal point, and with it the hand-eye rotation, needs the corners at the rim)."""
 
     name: str
     image_size: int
@@ -73,6 +75,7 @@ class Preset:
     workers: int = 2
     board: BoardSpec = BoardSpec(9, 6, 2.5)
     challenge: bool = False
+    calib_sweep: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -81,9 +84,9 @@ PRESETS: dict[str, Preset] = {
     "fast": Preset("fast", 192, "pinhole", 14, (("left", "pre"),), (90, 90), (12, 1, 1), 6.0, 60.0,
                    dropout_interval_s=6.0),
     "demo": Preset("demo", 256, "pinhole", 16, (("left", "pre"), ("right", "post")), (90, 120), (12, 2, 2), 24.0,
-                   70.0, challenge=True),
+                   70.0, challenge=True, calib_sweep=True),
     "bench": Preset("bench", 320, "fisheye", 10, (("left", "pre"), ("right", "pre"), ("left", "post")),
-                    (250, 350), (6, 2, 2), 30.0, 72.0, challenge=True),
+                    (250, 350), (6, 2, 2), 30.0, 72.0, challenge=True, calib_sweep=True),
 }
 
 

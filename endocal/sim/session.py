@@ -324,11 +324,7 @@ def _plan_session(root: Path, config: Preset, seed: int, noise: bool, clock_shif
     seeds = np.random.SeedSequence(seed)
     session_seed, calib_seed, texture_seed, *specimen_seeds = seeds.spawn(3 + config.specimens)
     rng = np.random.default_rng(session_seed)
-    camera = make_camera(config.lens, config.image_size, rng)
-    T_marker_camera = random_hand_eye(rng)
-    time_offset_s = float(rng.uniform(-0.2, 0.2))
-    T_tracker_board = random_placement(rng)
-    calib_start = CAPTURE_EPOCH_S + float(rng.uniform(0, 1e7))
+    camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start = _session_rig(config, rng)
     frame_counts = rng.integers(config.frames[0], config.frames[1] + 1, (config.specimens, len(config.sequences)))
     # Recordings follow each other on the capture clock, with pauses between them.
     clock = calib_start + config.calib_duration_s + float(rng.uniform(30, 90))
@@ -370,7 +366,7 @@ def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progres
                                     config.board, seed=plan.calib_seed, noise=noise,
                                     duration_s=config.calib_duration_s, fps=config.fps,
                                     T_tracker_board=plan.T_tracker_board, capture_start_s=plan.calib_start,
-                                    progress=lambda _stage, k, _n: report("calibration", k))
+                                    sweep=config.calib_sweep, progress=lambda _stage, k, _n: report("calibration", k))
 
     if workers <= 1:
         calib = calibrate()
@@ -444,6 +440,32 @@ def _write_session(root: Path, config: Preset, seed: int, noise: bool, progress:
     thumbs = _write_manifests(root, config, seed, noise, plan, calib, per_specimen)
     if preview:
         _write_preview(root, thumbs)
+
+
+def _session_rig(config: Preset, rng: np.random.Generator) -> tuple[CameraModel, np.ndarray, float, np.ndarray,
+                                                                     float]:
+    """A session's camera, ``T_marker_camera``, clock offset, board placement and calibration start, drawn in order."""
+    camera = make_camera(config.lens, config.image_size, rng)
+    T_marker_camera = random_hand_eye(rng)
+    time_offset_s = float(rng.uniform(-0.2, 0.2))
+    T_tracker_board = random_placement(rng)
+    calib_start = CAPTURE_EPOCH_S + float(rng.uniform(0, 1e7))
+    return camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start
+
+
+def simulate_session_calibration(out_dir: str | os.PathLike, preset: str = "demo", seed: int = 0,
+                                 noise: bool = True) -> dict[str, Any]:
+    """Only the calibration recording of ``simulate_session(preset=preset, seed=seed)``, identical to the one a
+    whole session writes (same camera, hand-eye, offset, board pose and frames), into ``out_dir``; returns its truth
+    (``endocal.sim.calibration.simulate_calibration``). For studies of calibration alone, without the sequences."""
+    config = get_preset(preset)
+    session_seed, calib_seed = np.random.SeedSequence(int(seed)).spawn(2)
+    camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start = _session_rig(
+        config, np.random.default_rng(session_seed))
+    return simulate_calibration(out_dir, camera, T_marker_camera, time_offset_s, config.board, seed=calib_seed,
+                                noise=noise, duration_s=config.calib_duration_s, fps=config.fps,
+                                T_tracker_board=T_tracker_board, capture_start_s=calib_start,
+                                sweep=config.calib_sweep)
 
 
 def load_truth(session_dir: str | os.PathLike) -> dict[str, Any]:

@@ -1,0 +1,88 @@
+"""One board definition for every calibration step: parse ``--board``, store it in camera.json, read it back.
+
+A board is an ``endocal.checkerboard.BoardSpec`` (inner corners ``COLSxROWS`` plus a square side) or an
+``endocal.charuco.CharucoSpec`` (``charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT``). Both answer the same questions:
+``detect(image, fov) -> (ids, corners) | None`` (corner ids index ``object_points``, so a partial view counts),
+``object_points(ids)``, ``n_corners``, ``orientation_unique``, ``text`` and ``to_dict``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from endocal.charuco import CharucoSpec
+from endocal.checkerboard import BoardSpec
+from endocal.errors import EndoError
+
+Board = BoardSpec | CharucoSpec
+
+
+def parse_board(text: str, square_mm: float | None = None) -> Board:
+    """A board from a ``--board`` string: ``charuco:...`` (its sizes are in the string; ``square_mm``, if given,
+    must agree) or a checkerboard's inner corners ``COLSxROWS`` with ``square_mm`` (required)."""
+    if text.strip().lower().startswith("charuco:"):
+        board = CharucoSpec.parse(text)
+        if square_mm is not None and abs(square_mm - board.square_mm) > 1e-9:
+            raise EndoError(f"--square {square_mm:g} disagrees with the {board.square_mm:g} mm squares of "
+                            f"{board.text}; leave --square out for a ChArUco board")
+        return board
+    if square_mm is None:
+        raise EndoError(f"a checkerboard {text!r} needs its square side: pass --square (mm)")
+    return BoardSpec.parse(text, square_mm)
+
+
+def board_from_dict(d: dict[str, Any]) -> Board:
+    """The board of a ``to_dict`` block (a block without ``type`` is a checkerboard, as older files wrote it)."""
+    try:
+        if d.get("type", "checkerboard") == "charuco":
+            return CharucoSpec(int(d["squares_x"]), int(d["squares_y"]), float(d["square_mm"]), float(d["marker_mm"]),
+                               str(d["dictionary"]))
+        return BoardSpec(int(d["cols"]), int(d["rows"]), float(d["square_mm"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise EndoError(f"board block {d!r} is incomplete ({type(err).__name__}: {err})") from None
+
+
+def board_dict(board: Board) -> dict[str, Any]:
+    """The block that ``board_from_dict`` reads, with ``type`` and the ``--board`` text."""
+    d = board.to_dict()
+    d.setdefault("type", "checkerboard")
+    d["text"] = board.text
+    return d
+
+
+def camera_board(camera_json: str | os.PathLike) -> Board | None:
+    """The board a camera.json was calibrated with (its ``config.board`` block), or None when it records none."""
+    from endocal.artifacts import read_json
+    from endocal.camera import CAMERA_SCHEMA, CAMERA_SCHEMA_VERSION
+
+    doc = read_json(camera_json, CAMERA_SCHEMA, CAMERA_SCHEMA_VERSION)
+    block = doc.get("config", {}).get("board")
+    return board_from_dict(block) if isinstance(block, dict) else None
+
+
+def resolve_board(camera_json: str | os.PathLike, text: str | None, square_mm: float | None) -> Board:
+    """The board for hand-eye: the one stored in camera.json; an explicit ``--board``/``--square`` must agree with
+    it (EndoError otherwise), and is required when camera.json does not record one."""
+    stored = camera_board(camera_json)
+    if stored is None:
+        if text is None:
+            raise EndoError(f"{camera_json} does not record its board; pass --board (and --square for a checkerboard)")
+        return parse_board(text, square_mm)
+    if text is None and square_mm is None:
+        return stored
+    text = stored.text if text is None else text
+    if square_mm is None and not text.strip().lower().startswith("charuco:"):
+        square_mm = stored.square_mm
+    given = parse_board(text, square_mm)
+    if given != stored:
+        raise EndoError(f"--board/--square give {describe(given)}, but {camera_json} was calibrated with "
+                        f"{describe(stored)}; leave --board/--square out to use the stored board")
+    return stored
+
+
+def describe(board: Board) -> str:
+    """A board in words, for messages: ``9x6 checkerboard of 2.5 mm squares`` or its ChArUco ``--board`` text."""
+    if isinstance(board, CharucoSpec):
+        return f"ChArUco board {board.text}"
+    return f"{board.text} checkerboard of {board.square_mm:g} mm squares"
