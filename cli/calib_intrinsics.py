@@ -22,9 +22,8 @@ def register(calib_app: typer.Typer) -> None:
 
 def intrinsics(
     input_path: Path = typer.Argument(..., metavar="INPUT", help="Board video file, or a folder of images."),
-    board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS (OpenCV's patternSize), "
-                              "or charuco:SQUARESxSQUARES:SQUARE_MM:MARKER_MM:DICT, e.g. "
-                              "charuco:11x8:3.0:2.2:DICT_5X5_100."),
+    board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS, or charuco:SQUARESx"
+                              "SQUARES:SQUARE_MM:MARKER_MM:DICT, e.g. charuco:11x8:3.0:2.2:DICT_5X5_100."),
     square: float | None = typer.Option(None, "--square", help="Checkerboard square side in mm."),
     out: Path = typer.Option(Path("camera.json"), "--out", help="camera.json to write."),
     model: str = typer.Option("pinhole", "--model", help="Lens model: pinhole, fisheye or auto."),
@@ -52,18 +51,15 @@ def intrinsics(
                                      fov=parse_fov(fov), every=every, progress=stage_progress(bar),
                                      cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
-    inputs = {"input": input_path} if input_path.is_file() else {}
-    if frame_times is not None:
-        inputs["frame_times"] = frame_times
+    inputs = ({"input": input_path} if input_path.is_file() else {}) | (
+        {"frame_times": frame_times} if frame_times is not None else {})
     plot_intrinsics_report(png, result)
     result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     if opencv_yaml is not None:
         from endocal.export.camera import write_opencv_yaml
 
         write_opencv_yaml(result.camera, opencv_yaml, force=True)
-    console.print(_summary(result))
-    for warning in result.report.warnings:
-        console.print(f"[bold yellow]warning:[/] {warning}")
+    console.print(_summary(result), *(f"[bold yellow]warning:[/] {w}" for w in result.report.warnings), sep="\n")
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
 
 

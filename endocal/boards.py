@@ -24,11 +24,11 @@ def parse_board(text: str, square_mm: float | None = None) -> Board:
     if text.strip().lower().startswith("charuco:"):
         board = CharucoSpec.parse(text)
         if square_mm is not None and abs(square_mm - board.square_mm) > 1e-9:
-            raise EndoError(f"--square {square_mm:g} disagrees with the {board.square_mm:g} mm squares of "
-                            f"{board.text}; leave --square out for a ChArUco board")
+            raise EndoError(f"a square side of {square_mm:g} mm disagrees with the {board.square_mm:g} mm squares of "
+                            f"{board.text}; give no separate square side for a ChArUco board")
         return board
     if square_mm is None:
-        raise EndoError(f"a checkerboard {text!r} needs its square side: pass --square (mm)")
+        raise EndoError(f"a checkerboard {text!r} needs its square side (mm); give it")
     return BoardSpec.parse(text, square_mm)
 
 
@@ -62,12 +62,13 @@ def camera_board(camera_json: str | os.PathLike) -> Board | None:
 
 
 def resolve_board(camera_json: str | os.PathLike, text: str | None, square_mm: float | None) -> Board:
-    """The board for hand-eye: the one stored in camera.json; an explicit ``--board``/``--square`` must agree with
-    it (EndoError otherwise), and is required when camera.json does not record one."""
+    """The board for hand-eye: the one stored in camera.json; an explicit board ``text`` / ``square_mm`` must agree
+    with it (EndoError otherwise), and is required when camera.json does not record one."""
     stored = camera_board(camera_json)
     if stored is None:
         if text is None:
-            raise EndoError(f"{camera_json} does not record its board; pass --board (and --square for a checkerboard)")
+            raise EndoError(f"{camera_json} does not record its board; give the board (and a checkerboard's square "
+                            "side)")
         return parse_board(text, square_mm)
     if text is None and square_mm is None:
         return stored
@@ -76,8 +77,8 @@ def resolve_board(camera_json: str | os.PathLike, text: str | None, square_mm: f
         square_mm = stored.square_mm
     given = parse_board(text, square_mm)
     if given != stored:
-        raise EndoError(f"--board/--square give {describe(given)}, but {camera_json} was calibrated with "
-                        f"{describe(stored)}; leave --board/--square out to use the stored board")
+        raise EndoError(f"the board given is a {describe(given)}, but {camera_json} was calibrated with a "
+                        f"{describe(stored)}; give none to use the stored board")
     return stored
 
 

@@ -58,8 +58,8 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
                         "ChArUco board")
     source = Path(source)
     if source.is_dir() and frame_times is None:
-        raise EndoError(f"{source} is a folder of images: pass --frame-times, a frame,time CSV with one capture time "
-                        "per image in name order")
+        raise EndoError(f"{source} is a folder of images: give its frame-times file, a frame,time CSV with one "
+                        "capture time per image in name order")
     camera = CameraModel.load(camera_json)
     streams = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
     stream = next(iter(streams.values()))

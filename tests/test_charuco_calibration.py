@@ -129,7 +129,7 @@ def test_handeye_from_charuco_video_and_image_folder(tmp_path):
                               "--square", "2.5", "--out", str(tmp_path / "bad.json")])
     assert run.exit_code == 2 and "calibrated with" in run.output and not (tmp_path / "bad.json").exists()
     run = runner.invoke(app, ["calib", "handeye", str(folder), *common[:4], "--out", str(tmp_path / "bad.json")])
-    assert run.exit_code == 2 and "--frame-times" in run.output
+    assert run.exit_code == 2 and "frame-times" in run.output
 
 
 def test_detection_cache_is_keyed_and_reused(tmp_path):

@@ -21,7 +21,7 @@ from endocal.camera import CameraModel
 from endocal.charuco import CharucoSpec
 from endocal.checkerboard import BoardSpec
 from endocal.errors import EndoError
-from endocal.sim.motion import board_motion, image_motion_px
+from endocal.sim.motion import BoardMotion, board_motion, image_motion_px
 from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
 
 CAPTURE_EPOCH_S = 1.7e9
@@ -60,6 +60,16 @@ def board_sweep(camera: CameraModel, board: BoardSpec, rim: float = 0.92) -> tup
         0.5 * np.hypot(board.cols + 1, board.rows + 1) * board.square_mm)
 
 
+def _wiggle(rng: np.random.Generator, camera: CameraModel, board: BoardSpec | CharucoSpec, duration_s: float,
+            sweep: bool) -> BoardMotion:
+    """The calibration wiggle over ``board``; ChArUco views held close fill the FOV anyway, a whole checkerboard is
+    swept there with ``sweep``."""
+    corners = board.object_points()
+    fov_sweep = board_sweep(camera, board) if sweep and not isinstance(board, CharucoSpec) else None
+    return board_motion(rng, duration_s, corners.mean(0), np.ptp(corners[:, :2], axis=0),
+                        board_distance_range(camera, board), sweep=fov_sweep)
+
+
 def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_marker_camera: np.ndarray,
                          time_offset_s: float, board: BoardSpec | CharucoSpec, seed: int | np.random.SeedSequence = 0,
                          noise: bool = True, duration_s: float = 24.0, fps: float = 30.0, tracker_hz: float = 60.0,
@@ -93,13 +103,8 @@ def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_mark
         T_tracker_board = random_placement(rng_place)
     if capture_start_s is None:
         capture_start_s = CAPTURE_EPOCH_S + float(rng_place.uniform(0, 1e7))
-    corners = board.object_points()
-    extent = np.ptp(corners[:, :2], axis=0)
-    centre = corners.mean(0)
-    # ChArUco views held close fill the FOV anyway; a whole checkerboard must be swept there.
-    fov_sweep = board_sweep(camera, board) if sweep and not isinstance(board, CharucoSpec) else None
-    motion = board_motion(rng_motion, duration_s, centre, extent, board_distance_range(camera, board),
-                          sweep=fov_sweep)
+    centre = board.object_points().mean(0)
+    motion = _wiggle(rng_motion, camera, board, duration_s, sweep)
     n = int(np.floor(duration_s * fps)) + 1
     rel = np.arange(n) / fps
     if noise:
