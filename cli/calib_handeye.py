@@ -96,8 +96,7 @@ def handeye(
                                             help="T_tracker_boardmarker for a tracked board, one 4x4 per line"),
     method: str = typer.Option("auto", "--method", help="auto or tsai/park/horaud/andreff/daniilidis/shah/li"),
     out: Path = typer.Option(Path("handeye.json"), "--out", help="output handeye.json"),
-    no_cache: bool = typer.Option(False, "--no-cache", help="detect corners again, not from the cache beside "
-                                  "camera.json"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="detect corners again (not from camera.json's cache)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing outputs"),
 ) -> None:
     """Hand-eye T_marker_camera (and clock offset) from a board video or image folder + tracker log, or from pose

@@ -22,8 +22,8 @@ def register(calib_app: typer.Typer) -> None:
 
 def intrinsics(
     input_path: Path = typer.Argument(..., metavar="INPUT", help="Board video file, or a folder of images."),
-    board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS, or charuco:SQUARESx"
-                              "SQUARES:SQUARE_MM:MARKER_MM:DICT, e.g. charuco:11x8:3.0:2.2:DICT_5X5_100."),
+    board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS, or ChArUco e.g. "
+                              "charuco:11x8:3.0:2.2:DICT_5X5_100 (squares, square mm, marker mm, dictionary)."),
     square: float | None = typer.Option(None, "--square", help="Checkerboard square side in mm."),
     out: Path = typer.Option(Path("camera.json"), "--out", help="camera.json to write."),
     model: str = typer.Option("pinhole", "--model", help="Lens model: pinhole, fisheye or auto."),
@@ -47,9 +47,8 @@ def intrinsics(
     for folder in {p.parent for p in outputs}:
         check_writable(folder)
     with progress() as bar:
-        result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times,
-                                     fov=parse_fov(fov), every=every, progress=stage_progress(bar),
-                                     cache_beside=out)
+        result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times, every=every,
+                                     fov=parse_fov(fov), progress=stage_progress(bar), cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = ({"input": input_path} if input_path.is_file() else {}) | (
         {"frame_times": frame_times} if frame_times is not None else {})
