@@ -7,7 +7,10 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, progress, refuse_existing, stage_progress, table
+from cli.common import console, handle_errors, job, refuse_existing, stage_progress, table
+
+EXAMPLE = ("Example: endo calib handeye calib.mp4 --frame-times calib.frames.csv --tracker tracker.csv --tool "
+           "Endoscope --camera camera.json --board 9x6 --square 2.5 --out handeye.json")
 
 if TYPE_CHECKING:
     from endocal.handeye import HandEyeResult
@@ -17,7 +20,7 @@ if TYPE_CHECKING:
 
 def register(calib_app: typer.Typer) -> None:
     """Add the ``handeye`` command to the ``endo calib`` group."""
-    calib_app.command("handeye")(handle_errors(handeye))
+    calib_app.command("handeye", epilog=EXAMPLE)(handle_errors(handeye))
 
 
 def _summary(result: HandEyeResult) -> None:
@@ -45,7 +48,7 @@ def _video_mode(video: Path, tracker: Path, camera: Path, tool: str, reference_t
     """Hand-eye from a board video or image folder and its tracker log (``handeye_from_recording``)."""
     from endocal.handeye_recording import handeye_from_recording
 
-    with progress() as bar:
+    with job("detecting corners", plain_every=10) as bar:
         return handeye_from_recording(video, tracker, camera, tool=tool, reference_tool=reference_tool, board=board,
                                       square_mm=square, frame_times=frame_times, offset_range_s=offset_range,
                                       method=method, use_cache=use_cache, progress=stage_progress(bar))
@@ -102,7 +105,7 @@ def handeye(
     """Hand-eye T_marker_camera (and clock offset) from a board video or image folder + tracker log, or from pose
     files."""
     from endocal.handeye import check_method
-    from endocal.plots import plot_handeye_report
+    from endocal.handeye_plots import plot_handeye
     from endocal.writable import check_writable
 
     check_method(method)
@@ -115,6 +118,6 @@ def handeye(
     config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
               "method": method}
     result.save(out, config=config, inputs=inputs, force=True)
-    plot_handeye_report(png, result, coarse)
+    plot_handeye(png, result, coarse)
     _summary(result)
     console.print(f"wrote {out} and {png}")

@@ -7,7 +7,10 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, progress, refuse_existing, stage_progress, table
+from cli.common import console, handle_errors, job, refuse_existing, stage_progress, table
+
+EXAMPLE = ("Example: endo calib intrinsics calib.mp4 --frame-times calib.frames.csv --board 9x6 --square 2.5 --out "
+           "camera.json")
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -17,7 +20,7 @@ if TYPE_CHECKING:
 
 def register(calib_app: typer.Typer) -> None:
     """Add the ``intrinsics`` command to the ``endo calib`` group."""
-    calib_app.command("intrinsics")(handle_errors(intrinsics))
+    calib_app.command("intrinsics", epilog=EXAMPLE)(handle_errors(intrinsics))
 
 
 def intrinsics(
@@ -37,7 +40,7 @@ def intrinsics(
     """Calibrate the endoscope's intrinsics from a board recording; writes camera.json and a report PNG."""
     from endocal.boards import board_dict, parse_board
     from endocal.intrinsics import calibrate_recording, parse_fov
-    from endocal.plots import plot_intrinsics_report
+    from endocal.intrinsics_plots import plot_intrinsics
     from endocal.writable import check_writable
 
     png = out.with_name(f"{out.stem}_report.png")
@@ -46,13 +49,13 @@ def intrinsics(
     spec = parse_board(board, square)
     for folder in {p.parent for p in outputs}:
         check_writable(folder)
-    with progress() as bar:
+    with job("detecting corners", plain_every=10) as bar:
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times, every=every,
                                      fov=parse_fov(fov), progress=stage_progress(bar), cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = ({"input": input_path} if input_path.is_file() else {}) | (
         {"frame_times": frame_times} if frame_times is not None else {})
-    plot_intrinsics_report(png, result)
+    plot_intrinsics(png, result, spec.object_points())
     result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     if opencv_yaml is not None:
         from endocal.export.camera import write_opencv_yaml

@@ -1,23 +1,26 @@
-"""What every command shares: one-line errors with a non-zero exit, a console, tables and progress bars."""
+"""What every command shares: one-line errors with a non-zero exit, a console, tables and the progress of a job."""
 
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
 from endocal.errors import EndoError
+from endocal.progress import JobProgress
 
 # Markup off: messages carry user text (ids, paths, tool names) whose square brackets must print as they are.
-console = Console(stderr=False, highlight=False, markup=False)
-err_console = Console(stderr=True, highlight=False, markup=False)
+# Not a terminal (a cluster job's log, a pipe): tables at their full width instead of wrapped at 80 columns.
+PLAIN_WIDTH = 1000
+console = Console(stderr=False, highlight=False, markup=False, width=None if sys.stdout.isatty() else PLAIN_WIDTH)
+err_console = Console(stderr=True, highlight=False, markup=False, width=None if sys.stderr.isatty() else PLAIN_WIDTH)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -65,10 +68,17 @@ def plain(text: object) -> str:
     return str(text).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
-def progress() -> Progress:
-    """A progress bar with count, elapsed and remaining time (quiet when stdout is not a terminal)."""
-    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
+def job(title: str, total: float | None = None, plain: bool | None = None, plain_every: int = 0) -> JobProgress:
+    """The progress of one long job on the console (``endocal.progress.JobProgress``)."""
+    return JobProgress(title, console, total=total, plain=plain, plain_every=plain_every)
+
+
+def rule(title: str = "", style: str = "") -> None:
+    """A horizontal rule with an optional title: the console's width on a terminal, 80 columns in a log."""
+    if console.is_terminal:
+        console.rule(title, style=style or "rule.line")
+    else:
+        console.print(f"── {title} " + "─" * 60 if title else "─" * 80, style=style or None)
 
 
 def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> Table:
@@ -88,43 +98,47 @@ def refuse_existing(paths: Iterable[Path], force: bool) -> None:
         raise EndoError(f"{', '.join(existing)} exists; pass --force to overwrite it")
 
 
-def stage_progress(bar: Progress) -> Callable[[str, int, int], None]:
-    """A library ``progress(stage, done, total)`` callback drawing one bar per stage (total 0: unknown)."""
-    tasks: dict[str, Any] = {}
+def stage_progress(bar: JobProgress, counted: str = "detecting corners") -> Callable[[str, int, int], None]:
+    """A library ``progress(stage, done, total)`` callback for one job: the stage ``counted`` carries the job's
+    units and ETA; another stage (the quick field-of-view pass before the corners) is only named."""
 
     def on_progress(stage: str, done: int, total: int) -> None:
-        if stage not in tasks:
-            tasks[stage] = bar.add_task(stage, total=total or None)
-        bar.update(tasks[stage], completed=done, total=max(total, done, 1) if total else None)
+        bar.stage("" if stage == counted else stage)
+        if stage == counted:
+            if bar.total is None and total:
+                bar.set_total(total)
+            bar.advance(done - bar.done)
 
     return on_progress
 
 
-def sequence_progress(bar: Progress) -> Callable[[str, int, int], None]:
-    """A ``progress(sequence, done, total)`` callback: one bar per sequence and one over all frames."""
-    tasks: dict[str, tuple[Any, int]] = {}
+def sequence_progress(bar: JobProgress) -> Callable[[str, int, int], None]:
+    """A ``progress(sequence, done, total)`` callback: a bar per sequence within one job over all frames, and one
+    line per finished sequence in a log."""
+    frames: dict[str, tuple[int, int]] = {}  # sequence -> (done, total) as last reported
 
     def report(sequence: str, done: int, total: int) -> None:
         # The bars appear with the first report, i.e. only once the session passed its checks.
-        if not tasks:
-            tasks[""] = (bar.add_task("all frames", total=0), 0)
-        overall = tasks[""][0]
-        if sequence not in tasks:
-            tasks[sequence] = (bar.add_task(sequence, total=total), 0)
-            bar.update(overall, total=bar.tasks[overall].total + total)
-        task, before = tasks[sequence]
-        bar.update(task, completed=done, total=max(total, done))
-        tasks[sequence] = (task, done)
-        bar.update(overall, advance=done - before)
+        before, known = frames.get(sequence, (0, 0))
+        if sequence not in frames:
+            bar.part(sequence, total)
+        bar.add_total(max(total, done) - known)
+        bar.advance(done - before)
+        bar.update_part(sequence, completed=done, total=max(total, done))
+        frames[sequence] = (done, max(total, done))
+        if done == total and before < done:
+            bar.milestone(f"{sequence}: {done} frames")
 
     return report
 
 
-def single_bar_progress(bar: Progress, description: str) -> Callable[[str, int, int], None]:
-    """A ``progress(stage, done, total)`` callback drawing one bar whose label follows the stage."""
-    task = bar.add_task(description, total=None)
+def single_bar_progress(bar: JobProgress) -> Callable[[str, int, int], None]:
+    """A ``progress(stage, done, total)`` callback over one job whose total may grow, labelled with the stage."""
 
     def on_progress(stage: str, done: int, total: int) -> None:
-        bar.update(task, description=stage, completed=done, total=total)
+        if bar.total != total:
+            bar.add_total(total - (bar.total or 0))
+        bar.stage(stage)
+        bar.advance(done - bar.done)
 
     return on_progress

@@ -7,7 +7,10 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, progress, sequence_progress, table
+from cli.common import console, handle_errors, job, sequence_progress, table
+
+EXAMPLE = ("Example: endo build-dataset session/session.toml --camera camera.json --handeye handeye.json --out "
+           "dataset")
 
 if TYPE_CHECKING:
     from endocal.clock import ClockEstimate
@@ -16,11 +19,11 @@ if TYPE_CHECKING:
 
 def register(app: typer.Typer) -> None:
     """Add ``build-dataset`` and the ``dataset`` group (``validate``, ``info``) to the ``endo`` app."""
-    app.command("build-dataset")(build_dataset_cmd)
+    app.command("build-dataset", epilog=EXAMPLE)(build_dataset_cmd)
     group = typer.Typer(help="Inspect a built dataset: validate it against its manifest, summarise its splits.",
                         no_args_is_help=True, rich_markup_mode=None)
-    group.command("validate")(validate_cmd)
-    group.command("info")(info_cmd)
+    group.command("validate", epilog="Example: endo dataset validate dataset")(validate_cmd)
+    group.command("info", epilog="Example: endo dataset info dataset --contact-sheet sheet.png")(info_cmd)
     app.add_typer(group, name="dataset")
 
 
@@ -53,7 +56,7 @@ def build_dataset_cmd(
     config = BuildConfig(size=size, horizon=horizon, max_gap_s=max_gap_s, smooth_s=smooth_ms / 1000.0,
                          workers=workers, force=force, skip_bad=skip_bad,
                          compression=None if compression == "none" else compression, clock_check=clock_check)
-    with progress() as bar:
+    with job("building the dataset") as bar:
         result = build_dataset(session, camera, handeye, out, config, progress=sequence_progress(bar))
     _print_summary(result, out)
     console.print(f"manifest: {result.manifest}")
@@ -95,7 +98,8 @@ def validate_cmd(dataset: Path = typer.Argument(..., help="dataset folder with m
 @handle_errors
 def info_cmd(
     dataset: Path = typer.Argument(..., help="dataset folder with manifest.json"),
-    contact_sheet: Path | None = typer.Option(None, "--contact-sheet", help="also write a PNG grid of frames"),
+    contact_sheet: Path | None = typer.Option(None, "--contact-sheet",
+                                              help="also write a grid of frames (.png or .jpg)"),
     realism: bool = typer.Option(True, "--realism/--no-realism", help="also print the realism table (SIFT on "
                                  "every frame: about 5 ms a frame)"),
 ) -> None:

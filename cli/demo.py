@@ -13,12 +13,12 @@ from typing import Any
 
 import typer
 
-from cli.common import console, handle_errors, table
+from cli.common import console, handle_errors, rule, table
 
 
 def register(app: typer.Typer) -> None:
     """Add ``demo`` to the ``endo`` app."""
-    app.command("demo")(handle_errors(demo))
+    app.command("demo", epilog="Example: endo demo --fast --out demo")(handle_errors(demo))
 
 
 def demo(
@@ -38,7 +38,7 @@ def demo(
     if out.exists() and any(out.iterdir()) and not force:
         raise EndoError(f"{out} exists and is not empty; pass --force to replace it or choose another --out")
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
-    console.rule("endo demo: recovered vs truth", style="bold")
+    rule("endo demo: recovered vs truth", style="bold")
     console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",
                                                                       "error"], summary["rows"]))
     console.print(table("time per stage", ["command", "seconds"], summary["timings"]))
@@ -55,7 +55,7 @@ def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:
     from cli.main import app
     from endocal.errors import EndoError
 
-    console.rule()
+    rule()
     console.print(f"$ endo {shlex.join(args)}", style="bold cyan", soft_wrap=True)
     started = time.perf_counter()
     try:

@@ -7,12 +7,14 @@ from typing import Any
 
 import typer
 
-from cli.common import console, handle_errors, table
+from cli.common import console, handle_errors, job, table
+
+EXAMPLE = "Example: endo eval dataset --policy run/best.pt --baseline sfm-sift --split test --out report"
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``endo`` app."""
-    app.command("eval")(eval_command)
+    app.command("eval", epilog=EXAMPLE)(eval_command)
 
 
 @handle_errors
@@ -38,24 +40,44 @@ def eval_command(
                                       "or a number, e.g. 160 for the policy's shard frames"),
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
     challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
+    device: str = typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), cuda, cpu"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
-    from endocal.writable import check_writable
     from endotrain.eval.evaluate import EvalConfig, evaluate
-    from endotrain.eval.report import check_report_request, write_report
+    from endotrain.eval.report import write_report
 
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), challenge=challenge)
-    check_report_request(out, force, dataset, split, plot_sequence)
-    check_writable(out)
-    with console.status("evaluating") as status:
+                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), challenge=challenge,
+                     device=_device(device, policy))
+    _check_out(out, force, dataset, split, plot_sequence)
+    with job(f"evaluating split {split}") as bar:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
-                          workdir=out, progress=lambda msg: status.update(msg))
+                          workdir=out, progress=bar)
     summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
     _print_tables(summary, w, split, len(result.sequences))
     _print_notes(summary)
     console.print(f"report written to {out}")
+
+
+def _check_out(out: Path, force: bool, dataset: Path, split: str, plot_sequence: str | None) -> None:
+    """Before any work: the report folder may be written (``--force`` for an old report, a writable folder) and the
+    plotted sequence is in the split."""
+    from endocal.writable import check_writable
+    from endotrain.eval.report import check_report_request
+
+    check_report_request(out, force, dataset, split, plot_sequence)
+    check_writable(out)
+
+
+def _device(device: str, policies: list[Path]) -> str:
+    """``device``, checked when a policy will run on it: an unknown or missing device is one error line, not a
+    skipped policy."""
+    if policies:
+        from endotrain.train import resolve_device
+
+        resolve_device(device)
+    return device
 
 
 def _sfm_size(text: str) -> int | None:

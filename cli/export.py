@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cli.common import console, handle_errors, table
+from cli.common import console, handle_errors, job, table
 
 TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy run/best.pt --rollout --format kitti"
 
@@ -51,10 +51,9 @@ def trajectories_cmd(
 
     check_writable(out)
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, rollout=rollout)
-    with console.status("evaluating") as status:
+    with job(f"evaluating split {split}") as bar:
         result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
-                                     trajectories=trajectories, baselines=baseline, force=force,
-                                     progress=lambda msg: status.update(msg))
+                                     trajectories=trajectories, baselines=baseline, force=force, progress=bar)
     rows = [(r["format"], r["method"], r["kind"], r["sequence"], r["poses"]) for r in result.files]
     console.print(table(f"exported to {out} ({unit})", ["format", "method", "kind", "sequence", "poses"], rows))
     for note in result.notes:

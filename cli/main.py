@@ -20,7 +20,7 @@ app = typer.Typer(
 )
 
 # Each module registers its own commands; order is the order of the pipeline in --help.
-for _name in ("calib", "simulate", "dataset", "train", "evaluate", "export", "demo"):
+for _name in ("calib", "simulate", "dataset", "train", "evaluate", "export", "view", "demo"):
     importlib.import_module(f"cli.{_name}").register(app)
 
 

@@ -7,12 +7,15 @@ from typing import Any
 
 import typer
 
-from cli.common import console, handle_errors, progress, single_bar_progress, table
+from cli.common import console, handle_errors, job, single_bar_progress, table
+
+EXAMPLE = "Example: endo simulate --out session --preset fast --seed 0 --preview"
 
 
 def register(app: typer.Typer) -> None:
     """Add the ``simulate`` command to the ``endo`` app."""
-    app.command("simulate")(handle_errors(simulate, interrupted="interrupted; nothing was written to --out"))
+    app.command("simulate", epilog=EXAMPLE)(handle_errors(simulate, interrupted="interrupted; nothing was written to "
+                                                                                "--out"))
 
 
 def simulate(
@@ -34,9 +37,9 @@ def simulate(
     check_out_dir(out, force)
     check_writable(out.parent)
     start = time.perf_counter()
-    with progress() as bar:
+    with job("simulating", plain_every=10) as bar:
         toml = simulate_session(out, preset=preset, seed=seed, noise=not no_noise, force=force,
-                                progress=single_bar_progress(bar, "simulating"), preview=preview)
+                                progress=single_bar_progress(bar), preview=preview)
     elapsed = time.perf_counter() - start
     _print_truth(load_truth(out), preset, seed)
     console.print(f"wrote {toml} in {elapsed:.1f} s" + (f" (and {Path(out) / 'preview.png'})" if preview else ""))

@@ -9,19 +9,19 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, progress, table
+from cli.common import console, handle_errors, job, table
 
 if TYPE_CHECKING:
-    from rich.progress import Progress
-
+    from endocal.progress import JobProgress
     from endotrain.config import Config
     from endotrain.train import Callbacks, TrainResult
 
 
 def register(app: typer.Typer) -> None:
     """Add ``train`` to the ``endo`` app."""
-    app.command("train")(handle_errors(train_cmd, interrupted="interrupted; rerun with --resume to continue from the "
-                                                              "last finished epoch"))
+    app.command("train", epilog="Example: endo train dataset --out run --preset tiny --epochs 16")(
+        handle_errors(train_cmd, interrupted="interrupted; rerun with --resume to continue from the last finished "
+                                             "epoch"))
 
 
 def train_cmd(
@@ -53,33 +53,35 @@ def train_cmd(
         console.print(f"training with {n} DDP processes ({'nccl' if dev.type == 'cuda' else 'gloo'})")
         result = train_ddp(n, dataset, out, cfg, dev.type, resume, force)
     else:
-        bar = progress()
-        try:
-            result = train(dataset, out, cfg, dev.type, resume, force, _progress_callbacks(bar, cfg))
-        finally:
-            bar.stop()
-        if distributed.under_torchrun() and os.environ.get("RANK", "0") != "0":
+        quiet = distributed.under_torchrun() and os.environ.get("RANK", "0") != "0"
+        with job("training", plain=quiet or None) as bar:
+            bar.stage("loading the dataset")
+            result = train(dataset, out, cfg, dev.type, resume, force, _callbacks(bar, cfg))
+        if quiet:
             return
     _print_result(result, cfg, out)
 
 
-def _progress_callbacks(bar: Progress, cfg: Config) -> Callbacks:
-    """A bar over each epoch's steps, labelled with the loss and the last validation RPE."""
+def _callbacks(bar: JobProgress, cfg: Config) -> Callbacks:
+    """Training hooks that drive one bar over every optimiser step of the run, one line per epoch."""
     from endotrain.train import Callbacks
 
-    task = bar.add_task("epoch 1", total=None)
-    val = {"text": ""}
+    epochs = cfg.train.epochs
+
+    def on_start(start_epoch: int, epochs: int, steps: int) -> None:
+        bar.set_total(epochs * steps, done=start_epoch * steps)
 
     def on_step(epoch: int, step: int, steps: int, loss: float) -> None:
-        if not bar.live.is_started:  # started on the first step, so a setup error stays one line
-            bar.start()
-        bar.update(task, total=steps, completed=step + 1,
-                   description=f"epoch {epoch + 1}/{cfg.train.epochs} loss {loss:.4f}{val['text']}")
+        bar.stage(f"epoch {epoch + 1}/{epochs} loss {loss:.4f}")
+        bar.advance()
 
     def on_epoch(row: dict[str, float]) -> None:
-        val["text"] = f" | val RPE {row['val_trans_mm']:.2f} mm {row['val_rot_deg']:.2f} deg"
+        bar.milestone(f"epoch {row['epoch']}/{epochs}: train loss {row['train_loss']:.4f}, val RPE "
+                      f"{row['val_trans_mm']:.3f} mm / {row['val_rot_deg']:.3f} deg (mean motion "
+                      f"{row['mean_motion_trans_mm']:.3f} mm), {row['epoch_s']:.1f} s training")
 
-    return Callbacks(on_step, on_epoch)
+    return Callbacks(on_step=on_step, on_epoch=on_epoch, on_start=on_start,
+                     on_validate=lambda epoch: bar.stage(f"epoch {epoch + 1}/{epochs} validating"))
 
 
 def _print_result(result: TrainResult, cfg: Config, out: Path) -> None:

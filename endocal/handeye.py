@@ -525,6 +525,7 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
                            joint.time_offset_std_s,
                            {"coarse_offset_s": coarse.offset_s, "coarse_peak": coarse.peak, "refined": True,
                             "linear_T_marker_camera": linear.T_marker_camera})
+    coarse.signals = sync.speed_signals(frame_times, T_camera_board[:, :3, :3], stream, joint.time_offset_s)
     return result, coarse
 
 

@@ -125,13 +125,50 @@ def _slerp_lerp(t_seg: np.ndarray, rotations: Rotation, translations: np.ndarray
 
 
 @dataclass
+class SpeedSignals:
+    """Angular speeds (rad/s) between consecutive frames at the pair mid times (s from the first frame); NaN where
+    a frame is missing or the marker untracked."""
+
+    times_s: np.ndarray
+    camera: np.ndarray
+    tracker: np.ndarray
+    tracker_unshifted: np.ndarray
+    offset_s: float
+
+
+def _pair_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> np.ndarray:
+    dt = np.diff(times)
+    speed = geometry.geodesic_angle(R[:-1], R[1:]) / np.where(dt > 0, dt, np.nan)
+    speed[dt > max_dt_s] = np.nan
+    return speed
+
+
+def speed_signals(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: PoseStream,
+                  offset_s: float) -> SpeedSignals:
+    """Camera and marker angular speed over the same frame pairs, the marker's with and without the clock offset
+    (tracker time = capture time + offset), as ``endocal.sync.coarse_offset`` correlates them."""
+    frame_times = np.asarray(frame_times, dtype=np.float64)
+    max_dt = 1.5 * float(np.median(np.diff(frame_times)))
+    camera = _pair_speed(frame_times, R_camera_board, max_dt)
+    tracker = []
+    for shift in (offset_s, 0.0):
+        T_tracker_marker, ok = interpolate_poses(stream, frame_times + shift)
+        R = np.where(ok[:, None, None], T_tracker_marker[:, :3, :3], np.nan)
+        tracker.append(_pair_speed(frame_times, R, max_dt))
+    mid = 0.5 * (frame_times[:-1] + frame_times[1:]) - frame_times[0]
+    return SpeedSignals(mid, camera, tracker[0], tracker[1], float(offset_s))
+
+
+@dataclass
 class CoarseOffset:
-    """Result of the angular-speed cross-correlation: offset (s), peak correlation and the whole curve."""
+    """Result of the angular-speed cross-correlation: offset (s), peak correlation and the whole curve; ``signals``
+    the two speeds after the final offset (set by ``endocal.handeye.calibrate_from_detections``, for its plot)."""
 
     offset_s: float
     peak: float
     lags_s: np.ndarray
     correlation: np.ndarray
+    signals: SpeedSignals | None = None
 
 
 def rebased(stream: PoseStream, t_ref: float) -> PoseStream:

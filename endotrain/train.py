@@ -37,12 +37,14 @@ from endotrain.diffusion import DDIM
 from endotrain.eval.metrics import window_rpe
 from endotrain.model import MotionPolicyNet, count_parameters
 from endotrain.model.objective import PolicyObjective
+from endotrain.plots import plot_train_curves
 from endotrain.policy import Policy
+from endotrain.tensorboard import TensorBoardLog, open_tensorboard
 
 METRICS_COLUMNS = ("epoch", "train_loss", "val_trans_mm", "val_rot_deg", "mean_motion_trans_mm", "mean_motion_rot_deg",
                    "samples_per_s", "epoch_s")
 
-RUN_FILES = ("config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt")
+RUN_FILES = ("config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt", "train_curves.png")
 
 
 @dataclass
@@ -66,10 +68,14 @@ class TrainResult:
 
 @dataclass
 class Callbacks:
-    """Hooks for a progress display: ``on_step(epoch, step, steps_per_epoch, loss)``, ``on_epoch(row)``."""
+    """Hooks for a progress display: ``on_start(start_epoch, epochs, steps_per_epoch)`` once the setup is done,
+    ``on_step(epoch, step, steps_per_epoch, loss)``, ``on_validate(epoch)`` before each validation, ``on_epoch(row)``
+    after it."""
 
     on_step: Callable[[int, int, int, float], None] | None = None
     on_epoch: Callable[[dict[str, float]], None] | None = None
+    on_start: Callable[[int, int, int], None] | None = None
+    on_validate: Callable[[int], None] | None = None
 
 
 def resolve_device(device: str) -> torch.device:
@@ -164,14 +170,6 @@ def _write_steps(run_dir: Path, rows: list[tuple[int, int, float]]) -> None:
         writer = csv.writer(f)
         writer.writerow(("epoch", "step", "loss"))
         writer.writerows(rows)
-
-
-def _tensorboard(run_dir: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional; metrics.csv always has the same numbers
-        return None
-    return SummaryWriter(str(run_dir))
 
 
 @dataclass
@@ -277,8 +275,8 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     return run
 
 
-def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks,
-                 stop_after_steps: int | None) -> dict[str, float] | None:
+def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks, stop_after_steps: int | None,
+                 board: TensorBoardLog | None = None) -> dict[str, float] | None:
     """One pass over the training windows: mean loss, samples/s and seconds, or None when ``stop_after_steps`` ends
     the run inside it."""
     cfg = run.cfg
@@ -309,6 +307,8 @@ def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks,
         epoch_seen += n * run.info.world
         run.total_steps += 1
         run.step_rows.append((epoch, step, global_loss))
+        if board is not None:
+            board.step(run.total_steps, global_loss, run.optimiser.param_groups[0]["lr"])
         if run.info.is_main and callbacks.on_step:
             callbacks.on_step(epoch, step, run.steps_per_epoch, global_loss)
     epoch_time = time.perf_counter() - t0
@@ -316,11 +316,13 @@ def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks,
     return {"train_loss": loss_sum / max(loss_n, 1), "samples_per_s": epoch_seen / epoch_time, "epoch_s": epoch_time}
 
 
-def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], writer: Any,
+def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], board: TensorBoardLog | None,
                              callbacks: Callbacks) -> None:
     """Sample the policy on the validation windows, write last.pt (and best.pt when it improved) and the logs."""
     cfg = run.cfg
     run.net.eval()
+    if callbacks.on_validate:
+        callbacks.on_validate(epoch)
     v_trans, v_rot = validation_rpe(run.policy, run.val_ds, cfg.diffusion.inference_steps, cfg.train.val_seed)
     row = {"epoch": epoch + 1, "train_loss": done["train_loss"], "val_trans_mm": v_trans,
            "val_rot_deg": math.degrees(v_rot), "mean_motion_trans_mm": run.mm_trans,
@@ -338,10 +340,8 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], writ
     save_checkpoint(run.run_dir / "last.pt", {**payload, "best": run.best})
     _write_metrics(run.run_dir, run.history)
     _write_steps(run.run_dir, run.step_rows)
-    if writer is not None:
-        for key, value in row.items():
-            writer.add_scalar(key, value, epoch + 1)
-        writer.flush()
+    if board is not None:
+        board.epoch(row, run.policy, run.val_ds)
     if callbacks.on_epoch:
         callbacks.on_epoch(row)
 
@@ -349,7 +349,8 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], writ
 def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",
           resume: bool = False, force: bool = False, callbacks: Callbacks | None = None,
           stop_after_steps: int | None = None) -> TrainResult:
-    """Train the policy on ``dataset_dir`` into ``run_dir`` (config.json, metrics.csv, steps.csv, last.pt, best.pt).
+    """Train the policy on ``dataset_dir`` into ``run_dir`` (config.json, metrics.csv, steps.csv, last.pt, best.pt,
+    train_curves.png, and TensorBoard events with ``endo[tensorboard]``).
 
     Joins a DDP group when started by ``torchrun`` (or :func:`train_ddp`). ``stop_after_steps`` ends the run after
     that many optimiser steps in total without writing anything more (used to simulate a killed run in tests).
@@ -357,17 +358,21 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     """
     callbacks = callbacks or Callbacks()
     run = _setup(dataset_dir, Path(run_dir), cfg, device, resume, force)
-    writer = _tensorboard(run.run_dir) if run.info.is_main else None
+    board = open_tensorboard(run.run_dir, run.cfg) if run.info.is_main else None
+    if run.info.is_main and callbacks.on_start:
+        callbacks.on_start(run.start_epoch, run.cfg.train.epochs, run.steps_per_epoch)
     for epoch in range(run.start_epoch, run.cfg.train.epochs):
-        done = _train_epoch(run, epoch, callbacks, stop_after_steps)
+        done = _train_epoch(run, epoch, callbacks, stop_after_steps, board)
         if done is None:
             distributed.shutdown()
             return _result(run)
         if run.info.is_main:
-            _validate_and_checkpoint(run, epoch, done, writer, callbacks)
+            _validate_and_checkpoint(run, epoch, done, board, callbacks)
         distributed.barrier()
-    if writer is not None:
-        writer.close()
+    if board is not None:
+        board.close(run.best, run.mm_trans)
+    if run.info.is_main:
+        plot_train_curves(run.history, run.step_rows, run.run_dir / "train_curves.png")
     distributed.shutdown()
     return _result(run)
 

@@ -211,6 +211,27 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     assert res.exit_code == 2 and "unknown baseline 'orb-slam'" in res.output
 
 
+def test_eval_pictures_shade_the_unregistered_frames(dataset: Path, tmp_path: Path) -> None:
+    from endotrain.eval.plots import registered, runs, tracked, write_eval_plots
+
+    seq_id, path = next(iter(split_shards(load_manifest(dataset), dataset, "test").items()))
+    seq = read_shard(path, images=False)
+    keep = seq.valid.copy()
+    keep[40:44] = False
+    folder = tmp_path / "slam"
+    write_tum(folder / f"{seq_id}.txt", seq.time[keep], seq.pose[keep], unit="m")
+    result = evaluate(dataset, EvalConfig(), trajectories=[folder])
+    slam = next(m for m in result.methods if m.name == "slam")
+    ok = tracked(result, seq_id)
+    assert np.array_equal(ok, seq.valid)
+    assert runs(ok & ~registered(slam, seq_id, len(ok))) == [(40, 44)]  # the shaded stretch
+    assert runs(~ok) == runs(~seq.valid)
+    paths = write_eval_plots(result, tmp_path, seq_id)
+    assert [p.name for p in paths] == ["errors_over_time.png", "errors_vs_scores.png", "tracker_validity.png",
+                                       f"trajectory3d_{seq_id}.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
 @pytest.mark.slow
 def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) -> None:
     pytest.importorskip("pycolmap")

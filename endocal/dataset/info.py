@@ -64,8 +64,19 @@ def dataset_info(dataset_dir: str | os.PathLike) -> list[SplitInfo]:
     return out
 
 
+def _label(tile: np.ndarray, text: str) -> np.ndarray:
+    """``tile`` with ``text`` on a dark strip below it."""
+    import cv2
+
+    strip = np.zeros((16, tile.shape[1], 3), np.uint8)
+    cv2.putText(strip, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (230, 230, 230), 1, cv2.LINE_AA)
+    return np.concatenate([tile, strip], axis=0)
+
+
 def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_sequence: int = 6) -> Path:
-    """Write a PNG grid: one row per sequence, ``per_sequence`` evenly spaced frames (invalid frames tinted red)."""
+    """Write an image grid (format from the extension): one row per sequence (id and split above it),
+    ``per_sequence`` evenly spaced frames, each labelled with its frame index and capture time from the sequence's
+    first frame; untracked frames are tinted red, as the legend on top says."""
     import cv2
     import h5py
 
@@ -79,22 +90,31 @@ def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_se
             n = f["images"].shape[0]
             picks = np.unique(np.linspace(0, n - 1, per_sequence).round().astype(int))
             valid = f["valid"][()]
+            times = f["time"][()]
             tiles = []
             for i in picks:
                 tile = f["images"][i][..., ::-1].copy()
                 if not valid[i]:
                     tile[..., 2] = np.maximum(tile[..., 2], 160)
-                tiles.append(tile)
+                tiles.append(_label(tile, f"f{int(i)}  {times[i] - times[0]:.2f} s"))
             tiles += [np.zeros_like(tiles[0])] * (per_sequence - len(tiles))
         row = np.concatenate(tiles, axis=1)
         label = np.zeros((20, row.shape[1], 3), np.uint8)
-        cv2.putText(label, f"{item['sequence']} ({item.get('split', '')})", (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(label, f"{item['sequence']} ({item.get('split', '')}, {int(valid.sum())}/{n} frames tracked)",
+                    (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(np.concatenate([label, row], axis=0))
-    sheet = np.concatenate(rows, axis=0)
+    width = max(r.shape[1] for r in rows)
+    legend = np.full((24, width, 3), 40, np.uint8)
+    cv2.rectangle(legend, (6, 6), (18, 18), (60, 60, 220), -1)
+    cv2.putText(legend, "red tint: untracked frame (no valid pose); labels: frame index, time since the first frame",
+                (24, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
+    sheet = np.concatenate([legend, *rows], axis=0)
     png = Path(png)
-    with atomic_path(png) as tmp:
-        _, data = cv2.imencode(".png", sheet)
+    with atomic_path(png, suffix=f".part{png.suffix}") as tmp:
+        ok, data = cv2.imencode(png.suffix or ".png", sheet)
+        if not ok:
+            raise EndoError(f"cannot write a {png.suffix!r} image; name the contact sheet .png or .jpg")
         tmp.write_bytes(data.tobytes())
     return png
 

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
@@ -32,6 +32,10 @@ from endotrain.eval.baselines import sanity
 from endotrain.eval.baselines.alignment import align_trajectory
 from endotrain.eval.baselines.source_frames import SfMImages, undistorted_source
 from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
+from endotrain.eval.progress import EvalProgress
+
+if TYPE_CHECKING:
+    from endocal.progress import JobProgress
 
 MATCHES = ("auto", "time", "index")
 MAPPERS = ("global", "incremental")
@@ -63,6 +67,7 @@ class EvalConfig:
     sfm_mapper: Literal["global", "incremental"] = "global"  # GLOMAP or COLMAP's incremental mapper
     sfm_size: int | None = None  # side (px) of SfM's undistorted images; None = the source video's own resolution
     challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
+    device: str = "auto"  # where policies run: auto (cuda when available), cuda or cpu
 
     def __post_init__(self) -> None:
         if self.match not in MATCHES:
@@ -287,26 +292,27 @@ def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: s
     result.trajectory[seq_id] = aligned.T_anchor_camera
 
 
-def load_policy(path: str | os.PathLike) -> Predictor:
-    """A trained policy checkpoint through ``endotrain.policy.Policy.load``."""
+def load_policy(path: str | os.PathLike, device: str = "cpu") -> Predictor:
+    """A trained policy checkpoint through ``endotrain.policy.Policy.load`` on ``device`` (auto, cuda or cpu)."""
     try:
         from endotrain.policy import Policy
+        from endotrain.train import resolve_device
     except ImportError as err:
         raise EndoError(f"cannot load policies: endotrain.policy is unavailable ({err})") from None
     if not Path(path).is_file():
         raise EndoError(f"checkpoint {path} does not exist")
-    return Policy.load(path)
+    return Policy.load(path, resolve_device(device))
 
 
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
-                       notes: list[str]) -> list[tuple[MethodResult, Predictor]]:
+                       notes: list[str], device: str = "cpu") -> list[tuple[MethodResult, Predictor]]:
     """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped."""
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in predictors.items():
         window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
     for path in policies:
         try:
-            pred = load_policy(path)
+            pred = load_policy(path, device)
         except EndoError as err:
             notes.append(f"policy {path}: {err}; skipped")
             continue
@@ -380,6 +386,11 @@ def _sfm_method(baselines: Sequence[str], manifest: dict[str, Any],
     return sfm_res, K_sfm
 
 
+def _frame_counts(shards: dict[str, Path]) -> dict[str, int]:
+    """Frames of each sequence (the units of the evaluation's progress)."""
+    return {seq_id: len(read_shard(path, images=False)) for seq_id, path in shards.items()}
+
+
 def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
                 ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]], dict[str, metrics.QuartileBins]]:
     """Candidate windows of every sequence, their scores and the score bins over the whole split."""
@@ -414,7 +425,8 @@ def _sfm_images(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Seque
 
 
 def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: SequenceData, cand: np.ndarray,
-             cfg: EvalConfig, workdir: str | os.PathLike | None, manifest: dict[str, Any], dataset: Path) -> None:
+             cfg: EvalConfig, workdir: str | os.PathLike | None, manifest: dict[str, Any], dataset: Path,
+             stage: Callable[[str], None] | None = None) -> None:
     from endotrain.eval.baselines.sfm import run_sfm
 
     work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
@@ -423,7 +435,7 @@ def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: Sequenc
         sfm_in = _sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, sfm_res.notes)
         sfm_res.inputs[seq_id] = sfm_in.source
         out = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=frames, workdir=work,
-                      mapper=cfg.sfm_mapper)
+                      mapper=cfg.sfm_mapper, stage=stage)
         sfm_res.runtime_s[seq_id] = out.runtime_s
         evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
         if out.mapper != cfg.sfm_mapper:
@@ -437,16 +449,16 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
              predictors: Mapping[str, Predictor] | None = None, policies: Sequence[str | os.PathLike] = (),
              trajectories: Sequence[str | os.PathLike] = (), baselines: Sequence[str] = (),
              workdir: str | os.PathLike | None = None,
-             progress: Callable[[str], None] | None = None) -> EvaluationResult:
+             progress: JobProgress | None = None) -> EvaluationResult:
     """Evaluate every method on one split of a dataset (see the module docstring for the protocol).
 
     ``predictors`` are ready window predictors (name -> object), ``policies`` checkpoint paths, ``trajectories``
     folders of external trajectories (``<sequence>.txt`` TUM or ``<sequence>/sparse/N``), ``baselines`` names of
     baselines to run (``sfm-sift``); SfM models are written under ``workdir/sfm/<sequence>``. A method that cannot
     run (bad checkpoint, horizon < w, pycolmap missing) is reported in ``notes`` and the others still run.
+    ``progress`` shows the split as one job, a bar per sequence and one line per finished sequence.
     """
     cfg = cfg or EvalConfig()
-    say = progress or (lambda _msg: None)
     if cfg.w < 1 or cfg.stride < 1:
         raise EndoError(f"the window w ({cfg.w}) and the stride ({cfg.stride}) must be at least 1")
     missing = [str(p) for p in policies if not Path(p).is_file()]
@@ -460,7 +472,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                            f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
-    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes)
+    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device)
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
     external = _external(trajectories, manifest, shards, cfg.split, notes)
     sfm_res, K_sfm = _sfm_method(baselines, manifest, notes)
@@ -468,14 +480,19 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     candidates, scores, bins = _candidates(shards, K_windows, cfg)
 
     truth: dict[str, np.ndarray] = {}
+    shown = EvalProgress(progress, _frame_counts(shards),
+                         len(window_predictors) + len(sanity_rows) + len(external) + (sfm_res is not None))
     for seq_id, path in shards.items():
-        say(f"evaluating {seq_id}")
+        shown.sequence(seq_id)
         seq = read_shard(path)
         truth[seq_id] = seq.pose
         cand = candidates[seq_id]
         for res, pred in window_predictors + sanity_rows:
+            shown.method(seq_id, res.name)
             evaluate_predictor(res, pred, seq_id, seq, cand, cfg)
+            shown.method_done(seq_id)
         for res, found in external:
+            shown.method(seq_id, res.name)
             traj = None
             if seq_id in found:
                 try:
@@ -483,9 +500,12 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                 except EndoError as err:
                     res.notes.append(f"{seq_id}: {err}")
             evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
+            shown.method_done(seq_id)
         if sfm_res is not None:
-            say(f"SfM on {seq_id}")
-            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir, manifest, dataset)
+            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir, manifest, dataset, shown.sfm_stage(seq_id))
+            shown.method_done(seq_id)
+        shown.sequence_done(seq_id, [r for r, _ in window_predictors + external] + [sfm_res] * (sfm_res is not None)
+                            + [r for r, _ in sanity_rows])
 
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []

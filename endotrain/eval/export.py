@@ -19,10 +19,10 @@ sequence's anchor frame, one file per sequence:
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from endotrain.eval.evaluate import (
     split_shards,
     undistorted_K,
 )
+
+if TYPE_CHECKING:
+    from endocal.progress import JobProgress
 
 EXPORT_SCHEMA = "endo.export"
 EXPORT_SCHEMA_VERSION = 1
@@ -158,7 +161,7 @@ def export_trajectories(dataset: str | os.PathLike, out: str | os.PathLike, cfg:
                         predictors: Mapping[str, Predictor] | None = None,
                         policies: Sequence[str | os.PathLike] = (), trajectories: Sequence[str | os.PathLike] = (),
                         baselines: Sequence[str] = (), force: bool = False,
-                        progress: Callable[[str], None] | None = None) -> ExportResult:
+                        progress: JobProgress | None = None) -> ExportResult:
     """Evaluate the methods on one split (``endotrain.eval.evaluate.evaluate``) and write the truth and their
     trajectories under ``out`` in ``formats`` (tum, kitti) and ``unit`` (m, mm), with export.json listing every file,
     the evo command that reproduces endo's figure from it and endo's figures themselves. SfM models go to

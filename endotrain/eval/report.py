@@ -19,6 +19,7 @@ from endocal.errors import EndoError, SettingError
 from endocal.plots import pyplot, save_figure
 from endotrain.eval import metrics
 from endotrain.eval.evaluate import EvaluationResult, MethodResult
+from endotrain.eval.plots import write_eval_plots
 
 REPORT_SCHEMA = "endo.eval"
 REPORT_SCHEMA_VERSION = 1
@@ -353,4 +354,5 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
     plot_errors(result, out / "errors_by_method.png")
     plot_bins(result, out / "errors_by_bin.png")
     plot_trajectory(result, seq, out / f"trajectory_{seq}.png")
+    write_eval_plots(result, out, seq)
     return summary

@@ -11,6 +11,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,13 +44,14 @@ class SfMResult:
 
 def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, frames: np.ndarray | None = None,
             workdir: str | os.PathLike | None = None, mapper: str = "global", overlap: int = 10,
-            num_threads: int = -1) -> SfMResult:
+            num_threads: int = -1, stage: Callable[[str], None] | None = None) -> SfMResult:
     """Reconstruct one sequence with pycolmap and return its registered camera poses.
 
     ``images`` (N, S, S, 3) uint8 RGB, ``mask`` (S, S) bool FOV, ``K`` the 3x3 pinhole matrix of the undistorted
     images (OpenCV pixel centres; COLMAP's are offset by half a pixel). ``frames`` selects which frames to use
     (default all). Models are written under ``workdir/models/N`` (binary, largest first) and read back with the
-    project's own reader, so what is scored is exactly what a user would import.
+    project's own reader, so what is scored is exactly what a user would import. ``stage(name)`` is told each
+    stage as it starts (writing images, SIFT features, sequential matching, global / incremental mapping).
     """
     import cv2
     import pycolmap
@@ -64,6 +66,8 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     for stale in (image_dir, root / "sparse", root / "models"):
         shutil.rmtree(stale, ignore_errors=True)
     image_dir.mkdir(parents=True, exist_ok=True)
+    stage = stage or (lambda _name: None)
+    stage("writing images")
     for i in frames:
         cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
     mask_path = root / "mask.png"
@@ -72,7 +76,8 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     loglevel = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2
     try:
-        models, used, runtime = _reconstruct(root, image_dir, mask_path, database, K, mapper, overlap, num_threads)
+        models, used, runtime = _reconstruct(root, image_dir, mask_path, database, K, mapper, overlap, num_threads,
+                                              stage)
     finally:
         pycolmap.logging.minloglevel = loglevel
     # Rewrite every model as binary in models/N in a fixed order (largest first), whatever the mapper wrote.
@@ -99,7 +104,7 @@ def _deregister_weak_images(rec: Any, min_points: int) -> int:
 
 
 def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K: np.ndarray, mapper: str,
-                 overlap: int, num_threads: int) -> tuple[dict[int, Any], str, float]:
+                 overlap: int, num_threads: int, stage: Callable[[str], None]) -> tuple[dict[int, Any], str, float]:
     """SIFT extraction, sequential matching and mapping; returns the models, the mapper used and the runtime (s)."""
     import pycolmap
 
@@ -111,6 +116,7 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
     extraction.use_gpu = False
+    stage("SIFT features")
     pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
     pairing = pycolmap.SequentialPairingOptions()
@@ -118,6 +124,7 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = num_threads
     matching.use_gpu = False
+    stage("sequential matching")
     pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
     sparse = root / "sparse"
     sparse.mkdir(exist_ok=True)
@@ -130,6 +137,7 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
         options.mapper.bundle_adjustment.refine_principal_point = False
         options.mapper.bundle_adjustment.refine_extra_params = False
         options.mapper.global_positioning.use_gpu = False
+        stage("global mapping")
         models = pycolmap.global_mapping(database, image_dir, sparse, options)
         # The incremental mapper registers an image only on >= 30 pose inliers; the global one keeps every image of
         # the view graph, also those with no triangulated feature at all (measured on a smooth-walled sequence:
@@ -145,5 +153,6 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
         options.ba_refine_focal_length = False
         options.ba_refine_principal_point = False
         options.ba_refine_extra_params = False
+        stage("incremental mapping")
         models = pycolmap.incremental_mapping(database, image_dir, sparse, options)
     return models, used, time.perf_counter() - start
