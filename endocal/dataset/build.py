@@ -77,6 +77,9 @@ if TYPE_CHECKING:
 
 COMPRESSIONS = (None, "lzf", "gzip")
 CLOCK_WARN_S = 0.005  # a sequence's own offset further than this from the one it is built with is reported
+# ... and further than 3 uncertainties, each at least the check's scatter on unshifted simulated sequences (up to
+# 8 ms, docs/tuning.md): its jackknife std alone is often too small and flagged clocks that were fine.
+CLOCK_SCATTER_S = 0.008
 SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
 
 # (sequence id, frames done, frames total); total is a hint when the video has no frame-times file.
@@ -631,13 +634,19 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings)
 
 
+def _clock_disagrees(clock: Any, time_offset_s: float) -> bool:
+    """Whether a sequence's own clock estimate contradicts the offset it is built with."""
+    gap = abs(clock.offset_s - time_offset_s)
+    return gap > CLOCK_WARN_S and gap > 3.0 * max(clock.std_s, CLOCK_SCATTER_S)
+
+
 def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
                   checked: dict[str, tuple[PoseStream, Any]], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
     (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset is more than
-    ``CLOCK_WARN_S`` from the one it was built with (the warning gives the estimate's uncertainty: on a short or
-    slowly turning sequence it can exceed 5 ms)."""
+    ``CLOCK_WARN_S`` and more than three uncertainties (at least ``CLOCK_SCATTER_S``) from the one it was built
+    with."""
     from endocal.clock import check_sequence_clock
 
     warnings = []
@@ -648,7 +657,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
             continue
         summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id][0],
                                              handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
-        if summary.clock is not None and abs(summary.clock.offset_s - summary.time_offset_s) > CLOCK_WARN_S:
+        if summary.clock is not None and _clock_disagrees(summary.clock, summary.time_offset_s):
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
                 f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} ± "
