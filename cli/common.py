@@ -142,3 +142,23 @@ def single_bar_progress(bar: JobProgress) -> Callable[[str, int, int], None]:
         bar.advance(done - bar.done)
 
     return on_progress
+
+
+def dataset_argument() -> Any:
+    """The DATASET argument of the commands that read a built dataset (eval, export)."""
+    return typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)")
+
+
+def method_options() -> dict[str, Any]:
+    """The --policy and --baseline options of the commands that score or export methods (eval, export)."""
+    return {"policy": typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
+            "baseline": typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])")}
+
+
+def window_options(verb: str) -> dict[str, Any]:
+    """The window and sampling options of the commands that score or export windows (eval, export)."""
+    return {"split": typer.Option("test", help=f"dataset split to {verb}"),
+            "w": typer.Option(8, "--w", help="window length in steps (paper: 8)"),
+            "stride": typer.Option(1, help="stride between window starts"),
+            "steps": typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
+            "seed": typer.Option(0, help="sampling seed of the policy")}

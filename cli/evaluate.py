@@ -7,9 +7,13 @@ from typing import Any
 
 import typer
 
-from cli.common import console, handle_errors, job, table
+from cli.common import console, dataset_argument, handle_errors, job, method_options, table, window_options
 
 EXAMPLE = "Example: endo eval dataset --policy run/best.pt --baseline sfm-sift --split test --out report"
+
+DATASET = dataset_argument()
+METHODS = method_options()
+WINDOWS = window_options("evaluate")
 
 
 def register(app: typer.Typer) -> None:
@@ -19,18 +23,18 @@ def register(app: typer.Typer) -> None:
 
 @handle_errors
 def eval_command(
-    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
+    dataset: Path = DATASET,
     out: Path = typer.Option(..., "--out", help="report folder (tables .md/.csv/.json/.tex, plots, windows.csv)"),
-    policy: list[Path] = typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
-    baseline: list[str] = typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])"),
+    policy: list[Path] = METHODS["policy"],
+    baseline: list[str] = METHODS["baseline"],
     trajectories: list[Path] = typer.Option([], "--trajectories",
                                             help="folder of <sequence>.txt (TUM, metres) or <sequence>/sparse/N (COLMAP"
                                                  "/GLOMAP) trajectories; repeatable, one method per folder"),
-    split: str = typer.Option("test", help="dataset split to evaluate"),
-    w: int = typer.Option(8, "--w", help="window length in steps (paper: 8)"),
-    stride: int = typer.Option(1, help="stride between window starts"),
-    steps: int = typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
-    seed: int = typer.Option(0, help="sampling seed of the policy"),
+    split: str = WINDOWS["split"],
+    w: int = WINDOWS["w"],
+    stride: int = WINDOWS["stride"],
+    steps: int = WINDOWS["steps"],
+    seed: int = WINDOWS["seed"],
     batch: int = typer.Option(64, help="windows per policy batch"),
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
     match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),

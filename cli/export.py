@@ -6,9 +6,13 @@ from pathlib import Path
 
 import typer
 
-from cli.common import console, handle_errors, job, table
+from cli.common import console, dataset_argument, handle_errors, job, method_options, table, window_options
 
 TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy run/best.pt --rollout --format kitti"
+
+DATASET = dataset_argument()
+METHODS = method_options()
+WINDOWS = window_options("export")
 
 
 def register(app: typer.Typer) -> None:
@@ -24,20 +28,20 @@ def register(app: typer.Typer) -> None:
 
 @handle_errors
 def trajectories_cmd(
-    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
-    out: Path = typer.Option(..., "--out", help="export folder: <format>/truth|<method>/<kind>/<sequence>.txt"),
-    policy: list[Path] = typer.Option([], "--policy", help="policy checkpoint (repeatable)"),
-    baseline: list[str] = typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])"),
-    trajectories: list[Path] = typer.Option([], "--trajectories", help="folder of external trajectories, as for "
-                                                                       "endo eval (repeatable)"),
+    dataset: Path = DATASET,
     fmt: list[str] = typer.Option(["tum"], "--format", help="tum | kitti (repeatable)"),
     unit: str = typer.Option("m", "--unit", help="unit of the positions: m (TUM/KITTI's own) | mm"),
-    split: str = typer.Option("test", help="dataset split to export"),
-    w: int = typer.Option(8, "--w", help="window length in steps, as for endo eval (paper: 8)"),
-    stride: int = typer.Option(1, help="stride between window starts"),
-    steps: int = typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
-    seed: int = typer.Option(0, help="sampling seed of the policy"),
+    out: Path = typer.Option(..., "--out", help="export folder: <format>/truth|<method>/<kind>/<sequence>.txt"),
+    policy: list[Path] = METHODS["policy"],
+    baseline: list[str] = METHODS["baseline"],
+    trajectories: list[Path] = typer.Option([], "--trajectories", help="folder of external trajectories, as for "
+                                                                       "endo eval (repeatable)"),
+    split: str = WINDOWS["split"],
     rollout: bool = typer.Option(False, "--rollout", help="also export the policy's autoregressive rollout"),
+    w: int = WINDOWS["w"],
+    stride: int = WINDOWS["stride"],
+    steps: int = WINDOWS["steps"],
+    seed: int = WINDOWS["seed"],
     force: bool = typer.Option(False, "--force", help="overwrite an existing export in --out"),
 ) -> None:
     """Ground truth and every method's trajectories (oracle windows, rollout, aligned SfM) per sequence.
@@ -63,7 +67,7 @@ def trajectories_cmd(
 
 @handle_errors
 def colmap_cmd(
-    dataset: Path = typer.Argument(..., help="dataset folder made by endo build-dataset (holds manifest.json)"),
+    dataset: Path = DATASET,
     sequence: str = typer.Argument(..., help="sequence id to export"),
     out: Path = typer.Option(..., "--out", help="COLMAP project folder: images/ and sparse/0/"),
     frame: str = typer.Option("anchor", "--frame", help="world frame of the poses: anchor | tracker"),

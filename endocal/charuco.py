@@ -43,13 +43,13 @@ class CharucoSpec:
     def __post_init__(self) -> None:
         import cv2
 
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            raise EndoError(f"unknown ArUco dictionary {self.dictionary!r}; use one of OpenCV's, e.g. DICT_5X5_100")
         if self.squares_x < 3 or self.squares_y < 3:
             raise EndoError(f"ChArUco board {self.squares_x}x{self.squares_y} needs at least 3x3 squares")
         if not 0 < self.marker_mm < self.square_mm:
             raise EndoError(f"ChArUco marker side {self.marker_mm} mm must be positive and smaller than the square "
                             f"side {self.square_mm} mm")
-        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
-            raise EndoError(f"unknown ArUco dictionary {self.dictionary!r}; use one of OpenCV's, e.g. DICT_5X5_100")
         n_markers = (self.squares_x * self.squares_y) // 2
         size = cv_dictionary(self.dictionary).bytesList.shape[0]
         if n_markers > size:

@@ -31,13 +31,15 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 @dataclass(frozen=True)
 class BoardSpec:
-    """A checkerboard of ``cols`` x ``rows`` inner corners with squares of ``square_mm`` millimetres."""
+    """A checkerboard of ``cols`` x ``rows`` inner corners with squares of ``square_mm`` millimetres; its corners
+    are ordered row by row in the board frame (``object_points``), as OpenCV's detector returns them."""
 
     cols: int
     rows: int
     square_mm: float
 
     def __post_init__(self) -> None:
+        """Refuse boards no calibration can use."""
         if self.cols < 2 or self.rows < 2:
             raise EndoError(f"board {self.cols}x{self.rows} needs at least 2x2 inner corners")
         if not 0 < self.square_mm < 1e4:  # NaN and inf fail too; 10 m squares are no calibration board

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.samples import finish_stream, poses_from_quat, statuses_ok
+from endocal.tracking.samples import finish_stream, parse_number, poses_from_quat, statuses_ok
 from endocal.tracking.stream import PoseStream
 
 DEFAULT_RATE_HZ = 60.0
@@ -31,16 +31,9 @@ def _split(line: str) -> list[str]:
     return fields
 
 
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        return float("nan")
-
-
 def _count(text: str) -> int:
     """A whole number >= 0 written in ``text`` (truncated), else -1."""
-    value = _number(text)
+    value = parse_number(text)
     return int(value) if 0 <= value < 2**62 else -1
 
 
@@ -78,8 +71,9 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
     truncated = [k for k, r in enumerate(rows) if len(r) < len(head)]
     if truncated:
         warnings.warn(f"{path}: {len(truncated)} truncated row(s) read as missing samples", stacklevel=3)
-    times = np.array([3600 * _number(r[1]) + 60 * _number(r[2]) + _number(r[3]) + _number(r[4]) / 1000.0
-                      if len(r) >= 5 else np.nan for r in rows])
+    num = parse_number
+    times = np.array([3600 * num(r[1]) + 60 * num(r[2]) + num(r[3]) + num(r[4]) / 1000.0 if len(r) >= 5 else np.nan
+                      for r in rows])
     # Time of day restarts at midnight: a recording running past it continues on the next day, not before its start.
     finite = np.isfinite(times)
     days = np.concatenate([[0], np.cumsum(np.diff(times[finite]) < -43200.0)])
@@ -90,8 +84,8 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
     for suffix, idx in needed.items():
         # The last field of a truncated row may itself be cut short: only blocks ending before it are whole.
         whole = np.array([len(r) == len(head) or max(idx) < len(r) - 1 for r in rows])
-        values = np.array([[_number(r[k]) if w else np.nan for k in idx] for r, w in zip(rows, whole, strict=True)],
-                          dtype=np.float64).reshape(len(rows), len(idx))
+        values = np.array([[parse_number(r[k]) if w else np.nan for k in idx]
+                           for r, w in zip(rows, whole, strict=True)], dtype=np.float64).reshape(len(rows), len(idx))
         T, ok = poses_from_quat(values[:, 3:7], values[:, 0:3], whole.copy(), source=f"{path} tool_{suffix}")
         status = np.where(ok, "OK", np.where(whole, "Missing", "Truncated")).astype(object)
         name = f"tool_{suffix}"
@@ -107,7 +101,7 @@ def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, Po
     truncated = bad_counts = 0
     for line in lines:
         fields = _split(line)
-        if not fields or np.isnan(_number(fields[0])):
+        if not fields or np.isnan(parse_number(fields[0])):
             continue
         pos, frame_of_row = 1, None
         seen = set()
@@ -123,10 +117,10 @@ def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, Po
             if n_markers < 0 or end > len(fields) or _count(block[1]) < 0:
                 truncated += 1
                 break
-            label, frame = block[0] or block[2], _number(block[1])
+            label, frame = block[0] or block[2], parse_number(block[1])
             frame_of_row = frame if frame_of_row is None else frame_of_row
             samples.setdefault(label, []).append({"frame": frame, "state": block[4],
-                                                  "values": [_number(v) for v in block[5:13]]})
+                                                  "values": [parse_number(v) for v in block[5:13]]})
             seen.add(label)
             pos = end
         for label in samples.keys() - seen:

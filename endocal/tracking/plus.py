@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.tracking.samples import check_matrices, finish_stream, status_is_ok
+from endocal.tracking.samples import check_matrices, finish_stream, parse_number, status_is_ok
 from endocal.tracking.stream import PoseStream
 
 _FIELD = re.compile(r"^Seq_Frame(\d+)_(\w+?)\s*(?::=|=)\s*(.*)$")
@@ -35,14 +35,6 @@ def _header_lines(path: Path) -> list[str]:
         if text.startswith("ElementDataFile"):
             break
     return lines
-
-
-def _number(text: str) -> float:
-    """A field's number, NaN where it holds none (a damaged header line is a missing value, not a crash)."""
-    try:
-        return float(text)
-    except ValueError:
-        return float("nan")
 
 
 def read_plus_sequence(path: str | os.PathLike) -> dict[str, PoseStream]:
@@ -66,8 +58,8 @@ def read_plus_sequence(path: str | os.PathLike) -> dict[str, PoseStream]:
         return {}
     order = sorted(frames)
     time_key = "Timestamp" if any("Timestamp" in f for f in frames.values()) else "UnfilteredTimestamp"
-    times = np.array([_number(frames[i].get(time_key, "nan")) for i in order])
-    numbers = np.array([_number(frames[i].get("FrameNumber", "-1")) for i in order])
+    times = np.array([parse_number(frames[i].get(time_key, "nan")) for i in order])
+    numbers = np.array([parse_number(frames[i].get("FrameNumber", "-1")) for i in order])
     frame_no = np.where((numbers >= 0) & (numbers < 2**62), np.nan_to_num(numbers), -1).astype(np.int64)
     if np.all(np.isnan(times)):
         raise EndoError(f"{path}: frames carry no Timestamp; cannot time the tracker samples")

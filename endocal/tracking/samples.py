@@ -27,6 +27,14 @@ OK_STATUSES = frozenset({"ok", "valid", "enabled", "tracked"})
 _STATUS_ALIASES = {"poov": "partiallyoutofvolume", "oov": "outofvolume"}
 
 
+def parse_number(text: str) -> float:
+    """A field's number, NaN where it holds none (a damaged field is a missing value, not a crash)."""
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
 def normalise_status(status: str) -> str:
     """Status string in canonical form: case-, space-, underscore- and hyphen-insensitive, aliases expanded."""
     key = re.sub(r"[\s_\-]+", "", str(status)).lower()
