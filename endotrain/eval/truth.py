@@ -107,6 +107,9 @@ def report_vs_baselines(report: str | os.PathLike) -> tuple[list[Row], dict[str,
         texture = sfm["bins"]["texture"]["trans_mm"]
         metrics["sfm_texture_low_mm"] = float(texture["low"]["mean"] if texture["low"]["n"] else "nan")
         metrics["sfm_texture_high_mm"] = float(texture["high"]["mean"] if texture["high"]["n"] else "nan")
+        metrics["sfm_texture_low_windows"] = int(texture["low"]["n"])
+        metrics["sfm_texture_high_windows"] = int(texture["high"]["n"])
+        metrics["sfm_min_sequence_coverage_pct"] = min(float(ps["coverage_pct"]) for ps in sfm["per_sequence"].values())
     if policy is not None:
         metrics["policy_trans_mm"] = float(policy["trans_mm"]["mean"])
         ratio = policy["trans_mm"]["mean"] / mean_motion["trans_mm"]["mean"]
