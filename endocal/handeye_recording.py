@@ -19,6 +19,7 @@ from endocal.errors import EndoError
 if TYPE_CHECKING:
     from collections.abc import Callable
 
+    from endocal.camera import CameraModel
     from endocal.handeye import HandEyeResult
     from endocal.sync import CoarseOffset
 
@@ -50,6 +51,7 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
     from endocal.detections import detect_recording
     from endocal.handeye import calibrate_from_detections
     from endocal.tracking import read_tracker
+    from endocal.video import open_video
 
     spec = resolve_board(camera_json, board, square_mm)
     if not spec.orientation_unique:
@@ -61,18 +63,25 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
         raise EndoError(f"{source} is a folder of images: give its frame-times file, a frame,time CSV with one "
                         "capture time per image in name order")
     camera = CameraModel.load(camera_json)
+    if not source.is_dir():  # a wrong camera.json is said before minutes of corner detection, not after
+        _check_size(open_video(source, frame_times).size, camera, source, camera_json)
     streams = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None)
     stream = next(iter(streams.values()))
     found = detect_recording(source, spec, camera.fov, frame_times=frame_times,
                              cache_beside=camera_json if use_cache else None,
                              progress=None if progress is None else (
                                  lambda done, total: progress("detecting corners", done, total)))
-    if found.image_size != camera.image_size:
-        raise EndoError(f"{source} is {found.image_size[0]}x{found.image_size[1]} but {camera_json} was calibrated "
-                        f"on {camera.width}x{camera.height} images; give the camera.json of this endoscope")
+    _check_size(found.image_size, camera, source, camera_json)
     dets = found.detections
     times = np.array([d.time_s for d in dets])
     result, coarse = calibrate_from_detections(times, [d.corners for d in dets],
                                                [spec.object_points(d.corner_ids) for d in dets], camera, stream,
                                                offset_range_s=offset_range_s, method=method)
     return RecordingHandEye(result, coarse, spec, found.from_cache)
+
+
+def _check_size(size: tuple[int, int], camera: CameraModel, source: Path, camera_json: str | os.PathLike) -> None:
+    """Refuse a recording whose frames are not the size camera.json was calibrated on."""
+    if tuple(size) != tuple(camera.image_size):
+        raise EndoError(f"{source} is {size[0]}x{size[1]} but {camera_json} was calibrated on {camera.width}x"
+                        f"{camera.height} images; give the camera.json of this endoscope")

@@ -67,7 +67,7 @@ def test_square_brackets_in_user_text_print_literally(session):
     src = session.parent
     result = run(["calib", "handeye", src / "S02_L_pre.mp4", "--tracker", src / "S02_L_pre_tracker.csv",
                   "--camera", src / "camera.json", "--tool", "[/bold]", "--frame-times", src / "S02_L_pre.frames.csv",
-                  "--out", src.parent / "he" / "handeye.json"])
+                  "--board", "9x6", "--square", "2.5", "--out", src.parent / "he" / "handeye.json"])
     line = one_line_error(result, 2)
     assert "'[/bold]'" in line and "Endoscope" in line
 
@@ -337,7 +337,7 @@ def test_handeye_refuses_a_video_of_another_size_before_detecting(session, tmp_p
     src = session.parent
     small = write_camera(tmp_path / "camera_small.json", width=96, height=96)
     result = run(["calib", "handeye", src / "S02_L_pre.mp4", "--tracker", src / "S02_L_pre_tracker.csv",
-                  "--camera", small, "--out", tmp_path / "handeye.json"])
+                  "--camera", small, "--board", "9x6", "--square", "2.5", "--out", tmp_path / "handeye.json"])
     line = one_line_error(result, 2)
     assert "160x128" in line and "96x96" in line
 

@@ -197,4 +197,7 @@ def test_calibration_wiggle_sweeps_the_board_to_the_rim():
             whole = np.hypot(uv[..., 0] - camera.fov.cx, uv[..., 1] - camera.fov.cy).max(1) < camera.fov.radius - 4
             assert whole.mean() > 0.85  # the board stays in view in nearly every frame
             rim[seed, k] = fov_coverage(list(uv[whole]), camera.fov, camera.image_size).rim
-    assert rim[:, 1].min() > 0.3 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.1, rim
+    # With the 78-deg demo lens (issue 12) the whole board reaches less of the rim than with the earlier 116-deg one:
+    # measured medians 0.43 swept vs 0.23 not, worst seed 0.28 swept; the sweep must help on every seed.
+    assert np.all(rim[:, 1] > rim[:, 0]), rim
+    assert rim[:, 1].min() > 0.25 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.1, rim
