@@ -34,7 +34,6 @@ from endocal.sim.scene import (
     make_textures,
 )
 
-PHASES = ("pre", "intra", "post")
 # Amplitude (std, mm) and correlation length (mm) of the mucosal folds on every wall.
 FOLD_MM = 0.2
 FOLD_SCALE_MM = 3.0
