@@ -80,6 +80,17 @@ def _dump(doc) -> str:
     return json.dumps(doc, default=lambda o: o.tolist())
 
 
+def _loads_sane_or_refuses(path: Path, doc: dict, load, sane) -> None:
+    """Write ``doc`` to ``path`` and load it: the loader either refuses it with an EndoError or returns an object
+    that passes ``sane`` (any other exception escapes and fails the test)."""
+    path.write_text(_dump(doc))
+    try:
+        loaded = load(path)
+    except EndoError:
+        return
+    assert sane(loaded), loaded
+
+
 # ---- camera.json --------------------------------------------------------------------------------------------------
 
 CAMERA = {"schema": "endo.camera", "schema_version": 1,
@@ -96,14 +107,9 @@ NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(
 @FUZZ
 @given(mutated(CAMERA, CAMERA_PATHS, NUMBERS))
 def test_camera_json_loads_or_raises_endo_error(work: Path, doc: dict) -> None:
-    path = work / "camera.json"
-    path.write_text(_dump(doc))
-    try:
-        camera = CameraModel.load(path)
-    except EndoError:
-        return
-    assert camera.fx > 0 and camera.fy > 0 and np.all(np.isfinite(camera.dist))
-    assert camera.fov is None or camera.fov.radius > 0
+    _loads_sane_or_refuses(work / "camera.json", doc, CameraModel.load, lambda camera: (
+        camera.fx > 0 and camera.fy > 0 and np.all(np.isfinite(camera.dist))
+        and (camera.fov is None or camera.fov.radius > 0)))
 
 
 # ---- handeye.json -------------------------------------------------------------------------------------------------
@@ -124,13 +130,8 @@ MATRICES = st.one_of(NUMBERS, st.builds(lambda s, R: (g.from_rt(s * g.rotvec_to_
 @FUZZ
 @given(mutated(HANDEYE, HANDEYE_PATHS, MATRICES))
 def test_handeye_json_loads_or_raises_endo_error(work: Path, doc: dict) -> None:
-    path = work / "handeye.json"
-    path.write_text(_dump(doc))
-    try:
-        result = HandEyeResult.load(path)
-    except EndoError:
-        return
-    assert g.is_rigid(result.T_marker_camera, 1e-6) and math.isfinite(result.time_offset_s)
+    _loads_sane_or_refuses(work / "handeye.json", doc, HandEyeResult.load, lambda result: (
+        g.is_rigid(result.T_marker_camera, 1e-6) and math.isfinite(result.time_offset_s)))
 
 
 # ---- session.toml -------------------------------------------------------------------------------------------------
