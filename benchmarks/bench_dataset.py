@@ -7,11 +7,13 @@ the window read rate of one shard reader.
     python benchmarks/bench_dataset.py --preset tiny          # a simulated session (endocal.sim), true calibration
     python benchmarks/bench_dataset.py --session S.toml --camera C.json --handeye H.json
 
-Prints: decode frames/s (VideoReader alone over every sequence video), build frames/s with 1 and 2 workers
-(``force``, same files, same run; without the per-sequence clock check), the build/decode ratio (target >= 0.7),
-the 2-worker speed-up (medians of per-round ratios, with the load average of each round), the build rate with the
-clock check (the default of ``endo build-dataset``) and its cost, and windows/s read
-by one ``ShardWindows`` (source + target image and the poses, random order).
+Prints: decode frames/s (VideoReader alone over every sequence video, with OpenCV's default decoder threads, and
+with the one decoder thread the build uses), build frames/s with 1 and 2 workers (``force``, same files, same run;
+without the per-sequence clock check) with their CPU per frame (the build's process and its workers), the
+build/decode ratio (target >= 0.7), the 2-worker speed-up (target >= 1.6x; medians of per-round ratios, with the
+load average of each round) and how many cores the 2-worker build kept busy (CPU / wall), the build rate with the
+clock check (the default of ``endo build-dataset``) and its cost, and windows/s read by one ``ShardWindows``
+(source + target image and the poses, random order).
 """
 
 from __future__ import annotations
@@ -26,29 +28,30 @@ from pathlib import Path
 import numpy as np
 
 
-def decode_rate(session_path: Path) -> tuple[int, float, float]:
-    """Frames, wall and CPU seconds to decode every sequence video of a session (with its frame times), nothing else."""
+def decode_rate(session_path: Path, threads: int | None = None) -> tuple[int, float, float]:
+    """Frames, wall and CPU seconds to decode every sequence video of a session (with its frame times), nothing else,
+    with ``threads`` decoder threads (None: OpenCV's default, as every command but build-dataset)."""
     from endocal.dataset.session import load_session
     from endocal.video import VideoReader
 
     frames = 0
     start, cpu = time.perf_counter(), time.process_time()
     for entry in load_session(session_path).sequences:
-        for _ in VideoReader(entry.video, entry.frame_times):
+        for _ in VideoReader(entry.video, entry.frame_times, threads=threads):
             frames += 1
     return frames, time.perf_counter() - start, time.process_time() - cpu
 
 
 def build_rate(session_path: Path, camera: Path, handeye: Path, out: Path, workers: int,
                compression: str | None = None, clock_check: bool = False) -> tuple[int, float, float]:
-    """Frames, wall and CPU seconds (this process only) of a full (forced) build with ``workers`` processes
-    (without the per-sequence clock check unless ``clock_check``)."""
+    """Frames, wall and CPU seconds (this process and the build's worker processes) of a full (forced) build with
+    ``workers`` processes (without the per-sequence clock check unless ``clock_check``)."""
     from endocal.dataset.build import BuildConfig, build_dataset
 
-    start, cpu = time.perf_counter(), time.process_time()
+    start = time.perf_counter()
     config = BuildConfig(workers=workers, force=True, compression=compression, clock_check=clock_check)
     result = build_dataset(session_path, camera, handeye, out, config)
-    return sum(s.frames for s in result.sequences), time.perf_counter() - start, time.process_time() - cpu
+    return sum(s.frames for s in result.sequences), time.perf_counter() - start, result.cpu_s
 
 
 def window_rate(dataset: Path, seconds: float = 3.0) -> tuple[int, float]:
@@ -101,10 +104,12 @@ def main() -> None:
             args.camera, args.handeye = _calibration_from_truth(args.session.parent)
         # Interleaved rounds: the machine is shared, so each round's build is compared with the decode measured right
         # before it (side by side), and the per-round ratios are summarised by their median.
-        runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "b1": [], "b2": [], "lzf": [], "clk": []}
+        runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "dec1": [], "b1": [], "b2": [], "lzf": [],
+                                                           "clk": []}
         loads = []
         for _ in range(args.repeat):
             runs["dec"].append(decode_rate(args.session))
+            runs["dec1"].append(decode_rate(args.session, threads=1))
             runs["b1"].append(build_rate(args.session, args.camera, args.handeye, work / "d1", workers=1))
             runs["b2"].append(build_rate(args.session, args.camera, args.handeye, work / "d2", workers=2))
             runs["lzf"].append(build_rate(args.session, args.camera, args.handeye, work / "d3", 1, "lzf"))
@@ -118,10 +123,16 @@ def main() -> None:
         print(f"session: {args.session}  frames: {runs['dec'][0][0]}  median of {args.repeat} rounds  "
               f"load avg (1 min) per round: {' '.join(f'{x:.1f}' for x in loads)}")
         print(f"decode            {med['dec']:9.1f} frames/s  (CPU {np.median(cpu['dec']):.2f} ms/frame)")
+        print(f"decode, 1 thread  {med['dec1']:9.1f} frames/s  (CPU {np.median(cpu['dec1']):.2f} ms/frame; the build's "
+              "decoder)")
         print(f"build, 1 worker   {med['b1']:9.1f} frames/s  (CPU {np.median(cpu['b1']):.2f} ms/frame)   "
-              f"build/decode {np.median(ratio):.2f} (target >= 0.7; rounds {' '.join(f'{r:.2f}' for r in ratio)})")
-        print(f"build, 2 workers  {med['b2']:9.1f} frames/s   speed-up {np.median(rate['b2'] / rate['b1']):.2f}x   "
-              f"build/decode {np.median(rate['b2'] / rate['dec']):.2f}")
+              f"build/decode {np.median(ratio):.2f} (target >= 0.7; rounds {' '.join(f'{r:.2f}' for r in ratio)})  "
+              f"vs 1-thread decode {np.median(rate['b1'] / rate['dec1']):.2f}")
+        speedup = rate["b2"] / rate["b1"]
+        busy = np.array([c / t for _, t, c in runs["b2"]])
+        print(f"build, 2 workers  {med['b2']:9.1f} frames/s  (CPU {np.median(cpu['b2']):.2f} ms/frame, all processes; "
+              f"{np.median(busy):.2f} cores busy)   speed-up {np.median(speedup):.2f}x (target >= 1.6; rounds "
+              f"{' '.join(f'{r:.2f}' for r in speedup)})   build/decode {np.median(rate['b2'] / rate['dec']):.2f}")
         print(f"build, lzf shards {med['lzf']:9.1f} frames/s   build/decode {np.median(rate['lzf'] / rate['dec']):.2f}")
         print(f"build + clock chk {med['clk']:9.1f} frames/s   build/decode {np.median(rate['clk'] / rate['dec']):.2f}"
               f"   vs without {np.median(rate['clk'] / rate['b1']):.2f}x")

@@ -29,12 +29,23 @@ def _inner(mask: np.ndarray) -> np.ndarray:
     return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((3, 3), np.uint8))
 
 
-def _sobel_magnitude(gray: np.ndarray) -> np.ndarray:
+def _sobel_magnitude(gray: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The 3x3 Sobel gradient magnitude of a float32 image, into ``out`` (64-byte aligned; allocated when None)."""
     import cv2
 
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    return cv2.magnitude(gx, gy)
+    # cv2.magnitude computes the elements before its output's first 32-byte boundary without SIMD, which rounds a
+    # few of them differently: an output at a fixed alignment makes the score the same on every run.
+    return cv2.magnitude(gx, gy, _aligned_empty(gx.shape) if out is None else out)
+
+
+def _aligned_empty(shape: tuple[int, ...], align: int = 64) -> np.ndarray:
+    """An uninitialised float32 array whose data starts on an ``align``-byte boundary."""
+    size = int(np.prod(shape)) * 4
+    raw = np.empty(size + align, np.uint8)
+    start = -raw.ctypes.data % align
+    return raw[start:start + size].view(np.float32).reshape(shape)
 
 
 def texture_score(image: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -57,6 +68,7 @@ class FovScores:
 
     Same definitions as ``texture_score`` / ``brightness_score``; the means are taken by ``cv2.mean`` over uint8
     masks (double accumulation, no boolean indexing or temporaries), so they agree to within float32 rounding.
+    One instance serves one thread at a time (it reuses its gradient buffer).
     """
 
     def __init__(self, mask: np.ndarray) -> None:
@@ -64,13 +76,22 @@ class FovScores:
         self.inner = _inner(mask)
         self._has_inner = bool(self.inner.any())
         self._has_mask = bool(self.mask.any())
+        self._magnitude = _aligned_empty(self.mask.shape)
+
+    def __getstate__(self) -> dict:
+        # A copy of the buffer would lose its alignment (unpickled in a build worker): each process makes its own.
+        return {k: v for k, v in self.__dict__.items() if k != "_magnitude"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._magnitude = _aligned_empty(self.mask.shape)
 
     def __call__(self, image_bgr: np.ndarray) -> tuple[float, float]:
         """``(texture, brightness)`` of one (H, W, 3) uint8 BGR image of the mask's size."""
         import cv2
 
         gray = cv2.cvtColor(image_bgr.astype(np.float32), cv2.COLOR_BGR2GRAY)
-        texture = cv2.mean(_sobel_magnitude(gray), self.inner)[0] if self._has_inner else 0.0
+        texture = cv2.mean(_sobel_magnitude(gray, self._magnitude), self.inner)[0] if self._has_inner else 0.0
         brightness = cv2.mean(gray, self.mask)[0] if self._has_mask else float("nan")
         return float(texture), float(brightness)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -81,18 +81,25 @@ class VideoReader:
 
     ``frame_times`` is a sidecar CSV path (or ``(frames, times)`` arrays): its times replace the container's, and its
     row count is the length. Without it the length is found by decoding the file once, on first ``len()``.
+    ``threads`` sets the decoder's threads (None: OpenCV's default); one is cheapest per frame where the caller
+    already runs several videos or a processing thread in parallel.
+
+    The capture opened (and its first frame decoded) to check the file serves the first iteration, so a reader made
+    and read through decodes the file once.
     """
 
-    def __init__(self, path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None,
+                 threads: int | None = None) -> None:
         import cv2
 
         self.path = Path(path)
         if not self.path.is_file():
             raise EndoError(f"video {self.path} does not exist")
-        cap = cv2.VideoCapture(cv_path(self.path, "video"))
+        self._threads = threads
+        cap = self._open()
         ok = cap.isOpened()
         if ok:
-            ok, _ = cap.read()
+            ok, first = cap.read()
         if not ok:
             cap.release()
             raise EndoError(f"cannot open video {self.path} (not a video, or a codec OpenCV lacks); "
@@ -100,15 +107,26 @@ class VideoReader:
         self.fps = float(cap.get(cv2.CAP_PROP_FPS))
         self.size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self.frame_count_hint = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        cap.release()
+        self._opened: tuple[Any, float, np.ndarray] | None = (cap, cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, first)
         self._times: np.ndarray | None = None
         if frame_times is not None:
             frames, times = (read_frame_times(frame_times) if isinstance(frame_times, str | os.PathLike)
                              else (np.asarray(frame_times[0]), np.asarray(frame_times[1], dtype=np.float64)))
             if frames.size and not np.array_equal(frames, np.arange(len(frames))):
+                cap.release()
                 raise EndoError(f"frame-times for {self.path.name} must list frames 0, 1, 2, ... without gaps")
             self._times = times
         self._count: int | None = None if self._times is None else len(self._times)
+
+    def _open(self) -> Any:
+        import cv2
+
+        source = cv_path(self.path, "video")
+        if self._threads is None:
+            return cv2.VideoCapture(source)
+        cap = cv2.VideoCapture(source, cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, int(self._threads)])
+        # A backend without the threads property may refuse the parameter: open it with its defaults then.
+        return cap if cap.isOpened() else cv2.VideoCapture(source)
 
     def __len__(self) -> int:
         if self._count is None:
@@ -118,8 +136,11 @@ class VideoReader:
     def _decode(self) -> Iterator[tuple[float, np.ndarray]]:
         import cv2
 
-        cap = cv2.VideoCapture(cv_path(self.path, "video"))
+        opened, self._opened = self._opened, None
+        cap = self._open() if opened is None else opened[0]
         try:
+            if opened is not None:
+                yield opened[1], opened[2]
             while True:
                 ok, frame = cap.read()
                 if not ok:
@@ -190,14 +211,14 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
     return path
 
 
-def open_video(path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None
-               ) -> VideoReader | PlusVideoReader:
+def open_video(path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None,
+               threads: int | None = None) -> VideoReader | PlusVideoReader:
     """A frame reader for ``path``: ``PlusVideoReader`` for a PLUS ``.igs.mha`` buffer (its own frame times), else
-    ``VideoReader`` (with the optional frame-times sidecar)."""
+    ``VideoReader`` (with the optional frame-times sidecar and ``threads`` decoder threads)."""
     from endocal.plus_video import PlusVideoReader, is_plus_video
 
     if not is_plus_video(path):
-        return VideoReader(path, frame_times)
+        return VideoReader(path, frame_times, threads)
     if frame_times is not None:
         raise EndoError(f"{path} is a PLUS sequence file with its own frame times; drop its frame_times")
     return PlusVideoReader(path)

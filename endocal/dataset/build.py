@@ -21,8 +21,11 @@ Per sequence (DESIGN.md, "Dataset on disk"):
    summary, and a warning is returned when it is more than 5 ms from the offset the sequence was built with: the
    clocks drift over a session, and a restarted capture card shifts them.
 
-Decoding and the remap to S x S run in a background thread (the full frame is remapped while still in cache and
-only the small image crosses threads) so they overlap scoring and writing. Images are stored uncompressed by default
+Decoding (one decoder thread per video) and the remap to S x S run in a background thread (the full frame is
+remapped while still in cache and only the small image crosses threads) so they overlap scoring and writing; each
+uncompressed frame goes to its HDF5 chunk directly, and a shard's tail (closing, hashing, renaming) overlaps the
+next sequence's decoding. With ``workers`` > 1 the sequences are built in a process pool, the longest first, each
+worker single-threaded in OpenCV. Images are stored uncompressed by default
 because compression slows the build more than it saves space (BENCHMARKS.md); ``compression="lzf"`` (or gzip) opts in.
 
 Bad input policy: every problem of the session (missing files, unknown tools, no tracking overlap, empty split,
@@ -124,14 +127,15 @@ class SequenceSummary:
 
 @dataclass
 class BuildResult:
-    """The manifest written, one summary per sequence, the broken entries left out (with ``skip_bad``), and
-    warnings (clock offsets that disagree)."""
+    """The manifest written, one summary per sequence, the broken entries left out (with ``skip_bad``), warnings
+    (clock offsets that disagree), and the build's wall and CPU seconds (this process and its workers)."""
 
     manifest: Path
     sequences: list[SequenceSummary]
     skipped: list[tuple[str, str]] = field(default_factory=list)
     seconds: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    cpu_s: float = 0.0
 
 
 # ---- per-sequence computation (arrays in, arrays out) -----------------------------------------------------------
@@ -157,8 +161,8 @@ class FrameProcessor:
     The tables are ``endocal.camera.undistort_maps``'s, with the pixels outside the FOV mask pointed outside the
     source image (so the remap itself writes 0 there: no per-frame masking pass) and converted once to OpenCV's
     fixed-point form (1/32 px), which remaps about twice as fast as float tables. The build calls ``undistort`` in
-    the decode thread (right after decoding, while the full frame is still in that core's cache) and ``score`` on the
-    S x S result in the consumer; ``__call__`` does both.
+    the decode thread (right after decoding, while the full frame is still in that core's cache: only the S x S
+    result crosses threads) and ``score`` on the result in the writing thread; ``__call__`` does both.
     """
 
     map1: np.ndarray
@@ -274,58 +278,76 @@ class _Job:
     attrs: dict[str, Any]
 
 
-def _build_sequence(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
-    """Decode, pose and write one sequence's shard (atomically)."""
+@contextlib.contextmanager
+def _opencv_single_threaded() -> Iterator[None]:
+    """OpenCV without its thread pool inside the block: its per-frame calls are on small images, where the pool costs
+    more than it saves, and the build's own threads and processes are the parallelism."""
     import cv2
 
-    # OpenCV's per-frame calls are on small images: its thread pool costs more than it saves; the decode thread is
-    # the overlap this build relies on.
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        return _build_sequence_frames(job, report)
+        yield
     finally:
         cv2.setNumThreads(threads)
 
 
-def _build_sequence_frames(job: _Job, report: Callable[[int, int], None]) -> SequenceSummary:
+def _write_sequence(job: _Job, report: Callable[[int, int], None]) -> Callable[[], SequenceSummary]:
+    """Decode, undistort, score and write one sequence's frames into its shard (still under a temporary name);
+    returns the step that finishes the shard: poses and per-frame arrays, then close, hash and rename (atomically).
+    """
     from endocal.video import open_video
 
     start = time_mod.perf_counter()
-    entry, size = job.entry, job.config.size
-    reader = open_video(entry.video, entry.frame_times)
+    entry = job.entry
+    reader = open_video(entry.video, entry.frame_times, threads=1)
     total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
-    with ShardWriter(job.shard, size, compression=job.config.compression) as writer:
-        undistort = job.processor.undistort
+    with contextlib.ExitStack() as stack:
+        writer = stack.enter_context(ShardWriter(job.shard, job.config.size, compression=job.config.compression))
+        undistort, score = job.processor.undistort, job.processor.score
         undistorted = ((index, time_s, undistort(frame)) for index, time_s, frame in reader)
         for index, time_s, small in _prefetched(undistorted):
-            rgb, texture, bright = job.processor.score(small)
+            rgb, texture, bright = score(small)
             writer.append(rgb)
             times.append(time_s)
             textures.append(texture)
             brightness.append(bright)
             if index % 16 == 15:
                 report(index + 1, total)
-        time_arr = np.asarray(times, dtype=np.float64)
-        tracker_times = time_arr + time_offset_of(entry, job.handeye)
-        if job.poses is not None and np.array_equal(job.poses[0], tracker_times):
-            T_tracker_marker, valid = job.poses[1], job.poses[2]
-        else:
-            T_tracker_marker, valid = _interpolate(job.stream, tracker_times, job.config.max_gap_s)
-        pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
-        anchor_index = int(np.argmax(valid)) if valid.any() else -1
-        # The anchor's tracker pose, so the anchored poses can be taken back into the tracker frame.
-        T_tracker_anchor = (T_tracker_marker[anchor_index] @ job.handeye.T_marker_camera if anchor_index >= 0
-                            else np.full((4, 4), np.nan))
-        fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else reader.fps
-        attrs = dict(job.attrs, fps=fps, anchor_index=anchor_index, valid_frames=int(valid.sum()),
-                     T_tracker_anchor=T_tracker_anchor)
-        writer.finish(job.processor.mask, time_arr, pose, valid, np.asarray(textures), np.asarray(brightness), attrs)
-    report(len(times), len(times))
-    return SequenceSummary(entry.id, entry.specimen, job.split, "built", len(times), int(valid.sum()),
-                           int(len(window_starts(valid, job.config.horizon))), time_mod.perf_counter() - start)
+        open_shard = stack.pop_all()
+
+    def finish() -> SequenceSummary:
+        with open_shard:
+            valid = _finish_shard(job, writer, np.asarray(times, dtype=np.float64), np.asarray(textures),
+                                  np.asarray(brightness), reader.fps)
+        report(len(times), len(times))
+        return SequenceSummary(entry.id, entry.specimen, job.split, "built", len(times), int(valid.sum()),
+                               int(len(window_starts(valid, job.config.horizon))), time_mod.perf_counter() - start)
+
+    return finish
+
+
+def _finish_shard(job: _Job, writer: ShardWriter, time_arr: np.ndarray, texture: np.ndarray, brightness: np.ndarray,
+                  container_fps: float) -> np.ndarray:
+    """Pose the written frames (step 2-3 of the module docstring) and write the per-frame arrays and attributes;
+    returns which frames have a pose."""
+    tracker_times = time_arr + time_offset_of(job.entry, job.handeye)
+    if job.poses is not None and np.array_equal(job.poses[0], tracker_times):
+        T_tracker_marker, valid = job.poses[1], job.poses[2]
+    else:
+        T_tracker_marker, valid = _interpolate(job.stream, tracker_times, job.config.max_gap_s)
+    pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
+    anchor_index = int(np.argmax(valid)) if valid.any() else -1
+    # The anchor's tracker pose, so the anchored poses can be taken back into the tracker frame.
+    T_tracker_anchor = (T_tracker_marker[anchor_index] @ job.handeye.T_marker_camera if anchor_index >= 0
+                        else np.full((4, 4), np.nan))
+    fps = float(1.0 / np.median(np.diff(time_arr))) if len(time_arr) > 1 else container_fps
+    attrs = dict(job.attrs, fps=fps, anchor_index=anchor_index, valid_frames=int(valid.sum()),
+                 T_tracker_anchor=T_tracker_anchor)
+    writer.finish(job.processor.mask, time_arr, pose, valid, texture, brightness, attrs)
+    return valid
 
 
 @contextlib.contextmanager
@@ -347,16 +369,23 @@ def _children_ignore_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def _ignore_interrupt() -> None:
-    """Process-pool initialiser: Ctrl-C is the parent's to handle (it stops the workers), not each worker's."""
+def _init_worker() -> None:
+    """Process-pool initialiser: Ctrl-C is the parent's to handle (it stops the workers), not each worker's; OpenCV
+    runs single-threaded (the workers are the parallelism: two must not oversubscribe the cores)."""
     import signal
 
+    import cv2
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cv2.setNumThreads(1)
 
 
-def _worker(job: _Job, progress_queue: Any) -> SequenceSummary:
-    """Process-pool entry point: each worker opens its own files and reports progress through a queue."""
-    return _build_sequence(job, lambda done, total: progress_queue.put((job.entry.id, done, total)))
+def _worker(job: _Job, progress_queue: Any) -> tuple[SequenceSummary, float]:
+    """Process-pool entry point: each worker opens its own files and reports progress through a queue; returns the
+    summary and the CPU seconds the worker spent on it."""
+    cpu = time_mod.process_time()
+    summary = _write_sequence(job, lambda done, total: progress_queue.put((job.entry.id, done, total)))()
+    return summary, time_mod.process_time() - cpu
 
 
 # ---- checks: every problem of the session in one pass -----------------------------------------------------------
@@ -384,7 +413,7 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
     problems: list[str] = []
     reader = None
     try:
-        reader = open_video(entry.video, entry.frame_times)
+        reader = open_video(entry.video, entry.frame_times, threads=1)
     except EndoError as err:
         problems.append(str(err))
     if reader is not None and camera is not None and reader.size != camera.image_size:
@@ -425,7 +454,7 @@ def _frame_count_hint(entry: SequenceEntry) -> int:
 
     if entry.frame_times is not None:
         return len(read_frame_times(entry.frame_times)[0])
-    return max(open_video(entry.video).frame_count_hint, 1)
+    return max(open_video(entry.video, threads=1).frame_count_hint, 1)
 
 
 def _shard_path(out_dir: Path, entry: SequenceEntry) -> Path:
@@ -483,31 +512,75 @@ def _remove_stale_temporaries(out_dir: Path) -> None:
             tmp.unlink()
 
 
-def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tuple[list[SequenceSummary],
-                                                                                    list[tuple[str, str]]]:
-    """Build every job (in this process for one worker, else in a process pool); collect failures, never stop."""
+def _run_jobs(jobs: list[_Job], frames: list[int], workers: int, progress: ProgressFn | None
+              ) -> tuple[list[SequenceSummary], list[tuple[str, str]], float]:
+    """Build every job (in this process for one worker, else in a process pool, the most ``frames`` first); collect
+    failures, never stop. Returns the summaries, the failures and the CPU seconds spent in worker processes."""
+    if workers <= 1 or len(jobs) <= 1:
+        return (*_run_in_process(jobs, progress), 0.0)
+    longest_first = [jobs[i] for i in sorted(range(len(jobs)), key=lambda i: -frames[i])]
+    return _run_in_pool(longest_first, workers, progress)
+
+
+def _run_in_process(jobs: list[_Job], progress: ProgressFn | None
+                    ) -> tuple[list[SequenceSummary], list[tuple[str, str]]]:
+    """Build the jobs one after another in this process. Each shard is finished (posed, closed, hashed, renamed) in
+    a background thread while the next sequence decodes: that tail is disk and hashing work without the GIL, which
+    would otherwise leave the decoding idle for a tenth of each sequence's time."""
     done: list[SequenceSummary] = []
     failed: list[tuple[str, str]] = []
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            report = (lambda d, t, sid=job.entry.id: progress(sid, d, t)) if progress else (lambda d, t: None)
+    lock = threading.Lock()  # reports come from this thread and the finishing one
+
+    def reporter(sequence: str) -> Callable[[int, int], None]:
+        def report(d: int, t: int) -> None:
+            if progress:
+                with lock:
+                    progress(sequence, d, t)
+        return report
+
+    def collect(finishing: list[tuple[_Job, cf.Future]], wait: bool) -> list[tuple[_Job, cf.Future]]:
+        """Take the results of the finished shards (all of them with ``wait``); returns those still finishing."""
+        still = []
+        for job, future in finishing:
+            if not (wait or future.done()):
+                still.append((job, future))
+                continue
             try:
-                done.append(_build_sequence(job, report))
+                done.append(future.result())
             except EndoError as err:
                 failed.append((job.entry.id, str(err)))
-        return done, failed
+        return still
+
+    finishing: list[tuple[_Job, cf.Future]] = []
+    with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=1) as finisher:
+        for job in jobs:
+            finishing = collect(finishing, wait=False)
+            try:
+                finishing.append((job, finisher.submit(_write_sequence(job, reporter(job.entry.id)))))
+            except EndoError as err:
+                failed.append((job.entry.id, str(err)))
+        collect(finishing, wait=True)
+    return done, failed
+
+
+def _run_in_pool(jobs: list[_Job], workers: int, progress: ProgressFn | None
+                 ) -> tuple[list[SequenceSummary], list[tuple[str, str]], float]:
+    """Build the jobs in a pool of ``workers`` processes, one sequence per task, in the order given."""
+    done: list[SequenceSummary] = []
+    failed: list[tuple[str, str]] = []
+    cpu_s = 0.0
     # Workers fork from a forkserver that imported numpy/OpenCV/h5py once: a plain fork of this process could
     # inherit OpenCV's thread pool or a progress-bar lock mid-use and deadlock; spawn re-imports everything per worker.
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["endocal.dataset.build", "cv2", "h5py"])
+        ctx.set_forkserver_preload(["endocal.dataset.build", "endocal.video", "cv2", "h5py"])
     else:
         ctx = mp.get_context("spawn")
     with contextlib.ExitStack() as stack:
         with _children_ignore_interrupt():
             manager = stack.enter_context(ctx.Manager())
             pool = stack.enter_context(cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                                              initializer=_ignore_interrupt))
+                                                              initializer=_init_worker))
             progress_queue = manager.Queue()
             futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
 
@@ -527,9 +600,12 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
                 drain()
                 for future in finished:
                     try:
-                        done.append(future.result())
+                        summary, seconds = future.result()
                     except EndoError as err:
                         failed.append((futures[future].entry.id, str(err)))
+                        continue
+                    done.append(summary)
+                    cpu_s += seconds
         except BaseException:
             # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries).
             # The workers ignore Ctrl-C: stop them here, leaving temporaries that the next build removes (the
@@ -540,11 +616,13 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: ProgressFn | None) -> tu
                 process.terminate()
             raise
         drain()
-    return done, failed
+    return done, failed, cpu_s
 
 
-def _check_room_and_announce(jobs: list[_Job], out_dir: Path, config: BuildConfig, progress: ProgressFn | None) -> None:
-    """Refuse a build whose shards would not fit on the disk (``check_room``); report each job's frame count."""
+def _check_room_and_announce(jobs: list[_Job], out_dir: Path, config: BuildConfig, progress: ProgressFn | None
+                             ) -> list[int]:
+    """Refuse a build whose shards would not fit on the disk (``check_room``); report and return each job's frame
+    count."""
     counts = [_frame_count_hint(job.entry) for job in jobs]
     # Uncompressed images are the bulk of a shard (compression at least halves them on these masked frames).
     check_room(out_dir, int(sum(counts) * 3 * config.size**2 * (1.0 if config.compression is None else 0.5)),
@@ -552,6 +630,7 @@ def _check_room_and_announce(jobs: list[_Job], out_dir: Path, config: BuildConfi
     if progress:
         for job, count in zip(jobs, counts, strict=True):
             progress(job.entry.id, 0, count)
+    return counts
 
 
 def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLike, handeye_path: str | os.PathLike,
@@ -565,7 +644,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     check_build_options(config.size, config.horizon, config.max_gap_s, config.smooth_s, config.workers)
     if config.compression not in COMPRESSIONS:
         raise EndoError(f"unknown compression {config.compression!r}; use none, lzf or gzip")
-    start = time_mod.perf_counter()
+    start, cpu_start = time_mod.perf_counter(), time_mod.process_time()
     camera_path, handeye_path, out_dir = Path(camera_path), Path(handeye_path), Path(out_dir)
     session = load_session(session_path, strict=False)
     global_problems: list[tuple[str, str]] = [p for p in session.problems if not p[0]]
@@ -617,8 +696,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     if jobs and (out_dir / "manifest.json").is_file():
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()
-    _check_room_and_announce(jobs, out_dir, config, progress)
-    summaries, failed = _run_jobs(jobs, config.workers, progress)
+    frames = _check_room_and_announce(jobs, out_dir, config, progress)
+    summaries, failed, worker_cpu_s = _run_jobs(jobs, frames, config.workers, progress)
     if failed:
         raise EndoError(format_problems(session.path, failed, what="build of session"))
     for entry, split, shard in kept:
@@ -631,7 +710,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     warnings = _check_clocks(summaries, {e.id: e for e in good}, checked, out_dir, maps.K_out, handeye, config)
     manifest = write_manifest(out_dir, usable, camera_path, handeye_path, camera, handeye, config, session_path,
                               summaries)
-    return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings)
+    return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings,
+                       time_mod.process_time() - cpu_start + worker_cpu_s)
 
 
 def _clock_disagrees(clock: Any, time_offset_s: float) -> bool:

@@ -85,9 +85,11 @@ class ShardWriter:
         self.size = int(size)
         self.compression = compression
         self.block = int(block)
-        self._buffer = np.zeros((self.block, self.size, self.size, 3), np.uint8)
+        # Compressed frames are gathered and written in blocks; uncompressed ones go straight to their chunk.
+        self._buffer = np.zeros((self.block if compression else 0, self.size, self.size, 3), np.uint8)
         self._buffered = 0
         self._count = 0
+        self._rows = 0  # rows of the images dataset (ahead of the count while frames are written directly)
         self._finished = False
         self._stack = contextlib.ExitStack()
 
@@ -113,10 +115,21 @@ class ShardWriter:
         """Add the next frame, (S, S, 3) uint8 RGB."""
         if image_rgb.shape != (self.size, self.size, 3):
             raise ValueError(f"frame of shape {image_rgb.shape}, expected {(self.size, self.size, 3)}")
+        if self.compression is None:
+            self._write_chunk(image_rgb)
+            return
         self._buffer[self._buffered] = image_rgb
         self._buffered += 1
         if self._buffered == self.block:
             self._flush()
+
+    def _write_chunk(self, image_rgb: np.ndarray) -> None:
+        # An uncompressed chunk is the frame's bytes: written as they are, without HDF5's selection and copy.
+        if self._count == self._rows:
+            self._rows += self.block
+            self._images.resize(self._rows, axis=0)
+        self._images.id.write_direct_chunk((self._count, 0, 0, 0), np.ascontiguousarray(image_rgb, dtype=np.uint8))
+        self._count += 1
 
     def _flush(self) -> None:
         n = self._buffered
@@ -132,6 +145,8 @@ class ShardWriter:
         """Write the per-frame arrays (one row per appended frame) and the attributes."""
         self._flush()
         n = self._count
+        # Frames are written directly in blocks of ``block`` rows; the unwritten rows of the last block are dropped.
+        self._images.resize(n, axis=0)
         for name, arr in (("time", time), ("pose", pose), ("valid", valid), ("texture", texture),
                           ("brightness", brightness)):
             if len(arr) != n:
