@@ -9,11 +9,11 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.spatial.transform import Rotation, RotationSpline
+from scipy.spatial.transform import Rotation
 
 from endocal import geometry
 from endocal.errors import EndoError
+from endocal.segment_splines import SegmentSplines, ranges
 from endocal.tracking.stream import PoseStream
 
 DEFAULT_MAX_GAP_S = 0.05
@@ -61,49 +61,57 @@ class PoseInterpolator:
     ``max_gap_s``, never extrapolated beyond the segment's first/last sample); other queries come back invalid with
     NaN poses. ``method="spline"`` uses a C2 rotation spline (scipy ``RotationSpline``, cubic in the rotation vector,
     Kim, Kim & Shin, SIGGRAPH 1995) and a natural cubic spline in translation; ``"linear"`` is slerp + lerp. Segments
-    of two samples fall back to slerp + lerp; a single-sample segment answers only a query at exactly its time.
+    of two samples fall back to slerp + lerp; a single-sample segment answers only a query at exactly its time. All
+    segments are fitted and evaluated together (``endocal.segment_splines``: scipy's splines, bit for bit), so a log
+    with thousands of dropouts costs about what one without does.
     """
 
     def __init__(self, stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S, method: str = "spline") -> None:
         if method not in ("spline", "linear"):
             raise EndoError(f"interpolation method must be 'spline' or 'linear', got {method!r}")
-        self.segments = []
-        for seg in ok_segments(stream, max_gap_s):
-            t_seg = stream.times[seg]
-            T_seg = stream.T_tracker_tool[seg]
-            rotations = Rotation.from_matrix(T_seg[:, :3, :3])
-            if method == "spline" and seg.size >= 3:
-                fn = (RotationSpline(t_seg, rotations), CubicSpline(t_seg, T_seg[:, :3, 3], axis=0, bc_type="natural"))
-            else:
-                fn = (rotations, T_seg[:, :3, 3])
-            self.segments.append((t_seg, fn))
-        self.starts = np.array([s[0][0] for s in self.segments])
-        self.ends = np.array([s[0][-1] for s in self.segments])
+        segments = ok_segments(stream, max_gap_s)
+        sizes = np.array([seg.size for seg in segments], dtype=np.intp)
+        index = np.concatenate(segments) if segments else np.zeros(0, np.intp)
+        # The samples of all segments back to back; segment s spans knots first[s]..last[s].
+        self.first = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.intp) if segments else sizes
+        self.last = self.first + sizes - 1
+        self.times = stream.times[index]
+        self.rotations = Rotation.from_matrix(stream.T_tracker_tool[index, :3, :3]) if index.size else None
+        self.translations = stream.T_tracker_tool[index, :3, 3]
+        self.starts, self.ends = self.times[self.first], self.times[self.last]
+        self.spline = sizes >= 3 if method == "spline" else np.zeros(len(sizes), bool)
+        self.splines = None
+        if self.spline.any():
+            knots = ranges(self.first[self.spline], self.last[self.spline] + 1)
+            first = np.concatenate(([0], np.cumsum(sizes[self.spline])[:-1]))
+            self.splines = SegmentSplines.fit(self.times[knots], self.rotations[knots], self.translations[knots],
+                                              first, first + sizes[self.spline] - 1)
 
     def __call__(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(T_tracker_tool (M,4,4), valid (M,))`` at ``times`` (tracker clock)."""
         times = np.atleast_1d(np.asarray(times, dtype=np.float64))
         T_out = np.full((times.size, 4, 4), np.nan)
         valid = np.zeros(times.size, bool)
-        if not self.segments:
+        if not len(self.first):
             return T_out, valid
-        k = np.clip(np.searchsorted(self.starts, times, side="right") - 1, 0, len(self.segments) - 1)
-        inside = np.isfinite(times) & (times >= self.starts[k]) & (times <= self.ends[k])
-        # Queries grouped by segment with one sort (a mask per segment would cost queries x segments).
-        queries = np.flatnonzero(inside)
-        queries = queries[np.argsort(k[queries], kind="stable")]
-        segment_of, first = np.unique(k[queries], return_index=True)
-        for seg_index, sel in zip(segment_of.tolist(), np.split(queries, first[1:]) if queries.size else [],
-                                  strict=True):
-            q = times[sel]
-            t_seg, (rot_fn, trans_fn) = self.segments[seg_index]
-            if t_seg.size == 1:
-                T_out[sel] = geometry.from_rt(rot_fn.as_matrix()[0], trans_fn[0])
-            elif isinstance(rot_fn, RotationSpline):
-                T_out[sel] = geometry.from_rt(rot_fn(q).as_matrix(), trans_fn(q))
-            else:
-                T_out[sel] = geometry.from_rt(*_slerp_lerp(t_seg, rot_fn, trans_fn, q))
-            valid[sel] = True
+        k = np.clip(np.searchsorted(self.starts, times, side="right") - 1, 0, len(self.first) - 1)
+        sel = np.flatnonzero(np.isfinite(times) & (times >= self.starts[k]) & (times <= self.ends[k]))
+        k, q = k[sel], times[sel]
+        spline = self.spline[k]
+        if spline.any():
+            segment = np.cumsum(self.spline)[k[spline]] - 1
+            R, t = self.splines(q[spline], self.splines.interval(q[spline], segment))
+            T_out[sel[spline]] = geometry.from_rt(R.as_matrix(), t)
+        single = ~spline & (self.first[k] == self.last[k])
+        knot = self.first[k[single]]
+        T_out[sel[single]] = geometry.from_rt(self.rotations[knot].as_matrix(), self.translations[knot])
+        linear = ~spline & ~single
+        if linear.any():
+            knot = np.searchsorted(self.times, q[linear], side="right") - 1
+            knot = np.clip(knot, self.first[k[linear]], self.last[k[linear]] - 1)
+            T_out[sel[linear]] = geometry.from_rt(*_slerp_lerp(self.times, self.rotations, self.translations,
+                                                                q[linear], knot))
+        valid[sel] = True
         return T_out, valid
 
 
@@ -113,14 +121,14 @@ def interpolate_poses(stream: PoseStream, times: np.ndarray, max_gap_s: float = 
     return PoseInterpolator(stream, max_gap_s, method)(times)
 
 
-def _slerp_lerp(t_seg: np.ndarray, rotations: Rotation, translations: np.ndarray,
-                q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Piecewise slerp of rotations and linear interpolation of translations at query times ``q``."""
-    k = np.clip(np.searchsorted(t_seg, q, side="right") - 1, 0, t_seg.size - 2)
-    u = (q - t_seg[k]) / (t_seg[k + 1] - t_seg[k])
-    delta = (rotations[k].inv() * rotations[k + 1]).as_rotvec()
-    R_q = (rotations[k] * Rotation.from_rotvec(delta * u[:, None])).as_matrix()
-    t_q = translations[k] + u[:, None] * (translations[k + 1] - translations[k])
+def _slerp_lerp(times: np.ndarray, rotations: Rotation, translations: np.ndarray, q: np.ndarray,
+                knot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slerp of rotations and linear interpolation of translations at query times ``q``, each between samples
+    ``knot`` and ``knot + 1``."""
+    u = (q - times[knot]) / (times[knot + 1] - times[knot])
+    delta = (rotations[knot].inv() * rotations[knot + 1]).as_rotvec()
+    R_q = (rotations[knot] * Rotation.from_rotvec(delta * u[:, None])).as_matrix()
+    t_q = translations[knot] + u[:, None] * (translations[knot + 1] - translations[knot])
     return R_q, t_q
 
 

@@ -69,6 +69,63 @@ def _slow_motion(tau: np.ndarray) -> np.ndarray:
     return geometry.pose6d_to_matrix(np.concatenate([rotvec, t], 1))
 
 
+@pytest.mark.parametrize("method", ["spline", "linear"])
+def test_all_segments_at_once_equal_scipy_per_segment_bit_for_bit(method: str) -> None:
+    """PoseInterpolator fits every segment together; each must be scipy's RotationSpline + natural CubicSpline (or
+    slerp + lerp) of that segment alone, to the last bit, with segments of 1, 2, 3 and many samples."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline
+
+    from endocal.sync import PoseInterpolator, ok_segments
+
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.003, 0.005, 6000))
+    T = _motion(times)
+    T[:, :3, 3] += rng.normal(0, 0.25, (times.size, 3))
+    ok = rng.random(times.size) > 0.03  # scattered single dropouts: ~180 segments
+    ok[[100, 102, 104, 105, 107]] = False  # segments of one and two samples
+    stream = _stream(times, T, ok)
+    query = np.sort(np.concatenate([rng.uniform(times[0] - 0.1, times[-1] + 0.1, 20000), times]))
+    T_all, valid = PoseInterpolator(stream, method=method)(query)
+    expected = np.full_like(T_all, np.nan)
+    for seg in ok_segments(stream):
+        t_seg, T_seg = times[seg], T[seg]
+        inside = (query >= t_seg[0]) & (query <= t_seg[-1])
+        rotations = Rotation.from_matrix(T_seg[:, :3, :3])
+        if seg.size == 1:
+            expected[inside] = geometry.from_rt(rotations.as_matrix()[0], T_seg[0, :3, 3])
+        elif method == "spline" and seg.size >= 3:
+            expected[inside] = geometry.from_rt(RotationSpline(t_seg, rotations)(query[inside]).as_matrix(),
+                                                CubicSpline(t_seg, T_seg[:, :3, 3], bc_type="natural")(query[inside]))
+        else:
+            k = np.clip(np.searchsorted(t_seg, query[inside], side="right") - 1, 0, seg.size - 2)
+            u = (query[inside] - t_seg[k]) / (t_seg[k + 1] - t_seg[k])
+            delta = (rotations[k].inv() * rotations[k + 1]).as_rotvec()
+            R = (rotations[k] * Rotation.from_rotvec(delta * u[:, None])).as_matrix()
+            p = T_seg[:, :3, 3]
+            expected[inside] = geometry.from_rt(R, p[k] + u[:, None] * (p[k + 1] - p[k]))
+    assert np.array_equal(valid, ~np.isnan(expected[:, 0, 0]))
+    assert T_all.tobytes() == expected.tobytes()
+
+
+def test_segment_splines_do_not_depend_on_how_segments_are_grouped() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from endocal.segment_splines import SegmentSplines
+
+    rng = np.random.default_rng(5)
+    sizes = rng.integers(3, 40, 50)
+    times = np.cumsum(rng.uniform(0.003, 0.005, sizes.sum()))
+    T = _motion(times)
+    first = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    args = (times, Rotation.from_matrix(T[:, :3, :3]), T[:, :3, 3], first, first + sizes - 1)
+    whole, grouped = SegmentSplines.fit(*args), SegmentSplines.fit(*args, chunk=64)
+    inside = np.ones(len(times) - 1, bool)
+    inside[first[1:] - 1] = False  # the rows between two segments are unused
+    assert np.array_equal(whole.rotvec_coeff[:, inside], grouped.rotvec_coeff[:, inside])
+    assert np.array_equal(whole.translation_coeff[:, inside], grouped.translation_coeff[:, inside])
+
+
 def test_smoothing_is_exact_for_constant_velocity_up_to_segment_ends() -> None:
     times = 5.0 + np.arange(0, 2, 1 / 60)
     ok = np.ones(times.size, bool)
