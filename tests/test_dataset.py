@@ -418,8 +418,8 @@ def test_cli_build_with_two_workers_equals_one_worker(built, tmp_path):
     assert "S01_L_pre" in result.output and "built" in result.output
     for shard in (out / "shards").rglob("*.h5"):
         a, b = read_shard(shard), read_shard(dataset / shard.relative_to(out))
-        np.testing.assert_array_equal(a.images, b.images)
-        np.testing.assert_array_equal(a.pose, b.pose)
+        for name in ("images", "time", "pose", "valid", "texture", "brightness"):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
     result = runner.invoke(app, ["dataset", "validate", str(dataset)])
     assert result.exit_code == 0 and "dataset is valid" in result.output
     result = runner.invoke(app, ["dataset", "info", str(dataset), "--contact-sheet", str(tmp_path / "sheet.png")])

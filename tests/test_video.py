@@ -75,3 +75,17 @@ def test_write_refuses_mismatched_times_and_overwrite(tmp_path):
     write_video(tmp_path / "b.mp4", _frames(2), fps=30.0)
     with pytest.raises(EndoError, match="--force"):
         write_video(tmp_path / "b.mp4", _frames(2), fps=30.0, force=False)
+
+
+def test_first_pass_reuses_the_opening_capture_and_equals_later_passes(tmp_path):
+    # The capture opened (and first frame decoded) to check the file serves the first iteration; passes after it
+    # reopen the file. Every pass, and a reader with one decoder thread, yields the same frames and times.
+    path = write_video(tmp_path / "clip.mp4", _frames(12), fps=25.0)
+    reader = VideoReader(path)
+    passes = [list(reader), list(reader), list(VideoReader(path, threads=1))]
+    for items in passes:
+        assert [i for i, _, _ in items] == list(range(12))
+        np.testing.assert_allclose([t for _, t, _ in items], np.arange(12) / 25.0, atol=1e-6)
+    for items in passes[1:]:
+        assert all(np.array_equal(a, b) for (_, _, a), (_, _, b) in zip(passes[0], items, strict=True))
+    assert len(reader) == 12
