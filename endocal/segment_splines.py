@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack, solve_banded
 from scipy.spatial.transform import Rotation, RotationSpline
+
+# RotationSpline's own elementwise helpers (private to scipy): every step is scipy's arithmetic, whatever its version.
 from scipy.spatial.transform._rotation_spline import (
     _angular_acceleration_nonlinear_term,
     _angular_rate_to_rotvec_dot_matrix,
@@ -71,7 +73,7 @@ class SegmentSplines:
         return np.clip(index, self.first[segment], self.last[segment] - 1)
 
     def __call__(self, times: np.ndarray, interval: np.ndarray) -> tuple[Rotation, np.ndarray]:
-        """Rotations and translations at ``times``, each in its knot ``interval`` (from ``interval``)."""
+        """Rotations and translations at ``times``, each in its knot ``interval`` (see the method ``interval``)."""
         s = np.asarray(times, dtype=np.float64) - self.times[interval]
         rotvecs = _ppoly_value(self.rotvec_coeff[:, interval], s)
         return self.rotations[interval] * Rotation.from_rotvec(rotvecs), _ppoly_value(
