@@ -20,6 +20,15 @@ from endocal.sim.scene import SAMPLE_STEP_MM, Scene, Tube
 
 PoseFunction = Callable[[np.ndarray], np.ndarray]
 
+# Per-knot random-walk steps (std, rad) of a sinus pass's gaze and roll, and the extra swing of a fast move.
+GAZE_STEP_RAD = {"heading": 0.04, "tilt": 0.02, "roll": 0.015, "burst": 0.25, "burst_roll": 0.1}
+# Half the chord (mm) along the passage that sets the scope's axis (CenterlineSpline.frame).
+AXIS_SPAN_MM = 10.0
+# Range of the gaze offset from the passage axis (tan of the angle): 45-68 deg, toward the walls.
+GAZE_TILT = (1.0, 2.5)
+# Per-knot wobble of the scope around its offset toward a wall (share of the passage radius).
+WALL_WOBBLE = 0.25
+
 
 def bspline_curve(control: np.ndarray, duration_s: float) -> BSpline:
     """Uniform cubic B-spline over ``[0, duration_s]`` through the given control values ``(n, ...)``, n >= 2.
@@ -64,10 +73,16 @@ class CenterlineSpline:
         s = idx * SAMPLE_STEP_MM
         return cls(CubicSpline(s, tube.points[idx]), CubicSpline(s, tube.normals[idx]), float(s[-1]))
 
-    def frame(self, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Point, unit tangent, unit normal, binormal at arc lengths ``s_mm`` (each (..., 3))."""
+    def frame(self, s_mm: np.ndarray, span_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Point, unit tangent, unit normal, binormal at arc lengths ``s_mm`` (each (..., 3)); with ``span_mm`` the
+        tangent is the chord from ``s - span`` to ``s + span`` (the axis of a rigid scope follows the passage's
+        general direction, not every bend of it)."""
         p = self.points(s_mm)
-        t = self.points(s_mm, 1)
+        if span_mm > 0:
+            t = (self.points(np.clip(s_mm + span_mm, 0.0, self.length_mm))
+                 - self.points(np.clip(s_mm - span_mm, 0.0, self.length_mm)))
+        else:
+            t = self.points(s_mm, 1)
         t /= np.linalg.norm(t, axis=-1, keepdims=True)
         n = self.normals(s_mm)
         n -= np.sum(n * t, axis=-1, keepdims=True) * t
@@ -85,12 +100,13 @@ class PassageMotion:
     look: BSpline
     roll: BSpline
     duration_s: float
+    axis_span_mm: float = 0.0
 
     def pose(self, t: np.ndarray) -> np.ndarray:
         """Camera poses ``T_world_camera`` (N, 4, 4) at times ``t`` (s from the start of the motion)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         s = _evaluate(self.arc, t, self.duration_s)
-        p, tangent, n, b = self.centerline.frame(s)
+        p, tangent, n, b = self.centerline.frame(s, self.axis_span_mm)
         lat = _evaluate(self.lateral, t, self.duration_s)
         look = _evaluate(self.look, t, self.duration_s)
         roll = _evaluate(self.roll, t, self.duration_s)[:, None]
@@ -218,18 +234,25 @@ def sinus_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot
     n = max(6, int(round(duration_s / knot_s)) + 3)
     arc, fast = _sinus_arc(rng, n, knot_s, 2.0, centerline.length_mm - 8.0, bursts)
     # Gaze: a slowly drifting oblique direction (elevation toward the turbinates or floor, azimuth toward the
-    # septum or lateral wall); fast moves also swing the gaze.
-    heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0, 0.35, n))
-    tilt = np.clip(rng.uniform(0.55, 1.5) + np.cumsum(rng.normal(0, 0.12, n)), 0.45, 1.7)
-    heading[fast] += rng.normal(0, 0.8, int(fast.sum()))
+    # septum or lateral wall); fast moves also swing the gaze. The drift is slow because a rigid scope pivots in
+    # the nostril: real sinus video turns about 0.6 deg per 8 frames (median; issue 12), and these steps give a
+    # median of about 2.3 deg per 8 frames at 30 fps (3.5 deg on challenge sequences), docs/tuning.md.
+    # The scope hugs one side of the passage (a steady offset toward a wall, with a small wobble) and mostly looks
+    # at that wall: sinus video is mostly close, oblique views of the mucosa a few mm away.
+    side = rng.uniform(0, 2 * np.pi)
+    heading = side + rng.normal(0, 0.5) + np.cumsum(rng.normal(0, GAZE_STEP_RAD["heading"], n))
+    tilt = np.clip(rng.uniform(*GAZE_TILT) + np.cumsum(rng.normal(0, GAZE_STEP_RAD["tilt"], n)), 0.45, 2.5)
+    heading[fast] += rng.normal(0, GAZE_STEP_RAD["burst"], int(fast.sum()))
     look = np.stack([tilt * np.cos(heading), tilt * np.sin(heading)], 1)
-    roll = np.cumsum(rng.normal(0, 0.08, n)) + rng.uniform(0, 2 * np.pi)
-    roll[fast] += rng.normal(0, 0.3, int(fast.sum()))
+    roll = np.cumsum(rng.normal(0, GAZE_STEP_RAD["roll"], n)) + rng.uniform(0, 2 * np.pi)
+    roll[fast] += rng.normal(0, GAZE_STEP_RAD["burst_roll"], int(fast.sum()))
     narrowest = float(np.min(scene.main.radius))
-    for scale in (0.6, 0.4, 0.2, 0.0):
-        lateral = rng.uniform(-1, 1, (n, 2)) * scale * narrowest
+    hug = np.array([np.cos(side), np.sin(side)])[None, :] + WALL_WOBBLE * rng.uniform(-1, 1, (n, 2))
+    for scale in (0.8, 0.6, 0.4, 0.2, 0.0):
+        lateral = hug * scale * narrowest
         motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),
-                               bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s)
+                               bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s,
+                               AXIS_SPAN_MM)
         centres = motion.pose(np.linspace(0, duration_s, int(duration_s * 60) + 1))[:, :3, 3]
         if np.min(scene.sample_field(centres)) > clearance_mm:
             return motion

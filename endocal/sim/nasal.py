@@ -237,7 +237,7 @@ def voxelise_shape(rng: np.random.Generator, shape: NasalShape, side: str, voxel
     coarse_shape = tuple(max(8, int(np.ceil(n * voxel_mm / RICHNESS_VOXEL_MM)) + 1) for n in (nz, ny, nx))
     richness_raw = band_noise(rng, coarse_shape, [(RICHNESS_SCALE_MM / RICHNESS_VOXEL_MM, 1.0)])
     # Operated mucosa is inflamed and scarred: more of it shows a dense vessel network.
-    richness = (1.0 / (1.0 + np.exp(-4.0 * (richness_raw - (-0.3 if shape.post else 0.2))))).astype(np.float32)
+    richness = (1.0 / (1.0 + np.exp(-4.0 * (richness_raw - (0.0 if shape.post else 0.2))))).astype(np.float32)
     textures = textures if textures is not None else make_textures(rng)
     hue = rng.uniform(-0.04, 0.04)
     albedo = np.array([0.2 + hue, 0.25 + 0.5 * hue, 0.8], np.float32)

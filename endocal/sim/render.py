@@ -7,8 +7,8 @@ silhouettes); (3) colour is a triplanar look-up into precomputed atlases with ``
 
 Image formation: a point light at the camera (irradiance ~ cos(incidence) / depth^2), Blinn-Phong specular
 highlights (with the light at the eye the half vector is the view ray), vignetting (cos^4 of the ray angle), a
-partial auto-exposure, optical blur, optional motion blur along the image-centre flow, shot and read noise, 8-bit
-quantisation, and black outside the circular field of view.
+partial auto-exposure, optical blur, optional motion blur along the image-centre flow, shot and read noise, the
+BT.709 camera gamma (linear near black), 8-bit quantisation, and black outside the circular field of view.
 """
 
 from __future__ import annotations
@@ -23,15 +23,20 @@ from endocal.sim.scene import MIP_FOOTPRINTS_PX, Scene
 
 MAX_DEPTH_MM = 120.0
 # Linear radiance that the exposure control maps the 90th-percentile red channel to (1.0 = white).
-EXPOSURE_LEVEL = 0.65
+EXPOSURE_LEVEL = 0.8
 # Wet mucosa: a sharp mirror-like glint lobe (Blinn-Phong exponent) and a broad sheen, relative to the diffuse.
 GLINT_EXPONENT = 500.0
 GLINT_GAIN = 40.0
 SHEEN_EXPONENT = 12.0
 SHEEN_GAIN = 0.08
 # Share of the mean direct irradiance that reaches every wall after bouncing off the others.
-INTERREFLECTION = 0.015
+INTERREFLECTION = 0.05
 RICH_THRESHOLD = 0.5
+# Sensor noise variance in the 0..1 linear range: shot noise per unit signal and read noise. A 1080p endoscope
+# frame resampled to 160 px without a low-pass (as build-dataset does) keeps its per-pixel noise: on real sinus
+# frames most of the texture score is noise, which is why it does not predict SIFT success (issue 12).
+NOISE_SHOT = 0.005
+NOISE_READ = 0.0001
 
 
 @dataclass
@@ -161,8 +166,8 @@ class EndoscopeRenderer:
             rng = rng if rng is not None else np.random.default_rng()
             # Shot noise (variance ~ signal) plus read noise, in units of the 0..1 linear range.
             image = image + rng.standard_normal(image.shape, dtype=np.float32) * np.sqrt(
-                0.001 * np.maximum(image, 0) + 0.00006)
-        image = np.clip(image, 0, 1) ** (1 / 2.2)
+                NOISE_SHOT * np.maximum(image, 0) + NOISE_READ)
+        image = bt709_oetf(np.clip(image, 0, 1))
         out = np.rint(image * 255).astype(np.uint8)
         out[~mask] = 0
         rich_img = np.zeros((h, w), np.float32)
@@ -252,3 +257,9 @@ def _motion_blur(image: np.ndarray, blur_px: tuple[float, float]) -> np.ndarray:
         kernel[int(round(c + a * dv)), int(round(c + a * du))] += 1.0
     kernel /= kernel.sum()
     return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
+def bt709_oetf(linear: np.ndarray) -> np.ndarray:
+    """ITU-R BT.709 opto-electronic transfer function (camera gamma): linear below 0.018 (slope 4.5), so sensor noise
+    in the shadows is not amplified without bound as a pure power law would."""
+    return np.where(linear < 0.018, 4.5 * linear, 1.099 * np.power(np.maximum(linear, 0.018), 0.45) - 0.099)
