@@ -88,11 +88,14 @@ def test_renderer_frame_truth(scene):
     inside = renderer.in_fov
     assert 20 < frame.image[inside].mean() < 235
     assert np.all(frame.depth[inside] > 0.5) and np.all(frame.depth[inside] <= 120.0)
-    # The depth is the distance to the wall: points at that depth along each ray lie on the wall (f ~ 0).
+    # The depth is the distance to the wall: points at that depth along each ray lie on the wall (f ~ 0), within
+    # half a pixel's footprint on the wall (depth x pixel angle) for the median ray.
     dirs = renderer.rays[inside] @ motion.pose(1.0)[0, :3, :3].T
-    hits = motion.pose(1.0)[0, :3, 3] + frame.depth[inside][:, None] * dirs
-    near_wall = frame.depth[inside] < 100
-    assert np.median(np.abs(scene.sample_field(hits[near_wall]))) < 0.05
+    depth = frame.depth[inside]
+    hits = motion.pose(1.0)[0, :3, 3] + depth[:, None] * dirs
+    near_wall = depth < 100
+    footprint = depth[near_wall] * renderer.pixel_angle
+    assert np.median(np.abs(scene.sample_field(hits[near_wall])) / footprint) < 0.5
     assert frame.rich_label.dtype == bool
 
 

@@ -79,8 +79,8 @@ class CenterlineSpline:
         general direction, not every bend of it)."""
         p = self.points(s_mm)
         if span_mm > 0:
-            t = (self.points(np.clip(s_mm + span_mm, 0.0, self.length_mm))
-                 - self.points(np.clip(s_mm - span_mm, 0.0, self.length_mm)))
+            # Unclipped: past the ends the spline's cubic extrapolation keeps the chord C2.
+            t = self.points(s_mm + span_mm) - self.points(s_mm - span_mm)
         else:
             t = self.points(s_mm, 1)
         t /= np.linalg.norm(t, axis=-1, keepdims=True)

@@ -218,7 +218,7 @@ class EndoscopeRenderer:
         # Soft, slowly varying shading everywhere; vessels stand out where the richness field is high.
         shade = 1.0 + 0.4 * detail[:, None]
         vessel_tint = np.array([0.6, 0.45, 0.72], np.float32)[None, :]
-        strength = (0.5 + 0.3 * rich) * vessel[:, None]
+        strength = (0.3 + 0.6 * rich) * vessel[:, None]
         albedo = base * np.maximum(shade, 0.5) * (1.0 - np.clip(strength, 0, 1) * (1.0 - vessel_tint))
         return np.clip(albedo, 0.01, 1.0), slope
 
