@@ -150,3 +150,29 @@ def test_calibration_alone_is_the_sessions(tiny, tmp_path):
     np.testing.assert_allclose(alone["T_marker_camera"], truth["T_marker_camera"], atol=1e-12)
     assert alone["time_offset_s"] == truth["time_offset_s"]
     assert (tmp_path / "tracker.csv").read_bytes() == (tiny / "calibration" / "tracker.csv").read_bytes()
+
+
+def test_workers_start_after_opencv_ran_threads(tmp_path):
+    # A script that ran multi-threaded OpenCV work before simulating: forked workers inherited OpenCV's thread pool
+    # mid-use and waited forever (found by the realism benchmark: seed 1 after seed 0's SIFT hung). The session
+    # must now finish, from a script with a main guard, as any multiprocessing program needs.
+    import subprocess
+    import sys
+
+    script = tmp_path / "after_opencv.py"
+    script.write_text(
+        "import dataclasses, sys\n"
+        "import cv2, numpy as np\n"
+        "from endocal.sim.presets import PRESETS\n"
+        "from endocal.sim.session import load_truth, simulate_session\n"
+        "if __name__ == '__main__':\n"
+        "    image = np.random.default_rng(0).integers(0, 255, (720, 1280), np.uint8)\n"
+        "    for _ in range(10):\n"
+        "        cv2.SIFT_create().detectAndCompute(cv2.GaussianBlur(image, (0, 0), 2), None)\n"
+        "    preset = dataclasses.replace(PRESETS['tiny'], workers=2, frames=(12, 12), calib_duration_s=1.5)\n"
+        "    simulate_session(sys.argv[1], preset=preset, seed=0)\n"
+        "    print(len(load_truth(sys.argv[1])['sequences']))\n")
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "session")], capture_output=True, text=True,
+                          timeout=240, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "3"

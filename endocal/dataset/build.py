@@ -43,7 +43,6 @@ import concurrent.futures as cf
 import contextlib
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import queue as queue_mod
 import threading
@@ -70,6 +69,7 @@ from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
+from endocal.pools import worker_context
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 from endocal.validation import check_build_options
@@ -569,13 +569,7 @@ def _run_in_pool(jobs: list[_Job], workers: int, progress: ProgressFn | None
     done: list[SequenceSummary] = []
     failed: list[tuple[str, str]] = []
     cpu_s = 0.0
-    # Workers fork from a forkserver that imported numpy/OpenCV/h5py once: a plain fork of this process could
-    # inherit OpenCV's thread pool or a progress-bar lock mid-use and deadlock; spawn re-imports everything per worker.
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["endocal.dataset.build", "endocal.video", "cv2", "h5py"])
-    else:
-        ctx = mp.get_context("spawn")
+    ctx = worker_context(["endocal.dataset.build", "endocal.video", "cv2", "h5py"])
     with contextlib.ExitStack() as stack:
         with _children_ignore_interrupt():
             manager = stack.enter_context(ctx.Manager())

@@ -351,8 +351,9 @@ def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progres
             workers: int) -> tuple[dict[str, Any], list[list[tuple]]]:
     """Render the calibration video and every specimen (in ``workers`` processes): calibration truth and, per
     specimen, ``(manifest entry, truth, thumbnails)`` per sequence."""
-    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+
+    from endocal.pools import worker_context
 
     done = {"calibration": 0}
 
@@ -371,11 +372,9 @@ def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progres
     if workers <= 1:
         calib = calibrate()
         return calib, [_simulate_specimen(job, report) for job in plan.jobs]
-    # Specimens render in worker processes while this one renders the calibration video. Fork (where there is
-    # one) starts workers instantly and works from any __main__ (a notebook, stdin); the pool starts before
-    # this process runs any OpenCV work.
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
+    # Specimens render in worker processes while this one renders the calibration video.
+    context = worker_context(["endocal.sim.session", "cv2"])
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = [pool.submit(_simulate_specimen, job) for job in plan.jobs]
         calib = calibrate()
         per_specimen = []
