@@ -20,17 +20,18 @@ from endocal.sim.scene import make_textures
 
 @pytest.fixture(scope="module")
 def rendered():
-    """Two short sequences (left pre-op, right post-op) of 20 consecutive frames at 30 fps, 192 px."""
+    """Four short sequences (left pre-op, right post-op, twice) of 12 consecutive frames at 30 fps, 256 px (the demo
+    preset's size): one scene alone is too particular (one looks into a shadowed meatus, one at a vessel-rich wall)."""
     rng = np.random.default_rng(3)
-    camera = make_camera("pinhole", 192, rng)
+    camera = make_camera("pinhole", 256, rng)
     textures = make_textures(rng, atlas_px=384)
     sequences, scenes = [], []
-    for side, phase in (("left", "pre"), ("right", "post")):
+    for side, phase in (("left", "pre"), ("right", "post")) * 2:
         scene = build_nasal_scene(rng, side, phase, textures=textures)
         motion = sinus_motion(rng, scene, 3.0)
         renderer = EndoscopeRenderer(camera)
         frames = []
-        for t in 0.5 + np.arange(20) / 30.0:
+        for t in 0.5 + np.arange(12) / 30.0:
             before, after = motion.pose(np.array([t - 0.01, t + 0.01]))
             frames.append(renderer.render(scene, motion.pose(t)[0], rng,
                                           blur_px=image_motion_px(camera.K, before, after, 10.0)))
