@@ -2,25 +2,25 @@
 
 Clock model (DESIGN.md): tracker time = capture time + offset. The calibration recording fixes one offset, but the
 tracker and capture clocks drift over a session and a restarted capture card changes it, so ``endo build-dataset``
-re-estimates it per sequence, as the calibration's sync does (``endocal.sync``): camera rotation measured in the
-images against the tracker's, cross-correlated over candidate offsets. Without a board, the camera's rotation
-between two frames comes from tracked features:
+re-estimates it per sequence. For a candidate offset ``d`` everything else is known: the tracker and the hand-eye
+``T_marker_camera`` give the camera's exact relative pose ``T_b_a`` (rotation ``R``, translation ``t`` in mm)
+between any two frames, hence the essential matrix ``E(d) = [t]x R`` (Hartley & Zisserman 2004, eq. 9.12), which
+features tracked between the two frames must satisfy. The offset is the one whose epipolar geometry the images
+agree with best:
 
-1. frame pairs about 0.1 s apart (so the rotation stands out of the tracking noise), end to end, at most
-   ``max_pairs`` of them spread over the sequence, on the build's small undistorted images (ideal pinhole ``K``,
-   FOV mask): Shi-Tomasi corners tracked by pyramidal Lucas-Kanade, kept when the backward track returns within
-   0.5 px, turned into unit rays;
-2. the rotation that best maps one frame's rays onto the other's (orthogonal Procrustes, ``geometry.
-   nearest_rotation``, twice refitted without rays beyond 3 median residuals) as a rotation vector in the camera
-   frame. Near walls, sideways translation moves the image like a rotation, so this *apparent* rotation is the
-   true one plus a term linear in the translation (``t / depth``);
-3. the tracker gives, through the hand-eye ``T_marker_camera``, the camera's true rotation vector and translation
-   between the same two instants at any candidate offset; the apparent rotation is regressed on both (with an
-   intercept, least squares, 3 outputs on 7 regressors) and the offset is the one that explains most variance
-   (R^2 maximised on a 4 ms, then a 1 ms grid, refined by a parabola): a vector form of ``sync.coarse_offset``'s
-   correlation of rotation speeds, with the translation term absorbing the near-wall parallax;
-4. its uncertainty is the jackknife standard error over 5 contiguous blocks of pairs (Efron & Stein 1981), which
-   unlike a least-squares covariance counts the slowly varying misfit of the regression.
+1. frame pairs ``(i, i + s)`` for every ``every``-th first frame and a few steps ``s`` (0.13 to 0.5 s: the longer
+   the step, the more a wrong offset changes the relative pose, about ``d`` times the change of the camera's
+   velocity across the pair, while tracking errors grow little), on the build's small undistorted images (ideal
+   pinhole ``K``, FOV mask eroded so that the static rim is not tracked): Shi-Tomasi corners tracked by pyramidal
+   Lucas-Kanade, kept when the backward track returns within 0.5 px, as normalised image points;
+2. per track its Sampson distance (H&Z eq. 11.9, in pixels) to the epipolar geometry of ``E(d)``, summed over the
+   tracks of all pairs with Huber's loss (1 px), which keeps moving glints, occlusion edges and lens film from
+   steering the offset; camera poses come from the tracker interpolated once on a 1 ms grid;
+3. the sum is minimised over ``d`` on a 4 ms grid over the search range, then on a 1 ms grid around its best, and
+   refined by the parabola through the minimum and its neighbours (``sync.peak_lag``);
+4. its uncertainty is the jackknife standard error over 8 contiguous blocks of pairs (Efron & Stein 1981), which
+   unlike the curvature of the cost counts the slowly varying misfit (tracker noise, shading changes) that makes
+   neighbouring pairs' errors alike.
 """
 
 from __future__ import annotations
@@ -35,179 +35,232 @@ from endocal import geometry
 from endocal.sync import PoseInterpolator, peak_lag
 from endocal.tracking.stream import PoseStream
 
-JACKKNIFE_BLOCKS = 5
+JACKKNIFE_BLOCKS = 8
+HUBER_PX = 1.0
+PAIR_STEPS_S = (0.13, 0.27, 0.5)
+GRID_STEP_S = 0.001
 
 
 @dataclass(frozen=True)
 class ClockEstimate:
     """One sequence's offset from its own video: ``offset_s`` (tracker = capture + offset), its jackknife
-    ``std_s``, the frame ``pairs`` used and the variance explained at the optimum (``r2``)."""
+    ``std_s``, the frame ``pairs`` used and the median Sampson distance (px) of their tracks at the optimum."""
 
     offset_s: float
     std_s: float
     pairs: int
-    r2: float
+    residual_px: float
 
 
-def pair_indices(n_frames: int, pair_step: int, max_pairs: int) -> np.ndarray:
-    """First frames (M,) of the pairs ``(i, i + pair_step)``: every ``pair_step``-th frame (overlapping pairs
-    repeat the same motion: on simulated sequences they did not improve the offset), at most ``max_pairs``."""
-    count = n_frames - pair_step
-    if count <= 0:
-        return np.zeros(0, np.int64)
-    wanted = min(-(-count // pair_step), max_pairs)
-    return np.unique(np.linspace(0, count - 1, wanted).round().astype(np.int64))
+@dataclass(frozen=True)
+class PairTracks:
+    """Features tracked between frame pairs: frame indices ``first``, ``second`` (M,) and the normalised image
+    points ``x_a``, ``x_b`` (M, N, 3) (``K^-1 [u, v, 1]``, zero-padded) with ``used`` (M, N) marking real ones."""
+
+    first: np.ndarray
+    second: np.ndarray
+    x_a: np.ndarray
+    x_b: np.ndarray
+    used: np.ndarray
 
 
-def apparent_rotation(grey_a: np.ndarray, grey_b: np.ndarray, K: np.ndarray, mask: np.ndarray,
-                      max_corners: int = 120) -> np.ndarray:
-    """Rotation vector (3,) of the camera frame of ``grey_b`` relative to ``grey_a``'s (``R_b_a``: rays of a to
-    rays of b) from tracked features (module docstring, steps 1-2); NaN with fewer than 8 good tracks."""
+def track_pairs(grey: list[np.ndarray], K: np.ndarray, mask: np.ndarray, steps: tuple[int, ...], every: int = 2,
+                max_corners: int = 120, min_tracks: int = 8) -> PairTracks:
+    """KLT tracks (module docstring, step 1) from every ``every``-th frame of ``grey`` to ``steps`` frames later;
+    pairs with fewer than ``min_tracks`` good tracks are left out."""
     import cv2
 
-    nothing = np.full(3, np.nan)
-    p0 = cv2.goodFeaturesToTrack(grey_a, max_corners, 0.01, 4, mask=mask.astype(np.uint8))
-    if p0 is None or len(p0) < 8:
-        return nothing
     lk = {"winSize": (11, 11), "maxLevel": 2}
-    p1, ok1, _ = cv2.calcOpticalFlowPyrLK(grey_a, grey_b, p0, None, **lk)
-    back, ok2, _ = cv2.calcOpticalFlowPyrLK(grey_b, grey_a, p1, None, **lk)
-    good = (ok1.ravel() == 1) & (ok2.ravel() == 1) & (np.linalg.norm(back - p0, axis=2).ravel() < 0.5)
-    if np.count_nonzero(good) < 8:
-        return nothing
-    rays = []
-    for p in (p0[good], p1[good]):
-        xy = cv2.undistortPoints(p, K, None).reshape(-1, 2)
-        r = np.concatenate([xy, np.ones((len(xy), 1))], 1)
-        rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
-    a, b = rays
-    keep = np.ones(len(a), bool)
-    for _ in range(3):
-        R_b_a = geometry.nearest_rotation(b[keep].T @ a[keep])
-        residual = np.linalg.norm(b - a @ R_b_a.T, axis=1)
-        keep = residual <= max(3.0 * float(np.median(residual)), 1e-6)
-        if np.count_nonzero(keep) < 8:
-            return nothing
-    return geometry.matrix_to_rotvec(R_b_a)
+    K_inv = np.linalg.inv(K)
+    found: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+    for i in range(0, len(grey), every):
+        p0 = cv2.goodFeaturesToTrack(grey[i], max_corners, 0.01, 4, mask=mask.astype(np.uint8))
+        if p0 is None or len(p0) < min_tracks:
+            continue
+        for j in (i + s for s in steps if i + s < len(grey)):
+            p1, ok1, _ = cv2.calcOpticalFlowPyrLK(grey[i], grey[j], p0, None, **lk)
+            back, ok2, _ = cv2.calcOpticalFlowPyrLK(grey[j], grey[i], p1, None, **lk)
+            end = np.round(p1.reshape(-1, 2)).astype(np.int64)
+            inside = (end >= 0).all(1) & (end[:, 0] < mask.shape[1]) & (end[:, 1] < mask.shape[0])
+            inside[inside] = mask[end[inside, 1], end[inside, 0]]
+            good = ((ok1.ravel() == 1) & (ok2.ravel() == 1) & inside
+                    & (np.linalg.norm(back - p0, axis=2).ravel() < 0.5))
+            if np.count_nonzero(good) >= min_tracks:
+                found.append((i, j, p0.reshape(-1, 2)[good], p1.reshape(-1, 2)[good]))
+    width = max((len(a) for _, _, a, _ in found), default=0)
+    x_a, x_b = np.zeros((2, len(found), width, 3))
+    used = np.zeros((len(found), width), bool)
+    for k, (_, _, a, b) in enumerate(found):
+        x_a[k, :len(a)] = np.c_[a, np.ones(len(a))] @ K_inv.T
+        x_b[k, :len(b)] = np.c_[b, np.ones(len(b))] @ K_inv.T
+        used[k, :len(a)] = True
+    first = np.array([f[0] for f in found], np.int64)
+    return PairTracks(first, np.array([f[1] for f in found], np.int64), x_a, x_b, used)
 
 
-def _tracker_motion(stream: PoseStream, T_marker_camera: np.ndarray, grid: np.ndarray, pair_dt: float,
-                    max_gap_s: float) -> np.ndarray:
-    """(G, 6) camera rotation vector and translation (mm) from ``grid - pair_dt/2`` to ``grid + pair_dt/2``
-    (tracker clock) in the later camera frame, from the tracker and the hand-eye; NaN where not tracked."""
-    interpolator = PoseInterpolator(stream, max_gap_s)
-    T_a, ok_a = interpolator(grid - 0.5 * pair_dt)
-    T_b, ok_b = interpolator(grid + 0.5 * pair_dt)
-    motion = np.full((grid.size, 6), np.nan)
-    both = ok_a & ok_b
-    T_b_a = geometry.relative(T_b[both] @ T_marker_camera, T_a[both] @ T_marker_camera)
-    motion[both] = np.concatenate([geometry.matrix_to_rotvec(T_b_a[:, :3, :3]), T_b_a[:, :3, 3]], 1)
-    return motion
-
-
-def _explained(t_pairs: np.ndarray, rotvec: np.ndarray, grid: np.ndarray, motion: np.ndarray,
-               lags: np.ndarray) -> np.ndarray:
-    """R^2 of the apparent rotations regressed on the tracker's motion at each lag (NaN: too little overlap).
-
-    All lags at once: per lag, the normal equations of the pairs whose tracker motion is known (weights 0/1).
-    """
-    times = t_pairs[None, :] + lags[:, None]
-    X = np.stack([np.interp(times, grid, motion[:, k], left=np.nan, right=np.nan) for k in range(6)], -1)
-    w = np.isfinite(X).all(axis=-1).astype(np.float64)  # (L, P)
-    design = np.concatenate([np.nan_to_num(X), np.ones(X.shape[:-1] + (1,))], -1) * w[..., None]
-    count = w.sum(axis=1)
-    normal = np.einsum("lpi,lpj->lij", design, design) + 1e-12 * np.eye(7)
-    beta = np.linalg.solve(normal, np.einsum("lpi,pj->lij", design, rotvec))
-    residual = (rotvec[None] - np.einsum("lpi,lij->lpj", design, beta)) * w[..., None]
-    mean = np.einsum("lp,pj->lj", w, rotvec) / np.maximum(count, 1)[:, None]
-    total = np.einsum("lp,lpj->l", w, (rotvec[None] - mean[:, None]) ** 2)
+def sampson_px(E: np.ndarray, x_a: np.ndarray, x_b: np.ndarray, focal_px: float) -> np.ndarray:
+    """Sampson distances (..., P, N) in pixels of point pairs ``x_a``, ``x_b`` (P, N, 3) (normalised, z = 1) to
+    essential matrices ``E`` (..., P, 3, 3) (H&Z eq. 11.9; ``focal_px`` turns normalised units into pixels);
+    NaN where ``E`` is NaN or zero."""
+    E_xa = np.einsum("...pij,pnj->...pni", E, x_a)
+    Et_xb = np.einsum("...pji,pnj->...pni", E, x_b)
+    algebraic = np.einsum("pni,...pni->...pn", x_b, E_xa)
+    gradient = np.sum(E_xa[..., :2] ** 2, axis=-1) + np.sum(Et_xb[..., :2] ** 2, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        r2 = 1.0 - np.sum(residual**2, axis=(1, 2)) / total
-    r2[(count < max(20, t_pairs.size // 3)) | ~(total > 0)] = np.nan
-    return r2
+        return focal_px * np.abs(algebraic) / np.sqrt(gradient)
 
 
-def estimate_offset(t_first: np.ndarray, t_second: np.ndarray, rotvec: np.ndarray, stream: PoseStream,
-                    T_marker_camera: np.ndarray, offset0_s: float, search_s: float = 0.5, step_s: float = 0.001,
-                    max_gap_s: float = 0.05, min_rotation_deg: float = 0.2) -> ClockEstimate | None:
-    """A sequence's clock offset from apparent rotations ``rotvec`` (M, 3) between frames at capture times
-    ``t_first`` and ``t_second`` (M,), searched over ``offset0_s +- search_s`` (module docstring, steps 3-4).
+def _skew(t: np.ndarray) -> np.ndarray:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
+    zero = np.zeros(t.shape[:-1])
+    return np.stack([np.stack([zero, -t[..., 2], t[..., 1]], -1), np.stack([t[..., 2], zero, -t[..., 0]], -1),
+                     np.stack([-t[..., 1], t[..., 0], zero], -1)], -2)
 
-    None when the camera hardly turned (apparent rotations' spread below ``min_rotation_deg`` per pair), fewer
-    than 30 pairs were measured, or the tracker does not overlap the video.
-    """
-    finite = np.isfinite(rotvec).all(axis=1)
-    if np.count_nonzero(finite) < 30 or np.degrees(np.std(rotvec[finite], axis=0).max()) < min_rotation_deg:
+
+@dataclass(frozen=True)
+class _PoseTable:
+    """``T_tracker_camera`` (G, 4, 4) on an even grid of tracker times ``start + k * step`` (NaN: not tracked),
+    looked up by linear interpolation of neighbouring entries (1 ms apart: the error is far below tracker noise)."""
+
+    start: float
+    step: float
+    T: np.ndarray
+
+    def __call__(self, times: np.ndarray) -> np.ndarray:
+        u = (times - self.start) / self.step
+        k = np.clip(np.floor(u).astype(np.int64), 0, len(self.T) - 2)
+        w = (u - k)[..., None, None]
+        out = (1.0 - w) * self.T[k] + w * self.T[k + 1]
+        out[(u < 0) | (u > len(self.T) - 1)] = np.nan
+        return out
+
+
+def _pose_table(stream: PoseStream, T_marker_camera: np.ndarray, start: float, end: float,
+                max_gap_s: float) -> _PoseTable:
+    grid = np.arange(start, end + GRID_STEP_S, GRID_STEP_S)
+    T_tracker_marker, ok = PoseInterpolator(stream, max_gap_s)(grid)
+    T_tracker_camera = T_tracker_marker @ T_marker_camera
+    T_tracker_camera[~ok] = np.nan
+    return _PoseTable(float(grid[0]), GRID_STEP_S, T_tracker_camera)
+
+
+def epipolar_cost(tracks: PairTracks, t_first: np.ndarray, t_second: np.ndarray, poses: _PoseTable,
+                  lags: np.ndarray, focal_px: float, chunk: int = 16) -> np.ndarray:
+    """(L, P) Huber cost (``HUBER_PX``) of each pair's Sampson distances at each lag (module docstring, step 2);
+    NaN where the tracker does not cover the pair at that lag."""
+    cost = np.full((lags.size, tracks.first.size), np.nan)
+    for start in range(0, lags.size, chunk):
+        lag = lags[start:start + chunk, None]
+        T_b_a = geometry.relative(poses(t_second[None] + lag), poses(t_first[None] + lag))
+        E = _skew(T_b_a[..., :3, 3]) @ T_b_a[..., :3, :3]
+        r = sampson_px(E, tracks.x_a, tracks.x_b, focal_px)
+        r = np.where(tracks.used, np.nan_to_num(r, nan=0.0, posinf=0.0), 0.0)
+        huber = np.where(r <= HUBER_PX, 0.5 * r**2, HUBER_PX * (r - 0.5 * HUBER_PX))
+        block = huber.sum(axis=-1)
+        block[~np.isfinite(T_b_a).all(axis=(-1, -2))] = np.nan
+        cost[start:start + chunk] = block
+    return cost
+
+
+def _best_lag(lags: np.ndarray, cost: np.ndarray) -> float | None:
+    """The lag of the least total cost over the pairs measured at every lag (parabola-refined); None at the ends."""
+    full = np.isfinite(cost).all(axis=0)
+    if np.count_nonzero(full) == 0:
         return None
-    t_ref = float(t_first[0])
-    t_pairs = 0.5 * (t_first + t_second)[finite] - t_ref
-    pair_dt = float(np.median((t_second - t_first)[finite]))
-    rotvec = rotvec[finite]
-    # Epoch times carry ~0.2 us of float64 resolution; the regression works on times relative to the sequence.
+    total = cost[:, full].sum(axis=1)
+    k = int(np.argmin(total))
+    return None if k in (0, lags.size - 1) else peak_lag(lags, -total)
+
+
+def _jackknife_std(lags: np.ndarray, cost: np.ndarray) -> float:
+    """Jackknife standard error (module docstring, step 4) of ``_best_lag`` over contiguous blocks of pairs; a
+    leave-one-out optimum at the end of ``lags`` counts as that end."""
+    full = np.flatnonzero(np.isfinite(cost).all(axis=0))
+    partial = []
+    for block in np.array_split(full, JACKKNIFE_BLOCKS):
+        keep = np.setdiff1d(full, block)
+        lag = _best_lag(lags, cost[:, keep])
+        partial.append(lag if lag is not None else float(lags[np.argmin(cost[:, keep].sum(axis=1))]))
+    n = len(partial)
+    return float(np.sqrt((n - 1) / n * np.sum((np.array(partial) - np.mean(partial)) ** 2)))
+
+
+def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStream, T_marker_camera: np.ndarray,
+                    K: np.ndarray, offset0_s: float, search_s: float = 0.5, max_gap_s: float = 0.05,
+                    min_motion_px: float = 0.5) -> ClockEstimate | None:
+    """A sequence's clock offset from feature ``tracks`` between its frames (capture times ``frame_times`` (N,)),
+    searched over ``offset0_s +- search_s`` (module docstring, steps 2-4).
+
+    None when fewer than 30 pairs were tracked, the image hardly moved (median track shorter than
+    ``min_motion_px``), the tracker does not overlap the video or the optimum lies at the end of the search range.
+    """
+    if tracks.first.size < 30:
+        return None
+    focal_px = 0.5 * float(K[0, 0] + K[1, 1])
+    moved = focal_px * np.linalg.norm(tracks.x_b[..., :2] - tracks.x_a[..., :2], axis=-1)
+    if np.median([np.median(m[u]) for m, u in zip(moved, tracks.used, strict=True)]) < min_motion_px:
+        return None
+    # Epoch times carry ~0.2 us of float64 resolution; the search works on times relative to the sequence.
+    t_ref = float(frame_times[0])
+    times = np.asarray(frame_times, dtype=np.float64) - t_ref
     rebased = dataclasses.replace(stream, times=stream.times - t_ref)
-    grid = np.arange(t_pairs[0] + offset0_s - search_s - step_s, t_pairs[-1] + offset0_s + search_s + step_s, step_s)
-    motion = _tracker_motion(rebased, T_marker_camera, grid, pair_dt, max_gap_s)
-    # A 4 ms grid over the search range, then 1 ms steps around its best lag.
-    coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * step_s)
-    start = peak_lag(coarse, _explained(t_pairs, rotvec, grid, motion, coarse))
+    margin = search_s + 0.03
+    poses = _pose_table(rebased, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
+                        max_gap_s)
+    t_first, t_second = times[tracks.first], times[tracks.second]
+    coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * GRID_STEP_S)
+    start = _best_lag(coarse, epipolar_cost(tracks, t_first, t_second, poses, coarse, focal_px))
     if start is None:
         return None
-    fine = start + np.arange(-10 * step_s, 10 * step_s + 1e-9, step_s)
-    r2 = _explained(t_pairs, rotvec, grid, motion, fine)
-    offset = peak_lag(fine, r2)
+    fine = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-20, 21) * GRID_STEP_S
+    cost = epipolar_cost(tracks, t_first, t_second, poses, fine, focal_px)
+    offset = _best_lag(fine, cost)
     if offset is None:
         return None
-    # Leave-one-block-out offsets, searched within 0.1 s of the full-data optimum in 2 ms steps.
-    near = offset + np.arange(-0.1, 0.1 + 1e-9, 2 * step_s)
-    partial = []
-    for block in np.array_split(np.arange(t_pairs.size), JACKKNIFE_BLOCKS):
-        keep = np.ones(t_pairs.size, bool)
-        keep[block] = False
-        lag = peak_lag(near, _explained(t_pairs[keep], rotvec[keep], grid, motion, near))
-        if lag is not None:
-            partial.append(lag)
-    n = len(partial)
-    std = float(np.sqrt((n - 1) / n * np.sum((np.array(partial) - np.mean(partial)) ** 2))) if n > 1 else np.nan
-    return ClockEstimate(offset, std, int(t_pairs.size), float(np.nanmax(r2)))
+    measured = np.isfinite(cost).all(axis=0)
+    T_b_a = geometry.relative(poses(t_second + offset), poses(t_first + offset))
+    distances = sampson_px(_skew(T_b_a[:, :3, 3]) @ T_b_a[:, :3, :3], tracks.x_a, tracks.x_b, focal_px)
+    residual = float(np.nanmedian(distances[measured][tracks.used[measured]]))
+    return ClockEstimate(offset, _jackknife_std(fine, cost), int(np.count_nonzero(measured)), residual)
 
 
-def shard_rotations(shard_path: str | os.PathLike, K: np.ndarray, pair_s: float = 0.1, max_pairs: int = 600,
-                    rim_px: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Capture times of both frames (M,), (M,) and apparent rotations (M, 3) of frame pairs about ``pair_s``
-    apart in a built shard (its undistorted S x S images, pinhole ``K``; features kept ``rim_px`` inside the FOV
-    mask, whose static rim would pull every rotation towards zero)."""
+def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 1500,
+                 rim_px: int = 8) -> tuple[PairTracks, np.ndarray]:
+    """Feature tracks between frame pairs of a built shard (its undistorted S x S images, pinhole ``K``; features
+    kept ``rim_px`` inside the FOV mask, whose static rim would pull every pose towards standing still) and the
+    shard's capture times (N,). Pair steps are ``PAIR_STEPS_S`` in frames; first frames every second frame, fewer
+    on long sequences so that at most about ``max_pairs`` pairs are tracked."""
     import cv2
     import h5py
 
     with h5py.File(shard_path, "r") as f:
         times = f["time"][:]
         mask = f["mask"][:]
-        step = max(1, int(round(pair_s / float(np.median(np.diff(times)))))) if times.size > 1 else 1
-        first = pair_indices(times.size, step, max_pairs)
-        needed = set(np.concatenate([first, first + step]).tolist())
-        grey = {}
+        frame_s = float(np.median(np.diff(times))) if times.size > 1 else 1.0
+        steps = tuple(sorted({max(1, int(round(s / frame_s))) for s in PAIR_STEPS_S}))
+        every = max(2, -(-times.size * len(steps) // max_pairs))
+        firsts = np.arange(0, times.size, every)
+        needed = set(np.concatenate([firsts + s for s in (0, *steps)]).tolist())
+        grey: dict[int, np.ndarray] = {}
         # Contiguous blocks: h5py reads a slice ~10x faster than a list of frame indices.
         for start in range(0, times.size, 256):
             block = f["images"][start:start + 256]
             grey.update({start + k: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for k, im in enumerate(block)
                          if start + k in needed})
     inner = cv2.erode(mask.astype(np.uint8), np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8)) > 0
+    frames = [grey.get(i) for i in range(times.size)]
     # Small images: OpenCV's thread pool costs more than it saves, and on a loaded machine much more.
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        rotvec = np.array([apparent_rotation(grey[i], grey[i + step], K, inner) for i in first.tolist()])
+        return track_pairs(frames, K, inner, steps, every), times
     finally:
         cv2.setNumThreads(threads)
-    rotvec = rotvec.reshape(-1, 3)
-    return times[first], times[first + step], rotvec
 
 
 def check_sequence_clock(shard_path: str | os.PathLike, stream: PoseStream, T_marker_camera: np.ndarray,
                          K: np.ndarray, offset0_s: float, max_gap_s: float = 0.05) -> ClockEstimate | None:
     """A built sequence's own clock offset from its shard's images and its tracker ``stream`` (see the module
-    docstring), searched within 0.5 s of ``offset0_s``; None when its video cannot tell (too little rotation)."""
-    t_first, t_second, rotvec = shard_rotations(shard_path, K)
-    if t_first.size == 0:
-        return None
-    return estimate_offset(t_first, t_second, rotvec, stream, T_marker_camera, offset0_s, max_gap_s=max_gap_s)
+    docstring), searched within 0.5 s of ``offset0_s``; None when its video cannot tell."""
+    tracks, times = shard_tracks(shard_path, K)
+    return estimate_offset(tracks, times, stream, T_marker_camera, K, offset0_s, max_gap_s=max_gap_s)

@@ -1,35 +1,37 @@
-"""Per-sequence clock check (endocal.clock): apparent rotation from tracked features, the offset regression, and
-build-dataset on a simulated session whose second sequence's clock was shifted (endocal.sim clock_shifts)."""
+"""Per-sequence clock check (endocal.clock): Sampson distances, the epipolar offset search on synthetic tracks,
+and build-dataset on a simulated session whose second sequence's clock was shifted (endocal.sim clock_shifts)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 
-import cv2
 import numpy as np
 import pytest
 
 from endocal import geometry as g
-from endocal.clock import apparent_rotation, estimate_offset
+from endocal.clock import PairTracks, estimate_offset, sampson_px
 from endocal.tracking.stream import PoseStream
 
 K = np.array([[60.0, 0, 79.5], [0, 60.0, 79.5], [0, 0, 1]])
 
 
-def test_apparent_rotation_of_a_rotated_view_matches_the_rotation():
-    # A distant textured scene seen before and after a pure camera rotation: the image maps by K R K^-1.
+def test_sampson_distance_is_zero_on_the_epipolar_geometry_and_the_pixel_offset_across_it():
+    # Points seen from two poses satisfy x_b^T [t]x R x_a = 0; moving x_b by 1 px across its epipolar line (in a
+    # pure sideways translation along x the lines are horizontal) gives a distance of 1/sqrt(2) px, half in each
+    # image, and moving it along the line gives 0.
     rng = np.random.default_rng(0)
-    texture = cv2.GaussianBlur(rng.integers(0, 255, (160, 160)).astype(np.uint8), (0, 0), 1.5)
-    texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX)
-    mask = np.zeros((160, 160), bool)
-    mask[20:140, 20:140] = True
-    for rotvec_deg in ([0.8, -0.5, 1.2], [0.0, 0.0, 2.0], [-1.5, 0.7, 0.0]):
-        R_b_a = g.rotvec_to_matrix(np.radians(rotvec_deg))
-        image_b = cv2.warpPerspective(texture, K @ R_b_a @ np.linalg.inv(K), (160, 160), flags=cv2.INTER_CUBIC)
-        got = np.degrees(apparent_rotation(texture, image_b, K, mask))
-        assert np.abs(got - rotvec_deg).max() < 0.05, (got, rotvec_deg)
-    assert np.isnan(apparent_rotation(np.zeros((160, 160), np.uint8), texture, K, mask)).all()
+    points = rng.uniform([-5, -5, 8], [5, 5, 20], (1, 50, 3))
+    T_b_a = g.from_rt(g.rotvec_to_matrix(np.array([0.05, -0.02, 0.1])), np.array([1.0, 0.5, -0.3]))
+    x_a = points / points[..., 2:]
+    in_b = points @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    x_b = in_b / in_b[..., 2:]
+    t = T_b_a[:3, 3]
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ T_b_a[:3, :3]
+    assert np.abs(sampson_px(E[None], x_a, x_b, 60.0)).max() < 1e-9
+    E_side = np.array([[0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # t = (1, 0, 0), R = I
+    x_b_side = x_a + np.array([0.3, 1 / 60.0, 0])
+    assert sampson_px(E_side[None], x_a, x_b_side, 60.0) == pytest.approx(np.full((1, 50), 1 / np.sqrt(2)))
 
 
 def _stream(times: np.ndarray, T_tracker_marker: np.ndarray) -> PoseStream:
@@ -38,43 +40,52 @@ def _stream(times: np.ndarray, T_tracker_marker: np.ndarray) -> PoseStream:
                       np.full(n, np.nan), np.arange(n))
 
 
+def _smooth_trajectory(rng: np.random.Generator, t0: float, t1: float):
+    """A smooth random camera trajectory ``T_world_camera(t)`` over [t0, t1]: rotations of a few deg/s and
+    translations of a few mm/s, as a slow handheld scope."""
+    knots = np.linspace(t0 - 1.0, t1 + 1.0, 40)
+    control = np.cumsum(rng.normal(0, 1, (40, 6)), axis=0) * np.array([0.02, 0.02, 0.02, 0.6, 0.6, 0.6])
+    fine = np.arange(knots[0], knots[-1], 0.005)
+    kernel = np.exp(-0.5 * (np.arange(-60, 61) * 0.005 / 0.1) ** 2)
+    kernel /= kernel.sum()
+    pose6 = np.stack([np.convolve(np.interp(fine, knots, control[:, k]), kernel, "same") for k in range(6)], 1)
+
+    def T_world_camera(t: np.ndarray) -> np.ndarray:
+        return g.pose6d_to_matrix(np.stack([np.interp(t, fine, pose6[:, k]) for k in range(6)], 1))
+
+    return T_world_camera
+
+
 @pytest.mark.parametrize("true_offset_s", [-0.12, 0.0, 0.043])
-def test_offset_regression_recovers_a_known_offset_despite_parallax(true_offset_s):
-    # Apparent rotation = true rotation + a parallax term linear in the translation (+ noise), at capture times;
-    # the tracker runs at 60 Hz with tracker = capture + offset. Searched from 40 ms off the truth.
+def test_epipolar_search_recovers_a_known_offset_near_walls(true_offset_s):
+    # Points 6-20 mm in front of the camera (a cavity wall: parallax as large as the rotation's image motion),
+    # tracked between frames 4, 8 and 15 frames apart with 0.1 px noise and 5 % gross mismatches; the tracker runs
+    # at 60 Hz on its own clock, tracker = capture + offset. Searched from 40 ms off the truth.
     rng = np.random.default_rng(1)
     T_marker_camera = g.from_rt(g.rotvec_to_matrix(np.array([0.2, -0.1, 0.4])), np.array([3.0, -2.0, 150.0]))
-    control = rng.normal(0, 1, (40, 6))
-
-    def T_tracker_camera(t_capture: np.ndarray) -> np.ndarray:
-        u = np.clip((t_capture - 100.0) / 12.0, 0, 1) * 39
-        k = np.minimum(u.astype(int), 38)
-        w = (u - k)[:, None]
-        smooth = (1 - w) * control[k] + w * control[k + 1]  # piecewise-linear controls, smoothed below
-        return g.from_rt(g.rotvec_to_matrix(0.25 * smooth[:, :3]), 4.0 * smooth[:, 3:])
-
-    t_log = np.arange(99.0, 113.0, 1 / 60.0)
-    fine = np.arange(t_log[0] - 0.3, t_log[-1] + 0.3, 0.005)
-    kernel = np.exp(-0.5 * (np.arange(-60, 61) * 0.005 / 0.08) ** 2)
-    kernel /= kernel.sum()
-    pose6 = np.stack([np.convolve(g.matrix_to_pose6d(T_tracker_camera(fine))[:, k], kernel, "same")
-                      for k in range(6)], 1)
-
-    def camera(t_capture: np.ndarray) -> np.ndarray:
-        return g.pose6d_to_matrix(np.stack([np.interp(t_capture, fine, pose6[:, k]) for k in range(6)], 1))
-
-    stream = _stream(t_log, camera(t_log - true_offset_s) @ g.invert(T_marker_camera))
-    t_first = 100.5 + np.arange(300) / 30.0
-    t_second = t_first + 0.1
-    T_b_a = g.relative(camera(t_second), camera(t_first))
-    parallax = np.array([[0.0, 0.02, 0.0], [-0.02, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    rotvec = g.matrix_to_rotvec(T_b_a[:, :3, :3]) + T_b_a[:, :3, 3] @ parallax.T
-    rotvec += rng.normal(0, np.radians(0.05), rotvec.shape)
-    est = estimate_offset(t_first, t_second, rotvec, stream, T_marker_camera, true_offset_s + 0.04)
+    T_world_camera = _smooth_trajectory(rng, 100.0, 110.0)
+    frame_times = 100.0 + np.arange(240) / 30.0
+    first = np.repeat(np.arange(0, 225, 2), 3)
+    second = first + np.tile([4, 8, 15], first.size // 3)
+    T_world_a, T_world_b = T_world_camera(frame_times[first]), T_world_camera(frame_times[second])
+    ray = np.concatenate([rng.uniform(-0.6, 0.6, (first.size, 60, 2)), np.ones((first.size, 60, 1))], -1)
+    p_world = np.einsum("pij,pnj->pni", T_world_a[:, :3, :3], ray * rng.uniform(6, 20, (first.size, 60, 1)))
+    p_world += T_world_a[:, None, :3, 3]
+    T_b_world = g.invert(T_world_b)
+    p_b = np.einsum("pij,pnj->pni", T_b_world[:, :3, :3], p_world) + T_b_world[:, None, :3, 3]
+    x_b = p_b / p_b[..., 2:]
+    x_b[..., :2] += rng.normal(0, 0.1 / K[0, 0], x_b[..., :2].shape)
+    gross = rng.random(x_b.shape[:2]) < 0.05
+    x_b[gross, :2] += rng.normal(0, 5 / K[0, 0], (np.count_nonzero(gross), 2))
+    tracks = PairTracks(first, second, ray, x_b, np.ones(x_b.shape[:2], bool))
+    t_log = np.arange(98.0, 112.0, 1 / 60.0)
+    stream = _stream(t_log, T_world_camera(t_log - true_offset_s) @ g.invert(T_marker_camera))
+    est = estimate_offset(tracks, frame_times, stream, T_marker_camera, K, true_offset_s + 0.04)
     assert est is not None and abs(est.offset_s - true_offset_s) < 1e-3, est
-    assert 0 < est.std_s < 3e-3 and est.pairs == 300 and est.r2 > 0.9
-    # A camera that does not turn cannot tell its clock.
-    assert estimate_offset(t_first, t_second, 0 * rotvec, stream, T_marker_camera, 0.0) is None
+    assert 0 < est.std_s < 2e-3 and est.pairs == first.size and est.residual_px < 0.2
+    # A camera that stands still cannot tell its clock.
+    still = dataclasses.replace(tracks, x_b=ray + 1e-5)
+    assert estimate_offset(still, frame_times, stream, T_marker_camera, K, 0.0) is None
 
 
 @pytest.mark.slow
