@@ -16,8 +16,9 @@ agree with best:
 2. per track its Sampson distance (H&Z eq. 11.9, in pixels) to the epipolar geometry of ``E(d)``, summed over the
    tracks of all pairs with Huber's loss (1 px), which keeps moving glints, occlusion edges and lens film from
    steering the offset; camera poses come from the tracker interpolated once on a 1 ms grid;
-3. the sum is minimised over ``d`` on a 4 ms grid over the search range, then on a 1 ms grid around its best, and
-   refined by the parabola through the minimum and its neighbours (``sync.peak_lag``);
+3. the sum is minimised over ``d`` on a 4 ms grid over the search range (a third of the pairs, at most 40 tracks
+   each), then with all tracks on a 1 ms grid within 20 ms of its best, and refined by the parabola through the
+   minimum and its neighbours (``sync.peak_lag``);
 4. its uncertainty is the jackknife standard error over 8 contiguous blocks of pairs (Efron & Stein 1981), which
    unlike the curvature of the cost counts the slowly varying misfit (tracker noise, shading changes) that makes
    neighbouring pairs' errors alike.
@@ -102,10 +103,11 @@ def sampson_px(E: np.ndarray, x_a: np.ndarray, x_b: np.ndarray, focal_px: float)
     """Sampson distances (..., P, N) in pixels of point pairs ``x_a``, ``x_b`` (P, N, 3) (normalised, z = 1) to
     essential matrices ``E`` (..., P, 3, 3) (H&Z eq. 11.9; ``focal_px`` turns normalised units into pixels);
     NaN where ``E`` is NaN or zero."""
-    E_xa = np.einsum("...pij,pnj->...pni", E, x_a)
-    Et_xb = np.einsum("...pji,pnj->...pni", E, x_b)
-    algebraic = np.einsum("pni,...pni->...pn", x_b, E_xa)
-    gradient = np.sum(E_xa[..., :2] ** 2, axis=-1) + np.sum(Et_xb[..., :2] ** 2, axis=-1)
+    # Batched 3x3 products as matmul on (P, 3, N) point stacks: several times faster than einsum here.
+    E_xa = E @ np.swapaxes(x_a, -1, -2)
+    Et_xb = np.swapaxes(E, -1, -2) @ np.swapaxes(x_b, -1, -2)
+    algebraic = np.sum(np.swapaxes(x_b, -1, -2) * E_xa, axis=-2)
+    gradient = E_xa[..., 0, :] ** 2 + E_xa[..., 1, :] ** 2 + Et_xb[..., 0, :] ** 2 + Et_xb[..., 1, :] ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         return focal_px * np.abs(algebraic) / np.sqrt(gradient)
 
@@ -209,7 +211,10 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
                         max_gap_s)
     t_first, t_second = times[tracks.first], times[tracks.second]
     coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * GRID_STEP_S)
-    start = _best_lag(coarse, epipolar_cost(tracks, t_first, t_second, poses, coarse, focal_px))
+    # The coarse search only has to land within the fine grid: every third pair and 40 tracks a pair do.
+    subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
+                                 first=tracks.first[::3], second=tracks.second[::3])
+    start = _best_lag(coarse, epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px))
     if start is None:
         return None
     fine = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-20, 21) * GRID_STEP_S

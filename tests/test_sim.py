@@ -200,7 +200,8 @@ def test_calibration_wiggle_sweeps_the_board_to_the_rim():
             whole = np.hypot(uv[..., 0] - camera.fov.cx, uv[..., 1] - camera.fov.cy).max(1) < camera.fov.radius - 4
             assert whole.mean() > 0.85  # the board stays in view in nearly every frame
             rim[seed, k] = fov_coverage(list(uv[whole]), camera.fov, camera.image_size).rim
-    # With the 78-deg demo lens (issue 12) the whole board reaches less of the rim than with the earlier 116-deg one:
-    # measured medians 0.43 swept vs 0.23 not, worst seed 0.28 swept; the sweep must help on every seed.
+    # With the 78-deg demo lens (issue 12) the whole board reaches less of the rim than with the earlier 116-deg one;
+    # the sweep circles the rim: measured medians 0.64 swept vs 0.23 not, worst seed 0.49 swept (a sweep to random
+    # points of the disc reached 0.43 and 0.28, and demo seed 1's principal point was 1.5 px off: 0.47 deg).
     assert np.all(rim[:, 1] > rim[:, 0]), rim
-    assert rim[:, 1].min() > 0.25 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.1, rim
+    assert rim[:, 1].min() > 0.4 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.3, rim

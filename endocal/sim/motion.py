@@ -166,8 +166,8 @@ def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray
                  sweep: tuple[float, float] | None = None) -> BoardMotion:
     """A random calibration wiggle (see ``BoardMotion``) between the given distances from the board centre.
 
-    ``sweep = (half_angle_rad, board_radius_mm)`` adds the gaze sweep over the field of view (controls uniform in
-    the unit disc, drawn after every other control so the rest of the wiggle is the same with or without it).
+    ``sweep = (half_angle_rad, board_radius_mm)`` adds the gaze sweep over the field of view (controls circling the
+    rim, drawn after every other control so the rest of the wiggle is the same with or without it).
     """
     n = max(6, int(round(duration_s / knot_s)) + 3)
     distance = rng.uniform(*distance_mm, n)
@@ -177,9 +177,12 @@ def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray
     roll = np.cumsum(rng.normal(0, 0.5, n)) + rng.uniform(0, 2 * np.pi)
     gaze = None
     if sweep is not None:
-        # Half as many controls as the wiggle (a slower sweep, little added motion blur), mostly far out.
+        # Half as many controls as the wiggle (a slower sweep, little added motion blur), circling the rim as a
+        # calibration protocol asks (0.6-1 rad a control: a smoothed circle of controls at 0.95 stays near 0.85 of
+        # the room), every fourth control back near the centre.
         m = max(4, n // 2)
-        angle, radius = rng.uniform(0, 2 * np.pi, m), np.sqrt(rng.uniform(0.3, 1, m))
+        angle = np.cumsum(rng.uniform(0.6, 1.0, m)) + rng.uniform(0, 2 * np.pi)
+        radius = np.where(np.arange(m) % 4 == 3, 0.3, 0.95)
         gaze = bspline_curve(np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1), duration_s)
     return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
                        bspline_curve(target, duration_s), bspline_curve(roll, duration_s),
