@@ -198,10 +198,11 @@ def test_calibration_wiggle_sweeps_the_board_to_the_rim():
             T = geometry.invert(motion.pose(np.arange(0, 24, 1 / 15)))
             uv = camera.project(obj[None] @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3])
             whole = np.hypot(uv[..., 0] - camera.fov.cx, uv[..., 1] - camera.fov.cy).max(1) < camera.fov.radius - 4
-            assert whole.mean() > 0.85  # the board stays in view in nearly every frame
+            assert whole.mean() > 0.8  # the board stays in view in most frames (the sweep takes it to the rim)
             rim[seed, k] = fov_coverage(list(uv[whole]), camera.fov, camera.image_size).rim
     # With the 78-deg demo lens (issue 12) the whole board reaches less of the rim than with the earlier 116-deg one;
-    # the sweep circles the rim: measured medians 0.64 swept vs 0.23 not, worst seed 0.49 swept (a sweep to random
-    # points of the disc reached 0.43 and 0.28, and demo seed 1's principal point was 1.5 px off: 0.47 deg).
+    # the sweep circles the rim: measured medians 0.71 swept vs 0.23 not, worst seed 0.57 swept, the whole board in
+    # view in 82-100 % of the frames (a sweep to random points of the disc reached 0.43 and 0.28, and demo seed 1's
+    # principal point was 1.5 px off: 0.47 deg).
     assert np.all(rim[:, 1] > rim[:, 0]), rim
-    assert rim[:, 1].min() > 0.4 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.3, rim
+    assert rim[:, 1].min() > 0.5 and np.median(rim[:, 1]) > np.median(rim[:, 0]) + 0.4, rim

@@ -178,11 +178,11 @@ def board_motion(rng: np.random.Generator, duration_s: float, centre: np.ndarray
     gaze = None
     if sweep is not None:
         # Half as many controls as the wiggle (a slower sweep, little added motion blur), circling the rim as a
-        # calibration protocol asks (0.6-1 rad a control: a smoothed circle of controls at 0.95 stays near 0.85 of
+        # calibration protocol asks (0.6-1 rad a control: a smoothed circle of controls at 1.05 stays near 0.95 of
         # the room), every fourth control back near the centre.
         m = max(4, n // 2)
         angle = np.cumsum(rng.uniform(0.6, 1.0, m)) + rng.uniform(0, 2 * np.pi)
-        radius = np.where(np.arange(m) % 4 == 3, 0.3, 0.95)
+        radius = np.where(np.arange(m) % 4 == 3, 0.3, 1.05)
         gaze = bspline_curve(np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1), duration_s)
     return BoardMotion(bspline_curve(distance, duration_s), bspline_curve(np.stack([tilt, azimuth], 1), duration_s),
                        bspline_curve(target, duration_s), bspline_curve(roll, duration_s),
