@@ -17,11 +17,12 @@ agree with best:
    tracks of all pairs with Huber's loss (1 px), which keeps moving glints, occlusion edges and lens film from
    steering the offset; camera poses come from the tracker interpolated once on a 1 ms grid;
 3. the sum is minimised over ``d`` on a 4 ms grid over the search range (a third of the pairs, at most 40 tracks
-   each), then with all tracks on a 1 ms grid within 20 ms of its best, and refined by the parabola through the
+   each), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola through the
    minimum and its neighbours (``sync.peak_lag``);
-4. its uncertainty is the jackknife standard error over 8 contiguous blocks of pairs (Efron & Stein 1981), which
-   unlike the curvature of the cost counts the slowly varying misfit (tracker noise, shading changes) that makes
-   neighbouring pairs' errors alike.
+4. its uncertainty is the standard error of the mean of 8 independent estimates, one per contiguous block of
+   pairs (each the optimum of that block alone on the same 2 ms grid): "batch means". The jackknife,
+   tried first, leaves each block out of a minimum that barely moves and came out 5-10x too small where tracker
+   noise, not the images, sets the error.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from endocal import geometry
 from endocal.sync import PoseInterpolator, peak_lag
 from endocal.tracking.stream import PoseStream
 
-JACKKNIFE_BLOCKS = 8
+BLOCKS = 8
 HUBER_PX = 1.0
 PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
@@ -44,7 +45,7 @@ GRID_STEP_S = 0.001
 
 @dataclass(frozen=True)
 class ClockEstimate:
-    """One sequence's offset from its own video: ``offset_s`` (tracker = capture + offset), its jackknife
+    """One sequence's offset from its own video: ``offset_s`` (tracker = capture + offset), its standard error
     ``std_s``, the frame ``pairs`` used and the median Sampson distance (px) of their tracks at the optimum."""
 
     offset_s: float
@@ -174,17 +175,17 @@ def _best_lag(lags: np.ndarray, cost: np.ndarray) -> float | None:
     return None if k in (0, lags.size - 1) else peak_lag(lags, -total)
 
 
-def _jackknife_std(lags: np.ndarray, cost: np.ndarray) -> float:
-    """Jackknife standard error (module docstring, step 4) of ``_best_lag`` over contiguous blocks of pairs; a
-    leave-one-out optimum at the end of ``lags`` counts as that end."""
+def _block_std(lags: np.ndarray, cost: np.ndarray) -> float:
+    """Standard error of the optimum (module docstring, step 4): the spread of the optima of ``BLOCKS``
+    contiguous blocks of pairs, each searched alone over ``lags``, divided by the square root of their number."""
     full = np.flatnonzero(np.isfinite(cost).all(axis=0))
-    partial = []
-    for block in np.array_split(full, JACKKNIFE_BLOCKS):
-        keep = np.setdiff1d(full, block)
-        lag = _best_lag(lags, cost[:, keep])
-        partial.append(lag if lag is not None else float(lags[np.argmin(cost[:, keep].sum(axis=1))]))
-    n = len(partial)
-    return float(np.sqrt((n - 1) / n * np.sum((np.array(partial) - np.mean(partial)) ** 2)))
+    optima = []
+    for block in np.array_split(full, BLOCKS):
+        total = cost[:, block].sum(axis=1)
+        lag = peak_lag(lags, -total)
+        if block.size and lag is not None:
+            optima.append(lag)
+    return float(np.std(optima, ddof=1) / np.sqrt(len(optima))) if len(optima) > 2 else float("nan")
 
 
 def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStream, T_marker_camera: np.ndarray,
@@ -206,27 +207,28 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     t_ref = float(frame_times[0])
     times = np.asarray(frame_times, dtype=np.float64) - t_ref
     rebased = dataclasses.replace(stream, times=stream.times - t_ref)
-    margin = search_s + 0.03
+    margin = search_s + 0.1
     poses = _pose_table(rebased, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
                         max_gap_s)
     t_first, t_second = times[tracks.first], times[tracks.second]
     coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * GRID_STEP_S)
-    # The coarse search only has to land within the fine grid: every third pair and 40 tracks a pair do.
+    # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
     subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
                                  first=tracks.first[::3], second=tracks.second[::3])
     start = _best_lag(coarse, epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px))
     if start is None:
         return None
-    fine = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-20, 21) * GRID_STEP_S
-    cost = epipolar_cost(tracks, t_first, t_second, poses, fine, focal_px)
-    offset = _best_lag(fine, cost)
+    near = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-40, 41) * 2 * GRID_STEP_S
+    cost = epipolar_cost(tracks, t_first, t_second, poses, near, focal_px)
+    offset = _best_lag(near, cost)
     if offset is None:
         return None
+    std = _block_std(near, cost)
     measured = np.isfinite(cost).all(axis=0)
     T_b_a = geometry.relative(poses(t_second + offset), poses(t_first + offset))
     distances = sampson_px(_skew(T_b_a[:, :3, 3]) @ T_b_a[:, :3, :3], tracks.x_a, tracks.x_b, focal_px)
     residual = float(np.nanmedian(distances[measured][tracks.used[measured]]))
-    return ClockEstimate(offset, _jackknife_std(fine, cost), int(np.count_nonzero(measured)), residual)
+    return ClockEstimate(offset, std, int(np.count_nonzero(measured)), residual)
 
 
 def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 1500,
