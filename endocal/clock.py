@@ -20,7 +20,7 @@ agree with best:
    each), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola through the
    minimum and its neighbours (``sync.peak_lag``);
 4. its uncertainty is the standard error of the mean of 8 independent estimates, one per contiguous block of
-   pairs (each the optimum of that block alone on the same 2 ms grid): "batch means". The jackknife,
+   pairs (each the optimum of that block alone, within 0.25 s): "batch means". The jackknife,
    tried first, leaves each block out of a minimum that barely moves and came out 5-10x too small where tracker
    noise, not the images, sets the error.
 """
@@ -38,6 +38,7 @@ from endocal.sync import PoseInterpolator, peak_lag
 from endocal.tracking.stream import PoseStream
 
 BLOCKS = 8
+MIN_PAIRS = 40  # 3-s sequences with a dropout, fewer pairs: their optimum was once 0.3 s off
 HUBER_PX = 1.0
 PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
@@ -179,12 +180,8 @@ def _block_std(lags: np.ndarray, cost: np.ndarray) -> float:
     """Standard error of the optimum (module docstring, step 4): the spread of the optima of ``BLOCKS``
     contiguous blocks of pairs, each searched alone over ``lags``, divided by the square root of their number."""
     full = np.flatnonzero(np.isfinite(cost).all(axis=0))
-    optima = []
-    for block in np.array_split(full, BLOCKS):
-        total = cost[:, block].sum(axis=1)
-        lag = peak_lag(lags, -total)
-        if block.size and lag is not None:
-            optima.append(lag)
+    optima = [peak_lag(lags, -cost[:, block].sum(axis=1)) for block in np.array_split(full, BLOCKS) if block.size]
+    optima = [lag for lag in optima if lag is not None]
     return float(np.std(optima, ddof=1) / np.sqrt(len(optima))) if len(optima) > 2 else float("nan")
 
 
@@ -194,10 +191,10 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     """A sequence's clock offset from feature ``tracks`` between its frames (capture times ``frame_times`` (N,)),
     searched over ``offset0_s +- search_s`` (module docstring, steps 2-4).
 
-    None when fewer than 30 pairs were tracked, the image hardly moved (median track shorter than
-    ``min_motion_px``), the tracker does not overlap the video or the optimum lies at the end of the search range.
+    None when fewer than ``MIN_PAIRS`` pairs were tracked (and covered by the tracker), the image hardly moved
+    (median track shorter than ``min_motion_px``) or the optimum lies at the end of the search range.
     """
-    if tracks.first.size < 30:
+    if tracks.first.size < MIN_PAIRS:
         return None
     focal_px = 0.5 * float(K[0, 0] + K[1, 1])
     moved = focal_px * np.linalg.norm(tracks.x_b[..., :2] - tracks.x_a[..., :2], axis=-1)
@@ -220,11 +217,13 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
         return None
     near = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-40, 41) * 2 * GRID_STEP_S
     cost = epipolar_cost(tracks, t_first, t_second, poses, near, focal_px)
-    offset = _best_lag(near, cost)
-    if offset is None:
-        return None
-    std = _block_std(near, cost)
     measured = np.isfinite(cost).all(axis=0)
+    offset = _best_lag(near, cost)
+    if offset is None or np.count_nonzero(measured) < MIN_PAIRS:
+        return None
+    # Blocks alone scatter further than the whole: their optima are searched within 0.25 s, not 80 ms.
+    wide = offset + np.arange(-0.25, 0.25 + 1e-9, 4 * GRID_STEP_S)
+    std = _block_std(wide, epipolar_cost(tracks, t_first, t_second, poses, wide, focal_px))
     T_b_a = geometry.relative(poses(t_second + offset), poses(t_first + offset))
     distances = sampson_px(_skew(T_b_a[:, :3, 3]) @ T_b_a[:, :3, :3], tracks.x_a, tracks.x_b, focal_px)
     residual = float(np.nanmedian(distances[measured][tracks.used[measured]]))

@@ -91,9 +91,9 @@ def test_epipolar_search_recovers_a_known_offset_near_walls(true_offset_s):
 @pytest.mark.slow
 def test_build_dataset_reports_a_shifted_sequence_clock(tmp_path):
     # A restarted capture card: S02's tracker clock is 40 ms off the calibration's. build-dataset (with the true
-    # calibration) must report every sequence's own offset, consistent with the truth within its uncertainty, and
-    # warn about S02. Sequences of 8 s (240 frames), the calibration recording cut short (not used here). On such
-    # short sequences the estimate scatters by ~10 ms, so an unshifted sequence may be warned about too.
+    # calibration) must report every sequence's own offset, consistent with the truth within three of its standard
+    # errors, warn about S02 and about no other. Sequences of 8 s (240 frames), the calibration recording cut short
+    # (not used here). The error is set by the tracker's noise: a few ms to ~20 ms on such short, slow sequences.
     from endocal.artifacts import header, write_json
     from endocal.dataset.build import BuildConfig, build_dataset
     from endocal.sim.presets import PRESETS
@@ -115,7 +115,7 @@ def test_build_dataset_reports_a_shifted_sequence_clock(tmp_path):
         assert shards[sequence]["clock_check"]["offset_s"] == pytest.approx(clock.offset_s)
         assert shards[sequence]["time_offset_s"] == truth["time_offset_s"]
     assert truth["sequences"]["S02_L_pre"]["time_offset_s"] == pytest.approx(truth["time_offset_s"] + 0.04)
-    assert any(w.startswith("S02_L_pre:") for w in result.warnings), (result.warnings, report)
+    assert [w.split(":")[0] for w in result.warnings] == ["S02_L_pre"], (result.warnings, report)
     # Off, nothing is estimated.
     off = build_dataset(session, camera, handeye, tmp_path / "ds", BuildConfig(clock_check=False))
     assert all(s.clock is None for s in off.sequences) and not off.warnings
