@@ -20,9 +20,9 @@ agree with best:
    each), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola through the
    minimum and its neighbours (``sync.peak_lag``);
 4. its uncertainty is the standard error of the mean of 8 independent estimates, one per contiguous block of
-   pairs (each the optimum of that block alone, within 0.25 s): "batch means". The jackknife,
-   tried first, leaves each block out of a minimum that barely moves and came out 5-10x too small where tracker
-   noise, not the images, sets the error.
+   pairs (each the optimum of that block alone, within 0.25 s, 8 ms grid): "batch means". Where the tracker's
+   noise sets the error (slow motion), the whole cost's valley is sharp around a wrong optimum, so its curvature,
+   or a jackknife that leaves one block out of it, would report a fraction of the error.
 """
 
 from __future__ import annotations
@@ -221,8 +221,8 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     offset = _best_lag(near, cost)
     if offset is None or np.count_nonzero(measured) < MIN_PAIRS:
         return None
-    # Blocks alone scatter further than the whole: their optima are searched within 0.25 s, not 80 ms.
-    wide = offset + np.arange(-0.25, 0.25 + 1e-9, 4 * GRID_STEP_S)
+    # Blocks alone scatter further than the whole: their optima are searched within 0.25 s, on an 8 ms grid.
+    wide = offset + np.arange(-0.25, 0.25 + 1e-9, 8 * GRID_STEP_S)
     std = _block_std(wide, epipolar_cost(tracks, t_first, t_second, poses, wide, focal_px))
     T_b_a = geometry.relative(poses(t_second + offset), poses(t_first + offset))
     distances = sampson_px(_skew(T_b_a[:, :3, 3]) @ T_b_a[:, :3, :3], tracks.x_a, tracks.x_b, focal_px)
