@@ -38,7 +38,7 @@ from endocal.sync import PoseInterpolator, peak_lag
 from endocal.tracking.stream import PoseStream
 
 BLOCKS = 8
-MIN_PAIRS = 40  # 3-s sequences with a dropout, fewer pairs: their optimum was once 0.3 s off
+MIN_PAIRS = 40  # pairs covered by the tracker (a third of them in the coarse search, over all its lags)
 HUBER_PX = 1.0
 PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
@@ -212,8 +212,10 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
     subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
                                  first=tracks.first[::3], second=tracks.second[::3])
-    start = _best_lag(coarse, epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px))
-    if start is None:
+    coarse_cost = epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px)
+    start = _best_lag(coarse, coarse_cost)
+    # Pairs the tracker covers at every lag: near dropouts, a search this wide can be left with a handful.
+    if start is None or np.count_nonzero(np.isfinite(coarse_cost).all(axis=0)) < MIN_PAIRS // 3:
         return None
     near = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-40, 41) * 2 * GRID_STEP_S
     cost = epipolar_cost(tracks, t_first, t_second, poses, near, focal_px)
