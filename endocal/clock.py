@@ -68,7 +68,7 @@ class PairTracks:
 
 
 def track_pairs(grey: list[np.ndarray], K: np.ndarray, mask: np.ndarray, steps: tuple[int, ...], every: int = 2,
-                max_corners: int = 120, min_tracks: int = 8) -> PairTracks:
+                max_corners: int = 60, min_tracks: int = 8) -> PairTracks:
     """KLT tracks (module docstring, step 1) from every ``every``-th frame of ``grey`` to ``steps`` frames later;
     pairs with fewer than ``min_tracks`` good tracks are left out."""
     import cv2
