@@ -90,17 +90,18 @@ def test_epipolar_search_recovers_a_known_offset_near_walls(true_offset_s):
 
 @pytest.mark.slow
 def test_build_dataset_reports_a_shifted_sequence_clock(tmp_path):
-    # A restarted capture card: S02's tracker clock is 40 ms off the calibration's. build-dataset (with the true
+    # A restarted capture card: S02's tracker clock is 0.2 s off the calibration's. build-dataset (with the true
     # calibration) must report every sequence's own offset, consistent with the truth within three of its standard
     # errors, warn about S02 and about no other. Sequences of 8 s (240 frames), the calibration recording cut short
-    # (not used here). The error is set by the tracker's noise: a few ms to ~20 ms on such short, slow sequences.
+    # (not used here). On such short, slowly turning sequences the tracker's noise leaves 5-50 ms of error
+    # (docs/tuning.md), so a 40 ms change is not always told from it; 0.2 s is.
     from endocal.artifacts import header, write_json
     from endocal.dataset.build import BuildConfig, build_dataset
     from endocal.sim.presets import PRESETS
     from endocal.sim.session import load_truth, simulate_session
 
     preset = dataclasses.replace(PRESETS["tiny"], frames=(240, 240), image_size=160, calib_duration_s=1.5)
-    session = simulate_session(tmp_path / "session", preset, seed=0, clock_shifts={"S02_L_pre": 0.04})
+    session = simulate_session(tmp_path / "session", preset, seed=0, clock_shifts={"S02_L_pre": 0.2})
     truth = load_truth(tmp_path / "session")
     doc = header("endo.handeye", 1)
     doc.update({"T_marker_camera": truth["T_marker_camera"], "time_offset_s": truth["time_offset_s"]})
@@ -110,11 +111,11 @@ def test_build_dataset_reports_a_shifted_sequence_clock(tmp_path):
     shards = {s["sequence"]: s for s in json.loads((tmp_path / "ds" / "manifest.json").read_text())["shards"]}
     report = {s.sequence: (s.clock, truth["sequences"][s.sequence]["time_offset_s"]) for s in result.sequences}
     for sequence, (clock, true_offset) in report.items():
-        assert clock is not None and clock.std_s < 0.04, report
+        assert clock is not None and clock.std_s < 0.06, report
         assert abs(clock.offset_s - true_offset) < 3 * clock.std_s, report
         assert shards[sequence]["clock_check"]["offset_s"] == pytest.approx(clock.offset_s)
         assert shards[sequence]["time_offset_s"] == truth["time_offset_s"]
-    assert truth["sequences"]["S02_L_pre"]["time_offset_s"] == pytest.approx(truth["time_offset_s"] + 0.04)
+    assert truth["sequences"]["S02_L_pre"]["time_offset_s"] == pytest.approx(truth["time_offset_s"] + 0.2)
     assert [w.split(":")[0] for w in result.warnings] == ["S02_L_pre"], (result.warnings, report)
     # Off, nothing is estimated.
     off = build_dataset(session, camera, handeye, tmp_path / "ds", BuildConfig(clock_check=False))

@@ -80,8 +80,9 @@ if TYPE_CHECKING:
 
 COMPRESSIONS = (None, "lzf", "gzip")
 CLOCK_WARN_S = 0.005  # a sequence's own offset further than this from the one it is built with is reported
-# ... and further than 3 uncertainties, each at least the check's scatter on unshifted simulated sequences (up to
-# 8 ms, docs/tuning.md): its jackknife std alone is often too small and flagged clocks that were fine.
+# ... and further than 3 uncertainties, each at least 8 ms: the check's standard error comes from 8 blocks and is
+# itself uncertain by ~30 %, and sharp images can report a few ms where the tracker's noise leaves ~10 ms
+# (docs/tuning.md).
 CLOCK_SCATTER_S = 0.008
 SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
 
