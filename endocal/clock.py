@@ -15,7 +15,8 @@ agree with best:
    Lucas-Kanade, kept when the backward track returns within 0.5 px, as normalised image points;
 2. per track its Sampson distance (H&Z eq. 11.9, in pixels) to the epipolar geometry of ``E(d)``, summed over the
    tracks of all pairs with Huber's loss (1 px), which keeps moving glints, occlusion edges and lens film from
-   steering the offset; camera poses come from the tracker interpolated once on a 1 ms grid;
+   steering the offset; camera poses come from the tracker, smoothed once more (``SMOOTH_S``), interpolated once
+   on a 1 ms grid;
 3. the sum is minimised over ``d`` on a 4 ms grid over the search range (a third of the pairs, at most 40 tracks
    each), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola through the
    minimum and its neighbours (``sync.peak_lag``);
@@ -34,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endocal import geometry
-from endocal.sync import PoseInterpolator, peak_lag
+from endocal.sync import PoseInterpolator, peak_lag, smooth_stream
 from endocal.tracking.stream import PoseStream
 
 BLOCKS = 8
@@ -42,6 +43,7 @@ MIN_PAIRS = 40  # pairs covered by the tracker (a third of them in the coarse se
 HUBER_PX = 1.0
 PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
+SMOOTH_S = 0.05  # on top of the build's 30 ms: about 60 ms in all
 
 
 @dataclass(frozen=True)
@@ -267,8 +269,13 @@ def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 
 
 
 def check_sequence_clock(shard_path: str | os.PathLike, stream: PoseStream, T_marker_camera: np.ndarray,
-                         K: np.ndarray, offset0_s: float, max_gap_s: float = 0.05) -> ClockEstimate | None:
+                         K: np.ndarray, offset0_s: float, max_gap_s: float = 0.05,
+                         smooth_s: float = SMOOTH_S) -> ClockEstimate | None:
     """A built sequence's own clock offset from its shard's images and its tracker ``stream`` (see the module
-    docstring), searched within 0.5 s of ``offset0_s``; None when its video cannot tell."""
+    docstring), searched within 0.5 s of ``offset0_s``; None when its video cannot tell. The stream is smoothed
+    once more (``sync.smooth_stream``, sigma ``smooth_s``): the build's 30 ms leave the lever arm's noise, which
+    sets this check's error, while the relative motion over the pairs' 0.13-0.5 s barely changes."""
+
     tracks, times = shard_tracks(shard_path, K)
-    return estimate_offset(tracks, times, stream, T_marker_camera, K, offset0_s, max_gap_s=max_gap_s)
+    return estimate_offset(tracks, times, smooth_stream(stream, smooth_s, max_gap_s), T_marker_camera, K, offset0_s,
+                           max_gap_s=max_gap_s)
