@@ -11,6 +11,7 @@ worst seed (the one farthest from the target band, or from the real figure where
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -23,10 +24,20 @@ from endocal.video import VideoReader
 
 
 def _cpu_seconds() -> float:
+    """CPU seconds of this process, its reaped children and (Linux) the simulator's forkserver with the workers it
+    reaped: the workers are the forkserver's children, not this process's."""
     import resource
+    from multiprocessing import forkserver
 
-    return sum(resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
-               for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    total = sum(resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
+                for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    stat = Path(f"/proc/{pid}/stat")
+    if pid and stat.is_file():
+        # Fields 14-17 after the command name: utime, stime, cutime, cstime in clock ticks.
+        ticks = stat.read_text().rsplit(")", 1)[1].split()[11:15]
+        total += sum(int(t) for t in ticks) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def _session(work: Path, preset: str, seed: int) -> tuple[Path, tuple[float, float] | None]:

@@ -152,7 +152,8 @@ def _texture_atlas(rng: np.random.Generator, size: int, pixel_mm: float) -> tupl
         # Zero crossings of smooth noise form branching, vessel-like curves; a second field makes them end.
         keep = band_noise(rng, (size, size), [(2 * scale_mm / pixel_mm, 1.0)]) > -0.2
         vessels = np.maximum(vessels, strength * keep * np.exp(-0.5 * (field / width) ** 2))
-    # Micro-relief (mm): bumps of ~0.5-1.5 mm under a mucus film; its slopes scatter the specular glints.
-    relief = 0.22 * band_noise(rng, (size, size), [(0.5 / pixel_mm, 0.6), (1.5 / pixel_mm, 1.0)])
+    # Micro-relief (mm): bumps of ~0.5-1.5 mm under a mucus film; its slopes scatter the specular glints. Shallow
+    # (slopes of about 10 deg): deeper relief glittered with dozens of glints over any wall facing the scope.
+    relief = 0.13 * band_noise(rng, (size, size), [(0.5 / pixel_mm, 0.6), (1.5 / pixel_mm, 1.0)])
     slope_v, slope_u = np.gradient(relief, pixel_mm)
     return detail, vessels, slope_u.astype(np.float32), slope_v.astype(np.float32)
