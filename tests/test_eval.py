@@ -244,6 +244,14 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) 
     assert all(ps["runtime_s"] > 0 for ps in sfm["per_sequence"].values())
     low, high = sfm["bins"]["texture"]["trans_mm"]["low"], sfm["bins"]["texture"]["trans_mm"]["high"]
     assert low["n"] < high["n"]  # low-texture windows are the ones it cannot register
+    # Table 2 says how much of each bin it covered: its windows in the bin over the split's windows in the bin.
+    policy_free = next(m for m in s["methods"] if m["name"] == "Identity (no motion)")
+    coverage = sfm["bins"]["texture"]["coverage_pct"]
+    for label in ("low", "high"):
+        total = policy_free["bins"]["texture"]["trans_mm"][label]["n"]
+        assert policy_free["bins"]["texture"]["coverage_pct"][label] == pytest.approx(100.0)
+        assert coverage[label] == pytest.approx(100.0 * sfm["bins"]["texture"]["trans_mm"][label]["n"] / total)
+    assert coverage["low"] < coverage["high"]
     assert sfm["trans_mm"]["mean"] < 0.5  # where it does register, the rendered views are reconstructed well
     assert (tmp_path / "sfm" / crossing / "models" / "0" / "images.bin").is_file()
     # This dataset has no session to go back to: SfM says it ran on the shard frames instead of the source video.

@@ -25,6 +25,18 @@ REPORT_SCHEMA = "endo.eval"
 REPORT_SCHEMA_VERSION = 1
 
 
+def _bin_coverage(result: EvaluationResult, score: str, method_scores: np.ndarray) -> dict[str, float]:
+    """Share (%) of the split's candidate windows in the low and the high bin of ``score`` that the method scored:
+    a method that registers no low-texture window has no error there, and this says so."""
+    every = np.concatenate([s[score] for s in result.scores.values()])
+    bins = result.bins[score]
+    out = {}
+    for label, in_bin in (("low", bins.low), ("high", bins.high)):
+        total = int(np.count_nonzero(in_bin(every)))
+        out[label] = 100.0 * np.count_nonzero(in_bin(method_scores)) / total if total else float("nan")
+    return out
+
+
 def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]:
     win = m.windows()
     sc = result.window_scores(m)
@@ -54,7 +66,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
     bins = {}
     for score in ("texture", "illum"):
         bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], sc[score], result.bins[score]).to_dict(),
-                       "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict()}
+                       "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict(),
+                       "coverage_pct": _bin_coverage(result, score, sc[score])}
     out: dict[str, Any] = {
         "id": m.key, "name": m.name, "kind": m.kind,
         "trans_mm": metrics.error_summary(win["trans_mm"]).to_dict(),
@@ -129,16 +142,24 @@ def table1_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 
 
 def table2_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Table 2: translation RPE (mm, mean ± std) in the low and high texture / illumination-change bins, |Δ|."""
+    """Table 2: translation RPE (mm, mean ± std) in the low and high texture / illumination-change bins, |Δ|; a
+    method that covers only part of a bin's windows shows that share in brackets."""
     cols = ["Method", "Texture low", "Texture high", "Texture |Δ|", "ΔIllum. low", "ΔIllum. high", "ΔIllum. |Δ|"]
     rows = []
     for m in summary["methods"]:
         row = [m["name"]]
         for score in ("texture", "illum"):
             b = m["bins"][score]["trans_mm"]
-            row += [_pm(b["low"]), _pm(b["high"]), _num(b["delta"])]
+            coverage = m["bins"][score].get("coverage_pct", {})
+            row += [_with_coverage(_pm(b[k]), coverage.get(k)) for k in ("low", "high")] + [_num(b["delta"])]
         rows.append(row)
     return cols, rows
+
+
+def _with_coverage(cell: str, coverage_pct: float | None) -> str:
+    if coverage_pct is None or not np.isfinite(coverage_pct) or coverage_pct >= 99.95:
+        return cell
+    return f"{cell} ({coverage_pct:.0f} % covered)"
 
 
 def markdown(cols: list[str], rows: list[list[str]]) -> str:
@@ -193,14 +214,17 @@ def table1_csv(summary: dict[str, Any]) -> str:
 
 
 def table2_csv(summary: dict[str, Any]) -> str:
-    """Table 2 in long form: method, score, error kind, low/high mean, std, n, |delta|."""
-    cols = ["method", "score", "error", "low_mean", "low_std", "low_n", "high_mean", "high_std", "high_n", "delta"]
+    """Table 2 in long form: method, score, error kind, low/high mean, std, n, coverage (%) of the bin, |delta|."""
+    cols = ["method", "score", "error", "low_mean", "low_std", "low_n", "low_coverage_pct", "high_mean", "high_std",
+            "high_n", "high_coverage_pct", "delta"]
     rows = []
     for m in summary["methods"]:
         for score, by_err in m["bins"].items():
-            for err, b in by_err.items():
-                rows.append([m["name"], score, err, b["low"]["mean"], b["low"]["std"], b["low"]["n"],
-                             b["high"]["mean"], b["high"]["std"], b["high"]["n"], b["delta"]])
+            coverage = by_err["coverage_pct"]
+            for err in ("trans_mm", "rot_deg"):
+                b = by_err[err]
+                rows.append([m["name"], score, err, b["low"]["mean"], b["low"]["std"], b["low"]["n"], coverage["low"],
+                             b["high"]["mean"], b["high"]["std"], b["high"]["n"], coverage["high"], b["delta"]])
     return csv_text(cols, rows)
 
 

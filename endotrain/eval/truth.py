@@ -109,6 +109,8 @@ def report_vs_baselines(report: str | os.PathLike) -> tuple[list[Row], dict[str,
         metrics["sfm_texture_high_mm"] = float(texture["high"]["mean"] if texture["high"]["n"] else "nan")
         metrics["sfm_texture_low_windows"] = int(texture["low"]["n"])
         metrics["sfm_texture_high_windows"] = int(texture["high"]["n"])
+        for label, pct in sfm["bins"]["texture"]["coverage_pct"].items():
+            metrics[f"sfm_texture_{label}_coverage_pct"] = float(pct)
         metrics["sfm_min_sequence_coverage_pct"] = min(float(ps["coverage_pct"]) for ps in sfm["per_sequence"].values())
     if policy is not None:
         metrics["policy_trans_mm"] = float(policy["trans_mm"]["mean"])
