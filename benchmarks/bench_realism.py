@@ -3,9 +3,10 @@
 Run: ``python benchmarks/bench_realism.py [--preset demo] [--seeds 0 1 2] [--work /tmp/bench_realism]``. Each seed's
 session is simulated into ``--work`` (kept and reused when it is already there; its time and the render time per
 frame are printed, in wall and CPU time: on a shared machine the CPU time over the core count is what the simulation
-takes on idle cores), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true camera as
-``endo build-dataset`` does, and the figures of ``endocal.realism`` are printed per seed, with the median and the
-worst seed (the one farthest from the target band, or from the real figure where there is no target).
+takes on idle cores), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true lens and the
+FOV circle found as ``endo calib intrinsics`` finds it, as ``endo build-dataset`` does, and the figures of
+``endocal.realism`` are printed per seed, with the median and the worst seed (the one farthest from the target band,
+or from the real figure where there is no target).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.camera import undistort_maps
+from endocal.intrinsics import estimate_fov
 from endocal.realism import LABELS, REAL, TARGETS, RealismFigures, format_value, realism_figures
 from endocal.sim.session import load_truth, simulate_session
 from endocal.video import VideoReader
@@ -52,11 +54,13 @@ def _session(work: Path, preset: str, seed: int) -> tuple[Path, tuple[float, flo
 
 def _figures(session: Path, size: int) -> tuple[RealismFigures, int]:
     truth = load_truth(session)
-    maps = undistort_maps(truth["camera"], size)
-    stacks = []
-    for seq_id, part in truth["sequences"].items():
-        video = session / "sequences" / part["specimen"] / f"{seq_id}.mp4"
-        stacks.append(np.stack([maps.apply(frame) for _, _, frame in VideoReader(video)]))
+    videos = [session / "sequences" / part["specimen"] / f"{seq_id}.mp4" for seq_id, part in truth["sequences"].items()]
+    frames = [np.stack([frame for _, _, frame in VideoReader(video)]) for video in videos]
+    # The FOV circle as `endo calib intrinsics` finds it (its rim less the blurred edge), not the renderer's: with
+    # the true rim the crop keeps a ring of half-black pixels that adds texture and SIFT keypoints.
+    fov = estimate_fov(np.concatenate([f[:: max(1, len(f) // 8)] for f in frames]))
+    maps = undistort_maps(truth["camera"].with_fov(fov) if fov is not None else truth["camera"], size)
+    stacks = [np.stack([maps.apply(frame) for frame in f]) for f in frames]
     frames = sum(len(s) for s in stacks) + len(truth["calibration"]["frame_times_s"])
     return realism_figures(stacks, maps.mask, rgb=False), frames
 
