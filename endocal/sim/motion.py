@@ -229,10 +229,10 @@ def _sinus_arc(rng: np.random.Generator, n: int, knot_s: float, s_lo: float, s_h
 
 def sinus_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot_s: float = 0.35,
                  clearance_mm: float = 0.8, bursts: float = 0.05) -> PassageMotion:
-    """A handheld sinus-endoscopy pass along ``scene.main``: enter, advance and explore close to the mucosa with
-    the optic looking obliquely at the walls (30-60 deg off the passage, so the cavity ahead is mostly out of
-    view), pause, withdraw; ``bursts`` is the share of fast moves (challenge sequences raise it). The lens keeps
-    ``clearance_mm`` from the wall at every instant (checked; the lateral offsets shrink until it does)."""
+    """A handheld sinus-endoscopy pass along ``scene.main``: enter, advance and explore close to one wall with the
+    optic looking obliquely at it (45-68 deg off the passage, so the cavity ahead is mostly out of view), pause,
+    withdraw; ``bursts`` is the share of fast moves (challenge sequences raise it). The lens keeps ``clearance_mm``
+    from the wall at every instant (checked; the offset toward the wall shrinks until it does)."""
     centerline = CenterlineSpline.of(scene.main)
     n = max(6, int(round(duration_s / knot_s)) + 3)
     arc, fast = _sinus_arc(rng, n, knot_s, 2.0, centerline.length_mm - 8.0, bursts)
