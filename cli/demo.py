@@ -85,8 +85,9 @@ def _calibrate(session: Path, out: Path, timings: list[tuple[str, float]]) -> tu
 
 
 def _train_and_evaluate(dataset: Path, out: Path, seed: int, epochs: int | None,
-                        timings: list[tuple[str, float]]) -> Path:
-    """``endo train`` (tiny preset) and ``endo eval`` on the test split; returns the run folder."""
+                        timings: list[tuple[str, float]], challenge: str | None) -> Path:
+    """``endo train`` (tiny preset) and ``endo eval`` on the test split (with the session's challenge sequence
+    broken out, as the paper's Table 1 does); returns the run folder."""
     run = out / "run"
     train_args = ["train", str(dataset), "--out", str(run), "--preset", "tiny", "--seed", str(seed), "--force"]
     if epochs is not None:
@@ -96,12 +97,15 @@ def _train_and_evaluate(dataset: Path, out: Path, seed: int, epochs: int | None,
                  str(out / "report"), "--force"]
     if _has_pycolmap():
         eval_args += ["--baseline", "sfm-sift"]
+    if challenge is not None:
+        eval_args += ["--challenge", challenge]
     _endo(eval_args, timings)
     return run
 
 
 def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = None) -> dict[str, Any]:
     """Run the pipeline into ``out`` and return the recovered-vs-truth rows (also used by the end-to-end test)."""
+    from endocal.sim.session import challenge_sequence
     from endotrain.eval.truth import compare_with_truth
     from endotrain.train import state_ablation
 
@@ -114,7 +118,8 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     camera_json, handeye_json = _calibrate(session, out, timings)
     _endo(["build-dataset", str(session / "session.toml"), "--camera", str(camera_json), "--handeye",
            str(handeye_json), "--out", str(dataset), "--force"], timings)
-    run = _train_and_evaluate(dataset, out, seed, epochs if epochs is not None or not fast else 8, timings)
+    run = _train_and_evaluate(dataset, out, seed, epochs if epochs is not None or not fast else 8, timings,
+                              challenge_sequence(session))
     rows, metrics = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
     own, shuffled = state_ablation(run / "best.pt", dataset)
     metrics.update(policy_own_state_mm=own, policy_shuffled_state_mm=shuffled)

@@ -39,7 +39,7 @@ def test_demo_recovers_calibration_sync_and_poses(demo):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason="issue 13: on the nasal-cavity sessions (issue 12) the tiny policy scores "
-                   "about 0.97x the constant-mean-motion predictor (seed 0); making it learn there is issue 13")
+                   "0.93-1.01x the constant-mean-motion predictor (seeds 0-2); making it learn there is issue 13")
 def test_demo_policy_beats_mean_motion(demo):
     m = demo[1]["metrics"]
     assert m["policy_trans_mm"] < 0.9 * m["mean_motion_trans_mm"]
@@ -51,8 +51,9 @@ def test_demo_sfm_loses_track_on_the_challenge_sequence_and_in_low_texture(demo)
     if "sfm_coverage_pct" not in m:
         pytest.skip("pycolmap is not installed (the test extra has it)")
     assert m["sfm_coverage_pct"] < 95.0
-    assert m["sfm_min_sequence_coverage_pct"] <= 60.0  # the test split's challenge sequence
+    assert m["sfm_challenge_coverage_pct"] <= 60.0  # the demo breaks the test split's challenge sequence out
     # Low-texture windows are the ones SfM cannot register; where it registers some, they are the worse ones.
+    assert m["sfm_texture_low_coverage_pct"] < m["sfm_texture_high_coverage_pct"]
     assert m["sfm_texture_low_windows"] < m["sfm_texture_high_windows"]
     if m["sfm_texture_low_windows"] > 0:
         assert m["sfm_texture_low_mm"] > m["sfm_texture_high_mm"]

@@ -483,3 +483,9 @@ def load_truth(session_dir: str | os.PathLike) -> dict[str, Any]:
             elif key == "tracked":
                 part[key] = np.asarray(value, dtype=bool)
     return doc
+
+
+def challenge_sequence(session_dir: str | os.PathLike) -> str | None:
+    """The id of a simulated session's challenge sequence (``truth.json``), or None when it has none."""
+    sequences = load_truth(session_dir)["sequences"]
+    return next((seq_id for seq_id, part in sequences.items() if part.get("challenge")), None)

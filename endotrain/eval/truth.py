@@ -112,6 +112,8 @@ def report_vs_baselines(report: str | os.PathLike) -> tuple[list[Row], dict[str,
         for label, pct in sfm["bins"]["texture"]["coverage_pct"].items():
             metrics[f"sfm_texture_{label}_coverage_pct"] = float(pct)
         metrics["sfm_min_sequence_coverage_pct"] = min(float(ps["coverage_pct"]) for ps in sfm["per_sequence"].values())
+        if "breakdown" in sfm:
+            metrics["sfm_challenge_coverage_pct"] = float(sfm["breakdown"]["challenge"]["coverage_pct"])
     if policy is not None:
         metrics["policy_trans_mm"] = float(policy["trans_mm"]["mean"])
         ratio = policy["trans_mm"]["mean"] / mean_motion["trans_mm"]["mean"]
