@@ -89,7 +89,7 @@ def test_auxiliary_head_regresses_actions_from_the_condition():
     # The head learns: trained on the (fixed) condition of three windows, its x0 regression through forward()
     # reaches their actions.
     target = torch.rand(3, 8, 6, generator=torch.Generator().manual_seed(1)) * 2 - 1
-    before = float(torch.nn.functional.mse_loss(aux, target))
+    before = float(torch.nn.functional.mse_loss(aux.detach(), target))
     with torch.no_grad():
         cond = net.condition(a, b, s)
     optimiser = torch.optim.Adam(net.aux_head.parameters(), lr=1e-2)
