@@ -239,7 +239,7 @@ def sinus_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot
     # Gaze: a slowly drifting oblique direction (elevation toward the turbinates or floor, azimuth toward the
     # septum or lateral wall); fast moves also swing the gaze. The drift is slow because a rigid scope pivots in
     # the nostril: real sinus video turns about 0.6 deg per 8 frames (median; issue 12), and these steps give a
-    # median of about 2.3 deg per 8 frames at 30 fps (3.5 deg on challenge sequences), docs/tuning.md.
+    # median of about 2.4 deg per 8 frames at 30 fps (3.3 deg on challenge sequences), docs/tuning.md.
     # The scope hugs one side of the passage (a steady offset toward a wall, with a small wobble) and mostly looks
     # at that wall: sinus video is mostly close, oblique views of the mucosa a few mm away.
     side = rng.uniform(0, 2 * np.pi)

@@ -33,8 +33,8 @@ SHEEN_GAIN = 0.08
 INTERREFLECTION = 0.05
 RICH_THRESHOLD = 0.5
 # Sensor noise variance in the 0..1 linear range: shot noise per unit signal and read noise. A 1080p endoscope
-# frame resampled to 160 px without a low-pass (as build-dataset does) keeps its per-pixel noise: on real sinus
-# frames most of the texture score is noise, which is why it does not predict SIFT success (issue 12).
+# frame resampled to 160 px without a low-pass (as build-dataset does) keeps its per-pixel noise; at this level
+# the texture score of close, smooth views sits at the low end of the real frames' band (docs/tuning.md).
 NOISE_SHOT = 0.005
 NOISE_READ = 0.0001
 
