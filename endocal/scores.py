@@ -66,16 +66,24 @@ def brightness_score(image: np.ndarray, mask: np.ndarray | None = None) -> float
 class FovScores:
     """Texture and brightness of many BGR uint8 frames over one FOV mask, with the masks prepared once.
 
-    Same definitions as ``texture_score`` / ``brightness_score``; the means are taken by ``cv2.mean`` over uint8
-    masks (double accumulation, no boolean indexing or temporaries), so they agree to within float32 rounding.
-    One instance serves one thread at a time (it reuses its gradient buffer).
+    Same definitions as ``texture_score`` / ``brightness_score``. The grey image is set to 0 outside the mask and the
+    gradient to 0 on the ring along the mask's edge that is not inner (the pixels given by flat indices prepared
+    once); outside the mask dilated by 3x3 the gradient of such an image is 0, so each mean is a whole-image sum
+    (``cv2.sumElems``, double accumulation) over the mask's count: equal to ``cv2.mean`` with the mask to double
+    rounding (so to within float32 rounding of the definitions), at a fraction of its cost. With ``zero_outside``
+    the frames are trusted to be 0 outside the mask already (as the dataset build's undistorted frames are), which
+    saves the first step. One instance serves one thread at a time (it reuses its gradient buffer).
     """
 
-    def __init__(self, mask: np.ndarray) -> None:
+    def __init__(self, mask: np.ndarray, zero_outside: bool = False) -> None:
+        import cv2
+
         self.mask = np.asarray(mask).astype(np.uint8)
         self.inner = _inner(mask)
-        self._has_inner = bool(self.inner.any())
-        self._has_mask = bool(self.mask.any())
+        ring = (cv2.dilate(self.mask, np.ones((3, 3), np.uint8)) > 0) & (self.inner == 0)
+        self._ring = np.flatnonzero(ring)
+        self._outside = np.flatnonzero(self.mask == 0)[:0 if zero_outside else None]
+        self._counts = (int(np.count_nonzero(self.mask)), int(np.count_nonzero(self.inner)))
         self._magnitude = _aligned_empty(self.mask.shape)
 
     def __getstate__(self) -> dict:
@@ -91,8 +99,14 @@ class FovScores:
         import cv2
 
         gray = cv2.cvtColor(image_bgr.astype(np.float32), cv2.COLOR_BGR2GRAY)
-        texture = cv2.mean(_sobel_magnitude(gray, self._magnitude), self.inner)[0] if self._has_inner else 0.0
-        brightness = cv2.mean(gray, self.mask)[0] if self._has_mask else float("nan")
+        # Only the inner pixels' gradients count, and their 3x3 neighbourhoods lie inside the mask: zeroing the grey
+        # image outside it changes none of them.
+        gray.ravel()[self._outside] = 0.0
+        magnitude = _sobel_magnitude(gray, self._magnitude)
+        magnitude.ravel()[self._ring] = 0.0
+        n_mask, n_inner = self._counts
+        texture = cv2.sumElems(magnitude)[0] / n_inner if n_inner else 0.0
+        brightness = cv2.sumElems(gray)[0] / n_mask if n_mask else float("nan")
         return float(texture), float(brightness)
 
 

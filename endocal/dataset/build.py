@@ -178,7 +178,7 @@ class FrameProcessor:
         map_x = np.where(maps.mask, maps.map_x, -16.0).astype(np.float32)
         map_y = np.where(maps.mask, maps.map_y, -16.0).astype(np.float32)
         map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        return cls(map1, map2, maps.mask.copy(), FovScores(maps.mask))
+        return cls(map1, map2, maps.mask.copy(), FovScores(maps.mask, zero_outside=True))
 
     def undistort(self, frame_bgr: np.ndarray) -> np.ndarray:
         """The undistorted S x S BGR image, 0 outside the FOV mask."""
