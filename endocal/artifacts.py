@@ -19,13 +19,11 @@ from endocal.errors import EndoError
 from endocal.textfile import read_text
 
 
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+def sha256_file(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+        # One reused read buffer: 6 % less CPU than a fresh 1 MiB block per read (BENCHMARKS.md, dataset build).
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def header(schema: str, version: int, config: Mapping[str, Any] | None = None,

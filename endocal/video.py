@@ -118,6 +118,11 @@ class VideoReader:
             self._times = times
         self._count: int | None = None if self._times is None else len(self._times)
 
+    @property
+    def frame_times(self) -> np.ndarray | None:
+        """The sidecar's capture times, one per frame (None: the container's times are used)."""
+        return self._times
+
     def _open(self) -> Any:
         import cv2
 

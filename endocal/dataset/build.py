@@ -265,15 +265,24 @@ def _interpolate(stream: PoseStream, tracker_times: np.ndarray, max_gap_s: float
 
 
 @dataclass(frozen=True)
+class _Checked:
+    """What the checks of one sequence read, kept for its build."""
+
+    stream: PoseStream  # the tool's poses (relative to the reference tool if any), smoothed
+    # The interpolation at the sidecar's capture times (tracker times, T_tracker_marker, valid), reused when the
+    # decoded frames carry exactly those times; None without a sidecar.
+    poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    frame_times: tuple[np.ndarray, np.ndarray] | None  # the sidecar's (frames, times), read once
+    frames: int  # the sidecar's row count, else the container's (over-reporting) frame count
+
+
+@dataclass(frozen=True)
 class _Job:
     entry: SequenceEntry
     split: str
     shard: Path
     processor: FrameProcessor
-    stream: PoseStream  # the tool's poses (relative to the reference tool if any), parsed once by the checks
-    # The checks' interpolation at the sidecar's capture times (tracker times, T_tracker_marker, valid), reused when
-    # the decoded frames carry exactly those times; None without a sidecar.
-    poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    checked: _Checked
     handeye: HandEyeResult
     config: BuildConfig
     attrs: dict[str, Any]
@@ -301,7 +310,7 @@ def _write_sequence(job: _Job, report: Callable[[int, int], None]) -> Callable[[
 
     start = time_mod.perf_counter()
     entry = job.entry
-    reader = open_video(entry.video, entry.frame_times, threads=1)
+    reader = open_video(entry.video, job.checked.frame_times, threads=1)
     total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
@@ -335,10 +344,11 @@ def _finish_shard(job: _Job, writer: ShardWriter, time_arr: np.ndarray, texture:
     """Pose the written frames (step 2-3 of the module docstring) and write the per-frame arrays and attributes;
     returns which frames have a pose."""
     tracker_times = time_arr + time_offset_of(job.entry, job.handeye)
-    if job.poses is not None and np.array_equal(job.poses[0], tracker_times):
-        T_tracker_marker, valid = job.poses[1], job.poses[2]
+    poses = job.checked.poses
+    if poses is not None and np.array_equal(poses[0], tracker_times):
+        T_tracker_marker, valid = poses[1], poses[2]
     else:
-        T_tracker_marker, valid = _interpolate(job.stream, tracker_times, job.config.max_gap_s)
+        T_tracker_marker, valid = _interpolate(job.checked.stream, tracker_times, job.config.max_gap_s)
     pose = camera_poses(T_tracker_marker, valid, job.handeye.T_marker_camera)
     anchor_index = int(np.argmax(valid)) if valid.any() else -1
     # The anchor's tracker pose, so the anchored poses can be taken back into the tracker frame.
@@ -370,22 +380,28 @@ def _children_ignore_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def _init_worker() -> None:
-    """Process-pool initialiser: Ctrl-C is the parent's to handle (it stops the workers), not each worker's; OpenCV
-    runs single-threaded (the workers are the parallelism: two must not oversubscribe the cores)."""
+_PROGRESS_QUEUE: Any = None  # in a pool worker: where it reports (sequence id, frames done, frames total)
+
+
+def _init_worker(progress_queue: Any) -> None:
+    """Process-pool initialiser: keep the progress queue (a multiprocessing queue can only be handed over as a process
+    starts); Ctrl-C is the parent's to handle (it stops the workers), not each worker's; OpenCV runs single-threaded
+    (the workers are the parallelism: two must not oversubscribe the cores)."""
     import signal
 
     import cv2
 
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = progress_queue
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)
 
 
-def _worker(job: _Job, progress_queue: Any) -> tuple[SequenceSummary, float]:
-    """Process-pool entry point: each worker opens its own files and reports progress through a queue; returns the
-    summary and the CPU seconds the worker spent on it."""
+def _worker(job: _Job) -> tuple[SequenceSummary, float]:
+    """Process-pool entry point: each worker opens its own files and reports progress through the queue it was
+    started with; returns the summary and the CPU seconds the worker spent on it."""
     cpu = time_mod.process_time()
-    summary = _write_sequence(job, lambda done, total: progress_queue.put((job.entry.id, done, total)))()
+    summary = _write_sequence(job, lambda done, total: _PROGRESS_QUEUE.put((job.entry.id, done, total)))()
     return summary, time_mod.process_time() - cpu
 
 
@@ -399,24 +415,25 @@ def check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: Ha
 
     Returns the problems and the tool's pose stream, smoothed with ``smooth_s`` (None when the log could not be
     used)."""
-    problems, stream, _ = _check_sequence(entry, camera, handeye, max_gap_s, smooth_s)
-    return problems, stream
+    problems, checked = _check_sequence(entry, camera, handeye, max_gap_s, smooth_s)
+    return problems, None if checked is None else checked.stream
 
 
 def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: HandEyeResult | None, max_gap_s: float,
-                    smooth_s: float
-                    ) -> tuple[list[str], PoseStream | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
-    """``check_sequence``, plus the interpolated poses at the sidecar's frame times (for the build to reuse)."""
+                    smooth_s: float) -> tuple[list[str], _Checked | None]:
+    """``check_sequence``, with what it read for the build to reuse (None when the log could not be used)."""
     from endocal.plus_video import PlusVideoReader
-    from endocal.video import open_video
+    from endocal.video import VideoReader, open_video
 
     poses = None
     problems: list[str] = []
-    reader = None
+    reader = frame_times = None
     try:
         reader = open_video(entry.video, entry.frame_times, threads=1)
     except EndoError as err:
         problems.append(str(err))
+    if isinstance(reader, VideoReader) and reader.frame_times is not None:
+        frame_times = (np.arange(len(reader.frame_times)), reader.frame_times)
     if reader is not None and camera is not None and reader.size != camera.image_size:
         problems.append(f"video is {reader.size[0]}x{reader.size[1]} but camera.json is for "
                         f"{camera.width}x{camera.height}; calibrate this endoscope/resolution")
@@ -428,10 +445,8 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
     except EndoError as err:
         problems.append(str(err))
     if reader is not None and stream is not None and handeye is not None:
-        if entry.frame_times is not None:
-            from endocal.video import read_frame_times
-
-            capture_times = read_frame_times(entry.frame_times)[1]
+        if frame_times is not None:
+            capture_times = frame_times[1]
         elif isinstance(reader, PlusVideoReader):
             capture_times = reader.times
         else:
@@ -446,16 +461,10 @@ def _check_sequence(entry: SequenceEntry, camera: CameraModel | None, handeye: H
             span = (f"{stream.times[0]:.3f}..{stream.times[-1]:.3f} s" if len(stream) else "empty")
             problems.append(f"no tracking overlap: frames at tracker time {tracker_times[0]:.3f}.."
                             f"{tracker_times[-1]:.3f} s, log covers {span}; check the frame times and time offset")
-    return problems, stream, poses
-
-
-def _frame_count_hint(entry: SequenceEntry) -> int:
-    """Frames in a sequence: the sidecar's row count, else the container's (over-reporting) frame count."""
-    from endocal.video import open_video, read_frame_times
-
-    if entry.frame_times is not None:
-        return len(read_frame_times(entry.frame_times)[0])
-    return max(open_video(entry.video, threads=1).frame_count_hint, 1)
+    if stream is None:
+        return problems, None
+    frames = len(frame_times[0]) if frame_times is not None else max(reader.frame_count_hint if reader else 0, 1)
+    return problems, _Checked(stream, poses, frame_times, frames)
 
 
 def _shard_path(out_dir: Path, entry: SequenceEntry) -> Path:
@@ -573,11 +582,11 @@ def _run_in_pool(jobs: list[_Job], workers: int, progress: ProgressFn | None
     ctx = worker_context(["endocal.dataset.build", "endocal.video", "cv2", "h5py"])
     with contextlib.ExitStack() as stack:
         with _children_ignore_interrupt():
-            manager = stack.enter_context(ctx.Manager())
+            # A plain queue rather than a manager's: no server process to start, and a put is not a round trip.
+            progress_queue = ctx.Queue()
             pool = stack.enter_context(cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                                              initializer=_init_worker))
-            progress_queue = manager.Queue()
-            futures = {pool.submit(_worker, job, progress_queue): job for job in jobs}
+                                                              initializer=_init_worker, initargs=(progress_queue,)))
+            futures = {pool.submit(_worker, job): job for job in jobs}
 
         def drain() -> None:
             while True:
@@ -618,7 +627,7 @@ def _check_room_and_announce(jobs: list[_Job], out_dir: Path, config: BuildConfi
                              ) -> list[int]:
     """Refuse a build whose shards would not fit on the disk (``check_room``); report and return each job's frame
     count."""
-    counts = [_frame_count_hint(job.entry) for job in jobs]
+    counts = [job.checked.frames for job in jobs]
     # Uncompressed images are the bulk of a shard (compression at least halves them on these masked frames).
     check_room(out_dir, int(sum(counts) * 3 * config.size**2 * (1.0 if config.compression is None else 0.5)),
                f"{len(jobs)} shard(s)")
@@ -654,13 +663,13 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     except EndoError as err:
         global_problems.append(("", f"hand-eye: {err}"))
     good: list[SequenceEntry] = []
-    checked: dict[str, tuple[PoseStream, tuple[np.ndarray, np.ndarray, np.ndarray] | None]] = {}
+    checked: dict[str, _Checked] = {}
     for entry in session.sequences:
-        problems, stream, poses = _check_sequence(entry, camera, handeye, config.max_gap_s, config.smooth_s)
+        problems, result = _check_sequence(entry, camera, handeye, config.max_gap_s, config.smooth_s)
         entry_problems += [(entry.id, p) for p in problems]
-        if not problems and stream is not None:
+        if not problems and result is not None:
             good.append(entry)
-            checked[entry.id] = (stream, poses)
+            checked[entry.id] = result
     if global_problems or (entry_problems and not config.skip_bad):
         raise EndoError(format_problems(session.path, global_problems + entry_problems))
     usable = Session(session.path, session.name, session.split, good, session.calibration)
@@ -687,7 +696,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                  "size": config.size, "time_offset_s": time_offset_of(entry, handeye), "max_gap_s": config.max_gap_s,
                  "smooth_s": config.smooth_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
-        jobs.append(_Job(entry, split, shard, processor, *checked[entry.id], handeye, config, attrs))
+        jobs.append(_Job(entry, split, shard, processor, checked[entry.id], handeye, config, attrs))
     if jobs and (out_dir / "manifest.json").is_file():
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()
@@ -716,7 +725,7 @@ def _clock_disagrees(clock: Any, time_offset_s: float) -> bool:
 
 
 def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
-                  checked: dict[str, tuple[PoseStream, Any]], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
+                  checked: dict[str, _Checked], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
     (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset is more than
@@ -730,7 +739,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
         summary.time_offset_s = time_offset_of(entry, handeye)
         if not config.clock_check:
             continue
-        summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id][0],
+        summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream,
                                              handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
         if summary.clock is not None and _clock_disagrees(summary.clock, summary.time_offset_s):
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
