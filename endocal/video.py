@@ -82,20 +82,23 @@ class VideoReader:
     ``frame_times`` is a sidecar CSV path (or ``(frames, times)`` arrays): its times replace the container's, and its
     row count is the length. Without it the length is found by decoding the file once, on first ``len()``.
     ``threads`` sets the decoder's threads (None: OpenCV's default); one is cheapest per frame where the caller
-    already runs several videos or a processing thread in parallel.
+    already runs several videos or a processing thread in parallel. With ``reuse_buffer`` every frame is decoded
+    into the same array, so each frame yielded is overwritten by the next: for a caller done with a frame before it
+    asks for the next (no fresh 0.9 MB array per 640x480 frame, and the buffer stays in cache).
 
     The capture opened (and its first frame decoded) to check the file serves the first iteration, so a reader made
     and read through decodes the file once.
     """
 
     def __init__(self, path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, reuse_buffer: bool = False) -> None:
         import cv2
 
         self.path = Path(path)
         if not self.path.is_file():
             raise EndoError(f"video {self.path} does not exist")
         self._threads = threads
+        self._reuse_buffer = reuse_buffer
         cap = self._open()
         ok = cap.isOpened()
         if ok:
@@ -143,11 +146,13 @@ class VideoReader:
 
         opened, self._opened = self._opened, None
         cap = self._open() if opened is None else opened[0]
+        frame = None
         try:
             if opened is not None:
-                yield opened[1], opened[2]
+                frame = opened[2]
+                yield opened[1], frame
             while True:
-                ok, frame = cap.read()
+                ok, frame = cap.read(frame if self._reuse_buffer else None)
                 if not ok:
                     return
                 yield cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, frame
@@ -217,13 +222,13 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
 
 
 def open_video(path: str | os.PathLike, frame_times: str | os.PathLike | tuple | None = None,
-               threads: int | None = None) -> VideoReader | PlusVideoReader:
+               threads: int | None = None, reuse_buffer: bool = False) -> VideoReader | PlusVideoReader:
     """A frame reader for ``path``: ``PlusVideoReader`` for a PLUS ``.igs.mha`` buffer (its own frame times), else
-    ``VideoReader`` (with the optional frame-times sidecar and ``threads`` decoder threads)."""
+    ``VideoReader`` (with the optional frame-times sidecar, ``threads`` decoder threads and ``reuse_buffer``)."""
     from endocal.plus_video import PlusVideoReader, is_plus_video
 
     if not is_plus_video(path):
-        return VideoReader(path, frame_times, threads)
+        return VideoReader(path, frame_times, threads, reuse_buffer)
     if frame_times is not None:
         raise EndoError(f"{path} is a PLUS sequence file with its own frame times; drop its frame_times")
     return PlusVideoReader(path)

@@ -310,7 +310,8 @@ def _write_sequence(job: _Job, report: Callable[[int, int], None]) -> Callable[[
 
     start = time_mod.perf_counter()
     entry = job.entry
-    reader = open_video(entry.video, job.checked.frame_times, threads=1)
+    # Each frame is remapped before the next is decoded (below), so one buffer serves them all.
+    reader = open_video(entry.video, job.checked.frame_times, threads=1, reuse_buffer=True)
     total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
