@@ -34,6 +34,18 @@ def test_write_and_read_with_sidecar(tmp_path):
     assert not list(tmp_path.glob(".*part*"))
 
 
+def test_reuse_buffer_yields_the_same_frames_in_one_array(tmp_path):
+    path = write_video(tmp_path / "clip.mp4", _frames(12), fps=30.0)
+    fresh = [(t, f) for _, t, f in VideoReader(path, threads=1)]
+    seen = []
+    for i, t, frame in VideoReader(path, threads=1, reuse_buffer=True):
+        assert t == fresh[i][0]
+        np.testing.assert_array_equal(frame, fresh[i][1])
+        seen.append(frame)
+    assert len(seen) == 12 and all(f is seen[0] for f in seen)
+    assert len({f.ctypes.data for _, f in fresh}) > 1
+
+
 def test_container_times_without_sidecar(tmp_path):
     path = write_video(tmp_path / "clip.mp4", _frames(15), fps=25.0)
     assert not frame_times_path(path).exists()
