@@ -719,7 +719,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                        time_mod.process_time() - cpu_start + worker_cpu_s)
 
 
-def _clock_disagrees(clock: Any, time_offset_s: float) -> bool:
+def clock_disagrees(clock: Any, time_offset_s: float) -> bool:
     """Whether a sequence's own clock estimate contradicts the offset it is built with."""
     gap = abs(clock.offset_s - time_offset_s)
     return gap > CLOCK_WARN_S and gap > 3.0 * max(clock.std_s, CLOCK_SCATTER_S)
@@ -742,7 +742,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
             continue
         summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream,
                                              handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
-        if summary.clock is not None and _clock_disagrees(summary.clock, summary.time_offset_s):
+        if summary.clock is not None and clock_disagrees(summary.clock, summary.time_offset_s):
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
                 f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} ± "
