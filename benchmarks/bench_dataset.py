@@ -9,10 +9,11 @@ the window read rate of one shard reader.
 
 Prints: decode frames/s (VideoReader alone over every sequence video, with OpenCV's default decoder threads, and
 with the one decoder thread the build uses), build frames/s with 1 and 2 workers (``force``, same files, same run;
-without the per-sequence clock check) with their CPU per frame (the build's process and its workers), the
-build/decode ratio (target >= 0.7), the 2-worker speed-up (target >= 1.6x; medians of per-round ratios, with the
-load average of each round) and how many cores the 2-worker build kept busy (CPU / wall), the build rate with the
-clock check (the default of ``endo build-dataset``) and its cost, and windows/s read by one ``ShardWindows``
+without the per-sequence clock check) with their CPU per frame (the build's process and its workers; for 1 worker
+also the part beyond the 1-thread decoding of the same round), the build/decode ratio (target >= 0.7), the 2-worker
+speed-up (target >= 1.6x; medians of per-round ratios, with the load average of each round) and how many cores the
+2-worker build kept busy (CPU / wall), the build rate with the clock check (the default of ``endo build-dataset``)
+and its cost, and windows/s read by one ``ShardWindows``
 (source + target image and the poses, random order).
 """
 
@@ -125,7 +126,8 @@ def main() -> None:
         print(f"decode            {med['dec']:9.1f} frames/s  (CPU {np.median(cpu['dec']):.2f} ms/frame)")
         print(f"decode, 1 thread  {med['dec1']:9.1f} frames/s  (CPU {np.median(cpu['dec1']):.2f} ms/frame; the build's "
               "decoder)")
-        print(f"build, 1 worker   {med['b1']:9.1f} frames/s  (CPU {np.median(cpu['b1']):.2f} ms/frame)   "
+        print(f"build, 1 worker   {med['b1']:9.1f} frames/s  (CPU {np.median(cpu['b1']):.2f} ms/frame, of which "
+              f"{np.median(cpu['b1'] - cpu['dec1']):.2f} beyond the 1-thread decoding)   "
               f"build/decode {np.median(ratio):.2f} (target >= 0.7; rounds {' '.join(f'{r:.2f}' for r in ratio)})  "
               f"vs 1-thread decode {np.median(rate['b1'] / rate['dec1']):.2f}")
         speedup = rate["b2"] / rate["b1"]

@@ -459,12 +459,16 @@ def test_fov_scores_equal_definitions_to_float32_rounding(tmp_path):
     from endocal.scores import FovScores, brightness_score, texture_score
 
     mask = undistort_maps(CameraModel.load(write_camera(tmp_path / "camera.json", 320, 240)), 96).mask
-    scores = FovScores(mask)
+    scores, scores_of_masked = FovScores(mask), FovScores(mask, zero_outside=True)
     rng = np.random.default_rng(4)
     for sigma in (0.7, 2.0, 6.0):
         image = cv2.GaussianBlur(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8), (0, 0), sigma)
+        # Bright texture outside the mask must not count (the rim's edge either).
+        ref_unmasked = _reference_scores(image.astype(np.float64), mask)
+        assert scores(image) == pytest.approx(ref_unmasked, rel=1e-5)
         image[~mask] = 0
         texture, brightness = scores(image)
+        assert scores_of_masked(image) == (texture, brightness)
         ref_texture, ref_brightness = _reference_scores(image.astype(np.float64), mask)
         assert texture == pytest.approx(ref_texture, rel=1e-5)
         assert brightness == pytest.approx(ref_brightness, rel=1e-6)
