@@ -6,6 +6,10 @@ Prints, per preset: parameters; training samples/s; data-loader windows/s agains
 (tests/_synthetic.py).
 
     python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu] [--threads N]
+        [--compile MODE]
+
+``--compile`` times the training step under ``torch.compile`` (``[train] compile``); its first steps, which compile,
+are warm-up and not timed.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _synthetic import make_dataset  # noqa: E402
 
 from endocal.dataset.contract import load_manifest  # noqa: E402
-from endotrain.config import preset  # noqa: E402
+from endotrain.config import COMPILE_MODES, preset  # noqa: E402
 from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor  # noqa: E402
 from endotrain.diffusion import DDIM  # noqa: E402
 from endotrain.model import MotionPolicyNet, count_parameters  # noqa: E402
@@ -32,17 +36,19 @@ from endotrain.policy import Policy  # noqa: E402
 
 
 def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm: Normaliser, steps: int,
-                device: torch.device) -> float:
-    """Samples/s of full optimiser steps (one warm-up step not timed)."""
+                device: torch.device, compile_mode: str = "off") -> float:
+    """Samples/s of full optimiser steps (warm-up steps not timed: one, or three under torch.compile)."""
     ddim = DDIM()
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    step_net = net if compile_mode == "off" else torch.compile(net, mode=compile_mode)
+    warm_up = 1 if compile_mode == "off" else 3
     batches = iter(loader)
     seen, elapsed = 0, 0.0
-    for i in range(steps + 1):
-        batch = {k: v.to(device) for k, v in next(batches).items()}
+    for i in range(steps + warm_up):
+        batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
         t0 = time.perf_counter()
         x0 = norm.normalise("action", batch["action"])
-        pred, aux = net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
+        pred, aux = step_net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
                         images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]), with_aux=True)
         loss = torch.nn.functional.mse_loss(pred, x0)
         if aux is not None:
@@ -52,7 +58,7 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
         opt.step()
         if device.type == "cuda":
             torch.cuda.synchronize()
-        if i > 0:
+        if i >= warm_up:
             elapsed += time.perf_counter() - t0
             seen += len(x0)
     return seen / elapsed
@@ -67,17 +73,18 @@ def _loader_rate(loader: torch.utils.data.DataLoader, batches: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bench(name: str, root: Path, train_steps: int, device: torch.device) -> None:
+def bench(name: str, root: Path, train_steps: int, device: torch.device, compile_mode: str = "off") -> None:
     cfg = preset(name)
     manifest = load_manifest(root)
     norm = Normaliser(manifest["stats"])
     noise = TrainingNoise(math.radians(1.0), 1.0, 100, 0)
     ds = WindowDataset(root, "train", 8, cfg.model.image_size, cache=cfg.train.cache_images, noise=noise)
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch_size, shuffle=True,
-                                         num_workers=cfg.train.num_workers, drop_last=True)
+                                         num_workers=cfg.train.num_workers, drop_last=True,
+                                         pin_memory=device.type == "cuda")
     torch.manual_seed(0)
     net = MotionPolicyNet(cfg.model).to(device)
-    rate = _train_rate(net, loader, norm, train_steps, device)
+    rate = _train_rate(net, loader, norm, train_steps, device, compile_mode)
     load = _loader_rate(loader, max(2, min(8, len(loader) - 1)))
     policy = Policy(net, norm, cfg, device)
     item = ds[0]
@@ -113,15 +120,16 @@ def main() -> None:
     parser.add_argument("--paper-steps", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--compile", default="off", choices=COMPILE_MODES, help="torch.compile mode of the step")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}, compile {args.compile}")
     with tempfile.TemporaryDirectory() as tmp:
         root = make_dataset(Path(tmp) / "ds", frames={"train": 200, "val": 30, "test": 20}, size=160)
         for name in args.presets:
-            bench(name, root, args.tiny_steps if name == "tiny" else args.paper_steps, device)
+            bench(name, root, args.tiny_steps if name == "tiny" else args.paper_steps, device, args.compile)
 
 
 if __name__ == "__main__":

@@ -365,12 +365,14 @@ def manifest_fingerprint(manifest: Mapping[str, Any]) -> str:
 def check_resume(saved: Mapping[str, Any], saved_dataset: str | None, current: Mapping[str, Any], dataset: str,
                  source: str | os.PathLike) -> None:
     """A run may be resumed only on the dataset it was trained on (``manifest_fingerprint``; older checkpoints
-    without one are not checked) and with the settings it was started with: epochs may grow, and workers, threads
-    and image caching change no result. ``saved`` and ``current`` are resolved configs (``Config.to_dict``)."""
+    without one are not checked) and with the settings it was started with: epochs may grow, and workers, threads,
+    image caching and torch.compile change no result. ``saved`` and ``current`` are resolved configs
+    (``Config.to_dict``)."""
     if saved_dataset is not None and saved_dataset != dataset:
         raise EndoError(f"--resume: {source} was trained on another dataset (its splits, stats or shards differ); "
                         "resume on the dataset it was trained on, or start a new run with --force")
-    free = {("train", "epochs"), ("train", "num_workers"), ("train", "cpu_threads"), ("train", "cache_images")}
+    free = {("train", "epochs"), ("train", "num_workers"), ("train", "cpu_threads"), ("train", "cache_images"),
+            ("train", "compile")}
     changed = [f"[{section}] {key} {saved[section].get(key)!r} -> {value!r}"
                for section in ("model", "diffusion", "train") for key, value in current[section].items()
                if (section, key) not in free and saved[section].get(key) != value]

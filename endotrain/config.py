@@ -21,6 +21,7 @@ from endocal.validation import config_problem, setting
 SPACINGS = ("leading", "trailing")
 LR_SCHEDULES = ("constant", "cosine")
 NORMALISATIONS = ("minmax", "zscore")
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
 
 
 def _check_choice(setting: str, value: str, choices: tuple[str, ...]) -> None:
@@ -83,12 +84,14 @@ class TrainConfig:
     num_workers: int = 2
     cache_images: bool = False  # hold every (resized) image of the split in RAM
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    compile: str = "off"  # torch.compile mode of the training step (off, default, reduce-overhead, max-autotune)
     cpu_threads: int = 0  # torch intra-op threads on CPU; 0 = torch's default (1 avoids oversubscribing few cores)
     seed: int = 0
 
     def __post_init__(self) -> None:
         _check_choice("[train] lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("[train] normalisation", self.normalisation, NORMALISATIONS)
+        _check_choice("[train] compile", self.compile, COMPILE_MODES)
 
 
 @dataclass

@@ -260,6 +260,9 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     if info.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(objective,
                                                           device_ids=[dev.index] if dev.type == "cuda" else None)
+    if cfg.train.compile != "off":
+        # The compiled module shares the network's parameters: checkpoints keep saving ``net``'s plain state dict.
+        model = torch.compile(model, mode=cfg.train.compile)
     local_batch = cfg.train.batch_size // info.world
     steps_per_epoch = math.ceil(math.ceil(len(train_ds) / info.world) / local_batch)
     run = _Run(cfg, run_dir, dev, info, train_ds, val_ds, normaliser, dataset_image_size, net, model, optimiser,

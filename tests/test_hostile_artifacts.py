@@ -352,6 +352,7 @@ def test_10_resume_refuses_another_dataset_or_changed_settings(dataset: Path, ru
 @pytest.mark.parametrize("line, text", [
     ('[train]\namp = "no"', "[train] amp must be true or false"),
     ('[train]\ncache_images = "false"', "[train] cache_images must be true or false"),
+    ('[train]\ncompile = "fast"', "[train] compile = 'fast'; use 'off' or 'default'"),
     ("[train]\nepochs = 1.9", "[train] epochs must be an integer"),
     ('[train]\nepochs = "abc"', "[train] epochs must be an integer"),
     ("[train]\nbatch_size = 0", "[train] batch_size = 0 must be positive"),

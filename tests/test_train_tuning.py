@@ -10,6 +10,7 @@ from _synthetic import make_dataset
 
 from endocal.errors import EndoError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
+from endotrain.checkpoint import load_checkpoint
 from endotrain.config import Config, ModelConfig, TrainConfig, preset, validate
 from endotrain.data import quarter_turn, reverse_window
 from endotrain.model import MotionPolicyNet
@@ -119,3 +120,37 @@ def test_cosine_schedule_and_augmentations_resume_exactly(tmp_path):
     assert resumed.step_losses == pytest.approx(full.step_losses, abs=1e-6)
     with pytest.raises(EndoError, match="lr_schedule"):
         validate(Config(train=TrainConfig(lr_schedule="linear")))
+
+
+def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
+    """``[train] compile`` trains the same network through torch.compile: the step losses of a compiled run follow
+    the eager run's, and its checkpoint loads into a plain network (the compiled module shares the weights and is
+    not what is saved). The graph is traced by TorchDynamo and AOTAutograd as on a GPU, with the ``aot_eager``
+    backend so that the test does not spend minutes in Inductor's C++ code generation."""
+    torch.set_num_threads(1)
+    root = make_dataset(tmp_path / "ds", frames={"train": 24, "val": 30, "test": 30})
+    modes = []
+
+    def traced(model, mode):
+        modes.append(mode)
+        return torch_compile(model, backend="aot_eager")
+
+    torch_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", traced)
+
+    def micro(mode: str) -> Config:
+        return Config(preset="micro",
+                      model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                        state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16),
+                      train=TrainConfig(epochs=1, batch_size=8, lr=1e-3, num_workers=0, cache_images=True,
+                                        val_max_windows=8, compile=mode))
+
+    eager = train(root, tmp_path / "eager", micro("off"), device="cpu")
+    assert modes == []
+    compiled = train(root, tmp_path / "compiled", micro("reduce-overhead"), device="cpu")
+    assert modes == ["reduce-overhead"]
+    assert compiled.step_losses == pytest.approx(eager.step_losses, rel=1e-4)
+    ckpt = load_checkpoint(tmp_path / "compiled" / "best.pt")
+    assert not any(key.startswith("_orig_mod") for key in ckpt["model"])
+    with pytest.raises(EndoError, match="compile"):
+        TrainConfig(compile="fast")
