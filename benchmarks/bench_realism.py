@@ -6,7 +6,7 @@ frame are printed, in wall and CPU time: on a shared machine the CPU time over t
 takes on idle cores), its sequences are undistorted and cropped to the FOV at 160 x 160 with the true lens and the
 FOV circle found as ``endo calib intrinsics`` finds it, as ``endo build-dataset`` does, and the figures of
 ``endocal.realism`` are printed per seed, with the median and the worst seed (the one farthest from the target band,
-or from the real figure where there is no target).
+then, inside it or where there is no target, from the real figure).
 """
 
 from __future__ import annotations
@@ -65,11 +65,13 @@ def _figures(session: Path, size: int) -> tuple[RealismFigures, int]:
     return realism_figures(stacks, maps.mask, rgb=False), frames
 
 
-def _distance(name: str, value: float) -> float:
+def _distance(name: str, value: float) -> tuple[float, float]:
+    """How far ``value`` is from the target band, then (ties inside the band) from the real figure."""
+    from_real = abs(value - getattr(REAL, name))
     if name in TARGETS:
         lo, hi = TARGETS[name]
-        return max(lo - value, value - hi, 0.0)
-    return abs(value - getattr(REAL, name))
+        return max(lo - value, value - hi, 0.0), from_real
+    return from_real, from_real
 
 
 def main() -> None:

@@ -28,6 +28,8 @@ AXIS_SPAN_MM = 10.0
 GAZE_TILT = (1.0, 2.5)
 # Per-knot wobble of the scope around its offset toward a wall (share of the passage radius).
 WALL_WOBBLE = 0.25
+# How far toward the wall the scope keeps, as a share of the passage's narrowest radius.
+HUG_SHARE = 0.5
 
 
 def bspline_curve(control: np.ndarray, duration_s: float) -> BSpline:
@@ -251,7 +253,7 @@ def sinus_motion(rng: np.random.Generator, scene: Scene, duration_s: float, knot
     roll[fast] += rng.normal(0, GAZE_STEP_RAD["burst_roll"], int(fast.sum()))
     narrowest = float(np.min(scene.main.radius))
     hug = np.array([np.cos(side), np.sin(side)])[None, :] + WALL_WOBBLE * rng.uniform(-1, 1, (n, 2))
-    for scale in (0.8, 0.6, 0.4, 0.2, 0.0):
+    for scale in HUG_SHARE * np.array([1.0, 0.75, 0.5, 0.25, 0.0]):
         lateral = hug * scale * narrowest
         motion = PassageMotion(centerline, bspline_curve(arc, duration_s), bspline_curve(lateral, duration_s),
                                bspline_curve(look, duration_s), bspline_curve(roll, duration_s), duration_s,

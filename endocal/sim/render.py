@@ -24,19 +24,24 @@ from endocal.sim.scene import MIP_FOOTPRINTS_PX, Scene
 MAX_DEPTH_MM = 120.0
 # Linear radiance that the exposure control maps the 90th-percentile red channel to (1.0 = white).
 EXPOSURE_LEVEL = 0.8
-# Wet mucosa: a sharp mirror-like glint lobe (Blinn-Phong exponent) and a broad sheen, relative to the diffuse.
-GLINT_EXPONENT = 500.0
-GLINT_GAIN = 40.0
+# Wet mucosa: a sharp mirror-like glint lobe (Blinn-Phong exponent) and a broad sheen, relative to the diffuse. The
+# lobe is narrow and its peak far above the diffuse (the lamp is small), its energy (~ gain / exponent) a quarter of
+# what exponent 500 at gain 40 carried: near walls show small saturated dots and streaks, distant walls facing the
+# scope no grey sheen (docs/tuning.md).
+GLINT_EXPONENT = 5000.0
+GLINT_GAIN = 100.0
 SHEEN_EXPONENT = 12.0
 SHEEN_GAIN = 0.08
 # Share of the mean direct irradiance that reaches every wall after bouncing off the others.
 INTERREFLECTION = 0.05
 RICH_THRESHOLD = 0.5
 # Sensor noise variance in the 0..1 linear range: shot noise per unit signal and read noise. A 1080p endoscope
-# frame resampled to 160 px without a low-pass (as build-dataset does) keeps its per-pixel noise; at this level
-# the texture score of close, smooth views sits at the low end of the real frames' band (docs/tuning.md).
-NOISE_SHOT = 0.005
-NOISE_READ = 0.0001
+# frame resampled to 160 px without a low-pass (as build-dataset does) keeps its per-pixel noise and the mucosa's
+# sub-pixel detail as per-pixel variation; the shot term stands for both, set so that after the mp4 round trip the
+# texture score of close, smooth views sits in the lower half of the real frames' band (docs/tuning.md). The read
+# noise is a CMOS sensor's (a 1 % floor had made dim frames grainy through the camera gamma's steep toe).
+NOISE_SHOT = 0.009
+NOISE_READ = 0.00001
 
 
 @dataclass
