@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from bench_handeye_seeds import parse_seeds  # the script's folder is on sys.path
 
 if TYPE_CHECKING:
     from endocal.clock import PairTracks
@@ -37,15 +38,6 @@ if TYPE_CHECKING:
 SHIFT_S = 0.04
 SHIFTED = "S02_L_pre"
 Row = tuple[str, float, float, bool, float, int]  # sequence, error (s), std (s), warned, CPU (s), frames
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``0-2`` or ``0,3,7`` as a list of seeds."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        first, _, last = part.partition("-")
-        seeds += list(range(int(first), int(last or first) + 1))
-    return seeds
 
 
 def short_session(folder: Path, seed: int) -> Path:
