@@ -39,7 +39,8 @@ def test_demo_recovers_calibration_sync_and_poses(demo):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason="issue 13: on the nasal-cavity sessions (issue 12) the tiny policy scores "
-                   "0.93-1.01x the constant-mean-motion predictor (seeds 0-2); making it learn there is issue 13")
+                   "0.90-0.97x the constant-mean-motion predictor (seeds 0-2), level with what the frames carry "
+                   "(benchmarks/bench_motion_cues.py: dense-flow ridge 0.93-0.98x)")
 def test_demo_policy_beats_mean_motion(demo):
     m = demo[1]["metrics"]
     assert m["policy_trans_mm"] < 0.9 * m["mean_motion_trans_mm"]
