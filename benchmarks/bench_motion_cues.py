@@ -17,7 +17,9 @@ training split, each with its ratio to the constant mean motion in translation:
   wherever SfM registered the window and the constant mean motion elsewhere (what a policy that matched SfM on its
   windows and fell back to the mean elsewhere would reach).
 
-The median and the worst run follow the per-run rows.
+These estimators show a lower bound on what the inputs carry; a trained network may extract more. When they sit at
+the mean motion, a policy's margin over it has to come from cues that dense flow and a state lookup miss. The
+median and the worst run follow the per-run rows.
 """
 
 from __future__ import annotations
