@@ -14,6 +14,11 @@ EXAMPLE = "Example: endo eval dataset --policy run/best.pt --baseline sfm-sift -
 DATASET = dataset_argument()
 METHODS = method_options()
 WINDOWS = window_options("evaluate")
+SFM = {"mapper": typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
+       "size": typer.Option("source", "--sfm-size", help="side (px) of SfM's undistorted frames: 'source' (the "
+                            "video's own resolution) or a number, e.g. 160 for the policy's shard frames"),
+       "threads": typer.Option(1, "--sfm-threads", help="COLMAP threads for SfM: 1 gives the same result on every "
+                               "run; -1 uses every core (faster, but coverage varies by a few points from run to run)")}
 
 
 def register(app: typer.Typer) -> None:
@@ -38,10 +43,9 @@ def eval_command(
     batch: int = typer.Option(64, help="windows per policy batch"),
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
     match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
-    mapper: str = typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
-    sfm_size: str = typer.Option("source", "--sfm-size",
-                                 help="side (px) of SfM's undistorted frames: 'source' (the video's own resolution) "
-                                      "or a number, e.g. 160 for the policy's shard frames"),
+    mapper: str = SFM["mapper"],
+    sfm_size: str = SFM["size"],
+    sfm_threads: int = SFM["threads"],
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
     challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
     device: str = typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), cuda, cpu"),
@@ -52,8 +56,8 @@ def eval_command(
     from endotrain.eval.report import write_report
 
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), challenge=challenge,
-                     device=_device(device, policy))
+                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), sfm_threads=sfm_threads,
+                     challenge=challenge, device=_device(device, policy))
     _check_out(out, force, dataset, split, plot_sequence)
     with job(f"evaluating split {split}") as bar:
         result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,

@@ -209,6 +209,9 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     assert res.exit_code == 2 and "--challenge 'S77'" in res.output
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r4"), "--baseline", "orb-slam"])
     assert res.exit_code == 2 and "unknown baseline 'orb-slam'" in res.output
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r5"), "--sfm-threads", "0"])
+    assert res.exit_code == 2 and "--sfm-threads 0 must be -1 (every core) or >= 1" in res.output
+    assert not (tmp_path / "r5").exists()
 
 
 def test_eval_pictures_shade_the_unregistered_frames(dataset: Path, tmp_path: Path) -> None:
@@ -257,6 +260,11 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) 
     # This dataset has no session to go back to: SfM says it ran on the shard frames instead of the source video.
     assert all(ps["input"] == "shard frames, 128 px" for ps in sfm["per_sequence"].values())
     assert any("SfM ran on the shard frames" in n for n in sfm["notes"])
+    # On its default single thread COLMAP reconstructs the same trajectories again.
+    again = method(evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path / "again"), "SfM (SIFT)")
+    first = method(result, "SfM (SIFT)")
+    for key in ("trans_mm", "rot_deg", "start"):
+        assert np.array_equal(again.windows()[key], first.windows()[key])
 
 
 def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Path) -> None:

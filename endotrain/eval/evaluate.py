@@ -66,6 +66,7 @@ class EvalConfig:
     match: Literal["auto", "time", "index"] = "auto"  # how TUM stamps find their frames
     sfm_mapper: Literal["global", "incremental"] = "global"  # GLOMAP or COLMAP's incremental mapper
     sfm_size: int | None = None  # side (px) of SfM's undistorted images; None = the source video's own resolution
+    sfm_threads: int = 1  # COLMAP's threads; 1 gives the same trajectories on every run, -1 uses every core
     challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
     device: str = "auto"  # where policies run: auto (cuda when available), cuda or cpu
 
@@ -76,6 +77,8 @@ class EvalConfig:
             raise SettingError("mapper", "SfM mapper", self.sfm_mapper, f"is not one of {', '.join(MAPPERS)}")
         if self.sfm_size is not None and self.sfm_size < 32:
             raise SettingError("sfm_size", "SfM image size", self.sfm_size, "is below 32 px")
+        if self.sfm_threads == 0 or self.sfm_threads < -1:
+            raise SettingError("sfm_threads", "SfM thread count", self.sfm_threads, "must be -1 (every core) or >= 1")
         if self.batch < 1:
             raise SettingError("batch", "batch of windows", self.batch, "must be at least 1")
         if self.steps is not None and self.steps < 1:
@@ -435,7 +438,7 @@ def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: Sequenc
         sfm_in = _sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, sfm_res.notes)
         sfm_res.inputs[seq_id] = sfm_in.source
         out = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=frames, workdir=work,
-                      mapper=cfg.sfm_mapper, stage=stage)
+                      mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
         sfm_res.runtime_s[seq_id] = out.runtime_s
         evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
         if out.mapper != cfg.sfm_mapper:

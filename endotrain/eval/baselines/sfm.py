@@ -1,8 +1,14 @@
 """The SfM (SIFT) baseline of the paper, run for real with pycolmap: SIFT extraction, sequential matching and
 global mapping (GLOMAP, ``pycolmap.global_mapping``; Pan et al., ECCV 2024), incremental mapping as a fallback.
 
-It runs on a sequence's undistorted, FOV-masked shard frames with the dataset's known pinhole intrinsics held
-fixed. pycolmap is the optional extra ``endo[baselines]``.
+It runs on a sequence's undistorted, FOV-masked frames with the dataset's known pinhole intrinsics held fixed. The
+SIFT descriptors use domain-size pooling (DSP-SIFT; Dong and Soatto, CVPR 2015), which COLMAP's own high-quality
+settings turn on: on the smooth mucosa of the demo sessions it registers about twice the frames of plain SIFT (test
+splits of seeds 0-2: 25.7 / 32.8 / 10.2 % against 12.8 / 23.4 / 5.2 %), so the baseline is the one a researcher who
+tuned COLMAP for endoscopy would run. One thread by default: COLMAP's threaded extraction, matching and mapping
+order their work differently from run to run, which moved a test split's coverage by up to 10 points between two
+identical runs; on one thread a rerun gives the same trajectories. pycolmap is the optional extra
+``endo[baselines]``.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ class SfMResult:
 
 def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, frames: np.ndarray | None = None,
             workdir: str | os.PathLike | None = None, mapper: str = "global", overlap: int = 10,
-            num_threads: int = -1, stage: Callable[[str], None] | None = None) -> SfMResult:
+            num_threads: int = 1, stage: Callable[[str], None] | None = None) -> SfMResult:
     """Reconstruct one sequence with pycolmap and return its registered camera poses.
 
     ``images`` (N, S, S, 3) uint8 RGB, ``mask`` (S, S) bool FOV, ``K`` the 3x3 pinhole matrix of the undistorted
@@ -52,6 +58,7 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     (default all). Models are written under ``workdir/models/N`` (binary, largest first) and read back with the
     project's own reader, so what is scored is exactly what a user would import. ``stage(name)`` is told each
     stage as it starts (writing images, SIFT features, sequential matching, global / incremental mapping).
+    ``num_threads`` is COLMAP's (-1: every core, faster but not reproducible from run to run).
     """
     import cv2
     import pycolmap
@@ -116,6 +123,7 @@ def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
     extraction.use_gpu = False
+    extraction.sift.domain_size_pooling = True
     stage("SIFT features")
     pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
