@@ -66,7 +66,7 @@ class EvalConfig:
     match: Literal["auto", "time", "index"] = "auto"  # how TUM stamps find their frames
     sfm_mapper: Literal["global", "incremental"] = "global"  # GLOMAP or COLMAP's incremental mapper
     sfm_size: int | None = None  # side (px) of SfM's undistorted images; None = the source video's own resolution
-    sfm_threads: int = 1  # COLMAP's threads; 1 gives the same trajectories on every run, -1 uses every core
+    sfm_threads: int = 1  # COLMAP's threads: 1 gives the same trajectories each run, -1 every core
     challenge: str | None = None  # a sequence reported apart from the others (paper, Table 1 breakdown)
     device: str = "auto"  # where policies run: auto (cuda when available), cuda or cpu
 
