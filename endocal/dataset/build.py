@@ -161,9 +161,10 @@ class FrameProcessor:
 
     The tables are ``endocal.camera.undistort_maps``'s, with the pixels outside the FOV mask pointed outside the
     source image (so the remap itself writes 0 there: no per-frame masking pass) and converted once to OpenCV's
-    fixed-point form (1/32 px), which remaps about twice as fast as float tables. The build calls ``undistort`` in
-    the decode thread (right after decoding, while the full frame is still in that core's cache: only the S x S
-    result crosses threads) and ``score`` on the result in the writing thread; ``__call__`` does both.
+    fixed-point form (1/32 px), which remaps about twice as fast as float tables. Pool workers call ``undistort``
+    in the decode thread (right after decoding, while the full frame is still in that core's cache: only the S x S
+    result crosses threads) and ``score`` on the result in the writing thread; a build in one process calls
+    ``__call__``, both, in the writing thread (``_write_sequence``).
     """
 
     map1: np.ndarray
@@ -302,25 +303,37 @@ def _opencv_single_threaded() -> Iterator[None]:
         cv2.setNumThreads(threads)
 
 
-def _write_sequence(job: _Job, report: Callable[[int, int], None]) -> Callable[[], SequenceSummary]:
+def _write_sequence(job: _Job, report: Callable[[int, int], None],
+                    remap_while_writing: bool = False) -> Callable[[], SequenceSummary]:
     """Decode, undistort, score and write one sequence's frames into its shard (still under a temporary name);
     returns the step that finishes the shard: poses and per-frame arrays, then close, hash and rename (atomically).
+
+    The decoding thread remaps each frame itself (only the S x S result crosses threads) unless
+    ``remap_while_writing``: then the writing thread remaps too, which balances the two threads when the build has a
+    second core to itself (one worker: 19 % faster; with two workers, four busy threads on two cores, it was 18 %
+    slower; BENCHMARKS.md).
     """
     from endocal.video import open_video
 
     start = time_mod.perf_counter()
     entry = job.entry
-    # Each frame is remapped before the next is decoded (below), so one buffer serves them all.
-    reader = open_video(entry.video, job.checked.frame_times, threads=1, reuse_buffer=True)
+    if remap_while_writing:
+        reader = open_video(entry.video, job.checked.frame_times, threads=1)
+        frames = _prefetched(iter(reader), depth=4, batch=2)
+        process = job.processor
+    else:
+        # Each frame is remapped before the next is decoded, so one buffer serves them all.
+        reader = open_video(entry.video, job.checked.frame_times, threads=1, reuse_buffer=True)
+        undistort = job.processor.undistort
+        frames = _prefetched((index, time_s, undistort(frame)) for index, time_s, frame in reader)
+        process = job.processor.score
     total = len(reader) if entry.frame_times is not None else max(reader.frame_count_hint, 1)
     times, textures, brightness = [], [], []
     report(0, total)
     with contextlib.ExitStack() as stack:
         writer = stack.enter_context(ShardWriter(job.shard, job.config.size, compression=job.config.compression))
-        undistort, score = job.processor.undistort, job.processor.score
-        undistorted = ((index, time_s, undistort(frame)) for index, time_s, frame in reader)
-        for index, time_s, small in _prefetched(undistorted):
-            rgb, texture, bright = score(small)
+        for index, time_s, image in frames:
+            rgb, texture, bright = process(image)
             writer.append(rgb)
             times.append(time_s)
             textures.append(texture)
@@ -567,7 +580,8 @@ def _run_in_process(jobs: list[_Job], progress: ProgressFn | None
         for job in jobs:
             finishing = collect(finishing, wait=False)
             try:
-                finishing.append((job, finisher.submit(_write_sequence(job, reporter(job.entry.id)))))
+                finishing.append((job, finisher.submit(_write_sequence(job, reporter(job.entry.id),
+                                                                       remap_while_writing=True))))
             except EndoError as err:
                 failed.append((job.entry.id, str(err)))
         collect(finishing, wait=True)
