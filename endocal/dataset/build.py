@@ -200,9 +200,9 @@ class FrameProcessor:
 
 
 def _prefetched(frames: Iterator[Any], depth: int = 8, batch: int = 8) -> Iterator[Any]:
-    """Iterate ``frames`` from a background thread (OpenCV decodes and remaps without the GIL), so producing one
-    frame overlaps processing and writing the previous ones. Items cross the queue in lists of ``batch`` (one lock
-    hand-off per list, not per frame)."""
+    """Iterate ``frames`` from a background thread (OpenCV decodes, and remaps where the generator does, without the
+    GIL), so producing one frame overlaps processing and writing the previous ones. Items cross the queue in lists
+    of ``batch`` (one lock hand-off per list, not per frame)."""
     items: queue_mod.Queue = queue_mod.Queue(maxsize=depth)
     stop = threading.Event()
     end = object()
