@@ -18,8 +18,7 @@ SFM = {"mapper": typer.Option("global", help="SfM mapper: global (GLOMAP) | incr
        "size": typer.Option("source", "--sfm-size", help="side (px) of SfM's undistorted frames: 'source' (the "
                             "video's own resolution) or a number, e.g. 160 for the policy's shard frames"),
        "threads": typer.Option(1, "--sfm-threads", help="COLMAP threads for SfM: 1 gives the same result on every "
-                               "run; -1 uses every core (faster, but coverage moves by up to 10 points from run to "
-                               "run)")}
+                               "run; -1 uses every core (faster, but the result changes from run to run)")}
 
 
 def register(app: typer.Typer) -> None:

@@ -2,12 +2,12 @@
 global mapping (GLOMAP, ``pycolmap.global_mapping``; Pan et al., ECCV 2024), incremental mapping as a fallback.
 
 It runs on a sequence's undistorted, FOV-masked frames with the dataset's known pinhole intrinsics held fixed. The
-SIFT descriptors use domain-size pooling (DSP-SIFT; Dong and Soatto, CVPR 2015), which COLMAP's own high-quality
-settings turn on: on the smooth mucosa of the demo sessions it registers about twice the frames of plain SIFT (test
+SIFT descriptors use domain-size pooling (DSP-SIFT; Dong and Soatto, CVPR 2015), which COLMAP's "extreme" quality
+preset turns on: on the smooth mucosa of the demo sessions it registers about twice the frames of plain SIFT (test
 splits of seeds 0-2: 25.7 / 32.8 / 10.2 % against 12.8 / 23.4 / 5.2 %), so the baseline is the one a researcher who
 tuned COLMAP for endoscopy would run. One thread by default: COLMAP's threaded extraction, matching and mapping
-order their work differently from run to run, which moved a test split's coverage by up to 10 points between two
-identical runs; on one thread a rerun gives the same trajectories. pycolmap is the optional extra
+are not deterministic (identical runs differed by up to 4 points of a test split's coverage and 38 of a texture
+quartile's); on one thread a rerun gives the same trajectories. pycolmap is the optional extra
 ``endo[baselines]``.
 """
 
