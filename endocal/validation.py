@@ -68,6 +68,9 @@ def rigid_problem(T: np.ndarray, tol: float = ROTATION_TOL) -> str | None:
     R = T[:3, :3]
     if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
         return f"its last row is {np.round(T[3], 6).tolist()}, not [0, 0, 0, 1]"
+    largest = float(np.abs(R).max())
+    if largest > 1.0 + tol:  # before R^T R, which overflows on entries near 1e155 (a warning, not an answer)
+        return f"its rotation block is not orthonormal (an entry of {largest:.3g}; a rotation's lie in [-1, 1]: scaled)"
     ortho = float(np.abs(R.T @ R - np.eye(3)).max())
     if ortho > tol:
         return f"its rotation block is not orthonormal (|R^T R - I| = {ortho:.3g} > {tol:g}: scaled or sheared)"

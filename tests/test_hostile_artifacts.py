@@ -210,6 +210,7 @@ def test_4_build_with_an_insane_camera_writes_nothing(session: Path, tmp_path: P
 HANDEYE_EDITS = {
     "reflection": (lambda T: T @ np.diag([1.0, 1.0, -1.0, 1.0]), "reflection"),
     "scaled x2": (lambda T: g.from_rt(2 * T[:3, :3], T[:3, 3]), "not orthonormal"),
+    "scaled x1e200": (lambda T: g.from_rt(1e200 * T[:3, :3], T[:3, 3]), "not orthonormal"),
     "sheared": (lambda T: g.from_rt(T[:3, :3] @ np.array([[1, 0.2, 0], [0, 1, 0], [0, 0, 1]]), T[:3, 3]),
                 "not orthonormal"),
     "last row": (lambda T: np.vstack([T[:3], [[0.0, 0.0, 1.0, 1.0]]]), "last row"),
@@ -217,6 +218,7 @@ HANDEYE_EDITS = {
 }
 
 
+@pytest.mark.filterwarnings("error")  # one error line, no numpy warning before it
 @pytest.mark.parametrize("edit", HANDEYE_EDITS)
 def test_5_non_rigid_handeye_json_is_refused(tmp_path: Path, edit: str) -> None:
     change, text = HANDEYE_EDITS[edit]
