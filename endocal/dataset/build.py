@@ -748,14 +748,22 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
     with."""
     from endocal.clock import check_sequence_clock
 
+    def own_clock(summary: SequenceSummary) -> ClockEstimate | None:
+        entry = entries[summary.sequence]
+        return check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream, handeye.T_marker_camera, K,
+                                    time_offset_of(entry, handeye), config.max_gap_s)
+
+    clocks: list[ClockEstimate | None] = [None] * len(summaries)
+    if config.clock_check:
+        # One sequence a thread: the tracking (OpenCV, single-threaded here) and the offset search (numpy) run
+        # without the GIL, so the sequences share the cores.
+        with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            clocks = list(pool.map(own_clock, summaries))
     warnings = []
-    for summary in summaries:
+    for summary, clock in zip(summaries, clocks, strict=True):
         entry = entries[summary.sequence]
         summary.time_offset_s = time_offset_of(entry, handeye)
-        if not config.clock_check:
-            continue
-        summary.clock = check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream,
-                                             handeye.T_marker_camera, K, summary.time_offset_s, config.max_gap_s)
+        summary.clock = clock
         if summary.clock is not None and clock_disagrees(summary.clock, summary.time_offset_s):
             source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
