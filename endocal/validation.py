@@ -67,7 +67,8 @@ def rigid_problem(T: np.ndarray, tol: float = ROTATION_TOL) -> str | None:
     """Why a finite 4x4 is no rigid transform (last row, orthonormality, handedness), or None when it is one."""
     R = T[:3, :3]
     if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
-        return f"its last row is {np.round(T[3], 6).tolist()}, not [0, 0, 0, 1]"
+        # Formatted, not np.round: rounding 1e305 to 6 decimals overflows into a warning.
+        return f"its last row is [{', '.join(f'{x:.6g}' for x in T[3])}], not [0, 0, 0, 1]"
     largest = float(np.abs(R).max())
     if largest > 1.0 + tol:  # before R^T R, which overflows on entries near 1e155 (a warning, not an answer)
         return f"its rotation block is not orthonormal (an entry of {largest:.3g}; a rotation's lie in [-1, 1]: scaled)"

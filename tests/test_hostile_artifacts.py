@@ -214,6 +214,7 @@ HANDEYE_EDITS = {
     "sheared": (lambda T: g.from_rt(T[:3, :3] @ np.array([[1, 0.2, 0], [0, 1, 0], [0, 0, 1]]), T[:3, 3]),
                 "not orthonormal"),
     "last row": (lambda T: np.vstack([T[:3], [[0.0, 0.0, 1.0, 1.0]]]), "last row"),
+    "last row 1e305": (lambda T: np.vstack([T[:3], [[1e305, 0.0, 0.0, 1.0]]]), "last row"),
     "all zero": (lambda T: np.zeros((4, 4)), "last row"),
 }
 
