@@ -1,9 +1,11 @@
-"""Configuration of the diffusion motion policy and its training: dataclasses, the ``paper`` and ``tiny`` presets.
+"""Configuration of the diffusion motion policy and its training: dataclasses, the ``paper``, ``mid`` and ``tiny``
+presets.
 
 ``paper`` is the recipe of the paper's "Experimental Setup" with the architecture of DESIGN.md ("The policy");
-``tiny`` keeps every component at narrower widths and 48x48 images so that it trains on a CPU. Overrides come from a
-TOML file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below. The options
-for CPU-sized runs are off by default; docs/tuning.md holds the measurements behind the ``tiny`` preset.
+``tiny`` keeps every component at narrower widths and 48x48 images so that it trains on a CPU in minutes; ``mid``
+doubles tiny's widths at 96x96 (within 30 minutes on two CPU cores for the demo session). Overrides come from a TOML
+file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below. The options for
+CPU-sized runs are off by default; docs/tuning.md holds the measurements behind the ``tiny`` and ``mid`` presets.
 """
 
 from __future__ import annotations
@@ -132,22 +134,30 @@ def _apply(section: Any, values: dict[str, Any], name: str) -> None:
         setattr(section, key, setting(value, getattr(section, key), f"[{name}] {key}"))
 
 
+PRESETS = ("paper", "mid", "tiny")
+
+
 def preset(name: str) -> Config:
-    """The named preset: ``paper`` (full architecture at 160x160) or ``tiny`` (narrow, 48x48, CPU-sized)."""
+    """The named preset: ``paper`` (full architecture at 160x160), ``mid`` (twice tiny's widths, 96x96) or ``tiny``
+    (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input, a 3x3 grid, the
+    auxiliary regression, 5 mm / 5 deg state noise and one trailing DDIM step."""
     if name == "paper":
         return Config(preset="paper")
-    if name == "tiny":
-        return Config(
-            preset="tiny",
-            model=ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
-                              state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, flow_input=True,
-                              pooled_size=3, aux_regression=True),
-            diffusion=DiffusionConfig(inference_steps=1, spacing="trailing"),
-            train=TrainConfig(epochs=16, batch_size=32, lr=1e-3, weight_decay=1e-6, num_workers=0,
-                              cache_images=True, val_max_windows=256, state_noise_rot_deg=5.0,
-                              state_noise_trans_mm=5.0),
-        )
-    raise EndoError(f"unknown preset {name!r}; use paper or tiny")
+    if name not in PRESETS:
+        raise EndoError(f"unknown preset {name!r}; use {', '.join(PRESETS)}")
+    cpu_train = {"batch_size": 32, "lr": 1e-3, "weight_decay": 1e-6, "num_workers": 0, "cache_images": True,
+                 "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0}
+    cpu_model = {"flow_input": True, "pooled_size": 3, "aux_regression": True}
+    if name == "mid":
+        model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,
+                            state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
+        train = TrainConfig(epochs=20, val_max_windows=512, **cpu_train)
+    else:
+        model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
+                            state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)
+        train = TrainConfig(epochs=16, val_max_windows=256, **cpu_train)
+    return Config(preset=name, model=model, diffusion=DiffusionConfig(inference_steps=1, spacing="trailing"),
+                  train=train)
 
 
 def load_config(preset_name: str, overrides: str | os.PathLike | None = None, seed: int | None = None,

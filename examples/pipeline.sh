@@ -20,7 +20,7 @@ endo build-dataset "$S/session.toml" --camera "$OUT/camera.json" --handeye "$OUT
 endo dataset validate "$OUT/dataset"
 endo dataset info "$OUT/dataset" --contact-sheet "$OUT/dataset_frames.png"
 
-# 4. Train (the paper's recipe wants a GPU; --preset tiny runs on a laptop CPU).
+# 4. Train (the paper's recipe wants a GPU; --preset tiny runs on a laptop CPU in minutes, --preset mid in about 10).
 endo train "$OUT/dataset" --out "$OUT/run" --preset paper --device cuda
 
 # 5. Evaluate against the sanity rows and the SfM baseline (pip install "endo[baselines]").

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from endocal.errors import EndoError
 from endotrain.config import preset
 from endotrain.model import MotionPolicyNet, count_parameters
 from endotrain.model.flow import FLOW_SCALE, farneback_flow, flow_channels
@@ -30,6 +31,23 @@ def test_paper_architecture_size_and_shapes():
     stem = net.pair_encoder.stem(a)
     assert stem.shape == (2, 128, 40, 40)  # DESIGN.md: two 128-ch maps concatenate to 256 ch at 40x40
     assert net(x, t, a, b, s).shape == (2, 8, 6)
+
+
+def test_mid_preset_sits_between_tiny_and_paper():
+    """``mid``: tiny's CPU options at twice its widths on 96 px images; an unknown name lists the presets."""
+    sizes = {}
+    for name in ("tiny", "mid", "paper"):
+        torch.manual_seed(0)
+        sizes[name] = count_parameters(MotionPolicyNet(preset(name).model))
+    assert 3 * sizes["tiny"] < sizes["mid"] < sizes["paper"] / 5
+    mid, tiny = preset("mid"), preset("tiny")
+    assert (mid.model.flow_input, mid.model.pooled_size, mid.model.aux_regression) == (True, 3, True)
+    assert mid.diffusion == tiny.diffusion and mid.train.state_noise_trans_mm == tiny.train.state_noise_trans_mm
+    torch.manual_seed(0)
+    x, t, a, b, s = _inputs(2, 96)
+    assert MotionPolicyNet(mid.model)(x, t, a, b, s).shape == (2, 8, 6)
+    with pytest.raises(EndoError, match="use paper, mid, tiny"):
+        preset("small")
 
 
 @pytest.mark.parametrize("train_mode", [False, True])
