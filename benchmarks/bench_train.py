@@ -1,11 +1,11 @@
-"""Training and inference throughput of the motion policy for the ``tiny`` and ``paper`` presets.
+"""Training and inference throughput of the motion policy for the ``tiny`` and ``paper`` presets (or ``mid``).
 
 Prints, per preset: parameters; training samples/s; data-loader windows/s against what the training step consumes
 (the loader must deliver at least 3x); inference latency per window at the preset's own, 10 and 100 DDIM steps
 (batch 1); batched inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160
 (tests/_synthetic.py).
 
-    python benchmarks/bench_train.py [--presets tiny paper] [--paper-steps 1] [--device cpu] [--threads N]
+    python benchmarks/bench_train.py [--presets tiny mid paper] [--paper-steps 1] [--device cpu] [--threads N]
         [--compile MODE]
 
 ``--compile`` times the training step under ``torch.compile`` (``[train] compile``); its first steps, which compile,
