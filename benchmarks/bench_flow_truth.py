@@ -10,8 +10,10 @@ does (the demo camera, its sinus motion, lens schedule, motion blur and sensor n
 
 - the true image motion of a 16 x 16 grid of pixels inside the FOV, from the rendered depth at ``t`` (points hidden
   at ``t + w`` are left out);
-- the flow estimated from the two frames: Farneback as the `tiny` model computes it (48 px) and as
-  ``bench_motion_cues.py`` does (160 px), and DIS (OpenCV's medium preset, 160 px).
+- the flow estimated from the two frames: Farneback as the `tiny` model computed it before ``[model] chained_flow``
+  (48 px) and as ``bench_motion_cues.py`` does (160 px), and DIS (OpenCV's medium preset, 160 px);
+- the flow chained through the window's frames as the `tiny` model computes it now
+  (``endotrain.model.flow.chained_flow``, Farneback between neighbouring frames at 48 px).
 
 It prints each estimator's endpoint error against the truth (px at 256), and the window translation error, as a
 ratio to the constant mean motion, of a ridge regression and of a small MLP (2 x 256, GELU) from each flow on the
@@ -29,9 +31,11 @@ import numpy as np
 from bench_handeye_seeds import parse_seeds  # the script's folder is on sys.path
 
 from endocal.geometry import invert, matrix_to_pose6d
+from endotrain.model.flow import compose_flows, step_flows
 
 GRID = 16
 ESTIMATORS = ("farneback 48 px", "farneback 160 px", "DIS 160 px")
+CHAINED = "chained farneback 48 px"
 RIDGE_WEIGHTS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 WEIGHT_DECAYS = (1e-2, 1e-1)
 
@@ -52,7 +56,7 @@ def render_windows(seed: int, sequences: int, frames: int, horizon: int) -> dict
     ticks = np.linspace(24, camera.width - 24, GRID)
     grid = np.stack(np.meshgrid(ticks, ticks), -1).reshape(-1, 2)
     px = grid.astype(np.int64)
-    out: dict[str, list] = {k: [] for k in ("a", "b", "flow", "visible", "motion", "sequence")}
+    out: dict[str, list] = {k: [] for k in ("a", "b", "flow", "chained", "visible", "motion", "sequence")}
     for k in range(sequences):
         side, phase = (("left", "pre"), ("right", "post"))[k % 2]
         scene = build_nasal_scene(rng, side, phase, textures=textures)
@@ -68,6 +72,9 @@ def render_windows(seed: int, sequences: int, frames: int, horizon: int) -> dict
             depth = float(np.median(frame.depth[renderer.in_fov]))
             images.append(cv2.cvtColor(frame.image, cv2.COLOR_BGR2RGB))
             depths.append(frame.depth)
+        small = np.stack([cv2.resize(im, (48, 48), interpolation=cv2.INTER_AREA) for im in images])
+        steps = step_flows(small)
+        at = np.clip((grid * 48 / camera.width).astype(np.int64), 0, 47)
         for t in range(0, frames - horizon, 2):
             T_t_tw = invert(T_world_camera[t]) @ T_world_camera[t + horizon]
             d = depths[t][px[:, 1], px[:, 0]].astype(np.float64)
@@ -83,6 +90,7 @@ def render_windows(seed: int, sequences: int, frames: int, horizon: int) -> dict
             seen = depths[t + horizon][end[visible, 1], end[visible, 0]]
             ray_z = renderer.rays[end[visible, 1], end[visible, 0], 2]
             visible[visible] &= np.abs(seen * ray_z - points_tw[visible, 2]) < 0.05 * points_tw[visible, 2] + 0.2
+            out["chained"].append(compose_flows(steps[t:t + horizon])[at[:, 1], at[:, 0]] * camera.width / 48)
             out["a"].append(images[t])
             out["b"].append(images[t + horizon])
             out["flow"].append(np.where(visible[:, None], moved - grid, 0.0))
@@ -177,6 +185,8 @@ def measure(seed: int, sequences: int, frames: int, horizon: int) -> dict[str, f
     for name in ESTIMATORS:
         flows[name] = np.array([estimated_flow(name, a, b, data["grid"], data["fov"].shape[0])
                                 for a, b in zip(data["a"], data["b"], strict=True)])
+    flows[CHAINED] = data["chained"]
+    for name in (*ESTIMATORS, CHAINED):
         err = np.linalg.norm(flows[name][vis] - true_flow[vis], axis=1)
         out[f"{name}: EPE median px"] = float(np.median(err))
         out[f"{name}: EPE mean px"] = float(err.mean())

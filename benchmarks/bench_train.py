@@ -49,7 +49,8 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
         t0 = time.perf_counter()
         x0 = norm.normalise("action", batch["action"])
         pred, aux = step_net(ddim.add_noise(x0, batch["eps"], batch["t"]), batch["t"], images_to_tensor(batch["img_t"]),
-                        images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]), with_aux=True)
+                        images_to_tensor(batch["img_tk"]), norm.normalise("state", batch["state"]), with_aux=True,
+                        flow=batch.get("flow"))
         loss = torch.nn.functional.mse_loss(pred, x0)
         if aux is not None:
             loss = loss + torch.nn.functional.mse_loss(aux, x0)
@@ -78,7 +79,8 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
     manifest = load_manifest(root)
     norm = Normaliser(manifest["stats"])
     noise = TrainingNoise(math.radians(1.0), 1.0, 100, 0)
-    ds = WindowDataset(root, "train", 8, cfg.model.image_size, cache=cfg.train.cache_images, noise=noise)
+    ds = WindowDataset(root, "train", 8, cfg.model.image_size, cache=cfg.train.cache_images, noise=noise,
+                       chained_flow=cfg.model.chained_flow)
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch_size, shuffle=True,
                                          num_workers=cfg.train.num_workers, drop_last=True,
                                          pin_memory=device.type == "cuda")
@@ -89,21 +91,23 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
     policy = Policy(net, norm, cfg, device)
     item = ds[0]
     a, b = item["img_t"][None].to(device), item["img_tk"][None].to(device)
+    flow = item["flow"][None].to(device) if "flow" in item else None
     s = norm.normalise("state", item["state"][None].to(device))
     latency = {}
     own = cfg.diffusion.inference_steps
     for steps in sorted({own, 10, 100}):
-        policy.sample_normalised(a, b, s, steps, 0)
+        policy.sample_normalised(a, b, s, steps, 0, flow)
         t0 = time.perf_counter()
         reps = 3
         for _ in range(reps):
-            policy.sample_normalised(a, b, s, steps, 0)
+            policy.sample_normalised(a, b, s, steps, 0, flow)
         latency[steps] = (time.perf_counter() - t0) / reps * 1e3
     batch = 64 if name == "tiny" or device.type == "cuda" else 16
     big = next(iter(torch.utils.data.DataLoader(ds, batch_size=batch)))
     bs = norm.normalise("state", big["state"].to(device))
     t0 = time.perf_counter()
-    policy.sample_normalised(big["img_t"].to(device), big["img_tk"].to(device), bs, 10, 0)
+    policy.sample_normalised(big["img_t"].to(device), big["img_tk"].to(device), bs, 10, 0,
+                             big["flow"].to(device) if "flow" in big else None)
     batched = batch / (time.perf_counter() - t0)
     own_latency = "" if own in (10, 100) else f"{latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
     print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "

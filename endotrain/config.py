@@ -48,6 +48,7 @@ class ModelConfig:
     difference_image: bool = False  # the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
     pooled_size: int = 1  # joint features pooled to this grid and flattened (DESIGN.md: 1, global pooling)
     flow_input: bool = False  # the stem also sees the Farneback optical flow I_t -> I_{t+k} (DESIGN.md's encoder: off)
+    chained_flow: bool = False  # that flow is chained through the window's intermediate frames (needs flow_input)
     aux_regression: bool = False  # a linear head regresses x0 from the condition too (added to the loss, weight 1)
 
 
@@ -139,15 +140,16 @@ PRESETS = ("paper", "mid", "tiny")
 
 def preset(name: str) -> Config:
     """The named preset: ``paper`` (full architecture at 160x160), ``mid`` (twice tiny's widths, 96x96) or ``tiny``
-    (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input, a 3x3 grid, the
-    auxiliary regression, 5 mm / 5 deg state noise and one trailing DDIM step."""
+    (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
+    the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise and one trailing DDIM
+    step."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
         raise EndoError(f"unknown preset {name!r}; use {', '.join(PRESETS)}")
     cpu_train = {"batch_size": 32, "lr": 1e-3, "weight_decay": 1e-6, "num_workers": 0, "cache_images": True,
                  "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0}
-    cpu_model = {"flow_input": True, "pooled_size": 3, "aux_regression": True}
+    cpu_model = {"flow_input": True, "chained_flow": True, "pooled_size": 3, "aux_regression": True}
     if name == "mid":
         model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,
                             state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
@@ -194,3 +196,8 @@ def validate(cfg: Config) -> None:
         raise EndoError(f"every width {widths} must be a multiple of n_groups = {cfg.model.n_groups}")
     if cfg.model.horizon % 2 ** (len(cfg.model.down_dims) - 1):
         raise EndoError(f"horizon {cfg.model.horizon} must be divisible by 2^(levels-1) of down_dims")
+    if cfg.model.chained_flow and not cfg.model.flow_input:
+        raise EndoError("[model] chained_flow = true needs flow_input = true")
+    if cfg.model.chained_flow and (cfg.train.quarter_turns or cfg.train.reverse_windows):
+        raise EndoError("[model] chained_flow is computed from the frames as recorded; set [train] quarter_turns "
+                        "and reverse_windows to false")

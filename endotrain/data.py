@@ -20,6 +20,7 @@ from endocal.dataset.contract import load_manifest, window_starts, window_target
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
 from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
+from endotrain.model.flow import chained_flow, compose_flows, scaled_flow, step_flows
 
 
 def resize_images(images: np.ndarray, size: int) -> np.ndarray:
@@ -96,12 +97,14 @@ def perturb_state(state6d: np.ndarray, rng: np.random.Generator, rot_sigma_rad: 
 class WindowDataset(torch.utils.data.Dataset):
     """All valid windows of one split. Items are dicts of tensors: ``img_t``, ``img_tk`` uint8 (S, S, 3),
     ``state`` (6,) float32, ``action`` (k, 6) float32, ``index``; with ``noise`` also ``t`` (int64) and ``eps``
-    (k, 6) float32 and a perturbed ``state``.
+    (k, 6) float32 and a perturbed ``state``; with ``chained_flow`` also ``flow`` (2, S, S) float32, the flow from
+    ``I_t`` to ``I_{t+k}`` chained through the frames between (``endotrain.model.flow.chained_flow``, scaled).
     """
 
     def __init__(self, root: str | os.PathLike, split: str, horizon: int, image_size: int, stride: int = 1,
-                 cache: bool = False, noise: TrainingNoise | None = None) -> None:
+                 cache: bool = False, noise: TrainingNoise | None = None, chained_flow: bool = False) -> None:
         self.root = Path(root)
+        self.chained_flow = chained_flow
         manifest = load_manifest(self.root)
         if split not in manifest["splits"]:
             raise EndoError(f"{self.root}/manifest.json has no {split!r} split")
@@ -136,8 +139,11 @@ class WindowDataset(torch.utils.data.Dataset):
         self._files: dict[int, Any] = {}
         self._pid = -1
         self._cache: list[np.ndarray] | None = None
+        self._steps: list[np.ndarray] | None = None
         if cache:
             self._cache = [resize_images(read_shard(p).images, image_size) for p in self.shard_paths]
+            if chained_flow:  # every window's chained flow composes these neighbour flows
+                self._steps = [step_flows(images) for images in self._cache]
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -146,10 +152,10 @@ class WindowDataset(torch.utils.data.Dataset):
         """Select the epoch whose per-sample noise is drawn (call before creating the epoch's iterator)."""
         self.epoch = epoch
 
-    def _frames(self, seq: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+    def _images(self, seq: int) -> Any:
+        """The sequence's images: the resized cache, or the shard's HDF5 dataset opened in this process."""
         if self._cache is not None:
-            images = self._cache[seq]
-            return images[t], images[t + self.horizon]
+            return self._cache[seq]
         if self._pid != os.getpid():  # first use in this process (main or a freshly forked worker)
             import h5py
 
@@ -158,10 +164,22 @@ class WindowDataset(torch.utils.data.Dataset):
             self._h5py = h5py
         if seq not in self._files:
             self._files[seq] = self._h5py.File(self.shard_paths[seq], "r")
-        images = self._files[seq]["images"]
-        both = np.stack([images[t], images[t + self.horizon]])
-        both = resize_images(both, self.image_size)
+        return self._files[seq]["images"]
+
+    def _frames(self, seq: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        images = self._images(seq)
+        if self._cache is not None:
+            return images[t], images[t + self.horizon]
+        both = resize_images(np.stack([images[t], images[t + self.horizon]]), self.image_size)
         return both[0], both[1]
+
+    def _flow(self, seq: int, t: int) -> np.ndarray:
+        """The window's flow chained through its frames, as encoder channels (2, S, S)."""
+        if self._steps is not None:
+            return scaled_flow(compose_flows(self._steps[seq][t:t + self.horizon]))
+        frames = self._images(seq)[t:t + self.horizon + 1]
+        return scaled_flow(chained_flow(frames if self._cache is not None else resize_images(frames,
+                                                                                             self.image_size)))
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         seq, t = int(self.seq_index[index]), int(self.starts[index])
@@ -178,6 +196,8 @@ class WindowDataset(torch.utils.data.Dataset):
                 img_t, img_tk, state, action = quarter_turn(img_t, img_tk, state, action, int(rng.integers(0, 4)))
             if self.noise.reverse and rng.random() < 0.5:
                 img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
+        if self.chained_flow:
+            item["flow"] = torch.from_numpy(self._flow(seq, t))
         item["img_t"] = torch.from_numpy(np.ascontiguousarray(img_t))
         item["img_tk"] = torch.from_numpy(np.ascontiguousarray(img_tk))
         item["action"] = torch.from_numpy(np.ascontiguousarray(action))

@@ -17,6 +17,7 @@ from endotrain.config import Config, validate
 from endotrain.data import Normaliser, images_to_tensor, resize_images
 from endotrain.diffusion import DDIM
 from endotrain.model import MotionPolicyNet
+from endotrain.model.flow import chained_flow, scaled_flow
 
 
 class Policy:
@@ -50,33 +51,41 @@ class Policy:
         model.load_state_dict(ckpt["model"], assign=True)  # the checkpoint's tensors become the weights
         return cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
 
+    @property
+    def needs_window_frames(self) -> bool:
+        """True when ``predict`` needs every frame of each window (``[model] chained_flow``), not only two."""
+        return bool(self.config.model.chained_flow)
+
     @torch.no_grad()
     def sample_normalised(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor, steps: int,
-                          seed: int) -> torch.Tensor:
+                          seed: int, flow: torch.Tensor | None = None) -> torch.Tensor:
         """DDIM sample of normalised actions (B, k, 6) from uint8 images (B, S, S, 3) at the model size and
-        normalised states (B, 6), all on the device.
+        normalised states (B, 6), all on the device; ``flow`` (B, 2, S, S) the chained flow where the model reads it.
 
         Every window starts from the same noise ``randn(k, 6)`` of ``seed``, so a window's prediction depends only on
         its own inputs and the seed, never on the other windows in its batch.
         """
-        cond = self.model.condition(images_to_tensor(img_t), images_to_tensor(img_tk), state)
+        cond = self.model.condition(images_to_tensor(img_t), images_to_tensor(img_tk), state, flow)
         generator = torch.Generator().manual_seed(seed)
         noise = torch.randn((1, self.horizon, 6), generator=generator).to(self.device).expand(len(state), -1, -1)
         return self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
 
     @torch.no_grad()
     def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int | None = None,
-                seed: int = 0,
-                batch_size: int = 256) -> np.ndarray:
+                seed: int = 0, batch_size: int = 256, frames: np.ndarray | None = None) -> np.ndarray:
         """Step actions (B, k, 6) in mm/rad for uint8 RGB images (B, S, S, 3) at the dataset size and states (B, 6).
 
         Images are resized to the model's size as in training; ``steps`` DDIM steps (default: the configured
-        ``[diffusion] inference_steps``); ``seed`` fixes the noise.
+        ``[diffusion] inference_steps``); ``seed`` fixes the noise. A policy that ``needs_window_frames`` also takes
+        ``frames`` (B, k + 1, S, S, 3), every frame of each window from ``I_t`` to ``I_{t+k}``.
         """
         img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
         state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
         if img_t.dtype != np.uint8 or img_t.ndim != 4 or img_t.shape != img_tk.shape or len(img_t) != len(state6d):
             raise ValueError("predict expects uint8 images (B, S, S, 3) twice and states (B, 6) with the same B")
+        if self.needs_window_frames and (frames is None or np.shape(frames)[:2] != (len(img_t), self.horizon + 1)):
+            raise ValueError(f"this policy reads the flow chained through each window: pass frames (B, "
+                             f"{self.horizon + 1}, S, S, 3)")
         size = self.config.model.image_size
         steps = self.config.diffusion.inference_steps if steps is None else steps
         check_inference_steps(steps, self.config.diffusion.train_steps)
@@ -86,7 +95,11 @@ class Policy:
             a = torch.from_numpy(resize_images(img_t[lo:hi], size)).to(self.device)
             b = torch.from_numpy(resize_images(img_tk[lo:hi], size)).to(self.device)
             s = self.normaliser.normalise("state", torch.from_numpy(state6d[lo:hi]).to(self.device))
-            actions = self.sample_normalised(a, b, s, steps, seed)
+            flow = None
+            if self.needs_window_frames:
+                flow = torch.from_numpy(np.stack([scaled_flow(chained_flow(resize_images(np.asarray(w), size)))
+                                                  for w in frames[lo:hi]])).to(self.device)
+            actions = self.sample_normalised(a, b, s, steps, seed, flow)
             out.append(self.normaliser.denormalise("action", actions.double()).cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.horizon, 6))
 

@@ -13,6 +13,7 @@ import os
 from typing import Any
 
 import numpy as np
+import torch
 from torch.utils.data import Dataset
 
 from endotrain.config import Config
@@ -64,8 +65,12 @@ class TensorBoardLog:
             items = [val_ds[int(i)] for i in picks]
             img_t, img_tk, state, action = (np.stack([it[k].numpy() for it in items])
                                             for k in ("img_t", "img_tk", "state", "action"))
-            pred = policy.predict(img_t, img_tk, state, steps=self.cfg.diffusion.inference_steps,
-                                  seed=self.cfg.train.val_seed)
+            flow = torch.stack([it["flow"] for it in items]).to(policy.device) if "flow" in items[0] else None
+            s = policy.normaliser.normalise("state", torch.from_numpy(state).to(policy.device))
+            pred = policy.sample_normalised(torch.from_numpy(img_t).to(policy.device),
+                                            torch.from_numpy(img_tk).to(policy.device), s,
+                                            self.cfg.diffusion.inference_steps, self.cfg.train.val_seed, flow)
+            pred = policy.normaliser.denormalise("action", pred.double()).cpu().numpy()
             self.writer.add_figure("val/windows", validation_windows_figure(img_t, img_tk, pred, action), epoch)
         self.writer.flush()
 

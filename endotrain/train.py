@@ -105,8 +105,9 @@ def validation_rpe(policy: Policy, dataset: WindowDataset | Subset, steps: int, 
         state = batch["state"] if states is None else states[offset:offset + len(batch["state"])]
         offset += len(state)
         s = policy.normaliser.normalise("state", state.to(policy.device))
+        flow = batch["flow"].to(policy.device) if "flow" in batch else None
         pred = policy.sample_normalised(batch["img_t"].to(policy.device), batch["img_tk"].to(policy.device), s,
-                                        steps, seed)
+                                        steps, seed, flow)
         pred = policy.normaliser.denormalise("action", pred.double()).cpu().numpy()
         t_mm, r_rad = window_rpe(pred, batch["action"].numpy(), policy.horizon)
         trans.append(t_mm)
@@ -119,7 +120,8 @@ def state_ablation(checkpoint: str | os.PathLike, dataset: str | os.PathLike, sp
     """Mean window translation RPE (mm) of the policy on ``split`` with each window's own state, and with the states
     permuted across windows: is the state input used at all?"""
     policy = Policy.load(checkpoint)
-    windows = WindowDataset(dataset, split, policy.horizon, policy.config.model.image_size, cache=True)
+    windows = WindowDataset(dataset, split, policy.horizon, policy.config.model.image_size, cache=True,
+                            chained_flow=policy.config.model.chained_flow)
     steps = policy.config.diffusion.inference_steps
     own, _ = validation_rpe(policy, windows, steps, seed)
     perm = np.random.default_rng(seed).permutation(len(windows))
@@ -243,9 +245,11 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
                           cfg.diffusion.train_steps, cfg.train.seed, cfg.train.quarter_turns,
                           cfg.train.reverse_windows)
+    chained = cfg.model.chained_flow
     train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
-                             cfg.train.cache_images, noise)
-    val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images)
+                             cfg.train.cache_images, noise, chained)
+    val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images,
+                             chained_flow=chained)
     val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
     normaliser = Normaliser(manifest["stats"], cfg.train.normalisation)
     dataset_image_size = int(read_shard(train_ds.shard_paths[0], images=False).mask.shape[0])

@@ -162,7 +162,7 @@ def test_tiny_preset_learns_from_images_and_state(tmp_path):
     cfg = preset("tiny")
     result = train(root, tmp_path / "run", cfg, device="cpu")
     policy = Policy.load(tmp_path / "run" / "best.pt")
-    val = WindowDataset(root, "val", 8, cfg.model.image_size, cache=True)
+    val = WindowDataset(root, "val", 8, cfg.model.image_size, cache=True, chained_flow=cfg.model.chained_flow)
     steps = cfg.diffusion.inference_steps
     trans, _ = validation_rpe(policy, val, steps, 0)
     mean_motion, _ = mean_motion_rpe(val, policy.normaliser, 8)

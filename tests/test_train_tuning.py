@@ -154,3 +154,67 @@ def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
     assert not any(key.startswith("_orig_mod") for key in ckpt["model"])
     with pytest.raises(EndoError, match="compile"):
         TrainConfig(compile="fast")
+
+
+def test_chained_flow_follows_a_shift_the_two_frame_flow_misses():
+    """Textured content moving 2 px a frame: over 8 frames (16 px at 48 px) Farneback between the two end frames
+    is out of its reach, the flow chained through the frames between recovers the shift."""
+    from endotrain.model.flow import chained_flow, farneback_flow
+
+    rng = np.random.default_rng(0)
+    texture = _blurred_noise(rng, 200)
+    frames = np.stack([texture[60:108, 60 + 2 * i:108 + 2 * i] for i in range(9)])
+    inner = (slice(8, -20), slice(8, -20))  # away from where content leaves the view
+    chained = np.median(chained_flow(frames)[inner], axis=(0, 1))
+    direct = np.median(farneback_flow(frames[:1], frames[-1:])[0][inner], axis=(0, 1))
+    assert np.allclose(chained, [-16.0, 0.0], atol=0.5)
+    assert np.linalg.norm(direct - [-16.0, 0.0]) > 5.0
+
+
+def _blurred_noise(rng: np.random.Generator, size: int) -> np.ndarray:
+    """An RGB texture of blurred, equalised noise (trackable at every scale the test uses)."""
+    import cv2
+
+    grey = cv2.GaussianBlur((rng.random((size, size)) * 255).astype(np.uint8), (0, 0), 1.5)
+    return cv2.cvtColor(cv2.equalizeHist(grey), cv2.COLOR_GRAY2RGB)
+
+
+def test_chained_flow_config_data_and_policy(tmp_path):
+    """``[model] chained_flow``: refused without the flow input or with the augmentations that would change the
+    frames; the dataset's items carry the chained flow of their own frames (cached or read from the shard); a
+    trained policy refuses to predict without every window frame and evaluates through ``predict_windows``."""
+    from endocal.dataset.shard import read_shard
+    from endotrain.data import WindowDataset, resize_images
+    from endotrain.eval.evaluate import EvalConfig, predict_windows
+    from endotrain.model.flow import chained_flow, scaled_flow
+    from endotrain.policy import Policy
+
+    with pytest.raises(EndoError, match="needs flow_input"):
+        validate(Config(model=ModelConfig(chained_flow=True)))
+    with pytest.raises(EndoError, match="quarter_turns"):
+        validate(Config(model=ModelConfig(flow_input=True, chained_flow=True), train=TrainConfig(quarter_turns=True)))
+    torch.set_num_threads(1)
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
+    cached = WindowDataset(root, "val", 8, 32, cache=True, chained_flow=True)
+    read = WindowDataset(root, "val", 8, 32, chained_flow=True)
+    for index in (0, len(cached) - 1):
+        t = int(cached.starts[index])
+        assert np.allclose(cached[index]["flow"].numpy(), read[index]["flow"].numpy(), atol=1e-5)
+        frames = resize_images(read_shard(cached.shard_paths[cached.seq_index[index]]).images[t:t + 9], 32)
+        assert np.allclose(cached[index]["flow"].numpy(), scaled_flow(chained_flow(frames)), atol=1e-5)
+    cfg = Config(preset="micro",
+                 model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                   state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16, flow_input=True,
+                                   chained_flow=True),
+                 train=TrainConfig(epochs=1, batch_size=8, lr=1e-3, num_workers=0, cache_images=True,
+                                   val_max_windows=8))
+    train(root, tmp_path / "run", cfg, device="cpu")
+    policy = Policy.load(tmp_path / "run" / "best.pt")
+    assert policy.needs_window_frames
+    test = read_shard(WindowDataset(root, "test", 8, 32).shard_paths[0])
+    with pytest.raises(ValueError, match="pass frames"):
+        policy.predict(test.images[:2], test.images[8:10], test.pose6d[:2])
+    starts = np.array([0, 5])
+    frames = test.images[starts[:, None] + np.arange(9)]
+    direct = policy.predict(test.images[starts], test.images[starts + 8], test.pose6d[starts], frames=frames)
+    assert np.allclose(predict_windows(policy, test, starts, EvalConfig()), direct)

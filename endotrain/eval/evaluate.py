@@ -42,7 +42,8 @@ MAPPERS = ("global", "incremental")
 
 
 class Predictor(Protocol):
-    """What ``endotrain.policy.Policy`` offers and every window predictor here follows."""
+    """What ``endotrain.policy.Policy`` offers and every window predictor here follows. A predictor whose
+    ``needs_window_frames`` is true (a policy that chains its flow through the window) also takes ``frames``."""
 
     horizon: int
 
@@ -185,6 +186,13 @@ def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
     return undistorted_camera(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K
 
 
+def _window_frames(predictor: Predictor, seq: SequenceData, starts: np.ndarray, k: int) -> dict[str, np.ndarray]:
+    """``{"frames": (B, k + 1, S, S, 3)}`` for a predictor that needs every frame of its windows, else nothing."""
+    if not getattr(predictor, "needs_window_frames", False):
+        return {}
+    return {"frames": seq.images[np.asarray(starts)[:, None] + np.arange(k + 1)]}
+
+
 def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:
     """Predicted step actions (B, k, 6) for the windows at ``starts`` under the oracle state, in batches."""
     k = predictor.horizon
@@ -192,7 +200,8 @@ def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray,
     out = []
     for b in range(0, len(starts), cfg.batch):
         t = starts[b:b + cfg.batch]
-        pred = predictor.predict(seq.images[t], seq.images[t + k], pose6d[t], steps=cfg.steps, seed=cfg.seed)
+        pred = predictor.predict(seq.images[t], seq.images[t + k], pose6d[t], steps=cfg.steps, seed=cfg.seed,
+                                 **_window_frames(predictor, seq, t, k))
         out.append(np.asarray(pred, dtype=np.float64).reshape(len(t), k, 6))
     return np.concatenate(out) if out else np.zeros((0, k, 6))
 
@@ -216,7 +225,9 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
         while t + k < b:
             state = matrix_to_pose6d(est[t])[None].astype(np.float32)
             pred = np.asarray(predictor.predict(seq.images[t:t + 1], seq.images[t + k:t + k + 1], state,
-                                                steps=cfg.steps, seed=cfg.seed), dtype=np.float64).reshape(k, 6)
+                                                steps=cfg.steps, seed=cfg.seed,
+                                                **_window_frames(predictor, seq, np.array([t]), k)),
+                              dtype=np.float64).reshape(k, 6)
             T = est[t]
             for i, dT in enumerate(pose6d_to_matrix(pred), start=1):
                 T = T @ dT

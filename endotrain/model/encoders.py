@@ -66,17 +66,21 @@ class PairEncoder(nn.Module):
         head_in = joint_width * pooled_size**2 + (2 * FLOW_GRID**2 if flow else 0)
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(head_in, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
 
-    def forward(self, img_t: torch.Tensor, img_tk: torch.Tensor) -> torch.Tensor:
-        """Images (B, 3, S, S) scaled to [-1, 1] -> (B, out_dim)."""
+    def forward(self, img_t: torch.Tensor, img_tk: torch.Tensor, flow: torch.Tensor | None = None) -> torch.Tensor:
+        """Images (B, 3, S, S) scaled to [-1, 1] -> (B, out_dim). With the flow input, ``flow`` (B, 2, S, S) gives
+        it ready-made (the chained flow); without it the flow is measured between the two images."""
         both = torch.cat([img_t, img_tk], dim=0)
         extra = []
         if self.difference:
             extra.append(img_tk - img_t)
-        flow = None
-        if self.flow:
+        if not self.flow:
+            flow = None
+        elif flow is None:
             from endotrain.model.flow import flow_channels
 
             flow = flow_channels(img_t, img_tk)
+        if flow is not None:
+            flow = flow.to(dtype=img_t.dtype)
             extra.append(flow)
         if extra:
             pair = torch.cat(extra, dim=1)

@@ -32,7 +32,7 @@ class PolicyObjective(nn.Module):
         state = self.normaliser.normalise("state", batch["state"])
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp):
             pred, aux = self.net(x_t, batch["t"], images_to_tensor(batch["img_t"]),
-                                 images_to_tensor(batch["img_tk"]), state, with_aux=True)
+                                 images_to_tensor(batch["img_tk"]), state, with_aux=True, flow=batch.get("flow"))
         loss = torch.nn.functional.mse_loss(pred.float(), x0)
         if aux is not None:
             # The diffusion loss reaches the encoder only at high noise levels (at low ones x_t already holds

@@ -27,21 +27,26 @@ class MotionPolicyNet(nn.Module):
         # Optional linear read-out of the condition trained to regress x0 directly (``ModelConfig.aux_regression``).
         self.aux_head = nn.Linear(2 * cfg.state_branch_dim, cfg.horizon * ACTION_DIM) if cfg.aux_regression else None
 
-    def condition(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """Fused feature from images (B, 3, S, S) in [-1, 1] and the normalised state (B, 6)."""
-        return self.fusion(self.state_encoder(state), self.pair_encoder(img_t, img_tk))
+    def condition(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor,
+                  flow: torch.Tensor | None = None) -> torch.Tensor:
+        """Fused feature from images (B, 3, S, S) in [-1, 1] and the normalised state (B, 6); with ``[model]
+        chained_flow``, ``flow`` (B, 2, S, S) is the window's chained flow (``WindowDataset`` items carry it)."""
+        if self.cfg.chained_flow and flow is None:
+            raise ValueError("this policy reads the flow chained through the window's frames: pass flow")
+        return self.fusion(self.state_encoder(state), self.pair_encoder(img_t, img_tk, flow))
 
     def denoise(self, noisy_actions: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x0 estimate (B, k, 6) from noisy actions, timesteps (B,) and a precomputed condition (sampling)."""
         return self.unet(noisy_actions, t, cond)
 
     def forward(self, noisy_actions: torch.Tensor, t: torch.Tensor, img_t: torch.Tensor, img_tk: torch.Tensor,
-                state: torch.Tensor, with_aux: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+                state: torch.Tensor, with_aux: bool = False,
+                flow: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
         """x0 estimate from noisy actions, timesteps and the raw inputs (one call, as DDP needs in training).
 
         With ``with_aux`` also the auxiliary head's direct x0 regression from the condition (None without the head).
         """
-        cond = self.condition(img_t, img_tk, state)
+        cond = self.condition(img_t, img_tk, state, flow)
         x0 = self.unet(noisy_actions, t, cond)
         if not with_aux:
             return x0
