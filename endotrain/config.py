@@ -48,7 +48,9 @@ class ModelConfig:
     difference_image: bool = False  # the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
     pooled_size: int = 1  # joint features pooled to this grid and flattened (DESIGN.md: 1, global pooling)
     flow_input: bool = False  # the stem also sees the Farneback optical flow I_t -> I_{t+k} (DESIGN.md's encoder: off)
-    chained_flow: bool = False  # that flow is chained through the window's intermediate frames (needs flow_input)
+    # That flow is chained through the window's intermediate frames (needs flow_input); with cache_images the
+    # neighbour flows are held in RAM too, 8 bytes a pixel against the images' 3.
+    chained_flow: bool = False
     aux_regression: bool = False  # a linear head regresses x0 from the condition too (added to the loss, weight 1)
 
 

@@ -1,7 +1,8 @@
 """The trained motion policy as a NumPy-in, NumPy-out predictor (the evaluation code's entry point).
 
 ``Policy.load(path).predict(img_t, img_tk, state6d)`` returns the k denormalised step actions ``dT_{t+1..t+k}`` in
-6D ``[rotvec (rad), t (mm)]`` (docs/artifacts.md, "Checkpoints").
+6D ``[rotvec (rad), t (mm)]`` (docs/artifacts.md, "Checkpoints"); a policy that chains its flow through the window
+(``needs_window_frames``) also takes ``frames``, every frame of each window.
 """
 
 from __future__ import annotations
