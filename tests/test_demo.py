@@ -1,5 +1,6 @@
 """End to end: `endo demo` recovers the simulator's truth at every stage, writes the paper's tables, and SfM loses
-track where real sinus video makes it lose track; the tiny policy beating the mean motion there is issue 13's (xfail).
+track where real sinus video makes it lose track; the tiny policy, reading the flow chained through its windows, beats
+the constant mean motion.
 
 The full demo (about 8 minutes here), not `--fast`: the tiny policy needs its 16 epochs over the demo's 24 training
 scenes to learn motion (with `--fast`'s 8 epochs over 12 scenes it scores like the mean motion).
@@ -38,10 +39,8 @@ def test_demo_recovers_calibration_sync_and_poses(demo):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 13: on the nasal-cavity sessions (issue 12) the tiny policy scores "
-                   "0.90-0.97x the constant-mean-motion predictor (seeds 0-2), level with what the frames carry "
-                   "(benchmarks/bench_motion_cues.py: dense-flow ridge 0.93-0.98x)")
 def test_demo_policy_beats_mean_motion(demo):
+    """0.80 / 0.65 / 0.69x on seeds 0-2 with the chained flow (0.90-0.97x with the two-frame flow)."""
     m = demo[1]["metrics"]
     assert m["policy_trans_mm"] < 0.9 * m["mean_motion_trans_mm"]
 

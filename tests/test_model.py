@@ -14,6 +14,11 @@ from endotrain.model.flow import FLOW_SCALE, farneback_flow, flow_channels
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
+def _flow(batch: int, size: int, seed: int = 1) -> torch.Tensor:
+    """A chained-flow input (B, 2, S, S) for the presets that read it (tiny, mid)."""
+    return torch.randn(batch, 2, size, size, generator=torch.Generator().manual_seed(seed)) * 0.5
+
+
 def _inputs(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     g = torch.Generator().manual_seed(seed)
     images = torch.rand(2, batch, 3, size, size, generator=g) * 2 - 1
@@ -45,7 +50,7 @@ def test_mid_preset_sits_between_tiny_and_paper():
     assert mid.diffusion == tiny.diffusion and mid.train.state_noise_trans_mm == tiny.train.state_noise_trans_mm
     torch.manual_seed(0)
     x, t, a, b, s = _inputs(2, 96)
-    assert MotionPolicyNet(mid.model)(x, t, a, b, s).shape == (2, 8, 6)
+    assert MotionPolicyNet(mid.model)(x, t, a, b, s, flow=_flow(2, 96)).shape == (2, 8, 6)
     with pytest.raises(EndoError, match="use paper, mid, tiny"):
         preset("small")
 
@@ -55,9 +60,11 @@ def test_output_of_a_sample_does_not_depend_on_its_batch(train_mode):
     torch.manual_seed(0)
     net = MotionPolicyNet(preset("tiny").model).train(train_mode)
     x, t, a, b, s = _inputs(5, 48)
+    f = _flow(5, 48)
     with torch.no_grad():
-        together = net(x, t, a, b, s)
-        alone = torch.cat([net(x[i:i + 1], t[i:i + 1], a[i:i + 1], b[i:i + 1], s[i:i + 1]) for i in range(5)])
+        together = net(x, t, a, b, s, flow=f)
+        alone = torch.cat([net(x[i:i + 1], t[i:i + 1], a[i:i + 1], b[i:i + 1], s[i:i + 1], flow=f[i:i + 1])
+                           for i in range(5)])
     assert torch.allclose(together, alone, atol=1e-5)
 
 
@@ -65,11 +72,15 @@ def test_both_inputs_reach_the_output():
     torch.manual_seed(0)
     net = MotionPolicyNet(preset("tiny").model).eval()
     x, t, a, b, s = _inputs(3, 48)
+    f = _flow(3, 48)
     with torch.no_grad():
-        ref = net(x, t, a, b, s)
-        assert not torch.allclose(ref, net(x, t, a, a, s), atol=1e-4)  # the target image matters
-        assert not torch.allclose(ref, net(x, t, a, b, s + 1.0), atol=1e-4)  # the state matters
-        assert not torch.allclose(ref, net(x, (t + 50) % 100, a, b, s), atol=1e-4)  # the timestep matters
+        ref = net(x, t, a, b, s, flow=f)
+        assert not torch.allclose(ref, net(x, t, a, a, s, flow=f), atol=1e-4)  # the target image matters
+        assert not torch.allclose(ref, net(x, t, a, b, s, flow=-f), atol=1e-4)  # the chained flow matters
+        assert not torch.allclose(ref, net(x, t, a, b, s + 1.0, flow=f), atol=1e-4)  # the state matters
+        assert not torch.allclose(ref, net(x, (t + 50) % 100, a, b, s, flow=f), atol=1e-4)  # the timestep matters
+        with pytest.raises(ValueError, match="pass flow"):
+            net(x, t, a, b, s)
 
 
 def _texture(size: int, seed: int = 0) -> np.ndarray:
@@ -101,15 +112,16 @@ def test_auxiliary_head_regresses_actions_from_the_condition():
     torch.manual_seed(0)
     cfg = preset("tiny").model
     x, t, a, b, s = _inputs(3, 48)
+    f = _flow(3, 48)
     net = MotionPolicyNet(cfg)
-    pred, aux = net(x, t, a, b, s, with_aux=True)
+    pred, aux = net(x, t, a, b, s, with_aux=True, flow=f)
     assert pred.shape == aux.shape == (3, 8, 6)
     # The head learns: trained on the (fixed) condition of three windows, its x0 regression through forward()
     # reaches their actions.
     target = torch.rand(3, 8, 6, generator=torch.Generator().manual_seed(1)) * 2 - 1
     before = float(torch.nn.functional.mse_loss(aux.detach(), target))
     with torch.no_grad():
-        cond = net.condition(a, b, s)
+        cond = net.condition(a, b, s, f)
     optimiser = torch.optim.Adam(net.aux_head.parameters(), lr=1e-2)
     for _ in range(300):
         loss = torch.nn.functional.mse_loss(net.aux_head(cond).view(3, 8, 6), target)
@@ -117,8 +129,8 @@ def test_auxiliary_head_regresses_actions_from_the_condition():
         loss.backward()
         optimiser.step()
     with torch.no_grad():
-        _, aux = net(x, t, a, b, s, with_aux=True)
+        _, aux = net(x, t, a, b, s, with_aux=True, flow=f)
     assert float(torch.nn.functional.mse_loss(aux, target)) < 0.05 * before
     cfg.aux_regression = False
-    pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True)
+    pred, aux = MotionPolicyNet(cfg)(x, t, a, b, s, with_aux=True, flow=f)
     assert aux is None and pred.shape == (3, 8, 6)
