@@ -329,7 +329,7 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
     """The first out-of-range value of a resolved run config (``Config.to_dict``), or None.
 
     Ranges: every width, count and size positive; strides, epochs and batch size at least 1; a positive learning
-    rate; betas in [0, 1); non-negative noise, weight decay, workers and threads; inference steps in
+    rate; betas in [0, 1); non-negative noise, weight decay, EMA power, workers and threads; inference steps in
     [1, train_steps].
     """
     m, d, t = cfg["model"], cfg["diffusion"], cfg["train"]
@@ -346,7 +346,7 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
         if not value > 0:
             return f"{where} = {value} must be positive"
     for key in ("weight_decay", "state_noise_rot_deg", "state_noise_trans_mm", "num_workers", "cpu_threads",
-                "val_max_windows"):
+                "val_max_windows", "ema_power"):
         if t[key] < 0:
             return f"[train] {key} = {t[key]} must not be negative"
     if len(m["stem_widths"]) != 2 or len(t["betas"]) != 2:

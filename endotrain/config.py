@@ -86,6 +86,7 @@ class TrainConfig:
     val_stride: int = 1  # stride of the validation windows
     val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all
     val_seed: int = 0  # fixed seed of the validation sampler, so epochs are compared on the same noise
+    ema_power: float = 0.0  # sample with an EMA of the weights, decay 1 - (1 + step)^-power (endotrain.ema); 0 = off
     num_workers: int = 2
     cache_images: bool = False  # hold every (resized) image of the split in RAM
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
@@ -143,14 +144,14 @@ PRESETS = ("paper", "mid", "tiny")
 def preset(name: str) -> Config:
     """The named preset: ``paper`` (full architecture at 160x160), ``mid`` (twice tiny's widths, 96x96) or ``tiny``
     (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
-    the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise and one trailing DDIM
-    step."""
+    the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, sampling with the EMA of
+    the weights and one trailing DDIM step."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
         raise EndoError(f"unknown preset {name!r}; use {', '.join(PRESETS)}")
     cpu_train = {"batch_size": 32, "lr": 1e-3, "weight_decay": 1e-6, "num_workers": 0, "cache_images": True,
-                 "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0}
+                 "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0, "ema_power": 0.75}
     cpu_model = {"flow_input": True, "chained_flow": True, "pooled_size": 3, "aux_regression": True}
     if name == "mid":
         model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,

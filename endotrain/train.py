@@ -34,6 +34,7 @@ from endotrain.checkpoint import load_checkpoint, save_checkpoint
 from endotrain.config import Config, validate
 from endotrain.data import Normaliser, TrainingNoise, WindowDataset
 from endotrain.diffusion import DDIM
+from endotrain.ema import WeightAverage
 from endotrain.eval.metrics import window_rpe
 from endotrain.model import MotionPolicyNet, count_parameters
 from endotrain.model.objective import PolicyObjective
@@ -189,7 +190,8 @@ class _Run:
     net: MotionPolicyNet
     model: torch.nn.Module
     optimiser: torch.optim.Optimizer
-    policy: Policy
+    policy: Policy  # samples with the EMA weights when [train] ema_power > 0, else with ``net``'s
+    ema: WeightAverage | None
     mm_trans: float
     mm_rot: float
     steps_per_epoch: int
@@ -221,7 +223,9 @@ def _resume(run: _Run) -> None:
                         f"{ckpt['config']['preset']!r}); resume with the same preset and config or use --force")
     check_resume(Config.from_dict(ckpt["config"]).to_dict(), ckpt.get("dataset"), run.cfg.to_dict(), run.dataset,
                  run.run_dir / "last.pt")
-    run.net.load_state_dict(ckpt["model"])
+    run.net.load_state_dict(ckpt.get("trained_model", ckpt["model"]))
+    if run.ema is not None:
+        run.ema.module.load_state_dict(ckpt["model"])
     run.optimiser.load_state_dict(ckpt["optimizer"])
     run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
     run.step_rows = [tuple(r) for r in ckpt["steps"]]
@@ -269,8 +273,10 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
         model = torch.compile(model, mode=cfg.train.compile)
     local_batch = cfg.train.batch_size // info.world
     steps_per_epoch = math.ceil(math.ceil(len(train_ds) / info.world) / local_batch)
+    ema = WeightAverage(net, cfg.train.ema_power) if cfg.train.ema_power > 0 else None
     run = _Run(cfg, run_dir, dev, info, train_ds, val_ds, normaliser, dataset_image_size, net, model, optimiser,
-               Policy(net, normaliser, cfg, dev), *mean_motion_rpe(val_ds, normaliser, k), steps_per_epoch,
+               Policy(ema.module if ema else net, normaliser, cfg, dev), ema,
+               *mean_motion_rpe(val_ds, normaliser, k), steps_per_epoch,
                best={"trans_mm": math.inf, "rot_rad": math.inf, "epoch": -1},
                dataset=manifest_fingerprint(manifest))
     if resume:
@@ -308,6 +314,8 @@ def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks, stop_after_steps: 
         run.optimiser.zero_grad(set_to_none=True)
         loss.backward()
         run.optimiser.step()
+        if run.ema is not None:
+            run.ema.update(run.net, run.total_steps)
         n = len(batch["action"])
         global_loss = distributed.all_mean(float(loss.detach()) * n, n, run.dev)
         loss_sum, loss_n = loss_sum + global_loss, loss_n + 1
@@ -336,8 +344,10 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], boar
            "mean_motion_rot_deg": math.degrees(run.mm_rot), "samples_per_s": done["samples_per_s"],
            "epoch_s": done["epoch_s"]}
     run.history.append(row)
+    # "model" holds the weights a Policy samples with; with EMA on, the trained ones travel beside them for --resume.
     payload = {"config": cfg.to_dict(), "normaliser": run.normaliser.to_dict(),
-               "dataset_image_size": run.dataset_image_size, "model": run.net.state_dict(),
+               "dataset_image_size": run.dataset_image_size, "model": run.policy.model.state_dict(),
+               **({"trained_model": run.net.state_dict()} if run.ema is not None else {}),
                "optimizer": run.optimiser.state_dict(), "epoch": epoch + 1, "history": run.history,
                "steps": [list(r) for r in run.step_rows], "torch_rng": torch.get_rng_state(),
                "windows": [len(run.train_ds), len(run.val_ds)], "dataset": run.dataset}

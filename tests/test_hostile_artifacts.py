@@ -361,6 +361,7 @@ def test_10_resume_refuses_another_dataset_or_changed_settings(dataset: Path, ru
     ("[train]\nbatch_size = 0", "[train] batch_size = 0 must be positive"),
     ("[train]\nwindow_stride = 0", "[train] window_stride = 0 must be positive"),
     ("[train]\nlr = -1", "[train] lr = -1.0 must be positive"),
+    ("[train]\nema_power = -0.5", "[train] ema_power = -0.5 must not be negative"),
     ("[model]\nstem_widths = 8", "[model] stem_widths must be a non-empty list"),
     ("[model]\nn_groups = 0", "[model] n_groups = 0 must be positive"),
     ("[diffusion]\ninference_steps = 500", "inference_steps = 500 must lie in [1, train_steps = 100]"),

@@ -74,18 +74,28 @@ def test_run_dir_checkpoints_and_policy_api(dataset_dir, tmp_path):
     assert np.all(pred >= lo - 1e-6) and np.all(pred <= hi + 1e-6)  # x0 clipped to [-1, 1] before denormalising
 
 
-def test_resume_after_kill_continues_exactly(dataset_dir, tmp_path):
-    cfg = micro(epochs=2)
-    full = train(dataset_dir, tmp_path / "full", cfg, device="cpu")
+@pytest.mark.parametrize("ema_power", [0.0, 0.75])
+def test_resume_after_kill_continues_exactly(dataset_dir, tmp_path, ema_power):
+    def cfg() -> Config:
+        c = micro(epochs=2)
+        c.train.ema_power = ema_power
+        return c
+
+    full = train(dataset_dir, tmp_path / "full", cfg(), device="cpu")
     steps_per_epoch = math.ceil(82 / 8)
     # The process dies three steps into epoch 2: only epoch 1's last.pt is on disk.
-    train(dataset_dir, tmp_path / "killed", micro(epochs=2), device="cpu", stop_after_steps=steps_per_epoch + 3)
+    train(dataset_dir, tmp_path / "killed", cfg(), device="cpu", stop_after_steps=steps_per_epoch + 3)
     assert torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["epoch"] == 1
-    resumed = train(dataset_dir, tmp_path / "killed", micro(epochs=2), device="cpu", resume=True)
+    resumed = train(dataset_dir, tmp_path / "killed", cfg(), device="cpu", resume=True)
     assert resumed.step_losses == pytest.approx(full.step_losses, abs=1e-6)
-    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)["model"]
-    b = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["model"]
-    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
+    weights = ("model", "trained_model") if ema_power else ("model",)
+    assert ("trained_model" in a) == bool(ema_power)
+    for key in weights:  # the sampled (EMA) weights and the trained ones both continue exactly
+        assert all(torch.allclose(a[key][k], b[key][k], atol=1e-6) for k in a[key])
+    if ema_power:
+        assert not all(torch.allclose(a["model"][k], a["trained_model"][k]) for k in a["model"])
     assert [r["epoch"] for r in resumed.history] == [1, 2]
 
 
