@@ -40,9 +40,12 @@ def test_demo_recovers_calibration_sync_and_poses(demo):
 
 @pytest.mark.slow
 def test_demo_policy_beats_mean_motion(demo):
-    """0.80 / 0.65 / 0.69x on seeds 0-2 with the chained flow (0.90-0.97x with the two-frame flow)."""
+    """0.73 / 0.59 / 0.59x the mean motion on seeds 0-2 with the EMA weights (0.80 / 0.65 / 0.69x without them,
+    0.90-0.97x with the two-frame flow). The bar leaves room for the spread over training seeds (0.73-0.80x on seed
+    0's session), which another CPU's arithmetic can stand in for."""
     m = demo[1]["metrics"]
-    assert m["policy_trans_mm"] < 0.9 * m["mean_motion_trans_mm"]
+    ratio = m["policy_trans_mm"] / m["mean_motion_trans_mm"]
+    assert ratio < 0.85, f"policy at {ratio:.3f}x the constant mean motion"
 
 
 @pytest.mark.slow
