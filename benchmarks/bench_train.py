@@ -1,6 +1,7 @@
 """Training and inference throughput of the motion policy for the ``tiny`` and ``paper`` presets (or ``mid``).
 
-Prints, per preset: parameters; training samples/s; data-loader windows/s against what the training step consumes
+Prints, per preset: parameters; training samples/s (the EMA update of the weights included where the preset has
+one, and its share of the step); data-loader windows/s against what the training step consumes
 (the loader must deliver at least 3x); inference latency per window at the preset's own, 10 and 100 DDIM steps
 (batch 1); batched inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160
 (tests/_synthetic.py).
@@ -31,19 +32,22 @@ from endocal.dataset.contract import load_manifest  # noqa: E402
 from endotrain.config import COMPILE_MODES, preset  # noqa: E402
 from endotrain.data import Normaliser, TrainingNoise, WindowDataset, images_to_tensor  # noqa: E402
 from endotrain.diffusion import DDIM  # noqa: E402
+from endotrain.ema import WeightAverage  # noqa: E402
 from endotrain.model import MotionPolicyNet, count_parameters  # noqa: E402
 from endotrain.policy import Policy  # noqa: E402
 
 
 def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm: Normaliser, steps: int,
-                device: torch.device, compile_mode: str = "off") -> float:
-    """Samples/s of full optimiser steps (warm-up steps not timed: one, or three under torch.compile)."""
+                device: torch.device, compile_mode: str = "off", ema_power: float = 0.0) -> tuple[float, float]:
+    """Samples/s of full optimiser steps, with the EMA update where the preset has one, and the share of the step
+    time that update takes (warm-up steps not timed: one, or three under torch.compile)."""
     ddim = DDIM()
+    ema = WeightAverage(net, ema_power) if ema_power > 0 else None
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
     step_net = net if compile_mode == "off" else torch.compile(net, mode=compile_mode)
     warm_up = 1 if compile_mode == "off" else 3
     batches = iter(loader)
-    seen, elapsed = 0, 0.0
+    seen, elapsed, ema_elapsed = 0, 0.0, 0.0
     for i in range(steps + warm_up):
         batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
         t0 = time.perf_counter()
@@ -57,12 +61,16 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
         opt.zero_grad()
         loss.backward()
         opt.step()
+        t_ema = time.perf_counter()
+        if ema is not None:
+            ema.update(net, i)
         if device.type == "cuda":
             torch.cuda.synchronize()
         if i >= warm_up:
             elapsed += time.perf_counter() - t0
+            ema_elapsed += time.perf_counter() - t_ema
             seen += len(x0)
-    return seen / elapsed
+    return seen / elapsed, ema_elapsed / elapsed
 
 
 def _loader_rate(loader: torch.utils.data.DataLoader, batches: int) -> float:
@@ -86,7 +94,7 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
                                          pin_memory=device.type == "cuda")
     torch.manual_seed(0)
     net = MotionPolicyNet(cfg.model).to(device)
-    rate = _train_rate(net, loader, norm, train_steps, device, compile_mode)
+    rate, ema_share = _train_rate(net, loader, norm, train_steps, device, compile_mode, cfg.train.ema_power)
     load = _loader_rate(loader, max(2, min(8, len(loader) - 1)))
     policy = Policy(net, norm, cfg, device)
     item = ds[0]
@@ -111,7 +119,8 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
     batched = batch / (time.perf_counter() - t0)
     own_latency = "" if own in (10, 100) else f"{latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
     print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "
-          f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps) | loader {load:8.1f} windows/s "
+          f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps, EMA update {100 * ema_share:4.1f} %) | "
+          f"loader {load:8.1f} windows/s "
           f"(ratio {load / rate:6.1f}, workers {cfg.train.num_workers}, cache {cfg.train.cache_images}) | "
           f"latency/window {own_latency}{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
           f"batched ({batch}) {batched:7.1f} windows/s @10", flush=True)
