@@ -1,10 +1,10 @@
 """Exponential moving average of the network's weights, the weights a diffusion policy is sampled with.
 
 Diffusion Policy (Chi et al., RSS 2023) samples with an EMA of the trained weights, whose decay warms up as
-``1 - (1 + step)^-power`` (its ``EMAModel``, after Karras et al.'s and the improved-DDPM code's schedule): the first
-steps are copied almost as they are, later ones average over roughly the last ``step^power`` steps. With the CPU
-presets' high learning rate the weights at an epoch's end are one noisy draw around where training has got to; the
-average is what validation selects on and what ``best.pt`` keeps.
+``1 - (1 + step)^-power`` (its ``EMAModel``, with Katherine Crowson's EMA warm-up; power 3/4 is her choice for
+shorter runs): the first steps are copied almost as they are, later ones average over roughly the last
+``(1 + step)^power`` steps. With the CPU presets' high learning rate the weights at an epoch's end are one noisy draw
+around where training has got to; the average is what validation selects on and what ``best.pt`` keeps.
 """
 
 from __future__ import annotations
