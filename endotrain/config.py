@@ -82,6 +82,7 @@ class TrainConfig:
     state_noise_trans_mm: float = 1.0
     quarter_turns: bool = False  # augment each window by a random 90-degree roll (endotrain.data)
     reverse_windows: bool = False  # play half of the training windows backwards (endotrain.data)
+    mirror: bool = False  # reflect half of the training windows left to right (endotrain.data)
     window_stride: int = 1  # stride of the training windows
     val_stride: int = 1  # stride of the validation windows
     val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all
@@ -144,19 +145,20 @@ PRESETS = ("paper", "mid", "tiny")
 def preset(name: str) -> Config:
     """The named preset: ``paper`` (full architecture at 160x160), ``mid`` (twice tiny's widths, 96x96) or ``tiny``
     (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
-    the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, sampling with the EMA of
-    the weights and one trailing DDIM step."""
+    the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, the eight rolls and
+    mirrorings of each training window, sampling with the EMA of the weights and one trailing DDIM step."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
         raise EndoError(f"unknown preset {name!r}; use {', '.join(PRESETS)}")
     cpu_train = {"batch_size": 32, "lr": 1e-3, "weight_decay": 1e-6, "num_workers": 0, "cache_images": True,
-                 "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0, "ema_power": 0.75}
+                 "state_noise_rot_deg": 5.0, "state_noise_trans_mm": 5.0, "ema_power": 0.75, "quarter_turns": True,
+                 "mirror": True}
     cpu_model = {"flow_input": True, "chained_flow": True, "pooled_size": 3, "aux_regression": True}
     if name == "mid":
         model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,
                             state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
-        train = TrainConfig(epochs=20, val_max_windows=512, **cpu_train)
+        train = TrainConfig(epochs=40, val_max_windows=512, **cpu_train)
     else:
         model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
                             state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)
@@ -201,6 +203,6 @@ def validate(cfg: Config) -> None:
         raise EndoError(f"horizon {cfg.model.horizon} must be divisible by 2^(levels-1) of down_dims")
     if cfg.model.chained_flow and not cfg.model.flow_input:
         raise EndoError("[model] chained_flow = true needs flow_input = true")
-    if cfg.model.chained_flow and (cfg.train.quarter_turns or cfg.train.reverse_windows):
-        raise EndoError("[model] chained_flow is computed from the frames as recorded; set [train] quarter_turns "
-                        "and reverse_windows to false")
+    if cfg.model.chained_flow and cfg.train.reverse_windows:
+        raise EndoError("[model] chained_flow is computed forwards through the frames as recorded; set [train] "
+                        "reverse_windows to false")

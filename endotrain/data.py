@@ -53,23 +53,63 @@ class TrainingNoise:
     seed: int
     quarter_turns: bool = False  # rotate each window by a random multiple of 90 deg about the optical axis
     reverse: bool = False  # play half of the windows backwards
+    mirror: bool = False  # reflect half of the windows left to right
+
+
+def _roll(turns: int) -> np.ndarray:
+    """``Q^turns`` with ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``: the camera-frame map of one ``np.rot90``."""
+    return np.linalg.matrix_power(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), turns)
+
+
+def _conjugate(state6d: np.ndarray, action6d: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """State and step actions of the trajectory whose every camera frame (the anchor's too) is mapped by ``Q``:
+    each pose becomes ``Q T Q^-1``. A rotation vector maps as an axial vector, ``det(Q) Q r``, a translation as
+    ``Q t``."""
+    axial = np.linalg.det(Q) * Q
+    state = np.concatenate([state6d[:3] @ axial.T, state6d[3:] @ Q.T])
+    action = np.concatenate([action6d[:, :3] @ axial.T, action6d[:, 3:] @ Q.T], axis=1).astype(action6d.dtype)
+    return state, action
 
 
 def quarter_turn(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, action6d: np.ndarray,
                  turns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The same window seen by the camera rolled ``turns`` x 90 deg about its optical axis (an exact augmentation).
+    """The same window recorded by the camera rolled ``turns`` x 90 deg about its optical axis (an exact
+    augmentation).
 
     ``np.rot90`` moves the pixel (u, v) (centred) to (v, -u), i.e. camera coordinates ``p' = Q p`` with
-    ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``: the state becomes ``T @ inv(Q)`` and every step action
-    ``Q dT inv(Q)`` (rotation vector and translation both rotate by Q). Exact for a principal point at the image
-    centre with square pixels, as the dataset's undistorted images are (docs/artifacts.md, "dataset/").
+    ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``. The whole sequence is taken as rolled, its first frame too, so the
+    anchored state becomes ``Q T inv(Q)`` (the first frame's state stays the identity) and every step action
+    ``Q dT inv(Q)``. Exact for a principal point at the image centre with square pixels, as the dataset's
+    undistorted images are (docs/artifacts.md, "dataset/").
     """
-    Q = np.linalg.matrix_power(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), turns)
-    T_q = np.eye(4)
-    T_q[:3, :3] = Q.T
-    state = matrix_to_pose6d(pose6d_to_matrix(state6d) @ T_q)
-    action = np.concatenate([action6d[:, :3] @ Q.T, action6d[:, 3:] @ Q.T], axis=1).astype(action6d.dtype)
+    state, action = _conjugate(state6d, action6d, _roll(turns))
     return np.rot90(img_t, turns), np.rot90(img_tk, turns), state, action
+
+
+def turn_flow(flow: np.ndarray, turns: int) -> np.ndarray:
+    """The flow channels (2, S, S) of the window that ``quarter_turn`` rolls: the field turned like the images and
+    each vector ``(du, dv)`` mapped as the pixels are, to ``(dv, -du)`` per turn."""
+    Q = _roll(turns)[:2, :2]
+    return np.einsum("ij,jhw->ihw", Q, np.rot90(flow, turns, axes=(1, 2))).astype(flow.dtype)
+
+
+def mirror_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
+                  action6d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The window seen in a mirror (an exact augmentation): images flipped left to right, i.e. camera coordinates
+    ``p' = M p`` with ``M = diag(-1, 1, 1)``, and the trajectory reflected with them (``M T M``; a rotation vector
+    becomes ``(r_x, -r_y, -r_z)``, a translation ``(-t_x, t_y, t_z)``). The sinus of one side becomes the other
+    side's; exact for a principal point at the image centre, as the dataset's undistorted images are.
+    """
+    state, action = _conjugate(state6d, action6d, np.diag([-1.0, 1.0, 1.0]))
+    return img_t[:, ::-1], img_tk[:, ::-1], state, action
+
+
+def mirror_flow(flow: np.ndarray) -> np.ndarray:
+    """The flow channels (2, S, S) of the window that ``mirror_window`` reflects: flipped left to right, ``du``
+    negated."""
+    out = flow[:, :, ::-1].copy()
+    out[0] *= -1
+    return out
 
 
 def reverse_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
@@ -186,6 +226,7 @@ class WindowDataset(torch.utils.data.Dataset):
         img_t, img_tk = self._frames(seq, t)
         state, action = self.states[index], self.actions[index]
         item = {"index": torch.tensor(index)}
+        flow = self._flow(seq, t) if self.chained_flow else None
         if self.noise is not None:
             rng = np.random.default_rng([self.noise.seed, self.epoch, index])
             state = perturb_state(state, rng, self.noise.rot_sigma_rad, self.noise.trans_sigma_mm)
@@ -193,11 +234,16 @@ class WindowDataset(torch.utils.data.Dataset):
             item["eps"] = torch.from_numpy(rng.standard_normal((self.horizon, 6)).astype(np.float32))
             # drawn last, so that the other draws do not depend on these options
             if self.noise.quarter_turns:
-                img_t, img_tk, state, action = quarter_turn(img_t, img_tk, state, action, int(rng.integers(0, 4)))
+                turns = int(rng.integers(0, 4))
+                img_t, img_tk, state, action = quarter_turn(img_t, img_tk, state, action, turns)
+                flow = None if flow is None else turn_flow(flow, turns)
             if self.noise.reverse and rng.random() < 0.5:
                 img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
-        if self.chained_flow:
-            item["flow"] = torch.from_numpy(self._flow(seq, t))
+            if self.noise.mirror and rng.random() < 0.5:
+                img_t, img_tk, state, action = mirror_window(img_t, img_tk, state, action)
+                flow = None if flow is None else mirror_flow(flow)
+        if flow is not None:
+            item["flow"] = torch.from_numpy(np.ascontiguousarray(flow))
         item["img_t"] = torch.from_numpy(np.ascontiguousarray(img_t))
         item["img_tk"] = torch.from_numpy(np.ascontiguousarray(img_tk))
         item["action"] = torch.from_numpy(np.ascontiguousarray(action))

@@ -40,12 +40,12 @@ def test_demo_recovers_calibration_sync_and_poses(demo):
 
 @pytest.mark.slow
 def test_demo_policy_beats_mean_motion(demo):
-    """0.73 / 0.59 / 0.59x the mean motion on seeds 0-2 with the EMA weights (0.80 / 0.65 / 0.69x without them,
-    0.90-0.97x with the two-frame flow). The bar leaves room for the spread over training seeds (0.73-0.80x on seed
-    0's session), which another CPU's arithmetic can stand in for."""
+    """0.61 / 0.59 / 0.49x the mean motion on seeds 0-2 with the rolled and mirrored training windows (0.73 / 0.59 /
+    0.59x without them, 0.90-0.97x with the two-frame flow). The bar is issue 13's; over training seeds on seed 0's
+    session the policy scored 0.61-0.67x, which another CPU's arithmetic can stand in for."""
     m = demo[1]["metrics"]
     ratio = m["policy_trans_mm"] / m["mean_motion_trans_mm"]
-    assert ratio < 0.85, f"policy at {ratio:.3f}x the constant mean motion"
+    assert ratio < 0.8, f"policy at {ratio:.3f}x the constant mean motion"
 
 
 @pytest.mark.slow

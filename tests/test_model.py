@@ -48,6 +48,7 @@ def test_mid_preset_sits_between_tiny_and_paper():
     mid, tiny = preset("mid"), preset("tiny")
     assert (mid.model.flow_input, mid.model.pooled_size, mid.model.aux_regression) == (True, 3, True)
     assert mid.diffusion == tiny.diffusion and mid.train.state_noise_trans_mm == tiny.train.state_noise_trans_mm
+    assert mid.train.quarter_turns and mid.train.mirror and tiny.train.quarter_turns and tiny.train.mirror
     torch.manual_seed(0)
     x, t, a, b, s = _inputs(2, 96)
     assert MotionPolicyNet(mid.model)(x, t, a, b, s, flow=_flow(2, 96)).shape == (2, 8, 6)

@@ -1,7 +1,10 @@
-"""The options for CPU-sized runs: the quarter-turn and reversal augmentations are exact (a rolled camera, the same
-trajectory backwards), and the encoder options leave the paper preset (and older checkpoints) unchanged."""
+"""The options for CPU-sized runs: the quarter-turn, mirror and reversal augmentations are exact (a rolled or
+mirrored camera, its flow mapped with it, the same trajectory backwards), and the encoder options leave the paper
+preset (and older checkpoints) unchanged."""
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import pytest
@@ -9,10 +12,10 @@ import torch
 from _synthetic import make_dataset
 
 from endocal.errors import EndoError
-from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
+from endocal.geometry import pose6d_to_matrix, poses_from_steps
 from endotrain.checkpoint import load_checkpoint
 from endotrain.config import Config, ModelConfig, TrainConfig, preset, validate
-from endotrain.data import quarter_turn, reverse_window
+from endotrain.data import mirror_flow, mirror_window, quarter_turn, reverse_window, turn_flow
 from endotrain.model import MotionPolicyNet
 from endotrain.model.encoders import PairEncoder
 from endotrain.train import train
@@ -32,30 +35,62 @@ def _render(points_cam: np.ndarray) -> np.ndarray:
     return img
 
 
-def test_quarter_turn_is_the_image_pair_of_the_rolled_camera():
-    rng = np.random.default_rng(3)
-    points_t = np.column_stack([rng.uniform(-6, 6, (40, 2)), rng.uniform(15, 30, 40)])  # scene in camera t
+def _window(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scene points in camera t, the step actions of a window and an anchored state."""
+    points_t = np.column_stack([rng.uniform(-6, 6, (40, 2)), rng.uniform(15, 30, 40)])
     steps = np.column_stack([rng.normal(0, 0.01, (8, 3)), rng.normal(0, 0.4, (8, 3))])
-    T_t_tk = np.eye(4)
-    for step in pose6d_to_matrix(steps):
-        T_t_tk = T_t_tk @ step
-    points_tk = (np.linalg.inv(T_t_tk) @ np.column_stack([points_t, np.ones(40)]).T).T[:, :3]
-    state = np.array([0.1, -0.2, 0.3, 5.0, -3.0, 40.0])
-    for turns in range(4):
-        img_t, img_tk, state_q, steps_q = quarter_turn(_render(points_t), _render(points_tk), state, steps, turns)
-        # the rolled camera sees every point at Q p: derive Q from the returned state, T_ref_cam' = T_ref_cam Q^-1
-        Q = (np.linalg.inv(pose6d_to_matrix(state_q)) @ pose6d_to_matrix(state))[:3, :3]
-        assert np.allclose(Q @ Q.T, np.eye(3)) and np.isclose(Q[2, 2], 1.0)
-        T_q = np.eye(4)
-        for step in pose6d_to_matrix(steps_q):
-            T_q = T_q @ step
-        moved = (np.linalg.inv(T_q) @ np.column_stack([points_t @ Q.T, np.ones(40)]).T).T[:, :3]
-        assert np.array_equal(img_t, _render(points_t @ Q.T))
-        assert np.array_equal(img_tk, _render(moved))
-    back = quarter_turn(*quarter_turn(_render(points_t), _render(points_tk), state, steps, 1), 3)
-    assert np.array_equal(back[0], _render(points_t))
-    assert np.allclose(back[2], state) and np.allclose(back[3], steps)
-    assert np.allclose(matrix_to_pose6d(pose6d_to_matrix(back[2])), state)
+    return points_t, steps, np.array([0.1, -0.2, 0.3, 5.0, -3.0, 40.0])
+
+
+def _seen_at_tk(points_t: np.ndarray, steps6d: np.ndarray) -> np.ndarray:
+    """The points in camera t + k after the window's steps."""
+    T_t_tk = poses_from_steps(np.eye(4), pose6d_to_matrix(steps6d))[-1]
+    return (np.linalg.inv(T_t_tk) @ np.column_stack([points_t, np.ones(len(points_t))]).T).T[:, :3]
+
+
+@pytest.mark.parametrize("kind", ["turn 0", "turn 1", "turn 2", "turn 3", "mirror"])
+def test_roll_and_mirror_are_the_image_pair_of_the_mapped_camera(kind):
+    """Every camera of the sequence, the anchor's too, mapped by Q (a roll by 90 deg per turn, or a reflection):
+    the returned images are what that camera sees, the steps move the mapped scene as the images do, and the
+    anchored state is ``Q T Q^-1``."""
+    rng = np.random.default_rng(3)
+    points_t, steps, state = _window(rng)
+    img_t, img_tk = _render(points_t), _render(_seen_at_tk(points_t, steps))
+    if kind == "mirror":
+        Q = np.diag([-1.0, 1.0, 1.0])
+        out = mirror_window(img_t, img_tk, state, steps)
+        assert np.allclose(mirror_window(*out)[2], state) and np.allclose(mirror_window(*out)[3], steps)
+    else:
+        turns = int(kind.split()[1])
+        Q = np.linalg.matrix_power(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), turns)
+        out = quarter_turn(img_t, img_tk, state, steps, turns)
+        back = quarter_turn(*out, (4 - turns) % 4)
+        assert np.array_equal(back[0], img_t) and np.allclose(back[2], state) and np.allclose(back[3], steps)
+    mapped_t, mapped_tk, state_q, steps_q = out
+    assert np.array_equal(mapped_t, _render(points_t @ Q.T))
+    assert np.array_equal(mapped_tk, _render(_seen_at_tk(points_t @ Q.T, steps_q)))
+    T_q = np.eye(4)
+    T_q[:3, :3] = Q
+    assert np.allclose(pose6d_to_matrix(state_q), T_q @ pose6d_to_matrix(state) @ T_q.T)
+
+
+def test_flow_maps_with_the_rolled_and_mirrored_frames():
+    """``turn_flow`` and ``mirror_flow`` give the chained flow of the turned or mirrored frames (Farneback is
+    equivariant to these maps of the pixel grid), so the augmentations stay exact with ``[model] chained_flow``."""
+    from endotrain.model.flow import chained_flow, scaled_flow
+
+    rng = np.random.default_rng(1)
+    texture = _blurred_noise(rng, 200)
+    frames = np.stack([texture[70 + i:118 + i, 60 + 2 * i:108 + 2 * i] for i in range(9)])
+    flow = scaled_flow(chained_flow(frames))
+    inner = (slice(None), slice(8, -8), slice(8, -8))
+    size = np.abs(flow[inner]).mean()  # Farneback's pyramid is equivariant up to its rounding: 0.3 % of this
+    for turns in range(1, 4):
+        turned = scaled_flow(chained_flow(np.ascontiguousarray(np.rot90(frames, turns, axes=(1, 2)))))
+        assert np.abs(turned - turn_flow(flow, turns))[inner].mean() < 0.01 * size
+    mirrored = scaled_flow(chained_flow(np.ascontiguousarray(frames[:, :, ::-1])))
+    assert np.abs(mirrored - mirror_flow(flow))[inner].mean() < 0.01 * size
+    assert np.abs(mirrored - flow[:, :, ::-1])[inner].mean() > 0.5 * size  # the sign of du matters
 
 
 def test_reversed_window_runs_the_same_trajectory_backwards():
@@ -112,7 +147,8 @@ def test_cosine_schedule_and_augmentations_resume_exactly(tmp_path):
                                    state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16,
                                    difference_image=True, pooled_size=2),
                  train=TrainConfig(epochs=2, batch_size=8, lr=1e-3, lr_schedule="cosine", quarter_turns=True,
-                                   reverse_windows=True, num_workers=0, cache_images=True, val_max_windows=8))
+                                   reverse_windows=True, mirror=True, num_workers=0, cache_images=True,
+                                   val_max_windows=8))
     full = train(root, tmp_path / "full", cfg, device="cpu")
     steps = len(full.step_losses)
     train(root, tmp_path / "killed", cfg, device="cpu", stop_after_steps=steps // 2 + 1)
@@ -184,15 +220,17 @@ def test_chained_flow_config_data_and_policy(tmp_path):
     frames; the dataset's items carry the chained flow of their own frames (cached or read from the shard); a
     trained policy refuses to predict without every window frame and evaluates through ``predict_windows``."""
     from endocal.dataset.shard import read_shard
-    from endotrain.data import WindowDataset, resize_images
+    from endotrain.data import TrainingNoise, WindowDataset, resize_images
     from endotrain.eval.evaluate import EvalConfig, predict_windows
     from endotrain.model.flow import chained_flow, scaled_flow
     from endotrain.policy import Policy
 
     with pytest.raises(EndoError, match="needs flow_input"):
         validate(Config(model=ModelConfig(chained_flow=True)))
-    with pytest.raises(EndoError, match="quarter_turns"):
-        validate(Config(model=ModelConfig(flow_input=True, chained_flow=True), train=TrainConfig(quarter_turns=True)))
+    with pytest.raises(EndoError, match="reverse_windows"):
+        validate(Config(model=ModelConfig(flow_input=True, chained_flow=True), train=TrainConfig(reverse_windows=True)))
+    validate(Config(model=ModelConfig(flow_input=True, chained_flow=True), train=TrainConfig(quarter_turns=True,
+                                                                                            mirror=True)))
     torch.set_num_threads(1)
     root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
     cached = WindowDataset(root, "val", 8, 32, cache=True, chained_flow=True)
@@ -202,6 +240,25 @@ def test_chained_flow_config_data_and_policy(tmp_path):
         assert np.allclose(cached[index]["flow"].numpy(), read[index]["flow"].numpy(), atol=1e-5)
         frames = resize_images(read_shard(cached.shard_paths[cached.seq_index[index]]).images[t:t + 9], 32)
         assert np.allclose(cached[index]["flow"].numpy(), scaled_flow(chained_flow(frames)), atol=1e-5)
+    # augmented windows carry the chained flow of their turned / mirrored frames
+    noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=True, mirror=True)
+    augmented = WindowDataset(root, "val", 8, 32, cache=True, noise=noise, chained_flow=True)
+    seen = set()
+    for index in range(len(augmented)):
+        item, t = augmented[index], int(augmented.starts[index])
+        frames = resize_images(read_shard(augmented.shard_paths[augmented.seq_index[index]]).images[t:t + 9], 32)
+        for turns, flip in itertools.product(range(4), (False, True)):
+            mapped = np.rot90(frames, turns, axes=(1, 2))
+            mapped = np.ascontiguousarray(mapped[:, :, ::-1] if flip else mapped)
+            if np.array_equal(item["img_t"].numpy(), mapped[0]) and np.array_equal(item["img_tk"].numpy(), mapped[-1]):
+                # Farneback's pyramid is equivariant to these maps up to a few per cent of the flow on 32 px frames
+                measured = scaled_flow(chained_flow(mapped))
+                assert np.abs(item["flow"].numpy() - measured).mean() < 0.1 * np.abs(measured).mean()
+                seen.add((turns, flip))
+                break
+        else:
+            pytest.fail(f"window {index}'s images are no turn or mirror of its frames")
+    assert len(seen) >= 4
     cfg = Config(preset="micro",
                  model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
                                    state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16, flow_input=True,
