@@ -61,12 +61,14 @@ def mutated(draw, base: dict, paths: list[tuple], values=JUNK) -> dict:
         if parent is None or not isinstance(parent, dict | list):
             continue
         action = draw(st.sampled_from(["replace", "replace", "delete", "add"]))
+        # A copy: sampled_from hands out the same list object on every draw, and a later mutation of this document
+        # must neither change that constant nor make the document contain itself.
         if action == "replace" and _has(parent, path[-1]):
-            parent[path[-1]] = draw(values)
+            parent[path[-1]] = copy.deepcopy(draw(values))
         elif action == "delete" and isinstance(parent, dict):
             parent.pop(path[-1], None)
         elif isinstance(parent, dict):
-            parent[draw(st.text(min_size=1, max_size=6))] = draw(values)
+            parent[draw(st.text(min_size=1, max_size=6))] = copy.deepcopy(draw(values))
     return doc
 
 
