@@ -236,8 +236,11 @@ def test_eval_pictures_shade_the_unregistered_frames(dataset: Path, tmp_path: Pa
 
 
 @pytest.mark.slow
-def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) -> None:
+def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("pycolmap")
+    import endotrain.eval.sfm_jobs as sfm_jobs
+
     result = evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path)
     s = summarize(result)
     sfm = next(m for m in s["methods"] if m["name"] == "SfM (SIFT)")
@@ -260,8 +263,13 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path) 
     # This dataset has no session to go back to: SfM says it ran on the shard frames instead of the source video.
     assert all(ps["input"] == "shard frames, 128 px" for ps in sfm["per_sequence"].values())
     assert any("SfM ran on the shard frames" in n for n in sfm["notes"])
-    # On its default single thread COLMAP reconstructs the same trajectories again.
+    # On its default single thread COLMAP reconstructs the same trajectories again, and the same whether the
+    # sequences ran side by side in worker processes (above, where there are two cores) or one after the other here.
+    run_here, started = sfm_jobs.run_sequence, []
+    monkeypatch.setattr(sfm_jobs.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(sfm_jobs, "run_sequence", lambda *a: started.append(a[2]) or run_here(*a))
     again = method(evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path / "again"), "SfM (SIFT)")
+    assert started == list(result.sequences)
     first = method(result, "SfM (SIFT)")
     for key in ("trans_mm", "rot_deg", "start"):
         assert np.array_equal(again.windows()[key], first.windows()[key])

@@ -14,9 +14,10 @@ disagreement of overlapping windows as a per-frame confidence, with its Spearman
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
@@ -27,12 +28,12 @@ from endocal.dataset.contract import load_manifest, window_starts, window_target
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError, SettingError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
-from endotrain.eval import metrics
+from endotrain.eval import metrics, sfm_jobs
 from endotrain.eval.baselines import sanity
 from endotrain.eval.baselines.alignment import align_trajectory
-from endotrain.eval.baselines.source_frames import SfMImages, undistorted_source
 from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
 from endotrain.eval.progress import EvalProgress
+from endotrain.eval.sfm_jobs import SfMRun
 
 if TYPE_CHECKING:
     from endocal.progress import JobProgress
@@ -424,39 +425,41 @@ def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
     return candidates, scores, {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
 
 
-def _sfm_images(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: SequenceData, K_shard: np.ndarray,
-                cfg: EvalConfig, work: Path | None, notes: list[str]) -> SfMImages:
-    """The frames SfM runs on: the undistorted source video (``cfg.sfm_size`` px, default its own resolution),
-    or the shard frames when that size is the shard's or the source video cannot be read (said in ``notes``)."""
-    shard_images = SfMImages(seq.images, seq.mask, K_shard, f"shard frames, {seq.mask.shape[0]} px")
-    if cfg.sfm_size == seq.mask.shape[0]:
-        return shard_images
-    try:
-        return undistorted_source(manifest, dataset, seq_id, seq.attrs, len(seq), cfg.sfm_size, work)
-    except EndoError as err:
-        notes.append(f"{seq_id}: {err}; SfM ran on the {shard_images.source}")
-        return shard_images
-
-
-def _run_sfm(sfm_res: MethodResult, K_sfm: np.ndarray, seq_id: str, seq: SequenceData, cand: np.ndarray,
-             cfg: EvalConfig, workdir: str | os.PathLike | None, manifest: dict[str, Any], dataset: Path,
-             stage: Callable[[str], None] | None = None) -> None:
-    from endotrain.eval.baselines.sfm import run_sfm
-
-    work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
-    frames = np.flatnonzero(seq.valid)
-    try:
-        sfm_in = _sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, sfm_res.notes)
-        sfm_res.inputs[seq_id] = sfm_in.source
-        out = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=frames, workdir=work,
-                      mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
-        sfm_res.runtime_s[seq_id] = out.runtime_s
-        evaluate_trajectory(sfm_res, out.trajectory, seq_id, seq, cand, cfg)
-        if out.mapper != cfg.sfm_mapper:
-            sfm_res.notes.append(f"{seq_id}: mapper {out.mapper} used")
-    except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
-        sfm_res.notes.append(f"{seq_id}: SfM failed ({type(err).__name__}: {err}); scored as not covered")
+def _score_sfm(sfm_res: MethodResult, run: SfMRun, seq_id: str, seq: SequenceData, cand: np.ndarray,
+               cfg: EvalConfig) -> None:
+    """Score one sequence's SfM run (a failed run scores its windows as not covered)."""
+    sfm_res.notes += run.notes
+    if run.source is not None:
+        sfm_res.inputs[seq_id] = run.source
+    if run.result is None:
+        sfm_res.notes.append(f"{seq_id}: SfM failed ({run.error}); scored as not covered")
         evaluate_trajectory(sfm_res, None, seq_id, seq, cand, cfg)
+        return
+    sfm_res.runtime_s[seq_id] = run.result.runtime_s
+    evaluate_trajectory(sfm_res, run.result.trajectory, seq_id, seq, cand, cfg)
+    if run.result.mapper != cfg.sfm_mapper:
+        sfm_res.notes.append(f"{seq_id}: mapper {run.result.mapper} used")
+
+
+def _score_sequence(seq_id: str, seq: SequenceData, cand: np.ndarray,
+                    predictors: Sequence[tuple[MethodResult, Predictor]],
+                    external: Sequence[tuple[MethodResult, Mapping[str, Path]]], shown: EvalProgress,
+                    cfg: EvalConfig) -> None:
+    """Score the window predictors and the external trajectories on one sequence."""
+    for res, pred in predictors:
+        shown.method(seq_id, res.name)
+        evaluate_predictor(res, pred, seq_id, seq, cand, cfg)
+        shown.method_done(seq_id)
+    for res, found in external:
+        shown.method(seq_id, res.name)
+        traj = None
+        if seq_id in found:
+            try:
+                traj = load_trajectory(found[seq_id], seq_id, seq.time, cfg.match)
+            except EndoError as err:
+                res.notes.append(f"{seq_id}: {err}")
+        evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
+        shown.method_done(seq_id)
 
 
 def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
@@ -496,30 +499,21 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     truth: dict[str, np.ndarray] = {}
     shown = EvalProgress(progress, _frame_counts(shards),
                          len(window_predictors) + len(sanity_rows) + len(external) + (sfm_res is not None))
-    for seq_id, path in shards.items():
-        shown.sequence(seq_id)
-        seq = read_shard(path)
-        truth[seq_id] = seq.pose
-        cand = candidates[seq_id]
-        for res, pred in window_predictors + sanity_rows:
-            shown.method(seq_id, res.name)
-            evaluate_predictor(res, pred, seq_id, seq, cand, cfg)
-            shown.method_done(seq_id)
-        for res, found in external:
-            shown.method(seq_id, res.name)
-            traj = None
-            if seq_id in found:
-                try:
-                    traj = load_trajectory(found[seq_id], seq_id, seq.time, cfg.match)
-                except EndoError as err:
-                    res.notes.append(f"{seq_id}: {err}")
-            evaluate_trajectory(res, traj, seq_id, seq, cand, cfg)
-            shown.method_done(seq_id)
-        if sfm_res is not None:
-            _run_sfm(sfm_res, K_sfm, seq_id, seq, cand, cfg, workdir, manifest, dataset, shown.sfm_stage(seq_id))
-            shown.method_done(seq_id)
-        shown.sequence_done(seq_id, [r for r, _ in window_predictors + external] + [sfm_res] * (sfm_res is not None)
-                            + [r for r, _ in sanity_rows])
+    with contextlib.ExitStack() as stack:
+        sfm = None if sfm_res is None else stack.enter_context(
+            sfm_jobs.SfMRunner(manifest, dataset, shards, K_sfm, cfg, workdir))
+        for seq_id, path in shards.items():
+            shown.sequence(seq_id)
+            seq = read_shard(path)
+            truth[seq_id] = seq.pose
+            _score_sequence(seq_id, seq, candidates[seq_id], window_predictors + sanity_rows, external, shown, cfg)
+            if sfm is not None:
+                shown.method(seq_id, "SfM (in a worker process)" if sfm.parallel else "SfM")
+                _score_sfm(sfm_res, sfm.run(seq_id, seq, shown.sfm_stage(seq_id)), seq_id, seq, candidates[seq_id],
+                           cfg)
+                shown.method_done(seq_id)
+            shown.sequence_done(seq_id, [r for r, _ in window_predictors + external] + [sfm_res] * (sfm_res is not None)
+                                + [r for r, _ in sanity_rows])
 
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []
