@@ -158,7 +158,7 @@ def preset(name: str) -> Config:
     if name == "mid":
         model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,
                             state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
-        train = TrainConfig(epochs=40, val_max_windows=512, **cpu_train)
+        train = TrainConfig(epochs=20, val_max_windows=512, **cpu_train)
     else:
         model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
                             state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)

@@ -220,7 +220,7 @@ def test_chained_flow_config_data_and_policy(tmp_path):
     frames; the dataset's items carry the chained flow of their own frames (cached or read from the shard); a
     trained policy refuses to predict without every window frame and evaluates through ``predict_windows``."""
     from endocal.dataset.shard import read_shard
-    from endotrain.data import TrainingNoise, WindowDataset, resize_images
+    from endotrain.data import WindowDataset, resize_images
     from endotrain.eval.evaluate import EvalConfig, predict_windows
     from endotrain.model.flow import chained_flow, scaled_flow
     from endotrain.policy import Policy
@@ -240,7 +240,32 @@ def test_chained_flow_config_data_and_policy(tmp_path):
         assert np.allclose(cached[index]["flow"].numpy(), read[index]["flow"].numpy(), atol=1e-5)
         frames = resize_images(read_shard(cached.shard_paths[cached.seq_index[index]]).images[t:t + 9], 32)
         assert np.allclose(cached[index]["flow"].numpy(), scaled_flow(chained_flow(frames)), atol=1e-5)
-    # augmented windows carry the chained flow of their turned / mirrored frames
+    cfg = Config(preset="micro",
+                 model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                   state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16, flow_input=True,
+                                   chained_flow=True),
+                 train=TrainConfig(epochs=1, batch_size=8, lr=1e-3, num_workers=0, cache_images=True,
+                                   val_max_windows=8))
+    train(root, tmp_path / "run", cfg, device="cpu")
+    policy = Policy.load(tmp_path / "run" / "best.pt")
+    assert policy.needs_window_frames
+    test = read_shard(WindowDataset(root, "test", 8, 32).shard_paths[0])
+    with pytest.raises(ValueError, match="pass frames"):
+        policy.predict(test.images[:2], test.images[8:10], test.pose6d[:2])
+    starts = np.array([0, 5])
+    frames = test.images[starts[:, None] + np.arange(9)]
+    direct = policy.predict(test.images[starts], test.images[starts + 8], test.pose6d[starts], frames=frames)
+    assert np.allclose(predict_windows(policy, test, starts, EvalConfig()), direct)
+
+
+def test_augmented_windows_carry_the_chained_flow_of_their_mapped_frames(tmp_path):
+    """With ``quarter_turns`` and ``mirror`` each training item's images are one of the eight rolls and mirrorings of
+    its recorded frames, and its cached chained flow is the flow of those mapped frames."""
+    from endocal.dataset.shard import read_shard
+    from endotrain.data import TrainingNoise, WindowDataset, resize_images
+    from endotrain.model.flow import chained_flow, scaled_flow
+
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
     noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=True, mirror=True)
     augmented = WindowDataset(root, "val", 8, 32, cache=True, noise=noise, chained_flow=True)
     seen = set()
@@ -259,19 +284,3 @@ def test_chained_flow_config_data_and_policy(tmp_path):
         else:
             pytest.fail(f"window {index}'s images are no turn or mirror of its frames")
     assert len(seen) >= 4
-    cfg = Config(preset="micro",
-                 model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
-                                   state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16, flow_input=True,
-                                   chained_flow=True),
-                 train=TrainConfig(epochs=1, batch_size=8, lr=1e-3, num_workers=0, cache_images=True,
-                                   val_max_windows=8))
-    train(root, tmp_path / "run", cfg, device="cpu")
-    policy = Policy.load(tmp_path / "run" / "best.pt")
-    assert policy.needs_window_frames
-    test = read_shard(WindowDataset(root, "test", 8, 32).shard_paths[0])
-    with pytest.raises(ValueError, match="pass frames"):
-        policy.predict(test.images[:2], test.images[8:10], test.pose6d[:2])
-    starts = np.array([0, 5])
-    frames = test.images[starts[:, None] + np.arange(9)]
-    direct = policy.predict(test.images[starts], test.images[starts + 8], test.pose6d[starts], frames=frames)
-    assert np.allclose(predict_windows(policy, test, starts, EvalConfig()), direct)
