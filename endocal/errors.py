@@ -12,4 +12,8 @@ class SettingError(EndoError):
 
     def __init__(self, setting: str, what: str, value: object, problem: str) -> None:
         super().__init__(f"{what} {value!r} {problem}")
-        self.setting, self.value, self.problem = setting, value, problem
+        self.setting, self.what, self.value, self.problem = setting, what, value, problem
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, object, str]]:
+        # pickled by its four fields, so it crosses from a worker process intact (Exception pickles ``args`` only)
+        return type(self), (self.setting, self.what, self.value, self.problem)

@@ -1,8 +1,10 @@
-"""The start method of the project's worker processes (build-dataset's pool, the simulator's specimen pool)."""
+"""The project's worker processes: their start method (build-dataset's pool, the simulator's specimen pool, the SfM
+baseline's sequences) and how many cores they may use."""
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from multiprocessing.context import BaseContext
 
 
@@ -18,3 +20,12 @@ def worker_context(preload: list[str]) -> BaseContext:
         ctx.set_forkserver_preload(preload)
         return ctx
     return mp.get_context("spawn")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the OS reports one (``taskset``, a container's
+    cpuset), else every core of the machine. ``os.cpu_count()`` counts the machine, so a pool sized by it
+    oversubscribes a process pinned to fewer cores."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1

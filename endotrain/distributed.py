@@ -14,6 +14,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from endocal.pools import usable_cores
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -57,7 +59,7 @@ def _free_port() -> int:
 def _entry(rank: int, world: int, port: int, fn: Callable[..., Any], args: tuple) -> None:
     os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))  # as torchrun does: no oversubscribed cores
+    torch.set_num_threads(max(1, usable_cores() // world))  # as torchrun does: no oversubscribed cores
     fn(*args)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -241,7 +242,12 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path,
     pytest.importorskip("pycolmap")
     import endotrain.eval.sfm_jobs as sfm_jobs
 
+    runners = []
+    start_runner = sfm_jobs.SfMRunner.__init__
+    monkeypatch.setattr(sfm_jobs.SfMRunner, "__init__", lambda self, *a: start_runner(self, *a) or runners.append(self))
+    monkeypatch.setattr(sfm_jobs, "usable_cores", lambda: 2)
     result = evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path)
+    assert runners[-1].parallel  # two sequences, two cores: each ran in its own worker process
     s = summarize(result)
     sfm = next(m for m in s["methods"] if m["name"] == "SfM (SIFT)")
     crossing = result.sequences[0]  # the sequence that flies over the textureless stretch
@@ -264,15 +270,59 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path,
     assert all(ps["input"] == "shard frames, 128 px" for ps in sfm["per_sequence"].values())
     assert any("SfM ran on the shard frames" in n for n in sfm["notes"])
     # On its default single thread COLMAP reconstructs the same trajectories again, and the same whether the
-    # sequences ran side by side in worker processes (above, where there are two cores) or one after the other here.
+    # sequences ran side by side in worker processes (above) or one after the other in this process (here).
     run_here, started = sfm_jobs.run_sequence, []
-    monkeypatch.setattr(sfm_jobs.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(sfm_jobs, "usable_cores", lambda: 1)
     monkeypatch.setattr(sfm_jobs, "run_sequence", lambda *a: started.append(a[2]) or run_here(*a))
     again = method(evaluate(dataset, EvalConfig(), baselines=["sfm-sift"], workdir=tmp_path / "again"), "SfM (SIFT)")
-    assert started == list(result.sequences)
+    assert started == list(result.sequences) and not runners[-1].parallel
     first = method(result, "SfM (SIFT)")
     for key in ("trans_mm", "rot_deg", "start"):
         assert np.array_equal(again.windows()[key], first.windows()[key])
+
+
+def test_sfm_workers_report_a_bad_shard_and_a_broken_pool_reruns_here(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real worker processes (no pycolmap needed): a shard that cannot be read comes back as that sequence's error,
+    not as a dead worker; when the pool breaks, the sequences it lost run again in this process and say so."""
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    import endotrain.eval.sfm_jobs as sfm_jobs
+
+    monkeypatch.setattr(sfm_jobs, "usable_cores", lambda: 2)
+    shards = {"A": tmp_path / "A.h5", "B": tmp_path / "B.h5"}
+    with sfm_jobs.SfMRunner({}, tmp_path, shards, np.eye(3), EvalConfig(), None) as runner:
+        assert runner.parallel
+        runs = {seq_id: runner.run(seq_id, None) for seq_id in shards}
+    for seq_id, run in runs.items():
+        assert run.result is None and run.error.startswith("EndoError") and str(shards[seq_id]) in run.error
+
+    broken: Future = Future()
+    broken.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+    runner.futures["A"] = broken
+    monkeypatch.setattr(sfm_jobs, "run_sequence", lambda *a: sfm_jobs.SfMRun("shard frames", None, error="rerun"))
+    again = runner.run("A", None)
+    assert again.error == "rerun" and "ran again in the main process" in again.notes[0]
+
+
+def test_sfm_workers_stop_at_once_when_the_evaluation_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Leaving the runner on an error terminates the reconstructions still running instead of waiting for them."""
+    import _slow_job
+
+    import endotrain.eval.sfm_jobs as sfm_jobs
+
+    monkeypatch.setattr(sfm_jobs, "usable_cores", lambda: 2)
+    monkeypatch.setattr(sfm_jobs, "run_sequence", _slow_job.slow_sfm_run)  # a worker sleeps a minute, then says so
+    shards = {"A": tmp_path / "A.h5", "B": tmp_path / "B.h5"}
+    with pytest.raises(RuntimeError, match="policy failed"):
+        with sfm_jobs.SfMRunner({}, tmp_path, shards, np.eye(3), EvalConfig(), tmp_path) as runner:
+            while len(runner.pool._processes) < 2 or not all(p.pid for p in runner.pool._processes.values()):
+                time.sleep(0.05)
+            processes = list(runner.pool._processes.values())
+            raise RuntimeError("policy failed")
+    assert all(not p.is_alive() for p in processes)
+    assert not list(tmp_path.glob("*.finished"))  # neither job was waited for
 
 
 def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Path) -> None:

@@ -69,7 +69,7 @@ from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
-from endocal.pools import worker_context
+from endocal.pools import usable_cores, worker_context
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 from endocal.validation import check_build_options
@@ -757,7 +757,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
     if config.clock_check:
         # One sequence a thread: the tracking (OpenCV, single-threaded here) and the offset search (numpy) run
         # without the GIL, so the sequences share the cores.
-        with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=usable_cores()) as pool:
             clocks = list(pool.map(own_clock, summaries))
     warnings = []
     for summary, clock in zip(summaries, clocks, strict=True):

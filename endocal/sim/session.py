@@ -24,6 +24,7 @@ import numpy as np
 from endocal.artifacts import header, write_json
 from endocal.camera import CameraModel
 from endocal.errors import EndoError
+from endocal.pools import usable_cores
 from endocal.sim.calibration import CAPTURE_EPOCH_S, random_hand_eye, random_placement, simulate_calibration
 from endocal.sim.lens import lens_schedule
 from endocal.sim.motion import bspline_curve, image_motion_px, sinus_motion
@@ -209,7 +210,7 @@ def simulate_session(out_dir: str | os.PathLike, preset: str | Preset = "demo", 
     remove_stale_parts(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))
     try:
-        n_workers = workers if workers is not None else min(config.workers, os.cpu_count() or 1)
+        n_workers = workers if workers is not None else min(config.workers, usable_cores())
         _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)), clock_shifts or {})
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")

@@ -387,7 +387,7 @@ def _sfm_method(baselines: Sequence[str], manifest: dict[str, Any],
     """The SfM baseline's result row and the intrinsics it runs with (None when not asked for or pycolmap is
     missing)."""
     sfm_res, K_sfm = None, None
-    for name in baselines:
+    for name in dict.fromkeys(baselines):  # a baseline named twice runs once
         if name != "sfm-sift":
             raise EndoError(f"unknown baseline {name!r}; the available baseline is sfm-sift")
         from endotrain.eval.baselines.sfm import pycolmap_missing
@@ -514,6 +514,11 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                 shown.method_done(seq_id)
             shown.sequence_done(seq_id, [r for r, _ in window_predictors + external] + [sfm_res] * (sfm_res is not None)
                                 + [r for r, _ in sanity_rows])
+        if sfm is not None and sfm.parallel:
+            for res, _ in window_predictors:
+                res.notes.append(f"timed while SfM ran in {sfm.workers} worker processes on the same cores")
+            sfm_res.notes.append(f"the sequences ran side by side in {sfm.workers} worker processes: each runtime is "
+                                 f"one sequence's on shared cores")
 
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []

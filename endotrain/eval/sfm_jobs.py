@@ -3,8 +3,8 @@ runs single-threaded.
 
 One-thread COLMAP is what makes a rerun give the same trajectories (``endotrain.eval.baselines.sfm``), and it
 leaves the other cores idle: each sequence is an independent reconstruction, so the sequences run side by side, each
-in a fresh process (COLMAP's random state then never depends on which sequence a worker ran before), and the
-trajectories are the same as one after the other.
+in a fresh process (a worker's memory goes back when its reconstruction ends), with the same trajectories as one
+after the other (``tests/test_eval.py`` compares the two).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +21,7 @@ import numpy as np
 
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError
+from endocal.pools import usable_cores, worker_context
 from endotrain.eval.baselines.source_frames import SfMImages, undistorted_source
 
 if TYPE_CHECKING:
@@ -58,11 +60,11 @@ def run_sequence(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Sequ
     returned as ``error``."""
     from endotrain.eval.baselines.sfm import run_sfm
 
-    if isinstance(seq, Path):
-        seq = read_shard(seq)
-    work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
     run = SfMRun(None, None)
     try:
+        if isinstance(seq, Path):
+            seq = read_shard(seq)
+        work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
         sfm_in = sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, run.notes)
         run.source = sfm_in.source
         run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
@@ -73,25 +75,28 @@ def run_sequence(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Sequ
 
 
 class SfMRunner:
-    """Every sequence's SfM for one evaluation: started in worker processes at once (one per core, a fresh process
-    per sequence) when COLMAP runs on one thread and there are several sequences and cores, else run one at a time
-    when asked for. Use it as a context manager: leaving it stops the workers."""
+    """Every sequence's SfM for one evaluation: started in worker processes at once (one per usable core, a fresh
+    process per sequence) when COLMAP runs on one thread and there are several sequences and cores, else run one at
+    a time when asked for. Use it as a context manager: leaving it on an error stops the workers at once."""
 
     def __init__(self, manifest: dict[str, Any], dataset: Path, shards: Mapping[str, Path], K_sfm: np.ndarray,
                  cfg: EvalConfig, workdir: str | os.PathLike | None) -> None:
-        self.args = (manifest, dataset)
+        self.manifest, self.dataset = manifest, dataset
         self.K_sfm, self.cfg, self.workdir = K_sfm, cfg, workdir
         self.pool: ProcessPoolExecutor | None = None
-        self.futures: dict[str, Future] = {}
-        workers = min(len(shards), os.cpu_count() or 1)
-        if cfg.sfm_threads == 1 and workers > 1:
-            import multiprocessing
-
-            # spawn: the evaluating process has torch's thread pools running, which a fork would copy mid-state.
-            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+        self.futures: dict[str, Future[SfMRun]] = {}
+        self.workers = min(len(shards), usable_cores())
+        if cfg.sfm_threads == 1 and self.workers > 1:
+            # not a fork: the evaluating process has torch's thread pools running, which a fork would copy mid-state
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=worker_context(["endotrain.eval.sfm_jobs"]),
                                             max_tasks_per_child=1)
-            self.futures = {seq_id: self.pool.submit(run_sequence, manifest, dataset, seq_id, Path(path), K_sfm, cfg,
-                                                     workdir) for seq_id, path in shards.items()}
+            try:
+                for seq_id, path in shards.items():
+                    self.futures[seq_id] = self.pool.submit(run_sequence, manifest, dataset, seq_id, Path(path),
+                                                            K_sfm, cfg, workdir)
+            except BaseException:
+                self._stop()
+                raise
 
     @property
     def parallel(self) -> bool:
@@ -99,17 +104,38 @@ class SfMRunner:
         return self.pool is not None
 
     def run(self, seq_id: str, seq: SequenceData, stage: Callable[[str], None] | None = None) -> SfMRun:
-        """Sequence ``seq_id``'s run: its worker's result, or SfM run here and now (``stage`` told each stage)."""
+        """Sequence ``seq_id``'s run: its worker's result, or SfM run here and now (``stage`` told each stage).
+
+        When a worker process dies (killed for memory, a crash inside COLMAP) the pool breaks and every sequence
+        not yet finished loses its worker; each of those is run again here, one after the other, and says so.
+        """
         if seq_id not in self.futures:
-            return run_sequence(*self.args, seq_id, seq, self.K_sfm, self.cfg, self.workdir, stage)
+            return self._here(seq_id, seq, stage)
         try:
             return self.futures[seq_id].result()
-        except Exception as err:  # a worker that died (out of memory, a crash in COLMAP): BrokenProcessPool
-            return SfMRun(None, None, error=f"its worker process failed ({type(err).__name__}: {err})")
+        except BrokenProcessPool as err:
+            run = self._here(seq_id, seq, stage)
+            run.notes.append(f"{seq_id}: SfM ran again in the main process: the worker pool broke ({err})")
+            return run
+
+    def _here(self, seq_id: str, seq: SequenceData, stage: Callable[[str], None] | None) -> SfMRun:
+        return run_sequence(self.manifest, self.dataset, seq_id, seq, self.K_sfm, self.cfg, self.workdir, stage)
+
+    def _stop(self) -> None:
+        """Shut the pool down without waiting for reconstructions still running: their results are not wanted."""
+        assert self.pool is not None
+        # ProcessPoolExecutor has no public way to stop running tasks before Python 3.14 (terminate_workers)
+        for process in list(getattr(self.pool, "_processes", {}).values()):
+            process.terminate()
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
     def __enter__(self) -> SfMRunner:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        if self.pool is not None:
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if self.pool is None:
+            return
+        if exc_type is not None:
+            self._stop()
+        else:
             self.pool.shutdown(cancel_futures=True)
