@@ -124,14 +124,16 @@ def reverse_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
     return img_tk, img_t, state, action
 
 
-def perturb_state(state6d: np.ndarray, rng: np.random.Generator, rot_sigma_rad: float,
-                  trans_sigma_mm: float) -> np.ndarray:
-    """Zero-mean Gaussian SE(3) noise on a pose: ``T @ [R(dr), dt]``, ``dr ~ N(0, sr^2 I)``, ``dt ~ N(0, st^2 I)``.
+def state_noise(rng: np.random.Generator, rot_sigma_rad: float, trans_sigma_mm: float) -> np.ndarray:
+    """One draw of the zero-mean Gaussian SE(3) state noise as a 6D pose ``[dr, dt]``: ``dr ~ N(0, sr^2 I)``,
+    ``dt ~ N(0, st^2 I)``."""
+    return np.concatenate([rng.normal(0.0, rot_sigma_rad, 3), rng.normal(0.0, trans_sigma_mm, 3)])
 
-    The perturbation is applied in the camera frame (right-multiplied), the same frame as the step actions.
-    """
-    delta = np.concatenate([rng.normal(0.0, rot_sigma_rad, 3), rng.normal(0.0, trans_sigma_mm, 3)])
-    return matrix_to_pose6d(pose6d_to_matrix(state6d) @ pose6d_to_matrix(delta))
+
+def perturb_state(state6d: np.ndarray, noise6d: np.ndarray) -> np.ndarray:
+    """The pose ``T @ [R(dr), dt]`` for the state ``T`` and a draw of ``state_noise``: the perturbation is applied
+    in the camera frame (right-multiplied), the same frame as the step actions."""
+    return matrix_to_pose6d(pose6d_to_matrix(state6d) @ pose6d_to_matrix(noise6d))
 
 
 class WindowDataset(torch.utils.data.Dataset):
@@ -229,17 +231,20 @@ class WindowDataset(torch.utils.data.Dataset):
         flow = self._flow(seq, t) if self.chained_flow else None
         if self.noise is not None:
             rng = np.random.default_rng([self.noise.seed, self.epoch, index])
-            state = perturb_state(state, rng, self.noise.rot_sigma_rad, self.noise.trans_sigma_mm)
+            noise = state_noise(rng, self.noise.rot_sigma_rad, self.noise.trans_sigma_mm)
             item["t"] = torch.tensor(int(rng.integers(0, self.noise.train_steps)))
             item["eps"] = torch.from_numpy(rng.standard_normal((self.horizon, 6)).astype(np.float32))
             # drawn last, so that the other draws do not depend on these options
-            if self.noise.quarter_turns:
-                turns = int(rng.integers(0, 4))
+            turns = int(rng.integers(0, 4)) if self.noise.quarter_turns else 0
+            reverse = self.noise.reverse and rng.random() < 0.5
+            mirror = self.noise.mirror and rng.random() < 0.5
+            if reverse:  # before the noise, so that it perturbs the reversed window's own state, T_{t+k}
+                img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
+            state = perturb_state(state, noise)
+            if turns:
                 img_t, img_tk, state, action = quarter_turn(img_t, img_tk, state, action, turns)
                 flow = None if flow is None else turn_flow(flow, turns)
-            if self.noise.reverse and rng.random() < 0.5:
-                img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
-            if self.noise.mirror and rng.random() < 0.5:
+            if mirror:
                 img_t, img_tk, state, action = mirror_window(img_t, img_tk, state, action)
                 flow = None if flow is None else mirror_flow(flow)
         if flow is not None:

@@ -13,7 +13,7 @@ from _synthetic import make_dataset
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
 from endocal.geometry import geodesic_angle, invert, matrix_to_pose6d, pose6d_to_matrix
-from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images, state_noise
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -79,7 +79,8 @@ def test_per_sample_noise_depends_on_epoch_and_index_only(dataset_dir):
 def test_state_noise_is_zero_mean_with_the_stated_sigma():
     rng = np.random.default_rng(0)
     T = pose6d_to_matrix(np.array([0.3, -0.2, 0.1, 10.0, -5.0, 40.0]))
-    noisy = np.stack([perturb_state(matrix_to_pose6d(T), rng, math.radians(1.0), 1.0) for _ in range(4000)])
+    noisy = np.stack([perturb_state(matrix_to_pose6d(T), state_noise(rng, math.radians(1.0), 1.0))
+                      for _ in range(4000)])
     delta = invert(T) @ pose6d_to_matrix(noisy)
     # Right-multiplied noise: in the camera frame the translation is N(0, 1 mm^2 I), the angle Maxwell with sigma 1 deg.
     assert np.abs(delta[:, :3, 3].mean(0)).max() < 0.06

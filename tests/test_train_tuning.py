@@ -12,7 +12,7 @@ import torch
 from _synthetic import make_dataset
 
 from endocal.errors import EndoError
-from endocal.geometry import pose6d_to_matrix, poses_from_steps
+from endocal.geometry import matrix_to_rotvec, pose6d_to_matrix, poses_from_steps
 from endotrain.checkpoint import load_checkpoint
 from endotrain.config import Config, ModelConfig, TrainConfig, preset, validate
 from endotrain.data import mirror_flow, mirror_window, quarter_turn, reverse_window, turn_flow
@@ -77,14 +77,24 @@ def test_roll_and_mirror_are_the_image_pair_of_the_mapped_camera(kind):
 def test_flow_maps_with_the_rolled_and_mirrored_frames():
     """``turn_flow`` and ``mirror_flow`` give the chained flow of the turned or mirrored frames (Farneback is
     equivariant to these maps of the pixel grid), so the augmentations stay exact with ``[model] chained_flow``."""
+    import cv2
+
     from endotrain.model.flow import chained_flow, scaled_flow
 
     rng = np.random.default_rng(1)
     texture = _blurred_noise(rng, 200)
-    frames = np.stack([texture[70 + i:118 + i, 60 + 2 * i:108 + 2 * i] for i in range(9)])
+    # a roll, a zoom and a shift about a point off the crop's centre: the field differs from pixel to pixel, so a
+    # field turned the wrong way or not flipped differs from the measured one by a third of the flow or more
+    frames = []
+    for i in range(9):
+        M = cv2.getRotationMatrix2D((70.0, 95.0), 1.5 * i, 1.0 + 0.012 * i)
+        M[:, 2] += (1.0 * i, 0.5 * i)
+        frames.append(cv2.warpAffine(texture, M, (200, 200), flags=cv2.INTER_LINEAR)[76:124, 76:124])
+    frames = np.stack(frames)
     flow = scaled_flow(chained_flow(frames))
     inner = (slice(None), slice(8, -8), slice(8, -8))
-    size = np.abs(flow[inner]).mean()  # Farneback's pyramid is equivariant up to its rounding: 0.3 % of this
+    size = np.abs(flow[inner]).mean()  # Farneback's pyramid is equivariant up to its rounding: 0.05 % of this
+    assert np.abs(flow[inner] - flow[inner].mean(axis=(1, 2), keepdims=True)).mean() > 0.2 * size
     for turns in range(1, 4):
         turned = scaled_flow(chained_flow(np.ascontiguousarray(np.rot90(frames, turns, axes=(1, 2)))))
         assert np.abs(turned - turn_flow(flow, turns))[inner].mean() < 0.01 * size
@@ -107,6 +117,29 @@ def test_reversed_window_runs_the_same_trajectory_backwards():
     assert np.allclose(back[2], state) and np.allclose(back[3], steps)
 
 
+def test_state_noise_perturbs_the_reversed_windows_own_state(tmp_path):
+    """A reversed training window's state is its last pose ``T_{t+k}`` times the noise: pure rotation noise moves
+    no translation, whatever the window's motion (noise drawn at ``T_t`` and carried through the reversal would)."""
+    from endotrain.data import TrainingNoise, WindowDataset
+
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
+    noise = TrainingNoise(np.radians(5.0), 0.0, 100, 0, reverse=True)
+    windows = WindowDataset(root, "val", 8, 32, cache=True, noise=noise)
+    plain = WindowDataset(root, "val", 8, 32, cache=True)
+    reversed_seen = 0
+    for index in range(len(windows)):
+        item, raw = windows[index], plain[index]
+        if not torch.equal(item["img_t"], raw["img_tk"]):
+            continue
+        reversed_seen += 1
+        T_t_tk = poses_from_steps(np.eye(4), pose6d_to_matrix(raw["action"].double().numpy()))[-1]
+        T_end = pose6d_to_matrix(raw["state"].double().numpy()) @ T_t_tk
+        delta = np.linalg.inv(T_end) @ pose6d_to_matrix(item["state"].double().numpy())
+        assert np.abs(delta[:3, 3]).max() < 1e-3  # mm (float32 states)
+        assert np.degrees(np.linalg.norm(matrix_to_rotvec(delta[:3, :3]))) > 0.1
+    assert reversed_seen >= 3
+
+
 def test_paper_preset_keeps_the_design_encoder_and_old_checkpoints_load():
     paper = preset("paper")
     assert not paper.model.difference_image and paper.model.pooled_size == 1
@@ -116,10 +149,11 @@ def test_paper_preset_keeps_the_design_encoder_and_old_checkpoints_load():
     data = preset("tiny").to_dict()
     for key in ("difference_image", "pooled_size", "flow_input", "aux_regression"):  # written before these existed
         data["model"].pop(key)
-    data["train"].pop("quarter_turns")
-    data["train"].pop("reverse_windows")
+    for key in ("quarter_turns", "reverse_windows", "mirror"):
+        data["train"].pop(key)
     old = Config.from_dict(data)
     assert not old.model.difference_image and old.model.pooled_size == 1
+    assert not old.train.quarter_turns and not old.train.reverse_windows and not old.train.mirror
     assert not old.model.flow_input and not old.model.aux_regression
     torch.manual_seed(0)
     net = MotionPolicyNet(old.model)
@@ -279,6 +313,12 @@ def test_augmented_windows_carry_the_chained_flow_of_their_mapped_frames(tmp_pat
                 # Farneback's pyramid is equivariant to these maps up to a few per cent of the flow on 32 px frames
                 measured = scaled_flow(chained_flow(mapped))
                 assert np.abs(item["flow"].numpy() - measured).mean() < 0.1 * np.abs(measured).mean()
+                # and the state and steps are those of the camera mapped as the images are
+                want = quarter_turn(np.zeros((2, 2, 3)), np.zeros((2, 2, 3)), augmented.states[index],
+                                    augmented.actions[index], turns)
+                want = mirror_window(*want) if flip else want
+                assert np.allclose(item["state"].numpy(), want[2], atol=1e-5)
+                assert np.allclose(item["action"].numpy(), want[3], atol=1e-6)
                 seen.add((turns, flip))
                 break
         else:
