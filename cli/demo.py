@@ -33,10 +33,9 @@ def demo(
 
     Every stage prints what it recovered next to the simulator's truth, then the paper's two tables.
     """
-    from endocal.errors import EndoError
+    from endocal.writable import check_out_folder
 
-    if out.exists() and any(out.iterdir()) and not force:
-        raise EndoError(f"{out} exists and is not empty; pass --force to replace it or choose another --out")
+    check_out_folder(out, force)
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
     rule("endo demo: recovered vs truth", style="bold")
     console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",

@@ -49,7 +49,7 @@ def eval_command(
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
     challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
     device: str = typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), cuda, cpu"),
-    force: bool = typer.Option(False, "--force", help="overwrite an existing report in --out"),
+    force: bool = typer.Option(False, "--force", help="replace what --out holds (an earlier report)"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
     from endotrain.eval.evaluate import EvalConfig, evaluate
@@ -59,21 +59,26 @@ def eval_command(
                      match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), sfm_threads=sfm_threads,
                      challenge=challenge, device=_device(device, policy))
     _check_out(out, force, dataset, split, plot_sequence)
-    with job(f"evaluating split {split}") as bar:
-        result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
-                          workdir=out, progress=bar)
-    summary = write_report(result, out, force=force, plot_sequence=plot_sequence)
+    from endocal.writable import replacing_folder
+
+    # The report (and SfM's models) go into a hidden folder that replaces --out only when all of it is written.
+    with replacing_folder(out, force) as part:
+        with job(f"evaluating split {split}") as bar:
+            result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
+                              workdir=part, progress=bar)
+        summary = write_report(result, part, plot_sequence=plot_sequence)
     _print_tables(summary, w, split, len(result.sequences))
     _print_notes(summary)
     console.print(f"report written to {out}")
 
 
 def _check_out(out: Path, force: bool, dataset: Path, split: str, plot_sequence: str | None) -> None:
-    """Before any work: the report folder may be written (``--force`` for an old report, a writable folder) and the
+    """Before any work: the report folder may be written (empty or new, or ``--force``; a writable folder) and the
     plotted sequence is in the split."""
-    from endocal.writable import check_writable
+    from endocal.writable import check_out_folder, check_writable
     from endotrain.eval.report import check_report_request
 
+    check_out_folder(out, force)
     check_report_request(out, force, dataset, split, plot_sequence)
     check_writable(out)
 

@@ -1,10 +1,15 @@
-"""Output folders checked before any work: a command that will fail to write says so at once, not after minutes."""
+"""Output folders: checked before any work (a command that will fail to write says so at once, not after minutes)
+and written whole (into a hidden folder beside the output, which replaces it only once everything is in it)."""
 
 from __future__ import annotations
 
+import glob
 import os
+import re
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from endocal.errors import EndoError
@@ -55,3 +60,66 @@ def check_writable(folder: str | os.PathLike, what: str = "--out") -> None:
     if free < MIN_FREE_BYTES:
         raise EndoError(f"{what} {target}: the disk holding {existing} is full ({free >> 20} MiB free); free space "
                         "or choose another folder")
+
+
+def check_out_folder(out_dir: str | os.PathLike, force: bool) -> None:
+    """Refuse an ``out_dir`` that is a file, or a folder that holds anything unless ``force`` (EndoError, one line):
+    nothing a user already has is overwritten without ``--force``."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
+        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
+
+
+def remove_stale_parts(out_dir: str | os.PathLike) -> list[Path]:
+    """Delete the hidden ``.<name>.*.part`` folders that a killed command writing ``out_dir`` left beside it;
+    returns them. A folder whose name carries the id of a process still running is that process's, and is kept."""
+    out_dir = Path(out_dir)
+    removed = []
+    for part in out_dir.parent.glob(f".{glob.escape(out_dir.name)}.*.part"):
+        owner = re.search(r"\.pid(\d+)\.", part.name[len(out_dir.name) + 1:])
+        if not part.is_dir() or (owner is not None and _process_alive(int(owner.group(1)))):
+            continue
+        shutil.rmtree(part, ignore_errors=True)
+        removed.append(part)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process
+        return True
+    return True
+
+
+@contextmanager
+def replacing_folder(out_dir: str | os.PathLike, force: bool) -> Iterator[Path]:
+    """A fresh hidden folder beside ``out_dir`` to write the whole output into; when the block ends it becomes
+    ``out_dir`` (an old ``out_dir``, allowed by ``force``, is removed only then), and when the block raises it is
+    deleted and ``out_dir`` stays as it was. Checks ``out_dir`` first (``check_out_folder``) and removes what
+    killed runs left (``remove_stale_parts``)."""
+    out_dir = Path(out_dir)
+    check_out_folder(out_dir, force)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_parts(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))
+    try:
+        yield tmp
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+        # mkdtemp makes the folder private; give the output a normal folder's permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(out_dir, 0o777 & ~umask)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)

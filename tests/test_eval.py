@@ -203,7 +203,15 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     assert ident["challenge"]["sequences"] == [challenge] and ident["others"]["windows"] > 0
     res = runner.invoke(app, args)
     assert res.exit_code == 2 and "--force" in res.output
+    (out / "stale.png").write_bytes(b"a plot of an earlier run")
     assert runner.invoke(app, args + ["--force"]).exit_code == 0
+    assert not (out / "stale.png").exists()  # --force replaces the whole report: nothing of the old one is left
+    # A folder that holds a user's files but no report is refused too, and kept as it was.
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "table1.md").write_text("my notes")
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(mine)])
+    assert res.exit_code == 2 and "not empty" in res.output and (mine / "table1.md").read_text() == "my notes"
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r2"), "--split", "nosuch"])
     assert res.exit_code == 2 and "no split 'nosuch'" in res.output
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r3"), "--challenge", "S77"])
@@ -213,6 +221,29 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r5"), "--sfm-threads", "0"])
     assert res.exit_code == 2 and "--sfm-threads 0 must be -1 (every core) or >= 1" in res.output
     assert not (tmp_path / "r5").exists()
+
+
+def test_cli_eval_that_fails_midway_keeps_the_old_report(dataset: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The report is written into a hidden folder beside --out, which replaces --out only when it is complete."""
+    from typer.testing import CliRunner
+
+    import endotrain.eval.report as report
+    from cli.main import app
+
+    out = tmp_path / "rep"
+    args = ["eval", str(dataset), "--out", str(out), "--stride", "4"]
+    assert CliRunner().invoke(app, args).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+    def broken(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(report, "write_eval_plots", broken)
+    res = CliRunner().invoke(app, [*args[:-1], "2", "--force"])  # another stride: other tables, had they been written
+    assert res.exit_code != 0
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["rep"]  # no half-written folder beside it
 
 
 def test_eval_pictures_shade_the_unregistered_frames(dataset: Path, tmp_path: Path) -> None:

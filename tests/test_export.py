@@ -230,7 +230,7 @@ def test_exported_truth_reads_back_through_endo_eval(gappy: Path, tmp_path: Path
 
 def test_export_refuses_overwrite_and_bad_options(gappy: Path, tmp_path: Path) -> None:
     export_trajectories(gappy, tmp_path / "exp", EvalConfig())
-    with pytest.raises(EndoError, match="already holds an export"):
+    with pytest.raises(EndoError, match="exists and is not empty"):
         export_trajectories(gappy, tmp_path / "exp", EvalConfig())
     export_trajectories(gappy, tmp_path / "exp", EvalConfig(), force=True)
     with pytest.raises(EndoError, match="unit 'cm'"):
@@ -266,7 +266,7 @@ def test_colmap_model_loads_in_pycolmap_with_the_same_poses(gappy: Path, tmp_pat
         np.testing.assert_allclose(T_camera_anchor[:3, 3], expected[:3, 3], rtol=0, atol=1e-6)
         png = cv2.imread(str(out / "images" / image.name), cv2.IMREAD_COLOR)[..., ::-1]
         np.testing.assert_array_equal(png, seq.images[i])
-    with pytest.raises(EndoError, match="already holds an export"):
+    with pytest.raises(EndoError, match="exists and is not empty"):
         export_colmap(gappy, seq_id, out)
     with pytest.raises(EndoError, match="stores no tracker pose"):
         export_colmap(gappy, seq_id, tmp_path / "c2", frame="tracker")  # synthetic shards have no tracker frame

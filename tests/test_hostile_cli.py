@@ -383,7 +383,7 @@ def test_manifest_input_paths_do_not_depend_on_the_working_folder(session, tmp_p
 
 
 def test_stale_simulate_part_folders_are_removed(tmp_path):
-    from endocal.sim.session import remove_stale_parts
+    from endocal.writable import remove_stale_parts
 
     out = tmp_path / "session"
     killed = tmp_path / ".session.x1y2z3.part"  # a killed simulate of an older endo (no process id in the name)

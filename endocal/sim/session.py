@@ -9,11 +9,7 @@ so an interrupted run leaves nothing that looks finished.
 
 from __future__ import annotations
 
-import glob
 import os
-import re
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,42 +30,12 @@ from endocal.sim.render import EndoscopeRenderer
 from endocal.sim.scene import make_textures
 from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
 from endocal.textfile import cv_path
+from endocal.writable import replacing_folder
 
 TRUTH_SCHEMA = "endo.truth"
 TRUTH_SCHEMA_VERSION = 1
 ProgressFn = Callable[[str, int, int], None]
 _THUMB = 128
-
-
-def check_out_dir(out_dir: Path, force: bool) -> None:
-    """Refuse an ``out_dir`` that is a file, or a non-empty folder unless ``force`` (EndoError, one line)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
-        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
-
-
-def remove_stale_parts(out_dir: Path) -> list[Path]:
-    """Delete the hidden ``.<name>.*.part`` folders that a killed ``simulate`` of ``out_dir`` left beside it; returns
-    them. A folder whose name carries the id of a process still running is another simulate's, and is kept."""
-    removed = []
-    for part in out_dir.parent.glob(f".{glob.escape(out_dir.name)}.*.part"):
-        owner = re.search(r"\.pid(\d+)\.", part.name[len(out_dir.name) + 1:])
-        if not part.is_dir() or (owner is not None and _process_alive(int(owner.group(1)))):
-            continue
-        shutil.rmtree(part, ignore_errors=True)
-        removed.append(part)
-    return removed
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # another user's process
-        return True
-    return True
 
 
 def _toml_str(value: str) -> str:
@@ -205,27 +171,9 @@ def simulate_session(out_dir: str | os.PathLike, preset: str | Preset = "demo", 
     if not isinstance(seed, int | np.integer) or seed < 0:
         raise EndoError(f"seed must be a non-negative integer, got {seed!r}")
     out_dir = Path(out_dir)
-    check_out_dir(out_dir, force)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_parts(out_dir)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))
-    try:
+    with replacing_folder(out_dir, force) as tmp:
         n_workers = workers if workers is not None else min(config.workers, usable_cores())
         _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)), clock_shifts or {})
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
-        # mkdtemp makes the folder private; give the session a normal folder's permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(out_dir, 0o777 & ~umask)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out_dir / "session.toml"
 
 

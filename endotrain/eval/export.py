@@ -33,6 +33,7 @@ from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError, SettingError
 from endocal.export.trajectory import FORMATS, unit_factor
 from endocal.geometry import relative
+from endocal.writable import check_out_folder, replacing_folder
 from endotrain.eval import metrics
 from endotrain.eval.evaluate import (
     EvalConfig,
@@ -60,13 +61,6 @@ class ExportResult:
     files: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     evaluation: EvaluationResult | None = None
-
-
-def _check_out(out: Path, force: bool) -> None:
-    if out.is_file():
-        raise EndoError(f"{out} is a file; give a folder for the export")
-    if (out / "export.json").exists() and not force:
-        raise EndoError(f"{out} already holds an export; pass --force to overwrite it or choose another folder")
 
 
 def window_end_poses(T_est: np.ndarray, T_true: np.ndarray, starts: np.ndarray, w: int) -> np.ndarray:
@@ -130,15 +124,16 @@ def _figures(m: MethodResult, sequences: Sequence[str]) -> dict[str, Any]:
 
 
 def write_trajectory_files(result: EvaluationResult, times: Mapping[str, np.ndarray], out: Path,
-                           formats: Sequence[str], unit: str, force: bool) -> list[dict[str, Any]]:
-    """Write the truth and every non-sanity method's trajectories of ``result`` in each format; one record each."""
+                           formats: Sequence[str], unit: str) -> list[dict[str, Any]]:
+    """Write the truth and every non-sanity method's trajectories of ``result`` in each format under ``out`` (a new
+    folder: a file written twice is an error); one record each."""
     records: list[dict[str, Any]] = []
     w = result.config.w
     for fmt in formats:
         writer = FORMATS[fmt]
         for seq in result.sequences:
             truth_rel = f"{fmt}/truth/{seq}.txt"
-            n = writer(out / truth_rel, times[seq], result.truth[seq], unit=unit, force=force)
+            n = writer(out / truth_rel, times[seq], result.truth[seq], unit=unit)
             records.append({"path": truth_rel, "format": fmt, "method": "truth", "kind": "truth", "sequence": seq,
                             "poses": n})
             for m in result.methods:
@@ -146,7 +141,7 @@ def write_trajectory_files(result: EvaluationResult, times: Mapping[str, np.ndar
                     continue
                 for kind, T in method_trajectories(m, seq, result.truth[seq], w).items():
                     rel = f"{fmt}/{m.key}/{kind}/{seq}.txt"
-                    n = writer(out / rel, times[seq], T, unit=unit, force=force)
+                    n = writer(out / rel, times[seq], T, unit=unit)
                     rec = {"path": rel, "format": fmt, "method": m.key, "kind": kind, "sequence": seq, "poses": n}
                     if fmt == "tum":
                         run = longest_run(T) if kind == "rollout" else None
@@ -172,13 +167,23 @@ def export_trajectories(dataset: str | os.PathLike, out: str | os.PathLike, cfg:
         raise SettingError("format", "trajectory format", ", ".join(unknown) or "(none)",
                            f"is not one of {', '.join(FORMATS)}")
     unit_factor(unit)
-    _check_out(out, force)
+    check_out_folder(out, force)
     cfg = cfg or EvalConfig()
-    result = evaluate(dataset, cfg, predictors=predictors, policies=policies, trajectories=trajectories,
-                      baselines=baselines, workdir=out, progress=progress)
-    shards = split_shards(load_manifest(dataset), Path(dataset), cfg.split)
-    times = {seq: read_shard(shards[seq], images=False).time for seq in result.sequences}
-    records = write_trajectory_files(result, times, out, formats, unit, force=True)
+    with replacing_folder(out, force) as part:
+        result = evaluate(dataset, cfg, predictors=predictors, policies=policies, trajectories=trajectories,
+                          baselines=baselines, workdir=part, progress=progress)
+        shards = split_shards(load_manifest(dataset), Path(dataset), cfg.split)
+        times = {seq: read_shard(shards[seq], images=False).time for seq in result.sequences}
+        records = write_trajectory_files(result, times, part, formats, unit)
+        doc = _trajectories_doc(result, cfg, dataset, policies, formats, unit, records)
+        write_json(part / "export.json", doc)
+    return ExportResult(out / "export.json", records, doc["notes"], result)
+
+
+def _trajectories_doc(result: EvaluationResult, cfg: EvalConfig, dataset: str | os.PathLike,
+                      policies: Sequence[str | os.PathLike], formats: Sequence[str], unit: str,
+                      records: list[dict[str, Any]]) -> dict[str, Any]:
+    """export.json of a trajectory export: the files, the methods' own figures and what made them."""
     notes = list(result.notes) + [f"{m.name}: {n}" for m in result.methods for n in m.notes]
     config = {"eval": vars(cfg), "formats": list(formats), "unit": unit}
     inputs = {"manifest": Path(dataset) / "manifest.json"} | {f"policy{i}": p for i, p in enumerate(policies)}
@@ -189,7 +194,7 @@ def export_trajectories(dataset: str | os.PathLike, out: str | os.PathLike, cfg:
                              "per_sequence": _figures(m, result.sequences)}
                             for m in result.methods if m.kind != "sanity"],
                 "files": records, "notes": notes})
-    return ExportResult(write_json(out / "export.json", doc), records, notes, result)
+    return doc
 
 
 def shard_camera(manifest: Mapping[str, Any], size: int) -> CameraModel:
@@ -208,7 +213,7 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
     if frame not in ("anchor", "tracker"):
         raise SettingError("frame", "pose frame", frame, "is not one of anchor, tracker")
     unit_factor(unit)
-    _check_out(out, force)
+    check_out_folder(out, force)
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     by_seq = {s["sequence"]: dataset / s["path"] for s in manifest.get("shards", [])}
@@ -226,9 +231,6 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
                             "rebuild the dataset or export the anchor-frame poses")
         T_world_camera = T_tracker_anchor.reshape(4, 4) @ T_world_camera
     names = [f"{i:06d}.png" for i in frames]
-    write_images(out / "images", names, seq.images[frames])
-    write_colmap_text(out / "sparse" / "0", shard_camera(manifest, seq.images.shape[1]), names, T_world_camera,
-                      unit=unit)
     files = [{"path": f"sparse/0/{n}", "format": "colmap-text"} for n in ("cameras.txt", "images.txt",
                                                                          "points3D.txt")]
     files.append({"path": "images/", "format": "png", "images": len(names)})
@@ -236,4 +238,9 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
                  {"manifest": dataset / "manifest.json", "shard": by_seq[sequence]})
     doc.update({"what": "colmap", "sequence": sequence, "frame": frame, "unit": unit,
                 "frames": frames.tolist(), "files": files, "shard_sha256": sha256_file(by_seq[sequence])})
-    return ExportResult(write_json(out / "export.json", doc), files)
+    with replacing_folder(out, force) as part:
+        write_images(part / "images", names, seq.images[frames])
+        write_colmap_text(part / "sparse" / "0", shard_camera(manifest, seq.images.shape[1]), names, T_world_camera,
+                          unit=unit)
+        write_json(part / "export.json", doc)
+    return ExportResult(out / "export.json", files)
