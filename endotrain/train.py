@@ -13,6 +13,8 @@ import csv
 import dataclasses
 import math
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,7 +29,7 @@ from endocal.artifacts import atomic_path, header, write_json
 from endocal.dataset.contract import load_manifest
 from endocal.dataset.shard import read_shard
 from endocal.dataset.validate import require_valid
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 from endocal.validation import check_resume, manifest_fingerprint
 from endotrain import distributed
 from endotrain.checkpoint import load_checkpoint, save_checkpoint
@@ -46,6 +48,7 @@ METRICS_COLUMNS = ("epoch", "train_loss", "val_trans_mm", "val_rot_deg", "mean_m
                    "samples_per_s", "epoch_s")
 
 RUN_FILES = ("config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt", "train_curves.png")
+PREVIOUS_RUN = ".previous-run"  # where --force keeps the old run until the new one has its first checkpoint
 
 
 @dataclass
@@ -146,19 +149,47 @@ def _evenly(n: int, k: int) -> list[int]:
     return np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
+def check_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
+    """Refuse, before any work, a run folder that cannot be used: ``--resume`` without ``last.pt``, or a folder
+    holding anything without ``--resume`` or ``--force``."""
     if resume:
         if not (run_dir / "last.pt").is_file():
             raise EndoError(f"--resume: {run_dir}/last.pt does not exist; start the run without --resume")
         return
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not force:
-            raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
-        # Only what a run writes is removed: --force on a wrong directory must not delete a user's files.
-        for path in run_dir.iterdir():
-            if path.name in RUN_FILES or path.name.startswith("events.out.tfevents."):
-                path.unlink()
+    if run_dir.exists() and any(run_dir.iterdir()) and not force:
+        raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
+
+
+def _is_run_file(path: Path) -> bool:
+    return path.name in RUN_FILES or path.name.startswith("events.out.tfevents.")
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
+    check_run_dir(run_dir, resume, force)
+    if not resume and run_dir.is_dir():
+        # Only what a run writes is replaced (--force on a wrong folder must not delete a user's files), and it is
+        # moved aside, not deleted: it comes back if this run stops before its first checkpoint (train()).
+        old = [path for path in run_dir.iterdir() if _is_run_file(path)]
+        aside = run_dir / PREVIOUS_RUN
+        if old:
+            shutil.rmtree(aside, ignore_errors=True)
+            aside.mkdir()
+            for path in old:
+                os.replace(path, aside / path.name)
     run_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _restore_previous_run(run_dir: Path) -> None:
+    """Put back the run that ``--force`` moved aside when this one failed before writing a checkpoint."""
+    aside = run_dir / PREVIOUS_RUN
+    if not aside.is_dir() or (run_dir / "last.pt").exists():
+        return
+    for path in run_dir.iterdir():
+        if _is_run_file(path):
+            path.unlink()
+    for path in aside.iterdir():
+        os.replace(path, run_dir / path.name)
+    aside.rmdir()
 
 
 def _write_metrics(run_dir: Path, history: list[dict[str, float]]) -> None:
@@ -355,6 +386,7 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], boar
         run.best = {"trans_mm": v_trans, "rot_rad": v_rot, "epoch": epoch + 1}
         save_checkpoint(run.run_dir / "best.pt", {**payload, "best": run.best})
     save_checkpoint(run.run_dir / "last.pt", {**payload, "best": run.best})
+    shutil.rmtree(run.run_dir / PREVIOUS_RUN, ignore_errors=True)  # the run --force replaced: now it may go
     _write_metrics(run.run_dir, run.history)
     _write_steps(run.run_dir, run.step_rows)
     if board is not None:
@@ -373,8 +405,18 @@ def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Confi
     that many optimiser steps in total without writing anything more (used to simulate a killed run in tests).
     ``cfg`` is not modified (the horizon comes from the dataset).
     """
-    callbacks = callbacks or Callbacks()
-    run = _setup(dataset_dir, Path(run_dir), cfg, device, resume, force)
+    try:
+        return _train(dataset_dir, Path(run_dir), cfg, device, resume, force, callbacks or Callbacks(),
+                      stop_after_steps)
+    except BaseException:
+        if int(os.environ.get("RANK", "0")) == 0:
+            _restore_previous_run(Path(run_dir))
+        raise
+
+
+def _train(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: str, resume: bool, force: bool,
+           callbacks: Callbacks, stop_after_steps: int | None) -> TrainResult:
+    run = _setup(dataset_dir, run_dir, cfg, device, resume, force)
     board = open_tensorboard(run.run_dir, run.cfg) if run.info.is_main else None
     if run.info.is_main and callbacks.on_start:
         callbacks.on_start(run.start_epoch, run.cfg.train.epochs, run.steps_per_epoch)
@@ -405,14 +447,34 @@ def _result(run: _Run) -> TrainResult:
 
 
 def _ddp_worker(dataset_dir: str, run_dir: str, cfg_dict: dict[str, Any], device: str, resume: bool,
-                force: bool) -> None:
-    train(dataset_dir, run_dir, Config.from_dict(cfg_dict), device, resume, force)
+                force: bool, errors: str) -> None:
+    try:
+        train(dataset_dir, run_dir, Config.from_dict(cfg_dict), device, resume, force)
+    except EndoError as err:  # told to the parent as text (its traceback would bury the one line)
+        Path(errors, f"rank{os.environ.get('RANK', '0')}.txt").write_text(str(err))
+        raise SystemExit(2) from None
 
 
 def train_ddp(nproc: int, dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config,
               device: str = "auto", resume: bool = False, force: bool = False) -> TrainResult:
-    """Train with ``nproc`` local DDP processes (gloo on CPU, nccl on CUDA) and summarise from ``last.pt``."""
-    distributed.spawn(nproc, _ddp_worker, str(dataset_dir), str(run_dir), cfg.to_dict(), device, resume, force)
+    """Train with ``nproc`` local DDP processes (gloo on CPU, nccl on CUDA) and summarise from ``last.pt``.
+
+    The dataset and the run folder are checked here first; an EndoError in a process comes back as one EndoError.
+    """
+    if nproc < 1:
+        raise SettingError("nproc", "DDP process count", nproc, "must be at least 1")
+    load_manifest(dataset_dir)
+    require_valid(dataset_dir)
+    check_run_dir(Path(run_dir), resume, force)
+    with tempfile.TemporaryDirectory(prefix="endo-ddp-") as errors:
+        try:
+            distributed.spawn(nproc, _ddp_worker, str(dataset_dir), str(run_dir), cfg.to_dict(), device, resume,
+                              force, errors)
+        except Exception as err:
+            said = sorted(Path(errors).glob("rank*.txt"))
+            if said:
+                raise EndoError(said[0].read_text()) from None
+            raise EndoError(f"DDP training failed: {err}") from err
     ckpt = load_checkpoint(Path(run_dir) / "last.pt")
     history, best = list(ckpt["history"]), dict(ckpt["best"])
     total_seen = sum(r["samples_per_s"] * r["epoch_s"] for r in history)

@@ -23,7 +23,7 @@ import numpy as np
 from endocal.artifacts import atomic_path, header
 from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.shard import SequenceData, read_shard
-from endocal.errors import EndoError
+from endocal.errors import EndoError, SettingError
 from endotrain.eval.baselines.trajectory_io import discover, load_trajectory, read_colmap_trajectory
 from endotrain.eval.evaluate import (
     EvalConfig,
@@ -50,6 +50,12 @@ class ViewConfig:
     trajectories: str | None = None  # a folder of <sequence>.txt (TUM) or <sequence>/sparse/N models
     device: str = "auto"
     jpeg_quality: int = 90
+
+    def __post_init__(self) -> None:
+        if self.w < 1:
+            raise SettingError("w", "window w", self.w, "must be at least 1 frame")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise SettingError("jpeg_quality", "JPEG quality", self.jpeg_quality, "must be 1 to 100")
 
 
 def rerun_missing() -> str | None:

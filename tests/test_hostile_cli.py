@@ -394,3 +394,10 @@ def test_stale_simulate_part_folders_are_removed(tmp_path):
         (folder / "sequences").mkdir(parents=True)
     assert sorted(remove_stale_parts(out)) == sorted([killed, dead])
     assert running.is_dir() and other.is_dir() and not killed.exists() and not dead.exists()
+
+
+@pytest.mark.parametrize("flag", [["--w", "0"], ["--w", "-3"]])
+def test_view_refuses_a_window_below_one_frame(tmp_path, flag):
+    result = run(["view", tmp_path, "--sequence", "S01_L_pre", "--out", tmp_path / "v.rrd", *flag])
+    assert f"{flag[0]} {flag[1]} must be at least 1 frame" in one_line_error(result, 2)
+    assert not (tmp_path / "v.rrd").exists()

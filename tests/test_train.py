@@ -18,6 +18,7 @@ import torch
 from _synthetic import make_dataset
 from typer.testing import CliRunner
 
+from endocal.errors import EndoError
 from endotrain.config import Config, ModelConfig, TrainConfig, load_config, preset
 from endotrain.data import WindowDataset
 from endotrain.policy import Policy
@@ -129,6 +130,36 @@ def test_ddp_two_gloo_processes_follow_the_single_process_curve(dataset_dir, tmp
     assert len(double.step_losses) == len(single.step_losses) == math.ceil(82 / 8)
     assert double.step_losses == pytest.approx(single.step_losses, rel=1e-4, abs=1e-5)
     assert _losses(tmp_path / "two") == pytest.approx(single.step_losses, rel=1e-4, abs=1e-5)
+
+
+def test_ddp_errors_in_a_process_come_back_as_one_endo_error(dataset_dir, tmp_path):
+    with pytest.raises(EndoError, match="DDP process count 0 must be at least 1"):
+        train_ddp(0, dataset_dir, tmp_path / "none", micro(), device="cpu")
+    with pytest.raises(EndoError, match="is not a dataset"):  # checked before any process starts
+        train_ddp(2, tmp_path / "nosuch", tmp_path / "r", micro(), device="cpu")
+    with pytest.raises(EndoError) as err:  # found inside each process: batch 8 over 3 processes
+        train_ddp(3, dataset_dir, tmp_path / "three", micro(), device="cpu")
+    assert str(err.value) == "batch size 8 is not divisible by 3 processes"
+
+
+def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(dataset_dir, tmp_path):
+    from endotrain.train import Callbacks
+
+    run = tmp_path / "run"
+    train(dataset_dir, run, micro(), device="cpu")
+    (run / "my_notes.txt").write_text("kept")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # stopped after the run folder was prepared, before a checkpoint
+        train(dataset_dir, run, micro(), device="cpu", force=True, callbacks=Callbacks(on_start=interrupted))
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    assert sorted(p.name for p in run.iterdir()) == sorted(before)
+    train(dataset_dir, run, micro(epochs=2), device="cpu", force=True)
+    assert torch.load(run / "last.pt", weights_only=True)["epoch"] == 2
+    assert not (run / ".previous-run").exists() and (run / "my_notes.txt").read_text() == "kept"
 
 
 def _cli(*args: str):
