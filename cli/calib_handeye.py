@@ -104,13 +104,20 @@ def handeye(
 ) -> None:
     """Hand-eye T_marker_camera (and clock offset) from a board video or image folder + tracker log, or from pose
     files."""
+    import math
+
+    from endocal.errors import SettingError
     from endocal.handeye import check_method
     from endocal.handeye_plots import plot_handeye
     from endocal.writable import check_writable
 
     check_method(method)
+    if not (math.isfinite(offset_range) and 0 < offset_range <= 60):
+        raise SettingError("offset_range", "clock offset search range", offset_range,
+                           "must be above 0 and at most 60 s")
     png = out.with_suffix(".png")
-    refuse_existing((out, png), force)
+    refuse_existing((out, png), force, inputs=(video, tracker, camera, frame_times, marker_poses, board_poses,
+                                                board_marker_poses))
     check_writable(out.parent)
     result, coarse, inputs, board_used = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
                                                 tool, reference_tool, board, square, frame_times, offset_range, method,

@@ -39,24 +39,28 @@ def intrinsics(
 ) -> None:
     """Calibrate the endoscope's intrinsics from a board recording; writes camera.json and a report PNG."""
     from endocal.boards import board_dict, parse_board
+    from endocal.errors import SettingError
     from endocal.intrinsics import calibrate_recording, parse_fov
     from endocal.intrinsics_plots import plot_intrinsics
     from endocal.writable import check_writable
 
     png = out.with_name(f"{out.stem}_report.png")
     outputs = [out, png] + ([opencv_yaml] if opencv_yaml is not None else [])
-    refuse_existing(outputs, force)
+    refuse_existing(outputs, force, inputs=(input_path, frame_times))
     spec = parse_board(board, square)
+    fov_circle = parse_fov(fov)
+    if every < 1:
+        raise SettingError("every", "frame step", every, "must be at least 1")
     for folder in {p.parent for p in outputs}:
         check_writable(folder)
     with job("detecting corners", plain_every=10) as bar:
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times, every=every,
-                                     fov=parse_fov(fov), progress=stage_progress(bar), cache_beside=out)
+                                     fov=fov_circle, progress=stage_progress(bar), cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = ({"input": input_path} if input_path.is_file() else {}) | (
         {"frame_times": frame_times} if frame_times is not None else {})
-    plot_intrinsics(png, result, spec.object_points())
     result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
+    plot_intrinsics(png, result, spec.object_points())
     if opencv_yaml is not None:
         from endocal.export.camera import write_opencv_yaml
 

@@ -91,8 +91,18 @@ def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> 
     return t
 
 
-def refuse_existing(paths: Iterable[Path], force: bool) -> None:
-    """Stop before any work when an output exists and ``--force`` was not given."""
+def refuse_existing(paths: Iterable[Path], force: bool, inputs: Iterable[Path | None] = ()) -> None:
+    """Stop before any work when an output exists and ``--force`` was not given, when two outputs are one file, or
+    when an output is one of the command's ``inputs`` (``--force`` or not)."""
+    paths = list(paths)
+    resolved = [p.resolve() for p in paths]
+    for i, path in enumerate(resolved):
+        if path in resolved[:i]:
+            raise EndoError(f"{paths[i]} is given for two outputs; choose another name for one of them")
+    read = {p.resolve() for p in inputs if p is not None}
+    for path, given in zip(resolved, paths, strict=True):
+        if path in read:
+            raise EndoError(f"{given} is an input of this command; write the output to another file")
     existing = [str(p) for p in paths if p.exists()]
     if existing and not force:
         raise EndoError(f"{', '.join(existing)} exists; pass --force to overwrite it")

@@ -105,10 +105,10 @@ def load_cache(path: str | os.PathLike, key: str) -> tuple[RecordingDetections, 
             dets = [Detection(int(i), float(t), c, float(s), str(n), d) for i, t, c, s, n, d in
                     zip(z["index"], z["time_s"], corners, z["sharpness"], z["names"], ids, strict=True)
                     ] if z["counts"].size else []
-    except (OSError, ValueError, KeyError):
+            found = RecordingDetections(dets, int(meta["frames_seen"]), tuple(meta["image_size"]), True)
+            return found, str(meta["time_source"])
+    except Exception:  # a damaged cache (a truncated zip, bad JSON, wrong types) means detecting again
         return None
-    found = RecordingDetections(dets, int(meta["frames_seen"]), tuple(meta["image_size"]), True)
-    return found, str(meta["time_source"])
 
 
 def _detect(source: Path, board: Board, fov: FovCircle | None, frame_times: str | os.PathLike | None, every: int,

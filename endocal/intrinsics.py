@@ -9,6 +9,7 @@ of lens model by the reprojection error on held-out views.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -373,6 +374,9 @@ def parse_fov(text: str) -> str | FovCircle | None:
         cx, cy, r = (float(v) for v in t.split(","))
     except ValueError:
         raise EndoError(f"--fov {text!r} not understood; give auto, none, or cx,cy,radius in pixels") from None
+    if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(r)) or r <= 0:
+        raise EndoError(f"--fov {text!r}: the centre must be finite and the radius above 0 px; give auto, none, or "
+                        "cx,cy,radius in pixels")
     return FovCircle(cx, cy, r)
 
 

@@ -159,4 +159,6 @@ def test_detection_cache_is_keyed_and_reused(tmp_path):
     path.write_bytes(b"not an npz")
     assert not detect_recording(folder, BOARD, None, cache_beside=camera_json).from_cache
     assert detect_recording(folder, BOARD, None, cache_beside=camera_json).from_cache
+    path.write_bytes(path.read_bytes()[:200])  # a cache cut short (a full disk, a killed copy): a broken zip
+    assert not detect_recording(folder, BOARD, None, cache_beside=camera_json).from_cache
     assert settings["board"]["type"] == "checkerboard" and settings["source_sha256"] == source_sha256(folder)

@@ -401,3 +401,32 @@ def test_view_refuses_a_window_below_one_frame(tmp_path, flag):
     result = run(["view", tmp_path, "--sequence", "S01_L_pre", "--out", tmp_path / "v.rrd", *flag])
     assert f"{flag[0]} {flag[1]} must be at least 1 frame" in one_line_error(result, 2)
     assert not (tmp_path / "v.rrd").exists()
+
+
+@pytest.mark.parametrize(("extra", "said"), [
+    (["--fov", "10,10,-5"], "--fov '10,10,-5': the centre must be finite and the radius above 0 px"),
+    (["--fov", "nan,1,2"], "--fov 'nan,1,2': the centre must be finite"),
+    (["--every", "0"], "--every 0 must be at least 1"),
+    (["--opencv-yaml", "{out}"], "is given for two outputs"),
+])
+def test_intrinsics_flags_refused_before_any_work(tmp_path, extra, said):
+    out = tmp_path / "camera.json"
+    args = ["calib", "intrinsics", tmp_path / "calib.mp4", "--square", "2.5", "--out", out]
+    result = run(args + [str(a).format(out=out) for a in extra])
+    assert said in one_line_error(result, 2)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(("extra", "said"), [
+    (["--offset-range", "nan"], "--offset-range nan must be above 0 and at most 60 s"),
+    (["--offset-range", "-1"], "--offset-range -1.0 must be above 0"),
+    (["--out", "{camera}"], "is an input of this command"),
+    (["--out", "{tmp}/handeye.png"], "is given for two outputs"),
+])
+def test_handeye_flags_refused_before_any_work(tmp_path, extra, said):
+    camera = tmp_path / "camera.json"
+    camera.write_text("{}")
+    args = ["calib", "handeye", tmp_path / "calib.mp4", "--tracker", tmp_path / "calib.csv", "--camera", camera]
+    result = run(args + [str(a).format(camera=camera, tmp=tmp_path) for a in extra])
+    assert said in one_line_error(result, 2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["camera.json"]
