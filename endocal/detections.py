@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -166,5 +167,9 @@ def detect_recording(source: str | os.PathLike, board: Board, fov: FovCircle | N
     if cached is not None and (frame_times is not None or cached[1] == time_source):
         return _with_times(cached[0], frame_times)
     found = _detect(source, board, fov, frame_times, every, report)
-    save_cache(path, key, settings, found, time_source)
+    try:
+        save_cache(path, key, settings, found, time_source)
+    except OSError as err:  # the cache only saves time: a folder it cannot be written in must not lose the result
+        warnings.warn(f"corner detections not cached beside {cache_beside} ({err.strerror or err}); a rerun "
+                      "detects them again", stacklevel=2)
     return _with_times(found, frame_times)

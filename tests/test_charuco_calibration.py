@@ -162,3 +162,19 @@ def test_detection_cache_is_keyed_and_reused(tmp_path):
     path.write_bytes(path.read_bytes()[:200])  # a cache cut short (a full disk, a killed copy): a broken zip
     assert not detect_recording(folder, BOARD, None, cache_beside=camera_json).from_cache
     assert settings["board"]["type"] == "checkerboard" and settings["source_sha256"] == source_sha256(folder)
+
+
+def test_a_cache_that_cannot_be_written_keeps_the_detections(tmp_path, monkeypatch):
+    import endocal.detections as detections
+
+    folder = tmp_path / "views"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "0.png"), BoardRenderer(PINHOLE).render(BOARD, pose(20, -15, 0, 32)))
+
+    def read_only(*_):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(detections, "save_cache", read_only)
+    with pytest.warns(UserWarning, match="not cached beside .*Read-only file system"):
+        found = detect_recording(folder, BOARD, None, cache_beside=tmp_path / "camera.json")
+    assert len(found.detections) == 1 and not found.from_cache
