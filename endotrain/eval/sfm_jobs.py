@@ -117,6 +117,8 @@ class SfMRunner:
             run = self._here(seq_id, seq, stage)
             run.notes.append(f"{seq_id}: SfM ran again in the main process: the worker pool broke ({err})")
             return run
+        except Exception as err:  # the run's own failures come back as its error: this is the worker's (pickling)
+            return SfMRun(None, None, error=f"its worker process failed ({type(err).__name__}: {err})")
 
     def _here(self, seq_id: str, seq: SequenceData, stage: Callable[[str], None] | None) -> SfMRun:
         return run_sequence(self.manifest, self.dataset, seq_id, seq, self.K_sfm, self.cfg, self.workdir, stage)
