@@ -337,6 +337,17 @@ def test_sfm_workers_report_a_bad_shard_and_a_broken_pool_reruns_here(tmp_path: 
     assert again.error == "rerun" and "ran again in the main process" in again.notes[0]
 
 
+def test_a_setting_error_crosses_a_process_boundary_intact() -> None:
+    """What a worker raises reaches the evaluating process by pickle: a SettingError must rebuild from it."""
+    import pickle
+
+    from endocal.errors import SettingError
+
+    err = pickle.loads(pickle.dumps(SettingError("sfm_size", "SfM image size", 16, "is below 32 px")))
+    assert isinstance(err, SettingError) and str(err) == "SfM image size 16 is below 32 px"
+    assert (err.setting, err.what, err.value, err.problem) == ("sfm_size", "SfM image size", 16, "is below 32 px")
+
+
 def test_sfm_workers_stop_at_once_when_the_evaluation_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Leaving the runner on an error terminates the reconstructions still running instead of waiting for them."""
     import _slow_job
