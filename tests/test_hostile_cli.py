@@ -403,30 +403,23 @@ def test_view_refuses_a_window_below_one_frame(tmp_path, flag):
     assert not (tmp_path / "v.rrd").exists()
 
 
-@pytest.mark.parametrize(("extra", "said"), [
-    (["--fov", "10,10,-5"], "--fov '10,10,-5': the centre must be finite and the radius above 0 px"),
-    (["--fov", "nan,1,2"], "--fov 'nan,1,2': the centre must be finite"),
-    (["--every", "0"], "--every 0 must be at least 1"),
-    (["--opencv-yaml", "{out}"], "is given for two outputs"),
+@pytest.mark.parametrize(("command", "extra", "said"), [
+    ("intrinsics", ["--fov", "10,10,-5"], "--fov '10,10,-5': the centre must be finite and the radius above 0 px"),
+    ("intrinsics", ["--fov", "nan,1,2"], "--fov 'nan,1,2': the centre must be finite"),
+    ("intrinsics", ["--every", "0"], "--every 0 must be at least 1"),
+    ("intrinsics", ["--opencv-yaml", "{tmp}/out.json"], "is given for two outputs"),
+    ("handeye", ["--offset-range", "nan"], "--offset-range nan must be above 0 and at most 60 s"),
+    ("handeye", ["--offset-range", "-1"], "--offset-range -1.0 must be above 0"),
+    ("handeye", ["--out", "{tmp}/camera.json"], "is an input of this command"),
+    ("handeye", ["--out", "{tmp}/out.png"], "is given for two outputs"),
 ])
-def test_intrinsics_flags_refused_before_any_work(tmp_path, extra, said):
-    out = tmp_path / "camera.json"
-    args = ["calib", "intrinsics", tmp_path / "calib.mp4", "--square", "2.5", "--out", out]
-    result = run(args + [str(a).format(out=out) for a in extra])
-    assert said in one_line_error(result, 2)
-    assert not any(tmp_path.iterdir())
-
-
-@pytest.mark.parametrize(("extra", "said"), [
-    (["--offset-range", "nan"], "--offset-range nan must be above 0 and at most 60 s"),
-    (["--offset-range", "-1"], "--offset-range -1.0 must be above 0"),
-    (["--out", "{camera}"], "is an input of this command"),
-    (["--out", "{tmp}/handeye.png"], "is given for two outputs"),
-])
-def test_handeye_flags_refused_before_any_work(tmp_path, extra, said):
+def test_calibration_flags_refused_before_any_work(tmp_path, command, extra, said):
+    """Bad values and colliding outputs are one line before any frame is read, and nothing is written."""
     camera = tmp_path / "camera.json"
     camera.write_text("{}")
-    args = ["calib", "handeye", tmp_path / "calib.mp4", "--tracker", tmp_path / "calib.csv", "--camera", camera]
-    result = run(args + [str(a).format(camera=camera, tmp=tmp_path) for a in extra])
+    args = {"intrinsics": ["calib", "intrinsics", tmp_path / "calib.mp4", "--square", "2.5"],
+            "handeye": ["calib", "handeye", tmp_path / "calib.mp4", "--tracker", tmp_path / "calib.csv", "--camera",
+                        camera]}[command]
+    result = run([*args, "--out", tmp_path / "out.json", *(a.format(tmp=tmp_path) for a in extra)])
     assert said in one_line_error(result, 2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["camera.json"]
