@@ -33,7 +33,7 @@ def intrinsics(
     max_views: int = typer.Option(40, "--max-views", help="Most views used in the calibration."),
     frame_times: Path | None = typer.Option(None, "--frame-times", help="Sidecar frame,time CSV of the video."),
     fov: str = typer.Option("auto", "--fov", help="Field-of-view circle: auto, none, or cx,cy,radius (px)."),
-    every: int = typer.Option(1, "--every", help="Detect the board in every N-th video frame."),
+    every: int = typer.Option(1, "--every", help="Detect the board in every N-th video frame (or image of a folder)."),
     opencv_yaml: Path | None = typer.Option(None, "--opencv-yaml", help="Also export OpenCV FileStorage YAML."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
 ) -> None:

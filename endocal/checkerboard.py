@@ -233,11 +233,16 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
-                     progress_callback: Callable[[int], None] | None = None) -> tuple[list[Detection], tuple[int, int]]:
-    """Detect the board in image files (all the same size); returns the detections and the image size (w, h)."""
+                     progress_callback: Callable[[int], None] | None = None,
+                     every: int = 1) -> tuple[list[Detection], tuple[int, int]]:
+    """Detect the board in every ``every``-th of the image files (all the same size; a detection's index is its
+    position in ``paths``); returns the detections and the image size (w, h)."""
+    if every < 1:
+        raise EndoError(f"the frame step must be at least 1, got {every}")
     detections = []
     size = None
-    for index, path in enumerate(paths):
+    for index in range(0, len(paths), every):
+        path = paths[index]
         image = read_image(path)
         if size is None:
             size = (image.shape[1], image.shape[0])

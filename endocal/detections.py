@@ -119,7 +119,7 @@ def _detect(source: Path, board: Board, fov: FovCircle | None, frame_times: str 
 
     if source.is_dir():
         paths = list_images(source)
-        dets, size = detect_in_images(paths, board, fov, lambda i: progress(i + 1, len(paths)))
+        dets, size = detect_in_images(paths, board, fov, lambda i: progress(i + 1, len(paths)), every=every)
         return RecordingDetections(dets, len(paths), size, False)
     reader = VideoReader(source, frame_times)
     total = len(reader) if frame_times is not None else reader.frame_count_hint
