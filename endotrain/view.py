@@ -24,6 +24,7 @@ from endocal.artifacts import atomic_path, header
 from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError, SettingError
+from endocal.writable import check_writable
 from endotrain.eval.baselines.trajectory_io import discover, load_trajectory, read_colmap_trajectory
 from endotrain.eval.evaluate import (
     EvalConfig,
@@ -141,8 +142,11 @@ def write_view(dataset: str | os.PathLike, out: str | os.PathLike, cfg: ViewConf
     import rerun as rr
 
     dataset, out = Path(dataset), Path(out)
+    if out.is_dir():
+        raise EndoError(f"--out {out} is a folder; give the .rrd file to write")
     if out.exists() and not force:
         raise EndoError(f"{out} exists; pass --force to overwrite it")
+    check_writable(out.parent)  # before the policy's and SfM's estimates, which take minutes
     path = find_sequence(dataset, cfg.sequence)
     seq = read_shard(path)
     results = estimates(dataset, seq, cfg)

@@ -66,6 +66,10 @@ def recorded(tmp_path_factory):
     assert res.exit_code == 0, res.output
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "--force" in again.output
+    # A folder as --out, or a file as its folder, is refused in one line before any estimate is made.
+    for bad, words in ((root / "slam", "is a folder"), (root / "micro.toml" / "seq.rrd", "is a file, not a folder")):
+        res = runner.invoke(app, [*args[:-3], str(bad), "--device", "cpu"])
+        assert res.exit_code == 2 and words in res.output, res.output
     result = evaluate(dataset, EvalConfig(device="cpu"), policies=[root / "run" / "best.pt"],
                       trajectories=[root / "slam"])
     return {"columns": _columns(out), "seq": seq, "seq_id": seq_id, "result": result}
