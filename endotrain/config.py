@@ -146,7 +146,8 @@ def preset(name: str) -> Config:
     """The named preset: ``paper`` (full architecture at 160x160), ``mid`` (twice tiny's widths, 96x96) or ``tiny``
     (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
     the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, the eight rolls and
-    mirrorings of each training window, sampling with the EMA of the weights and one trailing DDIM step."""
+    mirrorings of each training window, sampling with the EMA of the weights and one trailing DDIM step; ``tiny``
+    learns at 1e-3, ``mid`` at 2.5e-4."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
@@ -158,7 +159,9 @@ def preset(name: str) -> Config:
     if name == "mid":
         model = ModelConfig(image_size=96, stem_widths=(16, 32), joint_width=128, visual_dim=256,
                             state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
-        train = TrainConfig(epochs=20, val_max_windows=512, **cpu_train)
+        # mid's rate is a quarter of tiny's: at 1e-3 it sat at the mean motion for a fifth to a third of its epochs
+        # (docs/tuning.md, "The learning rate of mid").
+        train = TrainConfig(epochs=20, val_max_windows=512, **{**cpu_train, "lr": 2.5e-4})
     else:
         model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
                             state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)
