@@ -253,8 +253,8 @@ def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
             ids, corners = found
             detections.append(Detection(index, float("nan"), corners, corner_sharpness(image, corners), path.name,
                                         ids))
-        if progress_callback is not None:
-            progress_callback(index)
+        if progress_callback is not None:  # the images stepped over count as done
+            progress_callback(min(index + every, len(paths)) - 1)
     if size is None:
         raise EndoError("no images given")
     return detections, size

@@ -28,8 +28,9 @@ from endocal.errors import EndoError
 
 CACHE_SCHEMA = "endo.corners"
 CACHE_SCHEMA_VERSION = 1
-# Bump when a detector change moves corners, so older caches are not reused.
-DETECTOR_VERSION = 1
+# Bump when a detector change moves corners or changes the views detected, so older caches are not reused (2: the
+# frame step applies to a folder of images too).
+DETECTOR_VERSION = 2
 ProgressFn = Callable[[int, int], None]
 
 

@@ -163,8 +163,10 @@ def test_detection_cache_is_keyed_and_reused(tmp_path):
     assert not detect_recording(folder, BOARD, None, cache_beside=camera_json).from_cache
     assert settings["board"]["type"] == "checkerboard" and settings["source_sha256"] == source_sha256(folder)
     # --every applies to a folder as to a video: every second image, indexed by its place in the folder.
-    halved = detect_recording(folder, BOARD, None, every=2, cache_beside=camera_json)
-    assert not halved.from_cache and halved.frames_seen == 3
+    calls = []
+    halved = detect_recording(folder, BOARD, None, every=2, cache_beside=camera_json,
+                              progress=lambda done, total: calls.append((done, total)))
+    assert not halved.from_cache and halved.frames_seen == 3 and calls == [(2, 3), (3, 3)]
     assert [(d.index, d.name) for d in halved.detections] == [(0, "0.png"), (2, "2.png")]
 
 
