@@ -104,21 +104,23 @@ def _sfm_size(text: str) -> int | None:
 
 
 def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int) -> None:
-    rows = [(m["name"], f"{m['trans_mm']['mean']:.3f} ± {m['trans_mm']['std']:.3f}",
-             f"{m['rot_deg']['mean']:.3f} ± {m['rot_deg']['std']:.3f}", f"{m['coverage_pct']:.1f}", m["windows"])
+    from endotrain.eval.report import number, plus_minus
+
+    rows = [(m["name"], plus_minus(m["trans_mm"], 3), plus_minus(m["rot_deg"], 3), number(m["coverage_pct"], 1),
+             f"{m['trans_mm']['n']} of {n_sequences}", m["windows"])
             for m in summary["methods"]]
-    console.print(table(f"Window RPE, w={w}, split {split} ({n_sequences} sequences)",
-                        ["method", "trans (mm)", "rot (deg)", "coverage %", "windows"], rows))
-    seq_rows = [(m["name"], seq, f"{ps['trans_mm']['mean']:.3f}", f"{ps['rot_deg']['mean']:.3f}",
-                 f"{ps['coverage_pct']:.1f}", ps["windows"])
+    console.print(table(f"Window RPE, w={w}, split {split}: mean ± std of the sequences' means",
+                        ["method", "trans (mm)", "rot (deg)", "coverage %", "sequences", "windows"], rows))
+    seq_rows = [(m["name"], seq, number(ps["trans_mm"]["mean"], 3), number(ps["rot_deg"]["mean"], 3),
+                 number(ps["coverage_pct"], 1), ps["windows"])
                 for m in summary["methods"] for seq, ps in m["per_sequence"].items()]
     console.print(table("Per sequence (mean)", ["method", "sequence", "trans (mm)", "rot (deg)", "coverage %",
                                                 "windows"], seq_rows))
     rows2 = []
     for m in summary["methods"]:
         t, i = m["bins"]["texture"]["trans_mm"], m["bins"]["illum"]["trans_mm"]
-        rows2.append((m["name"], f"{t['low']['mean']:.3f}", f"{t['high']['mean']:.3f}", f"{t['delta']:.3f}",
-                      f"{i['low']['mean']:.3f}", f"{i['high']['mean']:.3f}", f"{i['delta']:.3f}"))
+        rows2.append((m["name"], number(t["low"]["mean"], 3), number(t["high"]["mean"], 3), number(t["delta"], 3),
+                      number(i["low"]["mean"], 3), number(i["high"]["mean"], 3), number(i["delta"], 3)))
     console.print(table("Translation RPE (mm) by bin (bottom / top 25% of all windows)",
                         ["method", "tex low", "tex high", "|Δ|", "illum low", "illum high", "|Δ|"], rows2))
 

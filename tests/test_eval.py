@@ -19,7 +19,7 @@ from endocal.export.trajectory import write_tum
 from endocal.geometry import Sim3, matrix_to_pose6d, rotvec_to_matrix, steps_from_poses
 from endotrain.eval.evaluate import EvalConfig, evaluate, split_shards
 from endotrain.eval.report import report_summary as summarize
-from endotrain.eval.report import write_report
+from endotrain.eval.report import table1_rows, write_report
 
 _spec = importlib.util.spec_from_file_location("eval_synth", Path(__file__).parent / "data" / "eval_synth" / "synth.py")
 synth = importlib.util.module_from_spec(_spec)
@@ -83,6 +83,56 @@ def test_noisy_oracle_error_is_the_known_offset(dataset: Path) -> None:
     win = method(result, "Noisy").windows()
     np.testing.assert_allclose(win["trans_mm"], 0.5, atol=1e-9)
     np.testing.assert_allclose(win["rot_deg"], 0.0, atol=1e-9)
+
+
+class PerSequenceOracle(Oracle):
+    """The true steps with a known translation error per sequence, and NaN (a diverged prediction) for the windows
+    of the given sequences whose start is at least ``nan_from``."""
+
+    def __init__(self, dataset: Path, offset_mm: dict[str, float], nan_from: dict[str, int]) -> None:
+        super().__init__(dataset)
+        self.where: dict[bytes, tuple[str, int]] = {}
+        for seq_id, path in split_shards(load_manifest(dataset), dataset, "test").items():
+            seq = read_shard(path)
+            for t in window_starts(seq.valid, self.horizon):
+                self.where[seq.images[t].tobytes()] = (seq_id, int(t))
+        self.offset_by_seq, self.nan_from = offset_mm, nan_from
+
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
+                seed: int = 0) -> np.ndarray:
+        out = super().predict(img_t, img_tk, state6d, steps, seed)
+        for i, im in enumerate(img_t):
+            seq_id, t = self.where[im.tobytes()]
+            out[i, 0, 3] += self.offset_by_seq[seq_id]
+            if t >= self.nan_from.get(seq_id, 10**9):
+                out[i] = np.nan
+        return out
+
+
+def test_table1_averages_the_sequences_means_and_drops_non_finite_windows(dataset: Path) -> None:
+    a, b = split_shards(load_manifest(dataset), dataset, "test")
+    # a: 0.5 mm on windows 0..21 only (33..51 diverge); b: 1.5 mm on all 41. Pooled: (22 x 0.5 + 41 x 1.5) / 63.
+    biased = PerSequenceOracle(dataset, {a: 0.5, b: 1.5}, {a: 33})
+    one_sequence = PerSequenceOracle(dataset, {a: 0.5, b: 1.5}, {b: 0})
+    result = evaluate(dataset, EvalConfig(), predictors={"Biased": biased, "One": one_sequence})
+    s = summarize(result)
+    m = next(x for x in s["methods"] if x["name"] == "Biased")
+    assert m["per_sequence"][a]["windows"] == 22 and m["per_sequence"][b]["windows"] == 41
+    assert m["trans_mm"] == pytest.approx({"mean": 1.0, "std": 0.5, "n": 2})  # the paper's "All": sequences weigh alike
+    assert m["windows_trans_mm"]["mean"] == pytest.approx((22 * 0.5 + 41 * 1.5) / 63)
+    # The diverged windows are no estimate: only frames 0..29 of a's 57 tracked frames are covered, all of b's.
+    assert m["per_sequence"][a]["coverage_pct"] == pytest.approx(100 * 30 / 57)
+    assert m["per_sequence"][b]["coverage_pct"] == 100.0
+    assert any(f"{a}: 19 windows predicted non-finite" in n for n in m["notes"])
+    one = next(x for x in s["methods"] if x["name"] == "One")
+    assert one["trans_mm"] == pytest.approx({"mean": 0.5, "std": 0.0, "n": 1})
+    cols, rows = table1_rows(s)
+    assert dict(zip(cols, next(r for r in rows if r[0] == "One"), strict=True))["Sequences"] == "1 of 2"
+
+
+def test_a_shorter_window_covers_every_predicted_frame(dataset: Path) -> None:
+    result = evaluate(dataset, EvalConfig(w=4), predictors={"Oracle": Oracle(dataset)})
+    assert method(result, "Oracle").coverage_pct() == 100.0  # each window estimates its k = 8 frames, w = 4 or not
 
 
 def test_sanity_rows_score_the_true_motion(dataset: Path) -> None:

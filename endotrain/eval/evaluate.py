@@ -5,8 +5,9 @@ K = max(dataset horizon, w). A window predictor (the policy under the ORACLE sta
 k step actions at t from (I_t, I_{t+k}, T_t); its relative motion over w steps is the product of the first w
 (paper, eq. 1). External trajectories and the SfM baseline are Sim(3)-aligned per sequence (per sub-model) and a
 window is scored only when all its frames t..t+w are registered in one model. Coverage is the share of tracked
-frames that receive an estimate. Texture and illumination bins are the bottom and top 25% of the scores of ALL
-candidate windows of the split (one global distribution, shared by every method).
+frames that receive a finite estimate (a window predictor's window at t gives t..t+k theirs). Texture and
+illumination bins are the bottom and top 25% of the scores of ALL candidate windows of the split (one global
+distribution, shared by every method). Table 1 averages the sequences' means (``endotrain.eval.report``).
 
 Beyond the paper: an autoregressive rollout (the predictor's own estimate is the next state; ATE and drift) and the
 disagreement of overlapping windows as a per-frame confidence, with its Spearman correlation to the actual error.
@@ -260,12 +261,19 @@ def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, 
     tic = time.perf_counter()
     pred = predict_windows(predictor, seq, starts, cfg)
     result.runtime_s[seq_id] = time.perf_counter() - tic
+    finite = np.isfinite(pred).reshape(len(starts), -1).all(axis=1)
+    if not finite.all():
+        # A diverged prediction is no estimate (coverage counts "valid" ones) and would turn every mean into NaN.
+        result.notes.append(f"{seq_id}: {np.count_nonzero(~finite)} windows predicted non-finite motion; not scored, "
+                            "their frames not covered")
+        starts, pred = starts[finite], pred[finite]
     if len(starts):
         trans, rot = metrics.window_rpe(pred, window_targets(seq.pose, starts, cfg.w), cfg.w)
     else:
         trans = rot = np.zeros(0)
     result.add(seq_id, starts, trans, rot)
-    result.covered[seq_id] = (int(np.count_nonzero(metrics.frames_of_windows(starts, cfg.w, n) & seq.valid)),
+    # A window estimates the k frames after t whatever w is scored: a shorter w must not lower the coverage.
+    result.covered[seq_id] = (int(np.count_nonzero(metrics.frames_of_windows(starts, k, n) & seq.valid)),
                               int(seq.valid.sum()))
     est = np.full((n, 4, 4), np.nan)
     if len(starts):

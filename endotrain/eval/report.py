@@ -22,7 +22,7 @@ from endotrain.eval.evaluate import EvaluationResult, MethodResult
 from endotrain.eval.plots import write_eval_plots
 
 REPORT_SCHEMA = "endo.eval"
-REPORT_SCHEMA_VERSION = 1
+REPORT_SCHEMA_VERSION = 2  # 2: Table 1 averages the sequences' means (the paper's "All (6)")
 
 
 def _bin_coverage(result: EvaluationResult, score: str, method_scores: np.ndarray) -> dict[str, float]:
@@ -35,6 +35,15 @@ def _bin_coverage(result: EvaluationResult, score: str, method_scores: np.ndarra
         total = int(np.count_nonzero(in_bin(every)))
         out[label] = 100.0 * np.count_nonzero(in_bin(method_scores)) / total if total else float("nan")
     return out
+
+
+def _over_sequences(per_seq: dict[str, dict[str, Any]], members: list[str], key: str) -> dict[str, float | int]:
+    """The paper's Table 1 aggregate of ``key`` over ``members``: the mean and (population) std of the sequences'
+    own means, ``n`` the sequences with a scored window. The paper's "All (6)" is this: 8.60 +- 16.1 mm for SfM-SIFT
+    is (44.56 + 5 x 1.41) / 6 with the std of those six means, which pooled windows cannot give. Every sequence then
+    weighs the same, however many windows a method scored on it."""
+    means = [per_seq[s][key]["mean"] for s in members if per_seq[s][key]["n"]]
+    return metrics.error_summary(np.asarray(means)).to_dict()
 
 
 def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]:
@@ -60,8 +69,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
         for label, in_group in (("challenge", True), ("others", False)):
             sel = (win["sequence"] == challenge) == in_group
             members = [q for q in result.sequences if (q == challenge) == in_group]
-            groups[label] = {"sequences": members, "trans_mm": metrics.error_summary(win["trans_mm"][sel]).to_dict(),
-                             "rot_deg": metrics.error_summary(win["rot_deg"][sel]).to_dict(),
+            groups[label] = {"sequences": members, "trans_mm": _over_sequences(per_seq, members, "trans_mm"),
+                             "rot_deg": _over_sequences(per_seq, members, "rot_deg"),
                              "coverage_pct": m.coverage_pct(members), "windows": int(sel.sum())}
     bins = {}
     for score in ("texture", "illum"):
@@ -70,8 +79,10 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
                        "coverage_pct": _bin_coverage(result, score, sc[score])}
     out: dict[str, Any] = {
         "id": m.key, "name": m.name, "kind": m.kind,
-        "trans_mm": metrics.error_summary(win["trans_mm"]).to_dict(),
-        "rot_deg": metrics.error_summary(win["rot_deg"]).to_dict(),
+        "trans_mm": _over_sequences(per_seq, result.sequences, "trans_mm"),
+        "rot_deg": _over_sequences(per_seq, result.sequences, "rot_deg"),
+        "windows_trans_mm": metrics.error_summary(win["trans_mm"]).to_dict(),
+        "windows_rot_deg": metrics.error_summary(win["rot_deg"]).to_dict(),
         "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
         "per_sequence": per_seq, "bins": bins, "notes": list(m.notes),
     }
@@ -104,6 +115,10 @@ def report_summary(result: EvaluationResult) -> dict[str, Any]:
         "bins": {k: {"low_max": b.low_max, "high_min": b.high_min,
                      "definition": "bottom / top 25% of all candidate windows of the split"}
                  for k, b in result.bins.items()},
+        "aggregates": {"trans_mm, rot_deg": "mean and std of the per-sequence means over the sequences with a scored "
+                                            "window, n of them (the paper's Table 1, All)",
+                       "windows_trans_mm, windows_rot_deg": "mean and std over all scored windows, pooled",
+                       "coverage_pct": "share of the tracked frames with an estimate, pooled over the frames"},
         "scores": {"texture": "mean Sobel magnitude of the source image I_t (paper eq. 2a)",
                    "illum": "|brightness[t+w] - brightness[t]| (paper eq. 2b)"},
         "methods": [_method_summary(result, m) for m in result.methods],
@@ -112,31 +127,34 @@ def report_summary(result: EvaluationResult) -> dict[str, Any]:
     return doc
 
 
-def _pm(s: dict[str, Any], digits: int = 2) -> str:
+def plus_minus(s: dict[str, Any], digits: int = 2) -> str:
+    """``mean ± std`` of a ``{mean, std, n}`` summary, ``n/a`` when it is empty."""
     if not s["n"]:
         return "n/a"
     return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}"
 
 
-def _num(x: float, digits: int = 2) -> str:
+def number(x: float | None, digits: int = 2) -> str:
+    """``x`` with ``digits`` decimals, ``n/a`` when it is missing or not finite."""
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
 def table1_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Table 1: per method overall translation and rotation (mean ± std), coverage, windows, and per sequence
-    mean translation / rotation."""
+    """Table 1: per method translation and rotation (mean ± std of the sequences' means), coverage, the sequences and
+    windows scored, and per sequence mean translation / rotation."""
     seqs = summary["sequences"]
-    cols = ["Method", "Trans. (mm)", "Rot. (deg)", "Cov. (%)", "Windows"]
+    cols = ["Method", "Trans. (mm)", "Rot. (deg)", "Cov. (%)", "Sequences", "Windows"]
     challenge = summary["config"].get("challenge")
     if challenge is not None:
         cols += [f"Challenge {challenge} (mm / deg)", f"Other {len(seqs) - 1} (mm / deg)"]
     cols += [f"{s} (mm / deg)" for s in seqs]
     rows = []
     for m in summary["methods"]:
-        row = [m["name"], _pm(m["trans_mm"]), _pm(m["rot_deg"]), _num(m["coverage_pct"], 1), str(m["windows"])]
+        row = [m["name"], plus_minus(m["trans_mm"]), plus_minus(m["rot_deg"]), number(m["coverage_pct"], 1),
+               f"{m['trans_mm']['n']} of {len(seqs)}", str(m["windows"])]
         groups = [m["breakdown"]["challenge"], m["breakdown"]["others"]] if challenge is not None else []
         for ps in groups + [m["per_sequence"][s] for s in seqs]:
-            row.append(f"{_num(ps['trans_mm']['mean'])} / {_num(ps['rot_deg']['mean'])}")
+            row.append(f"{number(ps['trans_mm']['mean'])} / {number(ps['rot_deg']['mean'])}")
         rows.append(row)
     return cols, rows
 
@@ -151,7 +169,7 @@ def table2_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
         for score in ("texture", "illum"):
             b = m["bins"][score]["trans_mm"]
             coverage = m["bins"][score].get("coverage_pct", {})
-            row += [_with_coverage(_pm(b[k]), coverage.get(k)) for k in ("low", "high")] + [_num(b["delta"])]
+            row += [_with_coverage(plus_minus(b[k]), coverage.get(k)) for k in ("low", "high")] + [number(b["delta"])]
         rows.append(row)
     return cols, rows
 
@@ -199,13 +217,17 @@ def csv_text(cols: list[str], rows: list[list[Any]]) -> str:
 
 
 def table1_csv(summary: dict[str, Any]) -> str:
-    """Table 1 in long form with plain numbers: one row per method and sequence ("all" for the whole split)."""
+    """Table 1 in long form with plain numbers: one row per method and sequence, "all" for the whole split (the
+    sequences' means averaged, as in Table 1) and "all windows" for every scored window pooled."""
     cols = ["id", "method", "sequence", "trans_mm_mean", "trans_mm_std", "rot_deg_mean", "rot_deg_std", "coverage_pct",
             "windows", "sim3_scale", "runtime_s"]
     rows = []
     for m in summary["methods"]:
         rows.append([m["id"], m["name"], "all", m["trans_mm"]["mean"], m["trans_mm"]["std"], m["rot_deg"]["mean"],
                      m["rot_deg"]["std"], m["coverage_pct"], m["windows"], "", m.get("runtime_s", "")])
+        rows.append([m["id"], m["name"], "all windows", m["windows_trans_mm"]["mean"], m["windows_trans_mm"]["std"],
+                     m["windows_rot_deg"]["mean"], m["windows_rot_deg"]["std"], m["coverage_pct"], m["windows"], "",
+                     ""])
         for s, ps in m["per_sequence"].items():
             rows.append([m["id"], m["name"], s, ps["trans_mm"]["mean"], ps["trans_mm"]["std"], ps["rot_deg"]["mean"],
                          ps["rot_deg"]["std"], ps["coverage_pct"], ps["windows"], ps.get("sim3_scale", ""),
@@ -369,7 +391,8 @@ def write_report(result: EvaluationResult, out: str | os.PathLike, force: bool =
     _write_text(out / "table1.csv", table1_csv(summary))
     _write_text(out / "table2.csv", table2_csv(summary))
     _write_text(out / "table1.tex", latex(c1, r1, f"Window-based RPE at w={w} on split {result.config.split}: "
-                                                  "mean ± std translation (mm), rotation (deg), pose coverage (%).",
+                                                  "mean ± std over the sequences' mean translation (mm) and rotation "
+                                                  "(deg), pose coverage (%) of all tracked frames.",
                                           "tab:rpe_traj"))
     _write_text(out / "table2.tex", latex(c2, r2, f"Robustness at w={w}: windows globally stratified into low "
                                                   "(bottom 25%) and high (top 25%) bins; translation RPE in mm.",

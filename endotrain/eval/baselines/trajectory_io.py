@@ -56,6 +56,9 @@ def read_tum(path: str | os.PathLike, unit: str = "m") -> tuple[np.ndarray, np.n
             raise EndoError(f"{path}:{number} is not a TUM line 't tx ty tz qx qy qz qw'; fix or remove it") from None
         if len(values) != 8:
             raise EndoError(f"{path}:{number} has {len(values)} values, a TUM line has 8 (t tx ty tz qx qy qz qw)")
+        if not np.isfinite(values).all():
+            raise EndoError(f"{path}:{number} holds a non-finite value (nan or inf); remove that pose, a frame "
+                            "without one counts as not registered")
         rows.append(values)
     if not rows:
         raise EndoError(f"{path} holds no poses; export the trajectory in TUM format (t tx ty tz qx qy qz qw)")
@@ -63,7 +66,7 @@ def read_tum(path: str | os.PathLike, unit: str = "m") -> tuple[np.ndarray, np.n
     try:
         R = quat_to_matrix(data[:, [7, 4, 5, 6]])
     except ValueError:
-        raise EndoError(f"{path} has a zero or non-finite quaternion; remove that pose") from None
+        raise EndoError(f"{path} has a zero quaternion; remove that pose") from None
     return data[:, 0], from_rt(R, data[:, 1:4] * scale)
 
 
