@@ -35,7 +35,7 @@ def demo(
     """
     from endocal.writable import check_out_folder
 
-    check_out_folder(out, force)
+    check_out_folder(out, force, ("demo_summary.json", "session/session.toml"))
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
     rule("endo demo: recovered vs truth", style="bold")
     console.print(table("every stage against the simulator's truth", ["stage", "quantity", "recovered", "truth",

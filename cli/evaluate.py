@@ -62,7 +62,7 @@ def eval_command(
     from endocal.writable import replacing_folder
 
     # The report (and SfM's models) go into a hidden folder that replaces --out only when all of it is written.
-    with replacing_folder(out, force) as part:
+    with replacing_folder(out, force, ("report.json",)) as part:
         with job(f"evaluating split {split}") as bar:
             result = evaluate(dataset, cfg, policies=policy, trajectories=trajectories, baselines=baseline,
                               workdir=part, progress=bar)
@@ -78,7 +78,7 @@ def _check_out(out: Path, force: bool, dataset: Path, split: str, plot_sequence:
     from endocal.writable import check_out_folder, check_writable
     from endotrain.eval.report import check_report_request
 
-    check_out_folder(out, force)
+    check_out_folder(out, force, ("report.json",))
     check_report_request(out, force, dataset, split, plot_sequence)
     check_writable(out)
 

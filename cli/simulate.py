@@ -30,11 +30,11 @@ def simulate(
     import time
 
     from endocal.sim.presets import get_preset
-    from endocal.sim.session import load_truth, simulate_session
+    from endocal.sim.session import SESSION_FILES, load_truth, simulate_session
     from endocal.writable import check_out_folder, check_writable
 
     get_preset(preset)
-    check_out_folder(out, force)
+    check_out_folder(out, force, SESSION_FILES)
     check_writable(out.parent)
     start = time.perf_counter()
     with job("simulating", plain_every=10) as bar:

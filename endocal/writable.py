@@ -62,14 +62,21 @@ def check_writable(folder: str | os.PathLike, what: str = "--out") -> None:
                         "or choose another folder")
 
 
-def check_out_folder(out_dir: str | os.PathLike, force: bool) -> None:
+def check_out_folder(out_dir: str | os.PathLike, force: bool, earlier: tuple[str, ...]) -> None:
     """Refuse an ``out_dir`` that is a file, or a folder that holds anything unless ``force`` (EndoError, one line):
-    nothing a user already has is overwritten without ``--force``."""
+    nothing a user already has is overwritten without ``--force``. Even with ``force`` a non-empty folder is replaced
+    only when it holds one of ``earlier`` (paths inside it that an earlier output of the same command has, e.g.
+    ``report.json``): a mistyped ``--out`` (the dataset, a home folder) is refused, not deleted."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
+    if not out_dir.is_dir() or not any(out_dir.iterdir()):
+        return
+    if not force:
         raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
+    if not any((out_dir / name).exists() for name in earlier):
+        raise EndoError(f"{out_dir} holds files but no {' or '.join(earlier)} of an earlier run; --force replaces "
+                        "only this command's own output, so choose another folder (or empty this one)")
 
 
 def remove_stale_parts(out_dir: str | os.PathLike) -> list[Path]:
@@ -97,13 +104,13 @@ def _process_alive(pid: int) -> bool:
 
 
 @contextmanager
-def replacing_folder(out_dir: str | os.PathLike, force: bool) -> Iterator[Path]:
+def replacing_folder(out_dir: str | os.PathLike, force: bool, earlier: tuple[str, ...]) -> Iterator[Path]:
     """A fresh hidden folder beside ``out_dir`` to write the whole output into; when the block ends it becomes
     ``out_dir`` (an old ``out_dir``, allowed by ``force``, is removed only then), and when the block raises it is
-    deleted and ``out_dir`` stays as it was. Checks ``out_dir`` first (``check_out_folder``) and removes what
-    killed runs left (``remove_stale_parts``)."""
-    out_dir = Path(out_dir)
-    check_out_folder(out_dir, force)
+    deleted and ``out_dir`` stays as it was. Checks ``out_dir`` first (``check_out_folder`` with ``earlier``) and
+    removes what killed runs left (``remove_stale_parts``)."""
+    out_dir = Path(out_dir).absolute()  # "." has no name to put a hidden folder beside
+    check_out_folder(out_dir, force, earlier)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_parts(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))

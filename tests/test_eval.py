@@ -262,6 +262,8 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     (mine / "table1.md").write_text("my notes")
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(mine)])
     assert res.exit_code == 2 and "not empty" in res.output and (mine / "table1.md").read_text() == "my notes"
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(mine), "--force"])  # --force is not "delete anything"
+    assert res.exit_code == 2 and "no report.json" in res.output and (mine / "table1.md").read_text() == "my notes"
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r2"), "--split", "nosuch"])
     assert res.exit_code == 2 and "no split 'nosuch'" in res.output
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r3"), "--challenge", "S77"])

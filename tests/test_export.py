@@ -90,7 +90,8 @@ def evo_errors(metric, ref, est, relation: str) -> np.ndarray:
     """Per-pose errors of an evo metric object over associated trajectories, mm or deg."""
     from evo.core import metrics, sync
 
-    ref, est = sync.associate_trajectories(ref, est)
+    if hasattr(ref, "timestamps"):  # TUM; KITTI files pair their poses by row
+        ref, est = sync.associate_trajectories(ref, est)
     rel = {"trans": metrics.PoseRelation.translation_part, "rot": metrics.PoseRelation.rotation_angle_deg}[relation]
     m = metric(rel)
     m.process_data((ref, est))
@@ -104,17 +105,25 @@ def endo_windows(result_windows: dict, key: str, seq: str) -> tuple[np.ndarray, 
 
 
 def assert_evo_ape_is_window_rpe(out: Path, windows: dict[str, dict[str, np.ndarray]]) -> set[str]:
-    """For every windows file of an export: evo_ape against the truth equals endo's per-window RPE (mm, deg) to
-    1e-6, window by window; returns the methods checked."""
+    """For every windows file of an export: evo_ape against the truth (KITTI: against its reference file, the
+    truth at the same rows) equals endo's per-window RPE (mm, deg) to 1e-6, window by window; returns the methods
+    and formats checked."""
     from evo.core import metrics
+    from evo.tools import file_interface
 
     doc = json.loads((out / "export.json").read_text())
     checked = set()
     for rec in doc["files"]:
         if rec["kind"] != "windows":
             continue
-        ref = evo_tum(out / f"tum/truth/{rec['sequence']}.txt")
-        est = evo_tum(out / rec["path"])
+        if rec["format"] == "kitti":
+            ref = file_interface.read_kitti_poses_file(str(out / rec["reference"]))
+            est = file_interface.read_kitti_poses_file(str(out / rec["path"]))
+            assert rec["evo"] == f"evo_ape kitti {rec['reference']} {rec['path']}"
+            assert len(np.loadtxt(kitti_times_path(out / rec["path"]))) == rec["poses"]
+        else:
+            ref = evo_tum(out / f"tum/truth/{rec['sequence']}.txt")
+            est = evo_tum(out / rec["path"])
         trans, rot = endo_windows(windows, rec["method"], rec["sequence"])
         assert len(trans) == rec["poses"] > 2
         assert trans.mean() > 0.05  # a real error, not a zero that any writer would reproduce
@@ -122,7 +131,7 @@ def assert_evo_ape_is_window_rpe(out: Path, windows: dict[str, dict[str, np.ndar
         np.testing.assert_allclose(evo_errors(metrics.APE, ref, est, "rot"), rot, rtol=0, atol=1e-6)
         figure = next(m for m in doc["methods"] if m["id"] == rec["method"])["per_sequence"][rec["sequence"]]
         assert figure["trans_mm"]["mean"] == pytest.approx(trans.mean(), abs=1e-12)
-        checked.add(rec["method"])
+        checked.add((rec["method"], rec["format"]))
     return checked
 
 
@@ -133,11 +142,11 @@ def test_evo_ape_on_window_files_is_endo_window_rpe(gappy: Path, tmp_path: Path)
     folder = tmp_path / "other_slam"
     external_trajectory(gappy, folder, drop=slice(36, 40))
     res = export_trajectories(gappy, tmp_path / "exp", EvalConfig(), predictors={"Noisy": NoisyOracle(gappy)},
-                              trajectories=[folder])
+                              trajectories=[folder], formats=("tum", "kitti"))
     doc = json.loads(res.manifest.read_text())
     assert doc["schema"] == "endo.export" and doc["unit"] == "m" and doc["inputs"]["manifest"]["sha256"]
     checked = assert_evo_ape_is_window_rpe(tmp_path / "exp", {m.key: m.windows() for m in res.evaluation.methods})
-    assert checked == {"policy-noisy", "traj-other_slam"}
+    assert checked == {(m, f) for m in ("policy-noisy", "traj-other_slam") for f in ("tum", "kitti")}
 
 
 @pytest.mark.slow
@@ -147,7 +156,7 @@ def test_evo_ape_on_sfm_window_files_is_endo_window_rpe(gappy: Path, tmp_path: P
     pytest.importorskip("pycolmap")
     res = export_trajectories(gappy, tmp_path / "exp", EvalConfig(), baselines=["sfm-sift"])
     windows = {m.key: m.windows() for m in res.evaluation.methods}
-    assert assert_evo_ape_is_window_rpe(tmp_path / "exp", windows) == {"sfm-sift"}
+    assert assert_evo_ape_is_window_rpe(tmp_path / "exp", windows) == {("sfm-sift", "tum")}
     assert (tmp_path / "exp" / "tum" / "sfm-sift" / "aligned").is_dir()
 
 
@@ -233,6 +242,11 @@ def test_export_refuses_overwrite_and_bad_options(gappy: Path, tmp_path: Path) -
     with pytest.raises(EndoError, match="exists and is not empty"):
         export_trajectories(gappy, tmp_path / "exp", EvalConfig())
     export_trajectories(gappy, tmp_path / "exp", EvalConfig(), force=True)
+    # --force replaces an earlier export, never a folder that is not one (a mistyped --out: here the dataset).
+    before = sorted(p.relative_to(gappy) for p in gappy.rglob("*"))
+    with pytest.raises(EndoError, match="no export.json"):
+        export_trajectories(gappy, gappy, EvalConfig(), force=True)
+    assert sorted(p.relative_to(gappy) for p in gappy.rglob("*")) == before
     with pytest.raises(EndoError, match="unit 'cm'"):
         export_trajectories(gappy, tmp_path / "e2", EvalConfig(), unit="cm")
     with pytest.raises(EndoError, match="format 'euroc'"):
@@ -276,7 +290,8 @@ def test_colmap_model_loads_in_pycolmap_with_the_same_poses(gappy: Path, tmp_pat
 
 def cameras() -> list[CameraModel]:
     K = np.array([[400.0, 0, 319.5], [0, 402.0, 241.0], [0, 0, 1]])
-    return [CameraModel("pinhole", 640, 480, K, np.array([-0.2, 0.05, 1e-3, -2e-3, 0.01]),
+    # 5e-05: its repr has no dot, which PyYAML would read as a string
+    return [CameraModel("pinhole", 640, 480, K, np.array([-0.2, 0.05, 5e-05, -2e-3, 0.01]),
                         FovCircle(320, 240, 230)),
             CameraModel("fisheye", 640, 480, K, np.array([0.1, -0.02, 0.003, -0.0004]))]
 

@@ -98,6 +98,8 @@ def test_refuses_bad_input_and_leaves_nothing(tmp_path, tiny):
     (occupied / "mine.txt").write_text("keep")
     with pytest.raises(EndoError, match="not empty; pass --force"):
         simulate_session(occupied, preset="tiny")
+    with pytest.raises(EndoError, match="no session.toml or truth.json"):  # --force replaces only a session
+        simulate_session(occupied, preset="tiny", force=True)
     assert [p.name for p in occupied.iterdir()] == ["mine.txt"]
     as_file = tmp_path / "file"
     as_file.write_text("x")

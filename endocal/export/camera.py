@@ -10,6 +10,7 @@ parser reads it; OpenCV's FileStorage YAML is the other format and only OpenCV r
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -34,10 +35,19 @@ def ros_camera_info(camera: CameraModel, camera_name: str = "endoscope") -> dict
             "projection_matrix": matrix(np.hstack([camera.K, np.zeros((3, 1))]))}
 
 
+def _yaml_float(value: float) -> str:
+    """``value`` as a YAML 1.1 float: PyYAML (ROS's Python tools) reads ``1e-05`` as a string, since its float
+    pattern needs a dot in the mantissa and a signed exponent, so write ``1.0e-05``."""
+    if not math.isfinite(value):
+        return ".nan" if math.isnan(value) else (".inf" if value > 0 else "-.inf")
+    mantissa, e, exponent = repr(value).partition("e")
+    return (mantissa if "." in mantissa else mantissa + ".0") + e + exponent
+
+
 def _yaml_value(value: Any) -> str:
     if isinstance(value, list):
-        return "[" + ", ".join(repr(v) for v in value) + "]"
-    return repr(value) if isinstance(value, float) else str(value)
+        return "[" + ", ".join(_yaml_float(v) for v in value) + "]"
+    return _yaml_float(value) if isinstance(value, float) else str(value)
 
 
 def write_ros_yaml(camera: CameraModel, path: str | os.PathLike, force: bool = False, comment: str | None = None,

@@ -4,8 +4,9 @@
   SCALAR-LAST, positions in METRES by the format's definition (evo reads them so). ``unit="mm"`` writes endo's
   internal millimetres instead, for tools that take the file's numbers as they are.
 * KITTI odometry (Geiger et al. 2012): one pose per line, the 12 numbers of the 3x4 ``[R | t]`` of
-  ``T_world_camera`` row by row, metres; the format has no time column, so the times go to a sidecar
-  ``<name>.times.txt`` (one time per line, as KITTI's ``times.txt``).
+  ``T_world_camera`` row by row, metres; the format has no time column, so the times go to ``times/<name>`` beside
+  it (one time per line, as KITTI's ``times.txt``, in a folder of its own so that ``evo_traj kitti *.txt`` does not
+  read it as poses). Row i is the i-th pose WRITTEN, not frame i, once frames lack a pose.
 """
 
 from __future__ import annotations
@@ -59,9 +60,9 @@ def write_tum(path: str | os.PathLike, times: np.ndarray, T_world_camera: np.nda
 
 
 def kitti_times_path(path: str | os.PathLike) -> Path:
-    """The time sidecar of a KITTI trajectory file: ``<stem>.times.txt`` beside it."""
+    """The time sidecar of a KITTI trajectory file: ``times/<name>`` in its folder."""
     path = Path(path)
-    return path.with_name(f"{path.stem}.times.txt")
+    return path.parent / "times" / path.name
 
 
 def write_kitti(path: str | os.PathLike, times: np.ndarray, T_world_camera: np.ndarray, *, unit: str,
@@ -74,6 +75,7 @@ def write_kitti(path: str | os.PathLike, times: np.ndarray, T_world_camera: np.n
     rows[:, :, 3] *= scale
     lines = [" ".join(f"{v:.12e}" for v in row.ravel()) for row in rows]
     times_path = kitti_times_path(path)
+    times_path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, force=force) as tmp, atomic_path(times_path, force=force) as tmp_times:
         tmp.write_text("".join(line + "\n" for line in lines))
         tmp_times.write_text("".join(f"{ti:.9f}\n" for ti in times))

@@ -34,6 +34,7 @@ from endocal.writable import replacing_folder
 
 TRUTH_SCHEMA = "endo.truth"
 TRUTH_SCHEMA_VERSION = 1
+SESSION_FILES = ("session.toml", "truth.json")  # an earlier session holds them: --force replaces only such
 ProgressFn = Callable[[str, int, int], None]
 _THUMB = 128
 
@@ -171,7 +172,7 @@ def simulate_session(out_dir: str | os.PathLike, preset: str | Preset = "demo", 
     if not isinstance(seed, int | np.integer) or seed < 0:
         raise EndoError(f"seed must be a non-negative integer, got {seed!r}")
     out_dir = Path(out_dir)
-    with replacing_folder(out_dir, force) as tmp:
+    with replacing_folder(out_dir, force, SESSION_FILES) as tmp:
         n_workers = workers if workers is not None else min(config.workers, usable_cores())
         _write_session(tmp, config, int(seed), noise, progress, preview, max(1, int(n_workers)), clock_shifts or {})
     return out_dir / "session.toml"

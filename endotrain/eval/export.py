@@ -31,7 +31,7 @@ from endocal.camera import CameraModel
 from endocal.dataset.contract import load_manifest
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError, SettingError
-from endocal.export.trajectory import FORMATS, unit_factor
+from endocal.export.trajectory import FORMATS, unit_factor, write_kitti
 from endocal.geometry import relative
 from endocal.writable import check_out_folder, replacing_folder
 from endotrain.eval import metrics
@@ -50,6 +50,7 @@ if TYPE_CHECKING:
 
 EXPORT_SCHEMA = "endo.export"
 EXPORT_SCHEMA_VERSION = 1
+EARLIER = ("export.json",)  # what an earlier export holds: --force replaces only such a folder
 
 
 @dataclass
@@ -123,6 +124,21 @@ def _figures(m: MethodResult, sequences: Sequence[str]) -> dict[str, Any]:
     return out
 
 
+def _kitti_pair(out: Path, rel: str, times: np.ndarray, T: np.ndarray, T_true: np.ndarray,
+                unit: str) -> dict[str, Any]:
+    """A method's KITTI file and the truth at the same frames (``reference/<seq>.txt`` beside it): KITTI pairs
+    poses by row, so a method that skips frames needs a reference with the same rows. For window ends ``evo_ape``
+    on the pair is endo's window RPE, as for TUM."""
+    both = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1) & np.all(np.isfinite(T_true.reshape(len(T), -1)), axis=1)
+    ref_rel = str(Path(rel).parent / "reference" / Path(rel).name)
+    n = write_kitti(out / rel, times, np.where(both[:, None, None], T, np.nan), unit=unit)
+    write_kitti(out / ref_rel, times, np.where(both[:, None, None], T_true, np.nan), unit=unit)
+    rec: dict[str, Any] = {"poses": n, "reference": ref_rel}
+    if rel.split("/")[-2] == "windows":
+        rec["evo"] = f"evo_ape kitti {ref_rel} {rel}"
+    return rec
+
+
 def write_trajectory_files(result: EvaluationResult, times: Mapping[str, np.ndarray], out: Path,
                            formats: Sequence[str], unit: str) -> list[dict[str, Any]]:
     """Write the truth and every non-sanity method's trajectories of ``result`` in each format under ``out`` (a new
@@ -141,12 +157,14 @@ def write_trajectory_files(result: EvaluationResult, times: Mapping[str, np.ndar
                     continue
                 for kind, T in method_trajectories(m, seq, result.truth[seq], w).items():
                     rel = f"{fmt}/{m.key}/{kind}/{seq}.txt"
-                    n = writer(out / rel, times[seq], T, unit=unit)
-                    rec = {"path": rel, "format": fmt, "method": m.key, "kind": kind, "sequence": seq, "poses": n}
+                    rec = {"path": rel, "format": fmt, "method": m.key, "kind": kind, "sequence": seq}
                     if fmt == "tum":
+                        rec["poses"] = writer(out / rel, times[seq], T, unit=unit)
                         run = longest_run(T) if kind == "rollout" else None
                         span = (times[seq][run[0]], times[seq][run[1]]) if run is not None else None
                         rec["evo"] = evo_command(kind, truth_rel, rel, w, span)
+                    else:
+                        rec.update(_kitti_pair(out, rel, times[seq], T, result.truth[seq], unit))
                     records.append(rec)
     return records
 
@@ -167,9 +185,9 @@ def export_trajectories(dataset: str | os.PathLike, out: str | os.PathLike, cfg:
         raise SettingError("format", "trajectory format", ", ".join(unknown) or "(none)",
                            f"is not one of {', '.join(FORMATS)}")
     unit_factor(unit)
-    check_out_folder(out, force)
+    check_out_folder(out, force, EARLIER)
     cfg = cfg or EvalConfig()
-    with replacing_folder(out, force) as part:
+    with replacing_folder(out, force, EARLIER) as part:
         result = evaluate(dataset, cfg, predictors=predictors, policies=policies, trajectories=trajectories,
                           baselines=baselines, workdir=part, progress=progress)
         shards = split_shards(load_manifest(dataset), Path(dataset), cfg.split)
@@ -213,7 +231,7 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
     if frame not in ("anchor", "tracker"):
         raise SettingError("frame", "pose frame", frame, "is not one of anchor, tracker")
     unit_factor(unit)
-    check_out_folder(out, force)
+    check_out_folder(out, force, EARLIER)
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     by_seq = {s["sequence"]: dataset / s["path"] for s in manifest.get("shards", [])}
@@ -238,7 +256,7 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
                  {"manifest": dataset / "manifest.json", "shard": by_seq[sequence]})
     doc.update({"what": "colmap", "sequence": sequence, "frame": frame, "unit": unit,
                 "frames": frames.tolist(), "files": files, "shard_sha256": sha256_file(by_seq[sequence])})
-    with replacing_folder(out, force) as part:
+    with replacing_folder(out, force, EARLIER) as part:
         write_images(part / "images", names, seq.images[frames])
         write_colmap_text(part / "sparse" / "0", shard_camera(manifest, seq.images.shape[1]), names, T_world_camera,
                           unit=unit)
