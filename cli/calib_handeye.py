@@ -44,20 +44,22 @@ def _inputs(**paths: Path | None) -> dict[str, Path]:
 
 def _video_mode(video: Path, tracker: Path, camera: Path, tool: str, reference_tool: str, board: str | None,
                 square: float | None, frame_times: Path | None, offset_range: float, method: str,
-                use_cache: bool) -> RecordingHandEye:
+                use_cache: bool, tracker_rate: float | None) -> RecordingHandEye:
     """Hand-eye from a board video or image folder and its tracker log (``handeye_from_recording``)."""
     from endocal.handeye_recording import handeye_from_recording
 
     with job("detecting corners", plain_every=10) as bar:
         return handeye_from_recording(video, tracker, camera, tool=tool, reference_tool=reference_tool, board=board,
                                       square_mm=square, frame_times=frame_times, offset_range_s=offset_range,
-                                      method=method, use_cache=use_cache, progress=stage_progress(bar))
+                                      method=method, use_cache=use_cache, tracker_rate_hz=tracker_rate,
+                                      progress=stage_progress(bar))
 
 
 def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker_poses: Path | None,
            board_poses: Path | None, board_marker_poses: Path | None, tool: str, reference_tool: str,
            board: str | None, square: float | None, frame_times: Path | None, offset_range: float,
-           method: str, use_cache: bool) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path], dict]:
+           method: str, use_cache: bool,
+           tracker_rate: float | None) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path], dict]:
     """The mode the flags ask for (pose files, or a video with its tracker log): result, offset curve, inputs and
     the board used."""
     from endocal.errors import EndoError
@@ -75,7 +77,7 @@ def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker
     if video is None or tracker is None or camera is None:
         raise EndoError("give a video with --tracker and --camera, or --marker-poses and --board-poses")
     run = _video_mode(video, tracker, camera, tool, reference_tool, board, square, frame_times, offset_range, method,
-                      use_cache)
+                      use_cache, tracker_rate)
     inputs = _inputs(video=video if video.is_file() else None, tracker=tracker, camera=camera,
                      frame_times=frame_times)
     return run.result, run.coarse, inputs, {"board": run.board.text, "square_mm": run.board.square_mm}
@@ -93,6 +95,8 @@ def handeye(
     frame_times: Path = typer.Option(None, "--frame-times", help="sidecar frame,time CSV (capture clock); required "
                                      "for an image folder (row k: the k-th image by name)"),
     offset_range: float = typer.Option(2.0, "--offset-range", help="clock offset search range +- (s)"),
+    tracker_rate: float = typer.Option(None, "--tracker-rate", help="the tracker's rate (Hz) for an NDI log timed by "
+                                       "its frame counter (no Time column, standard CAPI); default 60"),
     marker_poses: Path = typer.Option(None, "--marker-poses", help="T_tracker_marker, one 4x4 per line"),
     board_poses: Path = typer.Option(None, "--board-poses", help="T_camera_board, one 4x4 per line"),
     board_marker_poses: Path = typer.Option(None, "--board-marker-poses",
@@ -112,6 +116,8 @@ def handeye(
     from endocal.writable import check_writable
 
     check_method(method)
+    if tracker_rate is not None and not (math.isfinite(tracker_rate) and tracker_rate > 0):
+        raise SettingError("tracker_rate", "tracker rate", tracker_rate, "must be above 0 Hz")
     if not (math.isfinite(offset_range) and 0 < offset_range <= 60):
         raise SettingError("offset_range", "clock offset search range", offset_range,
                            "must be above 0 and at most 60 s")
@@ -121,9 +127,9 @@ def handeye(
     check_writable(out.parent)
     result, coarse, inputs, board_used = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
                                                 tool, reference_tool, board, square, frame_times, offset_range, method,
-                                                not no_cache)
+                                                not no_cache, tracker_rate)
     config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
-              "method": method}
+              "method": method, "tracker_rate_hz": tracker_rate}
     result.save(out, config=config, inputs=inputs, force=True)
     plot_handeye(png, result, coarse)
     _summary(result)

@@ -36,7 +36,8 @@ def build_dataset_cmd(
     size: int = typer.Option(160, "--size", help="output image side in pixels"),
     horizon: int = typer.Option(8, "--horizon", help="action horizon k for windows and stats"),
     workers: int = typer.Option(1, "--workers", help="sequences built in parallel (processes)"),
-    max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across"),
+    max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across (a tracker "
+                                    "slower than 30 Hz gets 1.5 of its sample periods)"),
     smooth_ms: float = typer.Option(30.0, "--smooth-ms", help="sigma (ms) of the tracker-noise smoothing; 0 = off"),
     force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),

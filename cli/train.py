@@ -61,6 +61,11 @@ def train_cmd(
         if quiet:
             return
     _print_result(result, cfg, out)
+    if result.epochs and result.best_epoch < 1:
+        from endocal.errors import EndoError
+
+        raise EndoError(f"no epoch had a finite validation RPE: the training diverged and wrote no best.pt ({out} "
+                        "keeps last.pt and metrics.csv); lower [train] lr or check the dataset's poses")
 
 
 def _callbacks(bar: JobProgress, cfg: Config) -> Callbacks:

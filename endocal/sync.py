@@ -20,12 +20,22 @@ DEFAULT_MAX_GAP_S = 0.05
 DEFAULT_SMOOTH_S = 0.03
 
 
+def gap_threshold(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> float:
+    """The longest step between two samples that is not a gap: ``max_gap_s``, or 1.5 sample periods (the median
+    step) where the tracker is slower, so a 20 Hz Vega's 50 ms steps, with the host clock's jitter, are not all gaps
+    under the 50 ms default (a missed sample still is one)."""
+    steps = np.diff(stream.times)
+    steps = steps[steps > 0]
+    return max(max_gap_s, 1.5 * float(np.median(steps))) if steps.size else max_gap_s
+
+
 def ok_segments(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> list[np.ndarray]:
-    """Index arrays of the contiguous runs of OK samples: split at every non-OK sample and every gap > max_gap_s."""
+    """Index arrays of the contiguous runs of OK samples: split at every non-OK sample and every step longer than
+    ``gap_threshold`` (``max_gap_s`` at 60 Hz)."""
     idx = np.flatnonzero(stream.ok)
     if idx.size == 0:
         return []
-    breaks = (np.diff(idx) > 1) | (np.diff(stream.times[idx]) > max_gap_s)
+    breaks = (np.diff(idx) > 1) | (np.diff(stream.times[idx]) > gap_threshold(stream, max_gap_s))
     return np.split(idx, np.flatnonzero(breaks) + 1)
 
 

@@ -31,7 +31,7 @@ MAX_TANGENTIAL = 1.0
 
 SESSION_KEYS = ("schema_version", "name", "calibration", "split", "sequence")
 SEQUENCE_KEYS = ("id", "specimen", "video", "tracker", "tool", "frame_times", "reference_tool", "side", "phase",
-                 "format", "columns", "position_scale", "time_scale", "time_offset")
+                 "format", "columns", "position_scale", "time_scale", "time_offset", "rate_hz")
 CALIBRATION_KEYS = ("video", "frame_times", "tracker", "tool", "reference_tool", "board", "square_mm")
 SPLIT_NAMES = ("train", "val", "test")
 _UNSAFE = re.compile(r"[/\\\x00-\x1f\x7f]")

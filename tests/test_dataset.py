@@ -244,6 +244,19 @@ def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
     log.write_text(log.read_text() + "\n")
     result = build_dataset(*args, config)
     assert [s.status for s in result.sequences] == ["kept", "built", "kept", "kept"]
+    # A rebuild interrupted after `endo train` cached the shards' hashes in the folder resumes as well.
+    assert validate_dataset(out, cache_hashes=True).ok and (out / ".sha256-cache.json").is_file()
+    log.write_text(log.read_text() + "\n")
+
+    def interrupt_any(sequence, done, total):
+        if done > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(*args, config, progress=interrupt_any)
+    assert not (out / "manifest.json").exists()
+    result = build_dataset(*args, config)
+    assert [s.status for s in result.sequences] == ["kept", "built", "kept", "kept"]
     result = build_dataset(*args, BuildConfig(size=32, horizon=2, force=True))
     assert {s.status for s in result.sequences} == {"built"}
     # A refused build (a video went missing) touches nothing that is already there.

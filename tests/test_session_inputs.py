@@ -1,5 +1,6 @@
 """More inputs for endo build-dataset: PLUS tracked video buffers (video and tracker in one .igs.mha) and the
-per-sequence tracker format keys of session.toml (format, columns, position_scale, time_scale, time_offset).
+per-sequence tracker format keys of session.toml (format, columns, position_scale, time_scale, time_offset,
+rate_hz).
 
 Truth: the fixture tests/data/plus_tracked_video/EndoscopeTracked.igs.mha is defined by the formulas of its
 make_fixture.py (imported here), and the real PlusLibData tracked ultrasound buffer carries its own tracker fields.
@@ -147,7 +148,37 @@ def test_generic_csv_logs_build_with_format_keys(tmp_path):
     np.testing.assert_allclose(seq.pose, g.anchor(T_tracker_camera, 0), atol=2e-5)
 
 
+def test_an_ndi_log_without_times_builds_at_its_rate_hz(tmp_path):
+    """A 20 Hz Vega export without a Time column: its samples are frame / rate_hz, so session.toml's rate_hz is
+    what puts every pose at its instant (at the 60 Hz default the log would run three times too slowly)."""
+    from endocal.sync import interpolate_poses
+    from endocal.tracking.ndi_track import write_ndi_track_csv
+    from endocal.tracking.stream import PoseStream
+    from endocal.video import write_video
+
+    capture = 50.0 + np.arange(12) / 30.0
+    t_log = np.arange(49.0, 51.5, 1 / 20.0)
+    rotvec = np.stack([0.3 * np.sin(t_log), 0.1 * t_log, 0.0 * t_log], 1)
+    T_log = g.from_rt(g.rotvec_to_matrix(rotvec), np.stack([10 * t_log, np.cos(t_log), 100 + t_log], 1))
+    truth = PoseStream("Endoscope", t_log, T_log, np.ones(len(t_log), bool), np.full(len(t_log), "OK", object),
+                       np.full(len(t_log), 0.1), np.round(t_log * 20).astype(np.int64))
+    write_ndi_track_csv(tmp_path / "log.csv", [truth], with_time=False, rate_hz=20.0)
+    write_video(tmp_path / "v.mp4", [np.full((40, 48, 3), 60 + 10 * i, np.uint8) for i in range(12)], 30.0,
+                frame_times=capture)
+    sequences = [{"id": f"S0{k}", "specimen": f"S0{k}", "video": "v.mp4", "frame_times": "v.frames.csv",
+                  "tracker": "log.csv", "tool": "Endoscope", "rate_hz": 20.0} for k in (1, 2, 3)]
+    session = _session(tmp_path, sequences)
+    camera, handeye = _camera(tmp_path / "camera.json", 48, 40), _handeye(tmp_path / "he.json", 0.0)
+    build_dataset(session, camera, handeye, tmp_path / "ds", BuildConfig(size=32, horizon=2, smooth_s=0.0))
+    seq = read_shard(tmp_path / "ds" / "shards" / "S02" / "S02.h5", images=False)
+    assert seq.valid.all()
+    T_tracker_camera = interpolate_poses(truth, capture)[0] @ T_MARKER_CAMERA
+    np.testing.assert_allclose(seq.pose, g.anchor(T_tracker_camera, 0), atol=1e-4)
+
+
 @pytest.mark.parametrize(("keys", "message"), [
+    ({"format": "csv", "columns": "t tx ty tz qw qx qy qz", "rate_hz": 20.0}, "'rate_hz' applies to NDI logs"),
+    ({"rate_hz": -20.0}, "'rate_hz' must be > 0"),
     ({"format": "xls"}, "format 'xls' is not one of"),
     ({"format": "csv"}, "needs 'columns'"),
     ({"position_scale": 1000.0}, "applies to generic logs only"),

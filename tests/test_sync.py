@@ -45,6 +45,17 @@ def test_interpolation_respects_segments_gaps_and_ends() -> None:
     np.testing.assert_allclose(T_knots, stream.T_tracker_tool[ok], atol=1e-9)
 
 
+def test_a_20_hz_tracker_with_host_jitter_is_one_segment_and_a_missed_sample_a_gap() -> None:
+    rng = np.random.default_rng(0)
+    times = np.arange(0, 10, 1 / 20) + rng.uniform(-0.002, 0.002, 200)  # Vega at 20 Hz, host-clock jitter
+    times = np.delete(times, 120)  # one sample missed: 100 ms
+    stream = _stream(times, _motion(times))
+    query = np.arange(0.1, 9.9, 1 / 30)
+    _, valid = interpolate_poses(stream, query)
+    hole = (query > times[119]) & (query < times[120])
+    assert valid[~hole].all() and not valid[hole].any()
+
+
 def test_spline_beats_slerp_lerp_during_brisk_motion() -> None:
     times = np.arange(0, 4, 1 / 60)
     stream = _stream(times, _motion(times))

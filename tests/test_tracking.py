@@ -101,6 +101,41 @@ def test_ndi_track_quirks(tmp_path: Path) -> None:
     np.testing.assert_allclose(endo.T_tracker_tool[0, :3, 3], [10.0, -20.0, -1500.0])
 
 
+def test_two_tools_of_one_name_keep_their_labels_and_a_bom_is_read(tmp_path: Path) -> None:
+    header = "#Tools," + ",".join(["Tool,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers"] * 2)
+    a, b = "Port 0x01: Endoscope s/n:AAAA", "Port 0x02: Endoscope s/n:BBBB"
+    other = ["0.7071", "0.7071", "0.0000", "0.0000", "500.0", "500.0", "-1500.0"]
+    rows = [f"2,{_ndi_row(f, 'OK', POSE, a)},{_ndi_row(f, 'OK', other, b)}" for f in (1, 2, 3)]
+    path = tmp_path / "two.csv"
+    path.write_text("\ufeff" + "\n".join([header, *rows]) + "\n")  # saved by Excel on Windows: a BOM first
+    assert detect_format(path) == "ndi_track"
+    streams = read_tracker(path)
+    assert set(streams) == {a, b}  # neither replaces the other under the short name "Endoscope"
+    np.testing.assert_allclose(streams[b].T_tracker_tool[0, :3, 3], [500.0, 500.0, -1500.0])
+    with pytest.raises(EndoError, match="no tool 'Endoscope'"):
+        read_tracker(path, tool="Endoscope")
+    assert read_tracker(path, tool=a)[a].n_ok == 3
+
+
+def test_eight_columns_without_a_tum_header_are_not_guessed(tmp_path: Path) -> None:
+    path = tmp_path / "log.txt"
+    path.write_text("0.0 1 2 3 0.9239 0.3827 0 0\n0.1 1 2 3 0.9239 0.3827 0 0\n")  # scalar-first: 45 deg about x
+    with pytest.raises(EndoError, match="no TUM header"):
+        read_tracker(path)
+    s = read_tracker(path, fmt="csv", columns="t tx ty tz qw qx qy qz")["tool"]
+    assert np.degrees(geometry.geodesic_angle(s.T_tracker_tool[0, :3, :3], np.eye(3))) == pytest.approx(45, abs=0.01)
+    tum = tmp_path / "log.tum"
+    tum.write_text("0.0 0.1 0.2 0.3 0 0 0 1\n")
+    np.testing.assert_allclose(read_tracker(tum)["tool"].T_tracker_tool[0, :3, 3], [100, 200, 300])  # TUM is metres
+
+
+def test_numeric_status_flags_mean_ok(tmp_path: Path) -> None:
+    path = tmp_path / "flags.csv"
+    path.write_text("t,tx,ty,tz,qw,qx,qy,qz,status\n0,1,2,3,1,0,0,0,1\n0.1,1,2,3,1,0,0,0,0\n0.2,1,2,3,1,0,0,0,true\n")
+    s = read_tracker(path, fmt="csv", columns="t tx ty tz qw qx qy qz status")["tool"]
+    assert s.ok.tolist() == [True, False, True]
+
+
 def test_ndi_track_time_column_detected_without_header(tmp_path: Path) -> None:
     rows = ["1," + _ndi_row(7, "OK", POSE, time="1700000000.1234567"),
             "1," + _ndi_row(8, "OK", POSE, time="1700000000.1401234")]

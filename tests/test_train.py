@@ -195,6 +195,17 @@ def test_cli_errors_are_one_line(dataset_dir, tmp_path):
           "no window of 9 valid frames")
 
 
+def test_cli_says_when_training_diverged(dataset_dir, tmp_path, monkeypatch):
+    import endotrain.train
+
+    monkeypatch.setattr(endotrain.train, "validation_rpe", lambda *args, **kwargs: (math.nan, math.nan))
+    (tmp_path / "over.toml").write_text(MICRO_TOML)
+    res = _cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--config",
+               str(tmp_path / "over.toml"), "--epochs", "1", "--device", "cpu")
+    assert res.exit_code == 2 and "diverged and wrote no best.pt" in res.output, res.output
+    assert (tmp_path / "run" / "last.pt").is_file() and not (tmp_path / "run" / "best.pt").exists()
+
+
 @pytest.mark.slow
 def test_tiny_preset_learns_from_images_and_state(tmp_path):
     """Tiny on the synthetic session: under 0.8x the mean-motion error, and worse with shuffled states."""

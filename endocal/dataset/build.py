@@ -57,6 +57,7 @@ import numpy as np
 from endocal.artifacts import header, read_json, sha256_file, write_json
 from endocal.camera import CameraModel, UndistortMaps, undistort_maps, undistorted_camera
 from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, window_starts
+from endocal.dataset.hashcache import CACHE_NAME
 from endocal.dataset.session import SPLITS, SequenceEntry, Session, format_problems, load_session
 from endocal.dataset.shard import (
     SHARD_SCHEMA_VERSION,
@@ -522,7 +523,9 @@ def _prepare_out_dir(out_dir: Path, force: bool) -> None:
     if manifest.is_file():
         read_json(manifest, DATASET_SCHEMA)
         return
-    others = [p.name for p in out_dir.iterdir() if p.name != "shards"]
+    # A build that failed after removing the old manifest leaves shards/ and the hash cache of `endo train`:
+    # still this dataset's folder, so the rerun may resume it.
+    others = [p.name for p in out_dir.iterdir() if p.name not in ("shards", CACHE_NAME)]
     if others and not force:
         raise EndoError(f"{out_dir} is not empty and holds no endo dataset ({', '.join(sorted(others)[:3])}...); "
                         "choose an empty folder or pass --force")

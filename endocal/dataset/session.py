@@ -37,20 +37,21 @@ class SequenceEntry:
     phase: str = ""
     format: str = "auto"  # tracker log format (endocal.tracking.read_tracker's fmt)
     columns: str = ""  # generic CSV column order, e.g. "t tx ty tz qw qx qy qz"
-    position_scale: float = 1.0  # generic CSV / TUM positions to mm (1000 for metres)
+    position_scale: float = 1.0  # generic CSV / TUM positions to mm (1000 for metres; TUM's default, its unit)
     time_scale: float = 1.0  # generic CSV / TUM times to s (1e-9 for nanoseconds)
     time_offset: float | None = None  # s; this sequence's tracker = capture + offset, instead of handeye.json's
+    rate_hz: float | None = None  # the tracker's rate, for NDI logs timed by their frame counter (default 60 Hz)
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "specimen": self.specimen, "video": str(self.video), "tracker": str(self.tracker),
                 "tool": self.tool, "frame_times": None if self.frame_times is None else str(self.frame_times),
                 "reference_tool": self.reference_tool, "side": self.side, "phase": self.phase,
                 "format": self.format, "columns": self.columns, "position_scale": self.position_scale,
-                "time_scale": self.time_scale, "time_offset": self.time_offset}
+                "time_scale": self.time_scale, "time_offset": self.time_offset, "rate_hz": self.rate_hz}
 
     def tracker_options(self) -> dict[str, Any]:
         """Keyword arguments of ``endocal.tracking.read_tracker`` for this sequence's log (besides the tools)."""
-        options: dict[str, Any] = {"fmt": self.format}
+        options: dict[str, Any] = {"fmt": self.format, "rate_hz": self.rate_hz}
         if self.format in ("csv", "tum"):
             options.update(position_scale=self.position_scale, time_scale=self.time_scale)
             if self.columns:
@@ -130,7 +131,7 @@ def _tracker_keys(entry: dict[str, Any], problems: list[str]) -> dict[str, Any]:
     if fmt not in TRACKER_FORMATS:
         problems.append(f"format {fmt!r} is not one of {', '.join(TRACKER_FORMATS)}")
     columns = _str(entry, "columns", problems, required=False)
-    position_scale = _number(entry, "position_scale", problems, 1.0)
+    position_scale = _number(entry, "position_scale", problems, 1000.0 if fmt == "tum" else 1.0)
     time_scale = _number(entry, "time_scale", problems, 1.0)
     generic = fmt in ("csv", "tum")
     for key in ("columns", "position_scale", "time_scale"):
@@ -138,11 +139,14 @@ def _tracker_keys(entry: dict[str, Any], problems: list[str]) -> dict[str, Any]:
             problems.append(f"'{key}' applies to generic logs only; set format = \"csv\" (or \"tum\")")
     if fmt == "csv" and not columns:
         problems.append("format \"csv\" needs 'columns', e.g. \"t tx ty tz qw qx qy qz\"")
-    for key, value in (("position_scale", position_scale), ("time_scale", time_scale)):
+    rate_hz = _number(entry, "rate_hz", problems, None)
+    if "rate_hz" in entry and fmt not in ("auto", "ndi_track", "ndi_capi"):
+        problems.append(f"'rate_hz' applies to NDI logs timed by their frame counter, not to format {fmt!r}")
+    for key, value in (("position_scale", position_scale), ("time_scale", time_scale), ("rate_hz", rate_hz)):
         if value is not None and value <= 0:
             problems.append(f"'{key}' must be > 0, got {value:g}")
     return {"format": fmt, "columns": columns, "position_scale": position_scale, "time_scale": time_scale,
-            "time_offset": _number(entry, "time_offset", problems, None)}
+            "time_offset": _number(entry, "time_offset", problems, None), "rate_hz": rate_hz}
 
 
 def _parse_split(raw_split: Any, problems: list[tuple[str, str]]) -> tuple[dict[str, list[str]], dict[str, str]]:

@@ -39,7 +39,7 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
                         f"{', '.join(KNOWN_COLUMNS)}")
     col = {n: k for k, n in enumerate(names) if n != "_"}
     rows = []
-    for line in path.read_text(errors="replace").splitlines():
+    for line in path.read_text(encoding="utf-8-sig", errors="replace").splitlines():
         text = line.strip()
         if not text or text.startswith("#") or not re.match(r"^[-+.\d]", text):
             continue

@@ -47,7 +47,7 @@ def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ)
     path = Path(path)
     if not path.is_file():
         raise EndoError(f"{path} does not exist")
-    lines = path.read_text(errors="replace").splitlines()
+    lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
     for i, line in enumerate(lines):
         head = _split(line)
         if head and head[0].lower().startswith("sample"):

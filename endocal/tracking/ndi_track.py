@@ -106,7 +106,7 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
         raise EndoError(f"{path} does not exist")
     if timing not in ("time", "frame"):
         raise EndoError(f"timing must be 'time' or 'frame', got {timing!r}")
-    blocks = parse_rows(path.read_text(errors="replace").splitlines())
+    blocks = parse_rows(path.read_text(encoding="utf-8-sig", errors="replace").splitlines())
     if not len(blocks.row):
         what = "is empty" if path.stat().st_size == 0 else "holds no NDI Track tool blocks"
         raise EndoError(f"{path} {what}; give an NDI Track CSV export with tracking data")
@@ -120,7 +120,9 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
     rows, first = np.unique(blocks.row, return_index=True)
     labels, label_at = np.unique(blocks.label, return_index=True)
     streams: dict[str, PoseStream] = {}
-    for label in labels[np.argsort(label_at)].tolist():
+    ordered = labels[np.argsort(label_at)].tolist()
+    shorts = [short_tool_name(label) for label in ordered]
+    for label in ordered:
         mine = blocks.label == label
         at = np.searchsorted(rows, blocks.row[mine])
         # A tool absent from a row gets a missing sample at that row's frame and time (those of its first block).
@@ -139,6 +141,8 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
             time_source = "time_column"
         T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], statuses_ok(status), source=f"{path} {label}")
         name = short_tool_name(label)
+        if shorts.count(name) > 1:  # two tools of one name (two scopes): only their full labels tell them apart
+            name = label.strip()
         meta = {"label": label, "format": "ndi_track", "source": str(path), "dropped_blocks": len(blocks.dropped),
                 "dropped_lines": blocks.dropped, "bad_tool_count_lines": blocks.bad_count,
                 "time_source": time_source}

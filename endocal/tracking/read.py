@@ -32,9 +32,14 @@ def detect_format(path: str | os.PathLike) -> str:
         return "ndi_capi"
     if "port 0x" in lowered or ("q0" in lowered and "face" in lowered):
         return "ndi_track"
-    if name.endswith(".tum") or all(len(line.split()) == 8 for line in head if line.strip()
-                                     and not line.startswith("#")):
+    if name.endswith(".tum") or (head[0].startswith("#") and "qx qy qz qw" in lowered):
         return "tum"
+    if all(len(line.split()) == 8 for line in head if line.strip() and not line.startswith("#")):
+        # Eight numbers a line are TUM's t tx ty tz qx qy qz qw, EuRoC's scalar-first order, or a lab's own:
+        # guessing would turn a 45-degree rotation into a 180-degree one without a word.
+        raise EndoError(f"{path}: eight numbers a line but no TUM header ('# timestamp tx ty tz qx qy qz qw'); name "
+                        "the format: format = \"tum\" (scalar-last quaternion, metres) or format = \"csv\" with "
+                        "columns = \"t tx ty tz qw qx qy qz\" (your order) in session.toml")
     raise EndoError(f"{path}: not a tracker log endo recognises (NDI Track / CAPI CSV, PLUS .igs.mha/.nrrd, TUM); "
                     f"check the file, or name its format with read_tracker(fmt=one of {', '.join(FORMATS)})")
 
@@ -57,6 +62,7 @@ def _read_format(path: Path, fmt: str, **options) -> dict[str, PoseStream]:
 
         if fmt == "tum":
             options.setdefault("columns", "t tx ty tz qx qy qz qw")
+            options.setdefault("position_scale", 1000.0)  # TUM positions are metres by the format's definition
         return read_generic_csv(path, **options)
     raise EndoError(f"unknown tracker format {fmt!r}; use one of {', '.join(FORMATS)} or auto")
 
@@ -97,18 +103,22 @@ def relative_to_reference(stream: PoseStream, reference: PoseStream) -> PoseStre
 
 
 def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = None,
-                 reference_tool: str | None = None, **options) -> dict[str, PoseStream]:
+                 reference_tool: str | None = None, rate_hz: float | None = None, **options) -> dict[str, PoseStream]:
     """Read a tracker log into ``{tool name: PoseStream}``.
 
-    ``fmt`` is ``auto`` (detected from name and content) or one of ``FORMATS``; ``options`` go to the format's reader
-    (e.g. ``rate_hz`` for NDI Track without a Time column, ``columns`` for generic CSV). With ``tool`` only that tool
-    is returned; with ``reference_tool`` every other tool's poses are relative to it (and the reference is dropped).
-    Raises EndoError for an unknown tool (listing those found) or a tool without any OK sample.
+    ``fmt`` is ``auto`` (detected from name and content) or one of ``FORMATS``; ``rate_hz`` is the tracker's rate
+    for NDI logs timed by their frame counter (NDI Track without a Time column, standard CAPI; None: 60 Hz, ignored by
+    formats that carry times); ``options`` go to the format's reader (e.g. ``columns`` for generic CSV). With
+    ``tool`` only that tool is returned; with ``reference_tool`` every other tool's poses are relative to it (and
+    the reference is dropped). Raises EndoError for an unknown tool (listing those found) or a tool without any OK
+    sample.
     """
     path = Path(path)
     if not path.is_file():
         raise EndoError(f"tracker log {path} does not exist")
     fmt = detect_format(path) if fmt == "auto" else fmt
+    if rate_hz is not None and fmt in ("ndi_track", "ndi_capi"):
+        options["rate_hz"] = rate_hz
     if fmt in ("csv", "tum") and tool:
         options.setdefault("tool", tool)  # a one-tool trajectory takes the name it is asked for
     streams = _read_format(path, fmt, **options)

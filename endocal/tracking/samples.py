@@ -23,7 +23,7 @@ MAX_DISTANCE_MM = 20_000.0
 MAX_QUAT_NORM_ERROR = 0.5
 
 # Status words (normalised: lower case, no spaces / underscores / hyphens) that mean "this pose is valid".
-OK_STATUSES = frozenset({"ok", "valid", "enabled", "tracked"})
+OK_STATUSES = frozenset({"ok", "valid", "enabled", "tracked", "1", "true"})  # 1 / true: a lab logger's flag
 _STATUS_ALIASES = {"poov": "partiallyoutofvolume", "oov": "outofvolume"}
 
 
