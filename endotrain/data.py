@@ -262,6 +262,37 @@ class WindowDataset(torch.utils.data.Dataset):
         return state
 
 
+def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | None) -> dict[str, dict[str, Any]]:
+    """The manifest's train statistics with each state and action ``[min, max]`` widened to the windows that
+    ``noise``'s rolls, mirroring and reversal make (mean and std as they are).
+
+    Rolls and the mirror map each rotation-vector and translation component to plus or minus another
+    (``_conjugate``), so the box of the augmented windows is the union of the mapped boxes. Without this the rolled
+    windows of a scope that moves more sideways than up fall outside [-1, 1], where the sampler's x0 clipping
+    cannot reach them.
+    """
+    if noise is None:
+        return stats
+    maps = [_roll(k) for k in range(4)] if noise.quarter_turns else [np.eye(3)]
+    if noise.mirror:
+        maps += [np.diag([-1.0, 1.0, 1.0]) @ Q for Q in maps]
+    # A reversed window's state is a later pose of the same run (no wider); its steps are about the negated ones.
+    maps_of = {"state": maps, "action": maps + [-Q for Q in maps] if noise.reverse else maps}
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
+    out = {key: dict(value) for key, value in stats.items()}
+    for key in ("state", "action"):
+        lo, hi = np.asarray(stats[key]["min"], np.float64), np.asarray(stats[key]["max"], np.float64)
+        new_lo, new_hi = lo.copy(), hi.copy()
+        for part in (slice(0, 3), slice(3, 6)):
+            box = np.where(corners, hi[part], lo[part])  # the 8 corners of this part's box
+            for Q in maps_of[key]:
+                mapped = box @ ((np.linalg.det(Q) * Q) if part.start == 0 else Q).T  # axial vs polar vector
+                new_lo[part] = np.minimum(new_lo[part], mapped.min(0))
+                new_hi[part] = np.maximum(new_hi[part], mapped.max(0))
+        out[key] = {**stats[key], "min": new_lo.tolist(), "max": new_hi.tolist()}
+    return out
+
+
 class Normaliser:
     """Per-dimension normalisation of states and actions from the manifest's train-window statistics.
 

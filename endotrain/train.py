@@ -34,7 +34,7 @@ from endocal.validation import check_resume, manifest_fingerprint
 from endotrain import distributed
 from endotrain.checkpoint import load_checkpoint, save_checkpoint
 from endotrain.config import Config, validate
-from endotrain.data import Normaliser, TrainingNoise, WindowDataset
+from endotrain.data import Normaliser, TrainingNoise, WindowDataset, augmented_stats
 from endotrain.diffusion import DDIM
 from endotrain.ema import WeightAverage
 from endotrain.eval.metrics import window_rpe
@@ -286,7 +286,7 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images,
                              chained_flow=chained)
     val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
-    normaliser = Normaliser(manifest["stats"], cfg.train.normalisation)
+    normaliser = Normaliser(augmented_stats(manifest["stats"], noise), cfg.train.normalisation)
     dataset_image_size = int(read_shard(train_ds.shard_paths[0], images=False).mask.shape[0])
 
     torch.manual_seed(cfg.train.seed)

@@ -13,7 +13,15 @@ from _synthetic import make_dataset
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
 from endocal.geometry import geodesic_angle, invert, matrix_to_pose6d, pose6d_to_matrix
-from endotrain.data import Normaliser, TrainingNoise, WindowDataset, perturb_state, resize_images, state_noise
+from endotrain.data import (
+    Normaliser,
+    TrainingNoise,
+    WindowDataset,
+    augmented_stats,
+    perturb_state,
+    resize_images,
+    state_noise,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -104,6 +112,26 @@ def test_normaliser_minmax_zscore_and_constant_dimensions():
     x = torch.randn(10, 6, generator=torch.Generator().manual_seed(0))
     back = Normaliser.from_dict(norm.to_dict()).denormalise("action", norm.normalise("action", x))
     assert torch.allclose(back, x, atol=1e-6)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_augmented_windows_stay_inside_the_normalised_range(dataset_dir, reverse):
+    """Every rolled, mirrored (and reversed) training window's actions lie in [-1, 1] once normalised with the
+    widened statistics, where the sampler's x0 clipping can reach them; with the manifest's own they do not."""
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=True, reverse=reverse, mirror=True)
+    ds = WindowDataset(dataset_dir, "train", 8, 32, noise=noise)
+    widened = Normaliser(augmented_stats(manifest["stats"], noise))
+    plain = Normaliser(manifest["stats"])
+    worst_widened = worst_plain = 0.0
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        actions = torch.stack([ds[i]["action"].double() for i in range(len(ds))])
+        worst_widened = max(worst_widened, widened.normalise("action", actions).abs().max().item())
+        worst_plain = max(worst_plain, plain.normalise("action", actions).abs().max().item())
+    assert worst_widened <= 1.0 + 1e-5 + (0.05 if reverse else 0.0)  # a reversed step is -R^T t, about -t
+    assert worst_plain > 1.05
+    assert augmented_stats(manifest["stats"], TrainingNoise(0.0, 0.0, 100, 0)) == manifest["stats"]
 
 
 def test_resize_and_missing_split(dataset_dir, tmp_path):
