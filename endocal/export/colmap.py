@@ -37,11 +37,11 @@ def colmap_pinhole_params(camera: CameraModel) -> list[float]:
 
 
 def write_colmap_text(model_dir: str | os.PathLike, camera: CameraModel, names: Sequence[str],
-                      T_world_camera: np.ndarray, *, unit: str = "mm") -> Path:
+                      T_world_camera: np.ndarray, *, unit: str = "mm", force: bool = False) -> Path:
     """Write ``cameras.txt`` (one PINHOLE camera), ``images.txt`` (one image per name with ``T_world_camera``
     (M, 4, 4, mm) written as COLMAP's world-to-camera in ``unit``) and an empty ``points3D.txt`` into ``model_dir``.
 
-    Each file is written atomically; returns ``model_dir``.
+    Each file is written atomically, an existing one only with ``force``; returns ``model_dir``.
     """
     model_dir = Path(model_dir)
     T = np.asarray(T_world_camera, dtype=np.float64).reshape(-1, 4, 4)
@@ -69,16 +69,18 @@ def write_colmap_text(model_dir: str | os.PathLike, camera: CameraModel, names: 
                         "# Number of points: 0, mean track length: 0\n",
     }
     for name, text in files.items():
-        with atomic_path(model_dir / name) as tmp:
+        with atomic_path(model_dir / name, force=force) as tmp:
             tmp.write_text(text)
     return model_dir
 
 
-def write_images(image_dir: str | os.PathLike, names: Sequence[str], images_rgb: np.ndarray) -> None:
-    """Write RGB uint8 images (M, H, W, 3) as ``image_dir/<name>`` (PNG, each file atomically)."""
+def write_images(image_dir: str | os.PathLike, names: Sequence[str], images_rgb: np.ndarray,
+                 force: bool = False) -> None:
+    """Write RGB uint8 images (M, H, W, 3) as ``image_dir/<name>`` (PNG, each file atomically; an existing one only
+    with ``force``)."""
     import cv2
 
     for name, rgb in zip(names, images_rgb, strict=True):
-        with atomic_path(Path(image_dir) / name, suffix=".png") as tmp:
+        with atomic_path(Path(image_dir) / name, force=force, suffix=".png") as tmp:
             if not cv2.imwrite(cv_path(tmp, "image"), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
                 raise EndoError(f"could not write {Path(image_dir) / name}; check the disk and permissions")
