@@ -33,8 +33,11 @@ def demo(
 
     Every stage prints what it recovered next to the simulator's truth, then the paper's two tables.
     """
+    from endocal.errors import SettingError
     from endocal.writable import check_out_folder
 
+    if epochs is not None and epochs < 1:  # said now, not after minutes of simulating and calibrating
+        raise SettingError("epochs", "training epochs", epochs, "must be at least 1")
     check_out_folder(out, force, ("demo_summary.json", "session/session.toml"))
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
     rule("endo demo: recovered vs truth", style="bold")
@@ -42,6 +45,10 @@ def demo(
                                                                       "error"], summary["rows"]))
     console.print(table("time per stage", ["command", "seconds"], summary["timings"]))
     console.print(f"artifacts in {out}/ (report: {out / 'report'}/); total {summary['seconds']:.0f} s")
+    if not _has_pycolmap():
+        from endotrain.eval.baselines.sfm import MISSING_NOTE
+
+        console.print(f"no SfM rows: {MISSING_NOTE}", style="yellow", markup=False)
 
 
 def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:

@@ -1,6 +1,6 @@
 """Per-sequence clock check: a sequence's own tracker-to-video offset, re-estimated from its video.
 
-Clock model (DESIGN.md): tracker time = capture time + offset. The calibration recording fixes one offset, but the
+Clock model (docs/design.md): tracker time = capture time + offset. The calibration recording fixes one offset, but the
 tracker and capture clocks drift over a session and a restarted capture card changes it, so ``endo build-dataset``
 re-estimates it per sequence. For a candidate offset ``d`` everything else is known: the tracker and the hand-eye
 ``T_marker_camera`` give the camera's exact relative pose ``T_b_a`` (rotation ``R``, translation ``t`` in mm)

@@ -1,6 +1,6 @@
 """PLUS tracked video buffers (``.igs.mha`` with image data): the frames and their times, read like a video.
 
-A PLUS sequence file (FORMATS.md) is a 3-D MetaImage ``DimSize = W H N`` whose header also carries per-frame
+A PLUS sequence file (docs/formats.md) is a 3-D MetaImage ``DimSize = W H N`` whose header also carries per-frame
 fields (``Seq_Frame0000_Timestamp``, ``..._ImageStatus``, ``..._ProbeToTrackerTransform``); the pixel block
 follows the header (``ElementDataFile = LOCAL``), raw or zlib-compressed (``CompressedData = True``), x fastest,
 ``ElementNumberOfChannels`` interleaved (1 grey or 3 RGB), 8-bit (``MET_UCHAR``). The tool transforms of the same

@@ -1,6 +1,6 @@
 """Time synchronisation: pose interpolation inside OK segments and tracker-to-video clock offset estimation.
 
-Clock model (DESIGN.md): tracker time = capture (video) time + offset.
+Clock model (docs/design.md): tracker time = capture (video) time + offset.
 """
 
 from __future__ import annotations

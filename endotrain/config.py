@@ -1,7 +1,7 @@
 """Configuration of the diffusion motion policy and its training: dataclasses, the ``paper``, ``mid`` and ``tiny``
 presets.
 
-``paper`` is the recipe of the paper's "Experimental Setup" with the architecture of DESIGN.md ("The policy");
+``paper`` is the recipe of the paper's "Experimental Setup" with the architecture of docs/design.md ("The policy");
 ``tiny`` keeps every component at narrower widths and 48x48 images so that it trains on a CPU in minutes; ``mid``
 doubles tiny's widths at 96x96 (within 30 minutes on two CPU cores for the demo session). Overrides come from a TOML
 file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below. The options for
@@ -33,7 +33,7 @@ def _check_choice(setting: str, value: str, choices: tuple[str, ...]) -> None:
 
 @dataclass
 class ModelConfig:
-    """Architecture: pair encoder, state encoder, gated fusion, 1-D conditional U-Net (DESIGN.md "The policy")."""
+    """Architecture: pair encoder, state encoder, gated fusion, 1-D conditional U-Net (docs/design.md "The policy")."""
 
     image_size: int = 160  # images are resized to this square size before the encoder
     horizon: int = 8  # k step actions predicted per window
@@ -45,9 +45,9 @@ class ModelConfig:
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128  # sinusoidal diffusion-step embedding
-    difference_image: bool = False  # the stem also sees I_{t+k} - I_t (DESIGN.md's encoder: off)
-    pooled_size: int = 1  # joint features pooled to this grid and flattened (DESIGN.md: 1, global pooling)
-    flow_input: bool = False  # the stem also sees the Farneback optical flow I_t -> I_{t+k} (DESIGN.md's encoder: off)
+    difference_image: bool = False  # the stem also sees I_{t+k} - I_t (docs/design.md's encoder: off)
+    pooled_size: int = 1  # joint features pooled to this grid and flattened (docs/design.md: 1, global pooling)
+    flow_input: bool = False  # the stem also sees the Farneback flow I_t -> I_{t+k} (docs/design.md's encoder: off)
     # That flow is chained through the window's intermediate frames (needs flow_input); with cache_images the
     # neighbour flows are held in RAM too, 8 bytes a pixel against the images' 3.
     chained_flow: bool = False

@@ -1,4 +1,4 @@
-"""Training of the diffusion motion policy (the paper's "Experimental Setup"; DESIGN.md "The policy").
+"""Training of the diffusion motion policy (the paper's "Experimental Setup"; docs/design.md "The policy").
 
 x0-prediction objective: for a window with normalised actions x0, draw t and eps, corrupt to x_t (endotrain.diffusion)
 and minimise ``||f(x_t, t, I_t, I_{t+k}, s~) - x0||^2`` with ``s~`` the state under zero-mean Gaussian SE(3) noise.

@@ -37,7 +37,7 @@ from endotrain.eval.evaluate import (
 
 VIEW_SCHEMA = "endo.view"
 VIEW_SCHEMA_VERSION = 1
-INSTALL_HINT = "endo view needs the rerun SDK: pip install 'endo[view]' (rerun-sdk)"
+INSTALL_HINT = "endo view needs the rerun SDK: pip install -e '.[view]' in endo's checkout (or pip install rerun-sdk)"
 
 
 @dataclass

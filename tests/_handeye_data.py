@@ -103,7 +103,7 @@ def simulate_recording(folder: Path, offset_s: float, duration_s: float = 15.0, 
                        seed: int = 0) -> dict:
     """Write a checkerboard calibration recording: calib.mp4 + calib.frames.csv, tracker.csv, camera.json.
 
-    Clock model (DESIGN.md): video frames at capture times 1.7e9 + i / fps; the 60 Hz tracker log on its own clock,
+    Clock model (docs/design.md): video frames at capture times 1.7e9 + i / fps; the 60 Hz tracker log on its own clock,
     tracker time = capture time + ``offset_s``. Marker poses get Gaussian noise (``pos_noise_mm`` per axis,
     ``rot_noise_deg`` per axis). Returns the truth (offset, T_marker_camera, T_tracker_board) and the paths.
     """

@@ -1,4 +1,4 @@
-"""A small synthetic dataset in the on-disk layout of DESIGN.md ("Dataset on disk"), for the training tests.
+"""A small synthetic dataset in the on-disk layout of docs/design.md ("Dataset on disk"), for the training tests.
 
 Each camera looks straight down at a periodic random texture (orthographic view); its in-plane translation and roll
 move the image exactly as the pose does, so the image pair reveals the in-plane motion. The motion along the optical

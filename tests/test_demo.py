@@ -68,3 +68,9 @@ def test_demo_refuses_a_non_empty_folder(tmp_path):
     assert result.exit_code == 2
     assert "pass --force" in result.output
     assert (tmp_path / "keep.txt").read_text() == "user data"
+
+
+def test_demo_refuses_zero_epochs_before_any_work(tmp_path):
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "d"), "--epochs", "0"])
+    assert result.exit_code == 2 and "epochs" in result.output
+    assert not (tmp_path / "d").exists()  # nothing simulated or calibrated first

@@ -3,6 +3,7 @@ external trajectories, rollout, the SfM baseline, the report files and the CLI's
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import sys
@@ -221,6 +222,8 @@ def test_report_files(dataset: Path, tmp_path: Path) -> None:
     assert any(n.startswith("trajectory_") for n in names)
     doc = json.loads((out / "report.json").read_text())
     assert doc["schema"] == "endo.eval" and doc["w"] == 8
+    manifest = dataset / "manifest.json"
+    assert doc["inputs"]["manifest"]["sha256"] == hashlib.sha256(manifest.read_bytes()).hexdigest()
     tex = (out / "table1.tex").read_text()
     assert "\\toprule" in tex and "\\bottomrule" in tex and "$\\pm$" in tex
     rows = (out / "windows.csv").read_text().splitlines()
@@ -249,6 +252,7 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     header_row = (out / "table1.md").read_text().splitlines()[0]
     assert f"Challenge {challenge}" in header_row and "Other 1" in header_row
     doc = json.loads((out / "report.json").read_text())
+    assert doc["config"]["policies"] == [str(tmp_path / "nope.pt")] and "sha256" in doc["inputs"]["policy0"]
     ident = doc["methods"][0]["breakdown"]
     assert ident["challenge"]["sequences"] == [challenge] and ident["others"]["windows"] > 0
     res = runner.invoke(app, args)

@@ -34,7 +34,7 @@ def test_paper_architecture_size_and_shapes():
     assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in net.modules())
     x, t, a, b, s = _inputs(2, 160)
     stem = net.pair_encoder.stem(a)
-    assert stem.shape == (2, 128, 40, 40)  # DESIGN.md: two 128-ch maps concatenate to 256 ch at 40x40
+    assert stem.shape == (2, 128, 40, 40)  # docs/design.md: two 128-ch maps concatenate to 256 ch at 40x40
     assert net(x, t, a, b, s).shape == (2, 8, 6)
 
 

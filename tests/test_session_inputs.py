@@ -195,3 +195,20 @@ def test_session_tracker_keys_are_checked(tmp_path, keys, message):
         load_session(session)
     parsed = load_session(session, strict=False)
     assert [s.id for s in parsed.sequences] == ["b", "c"]
+
+
+def test_the_shipped_example_session_loads(tmp_path):
+    """examples/session.toml is what a user copies: with its files in place it must load as it is."""
+    import shutil
+    import tomllib
+
+    example = Path(__file__).parents[1] / "examples" / "session.toml"
+    shutil.copy(example, tmp_path / "session.toml")
+    doc = tomllib.loads(example.read_text())
+    for entry in [doc["calibration"], *doc["sequence"]]:
+        for key in ("video", "frame_times", "tracker"):
+            if key in entry:
+                (tmp_path / entry[key]).parent.mkdir(parents=True, exist_ok=True)
+                (tmp_path / entry[key]).write_text("placeholder")
+    session = load_session(tmp_path / "session.toml")
+    assert {s.specimen for s in session.sequences} >= {"C01", "C04", "C05"}

@@ -1,4 +1,5 @@
-"""Tracker-log readers: real samples (PLUS, NDI Aurora CAPI fork) and hand-made files for every FORMATS.md quirk."""
+"""Tracker-log readers: real samples (PLUS, NDI Aurora CAPI fork) and hand-made files for every quirk of
+docs/formats.md."""
 
 from __future__ import annotations
 

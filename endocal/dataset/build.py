@@ -1,6 +1,6 @@
 """``endo build-dataset``: a session's videos and tracker logs into anchored, undistorted HDF5 shards + manifest.json.
 
-Per sequence (DESIGN.md, "Dataset on disk"):
+Per sequence (docs/design.md, "Dataset on disk"):
 
 1. decode frames with their capture-clock times (the sidecar ``frame,time`` CSV when the manifest names one, the
    frames' own ``Timestamp`` in a PLUS ``.igs.mha`` tracked video buffer, else container times);

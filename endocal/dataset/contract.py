@@ -2,7 +2,7 @@
 has, and what a window's targets are. Statistics, training, evaluation and validation all read the dataset here.
 
 A window at t has all frames t..t+k valid; its targets are the 6D ``[rotvec, t]`` of the k steps
-``dT_i = inv(T_{i-1}) @ T_i``, i = t+1..t+k (DESIGN.md).
+``dT_i = inv(T_{i-1}) @ T_i``, i = t+1..t+k (docs/design.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""One sequence's HDF5 shard: the on-disk layout of DESIGN.md ("Dataset on disk"), written atomically.
+"""One sequence's HDF5 shard: the on-disk layout of docs/design.md ("Dataset on disk"), written atomically.
 
 ``write_shard`` writes a whole in-memory ``SequenceData``; ``ShardWriter`` streams frames into the shard so a long
 sequence never has to fit in memory; ``read_shard`` and friends read it back.

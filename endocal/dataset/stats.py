@@ -1,7 +1,7 @@
 """Normalisation statistics of states and actions over the training windows (docs/artifacts.md, "dataset/").
 
 A training window at t has all frames t..t+k valid; its state is ``pose6d[t]`` (the stored float32 value) and its
-actions are the 6D ``[rotvec, t]`` of the k steps ``dT_i = inv(T_{i-1}) @ T_i``, i = t+1..t+k (DESIGN.md).
+actions are the 6D ``[rotvec, t]`` of the k steps ``dT_i = inv(T_{i-1}) @ T_i``, i = t+1..t+k (docs/design.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Clock model (DESIGN.md): tracker time = capture time + ``time_offset_s``. The tracker samples at ``rate_hz`` on its
 own clock; each sample's marker pose is the true camera pose at the corresponding capture time composed with the
 hand-eye transform, ``T_tracker_marker = T_tracker_camera @ inv(T_marker_camera)``. With noise: a random sampling
-phase, 0.3 ms timestamp jitter, 0.25 mm RMS position and 0.2 deg RMS orientation noise (FORMATS.md, "Noise to
+phase, 0.3 ms timestamp jitter, 0.25 mm RMS position and 0.2 deg RMS orientation noise (docs/formats.md, "Noise to
 expect") and an RMS fit-error column. Without noise the sampling is phase-locked to the video (every frame time
 maps exactly onto a tracker sample), so replaying the log reproduces the true poses to rounding. Line-of-sight
 dropouts (0.2-2 s) are State Missing in both cases.

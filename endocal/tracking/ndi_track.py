@@ -1,6 +1,6 @@
 """NDI Track / ToolBox "Track" CSV export (Polaris, Vega): reader and writer.
 
-Row layout (FORMATS.md): column 0 is the number of tool blocks in the row, then per tool
+Row layout (docs/formats.md): column 0 is the number of tool blocks in the row, then per tool
 ``<label>, Frame, Time [sec] (optional), Face, State, Q0, Qx, Qy, Qz, Tx, Ty, Tz, Error, Markers,
 {State, Tx, Ty, Tz} x Markers``. Q0 is the scalar part; positions are mm. A missing tool carries State ``Missing`` and
 NDI's invalid value ``-3.697314E28`` in every pose field.

@@ -1,6 +1,6 @@
 """PLUS toolkit sequence files (``.igs.mha`` MetaImage, ``.igs.nrrd``): per-frame tool transforms from the header.
 
-Fields (FORMATS.md): ``Seq_Frame0000_ProbeToTrackerTransform = 16 numbers`` (row-major 4x4),
+Fields (docs/formats.md): ``Seq_Frame0000_ProbeToTrackerTransform = 16 numbers`` (row-major 4x4),
 ``..._ProbeToTrackerTransformStatus = OK | INVALID``, ``..._Timestamp`` (filtered, used here),
 ``..._UnfilteredTimestamp`` (host arrival), ``..._FrameNumber``. NRRD writes ``key:=value`` instead of
 ``key = value``. INVALID frames still hold numbers (identity or a stale pose): status wins.

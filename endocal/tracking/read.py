@@ -15,7 +15,7 @@ FORMATS = ("ndi_track", "ndi_capi", "plus", "csv", "tum")
 
 
 def detect_format(path: str | os.PathLike) -> str:
-    """Guess a tracker log's format from its name and first lines (see FORMATS.md)."""
+    """Guess a tracker log's format from its name and first lines (see docs/formats.md)."""
     path = Path(path)
     name = path.name.lower()
     if name.endswith((".mha", ".mhd", ".nrrd")):

@@ -1,4 +1,4 @@
-"""``endo eval``: the paper's evaluation protocol (DESIGN.md, "Evaluation protocol") over a dataset split.
+"""``endo eval``: the paper's evaluation protocol (docs/design.md, "Evaluation protocol") over a dataset split.
 
 Every method is scored on the same candidate windows: starts t (stride s) whose frames t..t+K are all tracked,
 K = max(dataset horizon, w). A window predictor (the policy under the ORACLE state, the sanity rows) predicts the
@@ -144,6 +144,7 @@ class EvaluationResult:
     bins: dict[str, metrics.QuartileBins]
     truth: dict[str, np.ndarray]  # seq -> (N, 4, 4) anchored truth (for plots)
     notes: list[str] = field(default_factory=list)
+    sources: dict[str, list[str]] = field(default_factory=dict)  # policies, trajectories, baselines as asked for
 
     def window_scores(self, method: MethodResult) -> dict[str, np.ndarray]:
         """Texture and illumination score of each of a method's scored windows."""
@@ -531,4 +532,6 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     methods = [r for r, _ in window_predictors] + [r for r, _ in external]
     methods += [sfm_res] if sfm_res is not None else []
     methods += [r for r, _ in sanity_rows]
-    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes)
+    sources = {"policies": [str(p) for p in policies], "trajectories": [str(t) for t in trajectories],
+               "baselines": list(baselines)}
+    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes, sources)

@@ -1,4 +1,4 @@
-"""Image-pair and state encoders and the residual gated fusion of the motion policy (DESIGN.md "The policy").
+"""Image-pair and state encoders and the residual gated fusion of the motion policy (docs/design.md "The policy").
 
 Every normalisation is per sample (GroupNorm, LayerNorm): the output for one window never depends on the other
 windows in its batch, in training or in evaluation.
@@ -41,7 +41,7 @@ class PairEncoder(nn.Module):
     CVPR 2024): a shared stem per image (7x7/2 conv, 3x3/2 conv, two residual blocks), channel concatenation, a joint
     stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a linear head.
 
-    Three options for CPU-sized runs (off by default, as in DESIGN.md): ``difference`` feeds the stem each image
+    Three options for CPU-sized runs (off by default, as in docs/design.md): ``difference`` feeds the stem each image
     together with the difference image ``I_{t+k} - I_t`` (3 more channels), so the first convolution sees the motion
     directly; ``flow`` adds the dense optical flow from ``I_t`` to ``I_{t+k}`` (2 more channels,
     ``endotrain.model.flow``); ``pooled_size > 1`` average-pools the joint features to that grid and flattens it

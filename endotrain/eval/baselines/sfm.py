@@ -26,7 +26,8 @@ import numpy as np
 
 from endotrain.eval.baselines.trajectory_io import Trajectory, read_colmap_trajectory
 
-MISSING_NOTE = "pycolmap is not installed, so the SfM baseline is skipped; pip install 'endo[baselines]' to run it"
+MISSING_NOTE = ("pycolmap is not installed, so the SfM baseline is skipped; to run it: pip install -e '.[baselines]' "
+                "in endo's checkout (or pip install pycolmap)")
 
 
 def pycolmap_missing() -> str | None:
