@@ -46,6 +46,10 @@ MIN_AXIS_SPREAD = 0.1
 DUPLICATE_ROT_DEG = 0.2
 DUPLICATE_TRANS_FRAC = 0.002
 SCREW_FLOOR_DEG = 0.5
+# A joint refinement whose median frame misses by more than this settled at a wrong clock offset (sound
+# recordings: 0.3 deg / 0.5 mm simulated, about 1 deg / a few mm real; a wrong offset: 15 deg / 30 mm).
+MAX_MEDIAN_ROT_DEG = 5.0
+MAX_MEDIAN_TRANS_MM = 20.0
 # A method whose X differs from the chosen one by more than this is flagged as disagreeing.
 DISAGREE_ROT_DEG = 1.0
 DISAGREE_TRANS_FRAC = 0.01
@@ -513,6 +517,14 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     frames = used[ok]
     reprojection = reprojection_rms(predicted, [image_points[k] for k in frames], [object_points[k] for k in frames],
                                     camera)
+    rot_median, trans_median = float(np.median(joint.rot_residual_deg)), float(np.median(joint.trans_residual_mm))
+    if rot_median > MAX_MEDIAN_ROT_DEG or trans_median > MAX_MEDIAN_TRANS_MM:
+        # The refinement has a valley at a wrong offset too (a false correlation peak): its result fits no frame.
+        raise EndoError(f"the refined hand-eye leaves a median residual of {rot_median:.1f} deg / "
+                        f"{trans_median:.1f} mm per frame (a sound one: about 1 deg / a few mm), so the clock "
+                        f"offset it settled on ({joint.time_offset_s:+.3f} s, searched within +- "
+                        f"{offset_range_s:g} s) is wrong: widen the offset search range if the clocks may differ by "
+                        "more, and check that the tool is the marker on the endoscope")
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
     residuals = dict(linear.residuals)
     residuals.update({"pairs": pick.tolist(), "reprojection_px": reprojection,

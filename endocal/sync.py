@@ -18,6 +18,7 @@ from endocal.tracking.stream import PoseStream
 
 DEFAULT_MAX_GAP_S = 0.05
 DEFAULT_SMOOTH_S = 0.03
+SPIKE_FACTOR = 4.0  # angular speeds above this many times their 90th percentile are glitches (a flipped PnP pose)
 
 
 def gap_threshold(stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S) -> float:
@@ -251,15 +252,16 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     w_grid = np.full(grid.size, np.nan)
     both = ok_a & ok_b
     w_grid[both] = geometry.geodesic_angle(T_a[both], T_b[both]) / frame_dt
-    # A wrong PnP solution (a flipped board) is a single huge speed spike; clipping keeps it from ruling Pearson's r.
-    w_cam = np.minimum(w_cam, np.percentile(w_cam, 99))
+    # A wrong PnP solution (a flipped board) makes two huge speed spikes, into the bad frame and out of it: dropped,
+    # not clipped, or a few of them rule Pearson's r.
+    w_cam = np.where(w_cam > SPIKE_FACTOR * np.percentile(w_cam, 90), np.nan, w_cam)
     if np.any(np.isfinite(w_grid)):
-        w_grid = np.minimum(w_grid, np.nanpercentile(w_grid, 99))
+        w_grid = np.where(w_grid > SPIKE_FACTOR * np.nanpercentile(w_grid, 90), np.nan, w_grid)
     lags = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
     correlation = np.full(lags.size, np.nan)
     for i, lag in enumerate(lags):
         w_trk = np.interp(t_cam + lag, grid, w_grid, left=np.nan, right=np.nan)
-        ok = np.isfinite(w_trk)
+        ok = np.isfinite(w_trk) & np.isfinite(w_cam)
         if np.count_nonzero(ok) < max(10, t_cam.size // 3):
             continue
         a = w_cam[ok] - w_cam[ok].mean()
@@ -274,4 +276,9 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
     if peak < 0.3:
         raise EndoError(f"camera and tracker rotation speeds do not correlate (peak {peak:.2f}); check that the tool "
                         "is the endoscope's marker and that the log covers the video, and record brisker rotations")
+    if abs(offset) > search_s - 2 * frame_dt:
+        # A peak at the edge is where the correlation was still rising: the offset lies beyond the range, and the
+        # joint refinement would settle in the wrong valley (a hand-eye 180 degrees off, with no other sign).
+        raise EndoError(f"the clock offset's best match, {offset:+.3f} s, is at the edge of the search range +- "
+                        f"{search_s:g} s, so the offset is probably beyond it; widen the offset search range")
     return CoarseOffset(offset, peak, lags, correlation)

@@ -31,3 +31,46 @@ def test_simulated_recording_offset_and_handeye_through_cli(tmp_path: Path) -> N
     rot_board, trans_board = bench.pose_error(result.T_tracker_board, truth["T_tracker_board"])
     assert rot_board < 0.2 and trans_board < 1.0
     assert out.with_suffix(".png").is_file()
+
+
+def _analytic_recording(offset_s: float, seed: int = 0):
+    """Board corners projected (0.15 px noise) along the calibration wiggle at 30 fps, and the noisy 60 Hz marker
+    log covering the video +- 1 s; tracker time = capture time + ``offset_s``."""
+    import numpy as np
+
+    from endocal import geometry
+    from endocal.camera import CameraModel
+    from endocal.checkerboard import BoardSpec
+    from endocal.tracking.stream import PoseStream
+
+    rng = np.random.default_rng(seed)
+    camera = CameraModel("pinhole", 640, 640, np.array([[600.0, 0, 320], [0, 600.0, 320], [0, 0, 1]]),
+                         np.array([-0.05, 0.01, 0, 0, 0]))
+    obj = BoardSpec(9, 6, 2.5).object_points()
+    tau_video = np.arange(450) / 30.0
+    T_camera_board = geometry.invert(bench._T_board_camera(tau_video, obj.mean(0), 45.0))
+    corners = [camera.project(obj @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.15, (len(obj), 2))
+               for T in T_camera_board]
+    t_tracker = np.arange(offset_s - 1.0, offset_s + 16.0, 1 / 60.0)
+    T_tracker_marker = (bench.SIM_T_TRACKER_BOARD @ bench._T_board_camera(t_tracker - offset_s, obj.mean(0), 45.0)
+                        @ geometry.invert(bench.SIM_T_MARKER_CAMERA))
+    noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(0.2), (t_tracker.size, 3)),
+                                                      rng.normal(0, 0.25, (t_tracker.size, 3))], 1))
+    n = t_tracker.size
+    stream = PoseStream("E", t_tracker, T_tracker_marker @ noise, np.ones(n, bool), np.array(["OK"] * n, object),
+                        np.full(n, 0.2), np.arange(n), {})
+    return tau_video, corners, [obj] * len(corners), camera, stream
+
+
+@pytest.mark.parametrize("offset_s", [2.6, 4.0])
+def test_an_offset_beyond_the_search_range_is_refused_not_saved(offset_s: float) -> None:
+    """The clocks differ by more than --offset-range: a false correlation peak inside the range led the refinement
+    to a hand-eye 177 deg off; the result's residuals now refuse it."""
+    from endocal.errors import EndoError
+    from endocal.handeye import calibrate_from_detections
+
+    times, corners, obj, camera, stream = _analytic_recording(offset_s)
+    with pytest.raises(EndoError, match="widen the offset search range"):
+        calibrate_from_detections(times, corners, obj, camera, stream, offset_range_s=2.0)
+    result, _ = calibrate_from_detections(times, corners, obj, camera, stream, offset_range_s=5.0)
+    assert abs(result.time_offset_s - offset_s) < 0.002

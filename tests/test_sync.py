@@ -210,6 +210,22 @@ def test_coarse_then_joint_offset_recovers_truth(offset_s: float) -> None:
     assert np.linalg.norm(joint.T_marker_camera[:3, 3] - X[:3, 3]) < 0.5
 
 
+def test_a_few_flipped_board_poses_do_not_hide_the_offset() -> None:
+    frame_times, T_camera_board, stream, _, _ = _recording(0.152)
+    flipped = T_camera_board.copy()
+    flip = geometry.from_rt(geometry.rotvec_to_matrix(np.array([np.radians(50), 0, 0])), np.zeros(3))
+    for i in (40, 125, 200, 310):  # the IPPE ambiguity: the board's normal mirrored about the line of sight
+        flipped[i] = flip @ flipped[i]
+    coarse = coarse_offset(frame_times, flipped[:, :3, :3], stream, search_s=2.0)
+    assert abs(coarse.offset_s - 0.152) < 0.010
+
+
+def test_an_offset_beyond_the_search_range_is_refused() -> None:
+    frame_times, T_camera_board, stream, _, _ = _recording(0.152)
+    with pytest.raises(EndoError, match="widen the offset search range"):
+        coarse_offset(frame_times, T_camera_board[:, :3, :3], stream, search_s=0.1)
+
+
 def test_too_little_rotation_speed_variation_is_refused() -> None:
     frame_times = np.arange(0, 5, 1 / 30)
     R = np.repeat(np.eye(3)[None], frame_times.size, axis=0)
