@@ -247,17 +247,25 @@ def _heldout_rms(model: str, objs: list, imgs: list, image_size: tuple[int, int]
 
 def _calibrate_one(model: str, objs: list, imgs: list, view_ids: list, image_size: tuple[int, int],
                    flags: int | None, min_views: int, min_tilt_spread_deg: float, outlier_factor: float,
-                   outlier_min_px: float) -> tuple[_Fit, list[int], list[dict[str, Any]], np.ndarray, float]:
-    """Fit, then drop the worst view while its RMS exceeds ``outlier_factor`` x median and ``outlier_min_px``."""
+                   outlier_min_px: float) -> tuple[_Fit, list[int], list[dict[str, Any]], np.ndarray, float,
+                                                   list[str]]:
+    """Fit, then drop the worst view while its RMS exceeds ``outlier_factor`` x median and ``outlier_min_px``; the
+    last item says which outlier the ``min_views`` floor kept."""
     kept = list(range(len(objs)))
     dropped: list[dict[str, Any]] = []
+    warnings: list[str] = []
     fit = _fit(model, objs, imgs, image_size, flags)
     spread = _check_spread(fit.T_camera_board, min_tilt_spread_deg)
     while True:
         per_view = _per_view_rms(fit, [objs[k] for k in kept], [imgs[k] for k in kept])
         worst = int(np.argmax(per_view))
         median = float(np.median(per_view))
-        if per_view[worst] <= max(outlier_factor * median, outlier_min_px) or len(kept) <= min_views:
+        if per_view[worst] <= max(outlier_factor * median, outlier_min_px):
+            break
+        if len(kept) <= min_views:
+            warnings.append(f"view {view_ids[kept[worst]]} fits at {per_view[worst]:.2f} px RMS, "
+                            f"{per_view[worst] / median:.1f} x the median, but was kept: dropping it would leave "
+                            f"fewer than {min_views} views; record more views")
             break
         view = kept.pop(worst)
         dropped.append({"view": view_ids[view], "rms_px": float(per_view[worst]),
@@ -267,7 +275,29 @@ def _calibrate_one(model: str, objs: list, imgs: list, view_ids: list, image_siz
     spread = _check_spread(fit.T_camera_board, min_tilt_spread_deg)
     if model == "fisheye":
         fit.std = _jacobian_std(fit, [objs[k] for k in kept], [imgs[k] for k in kept])
-    return fit, kept, dropped, per_view, spread
+    return fit, kept, dropped, per_view, spread, warnings
+
+
+def fold_radius(camera: CameraModel) -> float | None:
+    """Where the fitted lens stops being invertible: the distorted normalised radius (pinhole: ``r_d``, fisheye:
+    ``theta_d``) at which ``r (1 + k1 r^2 + k2 r^4 + ...)`` stops growing with ``r`` (tangential terms left out), or
+    None when it grows up to the farthest image point (of the FOV circle, where there is one). Beyond it two rays
+    land on one pixel, so undistortion mirrors the image there."""
+    k = [float(v) for v in (camera.dist[[0, 1, 4]] if camera.model == "pinhole" else camera.dist[:4])]
+    K = camera.K
+    if camera.fov is not None:
+        angle = np.linspace(0, 2 * np.pi, 73)
+        far = np.stack([camera.fov.cx + camera.fov.radius * np.cos(angle),
+                        camera.fov.cy + camera.fov.radius * np.sin(angle)], 1)
+    else:
+        far = np.array([[0, 0], [camera.width, 0], [0, camera.height], [camera.width, camera.height]], float)
+    reach = float(np.max(np.hypot((far[:, 0] - K[0, 2]) / K[0, 0], (far[:, 1] - K[1, 2]) / K[1, 1])))
+    r = np.linspace(0.0, 3.0 * reach + 1.0, 6001)
+    poly = r * (1 + sum(c * r ** (2 * (i + 1)) for i, c in enumerate(k)))
+    turning = np.flatnonzero(np.diff(poly) <= 0)
+    if turning.size == 0 or poly[turning[0]] >= reach:
+        return None
+    return float(poly[turning[0]])
 
 
 def calibrate_intrinsics(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
@@ -314,19 +344,26 @@ def calibrate_intrinsics(object_points: Sequence[np.ndarray], image_points: Sequ
                 heldout[m] = float("inf")
         model = min(heldout, key=heldout.__getitem__)
         notes.append(f"auto: chose {model} by held-out RMS over {len(common)} views")
-        fit, kept, dropped, per_view, spread = results[model]
+        fit, kept, dropped, per_view, spread, warnings = results[model]
     else:
-        fit, kept, dropped, per_view, spread = _calibrate_one(model, objs, imgs, *args)
+        fit, kept, dropped, per_view, spread, warnings = _calibrate_one(model, objs, imgs, *args)
     if not fit.std:
         notes.append("parameter uncertainties unavailable (singular normal matrix)")
     residuals = [view_residuals(fit.camera, T, objs[k], imgs[k]) for T, k in zip(fit.T_camera_board, kept,
                                                                                     strict=True)]
     camera = fit.camera.with_fov(fov)
+    fold = fold_radius(camera)
+    if fold is not None:
+        seen = max(float(np.max(np.linalg.norm(imgs[k] - camera.K[:2, 2], axis=1))) for k in kept)
+        warnings.append(f"the fitted {model} distortion turns over {fold * camera.K[0, 0]:.0f} px from the centre, "
+                        f"inside the image (the corners reached {seen:.0f} px): beyond it two rays share a pixel and "
+                        "undistortion mirrors the image; record views with the board near the rim, or try --model "
+                        "fisheye")
     report = IntrinsicsReport(
         model=model, rms_px=rms_px(residuals), per_view_rms_px=per_view.tolist(), views=[ids[k] for k in kept],
         dropped=dropped, n_points=sum(len(r) for r in residuals), image_size=tuple(image_size),
         tilt_spread_deg=spread, uncertainties=fit.std, heldout_rms_px=heldout, notes=notes,
-        T_camera_board=fit.T_camera_board)
+        T_camera_board=fit.T_camera_board, warnings=warnings)
     return camera, report
 
 

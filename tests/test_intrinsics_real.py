@@ -41,6 +41,29 @@ def test_an_outlier_view_is_dropped_with_its_reason():
     assert report.rms_px < 0.6 and names[3] not in report.views
 
 
+def test_an_outlier_kept_at_the_view_floor_is_a_warning():
+    board, corners, names = load_views()
+    views = [c.copy() for c in corners[:6]]
+    views[2][::7] += 9.0  # the same mis-detection, but only 6 views: dropping it would leave 5
+    _, report = calibrate_intrinsics([board] * 6, views, (1920, 1080), view_ids=names[:6])
+    assert report.dropped == [] and names[2] in report.views
+    assert any(f"view {names[2]}" in w and "was kept" in w for w in report.warnings)
+    _, clean = calibrate_intrinsics([board] * 9, corners, (1920, 1080), view_ids=names)
+    assert clean.warnings == []
+
+
+def test_a_distortion_that_folds_inside_the_image_is_found():
+    from endocal.camera import CameraModel, FovCircle
+    from endocal.intrinsics import fold_radius
+
+    K = np.array([[420.0, 0, 320], [0, 420.0, 240], [0, 0, 1]])
+    folding = CameraModel("pinhole", 640, 480, K, np.array([-0.5, 0, 0, 0, 0]))
+    # r (1 - 0.5 r^2) grows until r^2 = 2/3, where it reaches sqrt(2/3) * 2/3 = 0.544, inside the 0.95 corner reach
+    assert fold_radius(folding) == pytest.approx(np.sqrt(2 / 3) * 2 / 3, abs=1e-3)
+    assert fold_radius(CameraModel("pinhole", 640, 480, K, np.array([-0.1, 0, 0, 0, 0]))) is None
+    assert fold_radius(folding.with_fov(FovCircle(320, 240, 200))) is None  # the lit disc ends before the fold
+
+
 def test_too_few_views_and_unknown_model():
     board, corners, _ = load_views()
     with pytest.raises(EndoError, match="only 3 usable board views"):
