@@ -35,7 +35,9 @@ def _summary(result: HandEyeResult) -> None:
                       f"± {result.time_offset_std_s * 1e3:.2f} ms; reprojection RMS "
                       f"{result.residuals['rms_reprojection_px']:.3f} px")
     for f in result.flagged:
-        console.print(f"flagged {'pair ' + str(f['index']) if 'index' in f else f.get('method')}: {f['reason']}")
+        what = (f"pair {f['index']}" if "index" in f else f"frame {f['frame']}" if "frame" in f
+                else f.get("method"))
+        console.print(f"flagged {what}: {f['reason']}")
 
 
 def _inputs(**paths: Path | None) -> dict[str, Path]:

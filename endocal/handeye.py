@@ -509,8 +509,15 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
     linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
     board_cov = pnp_covariance(T_camera_board, image_points, object_points, camera) if weight_by_board else None
+    # A flipped PnP pose is 40-60 deg off: the soft-L1 loss of the joint fit still lets a few per cent of them pull
+    # the hand-eye by degrees, so frames the linear solution does not explain stay out of it.
+    rot, trans = pose_residuals(T_tracker_marker[idx], T_camera_board[idx], linear.T_marker_camera,
+                                linear.T_tracker_board)
+    error = np.sqrt(rot**2 + (trans / float(np.median(np.linalg.norm(T_camera_board[idx, :3, 3], axis=1)))) ** 2)
+    limit = max(2.5 * 1.4826 * float(np.median(error)), np.radians(1.0))
+    outliers = idx[error > limit]
     joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s, linear.T_marker_camera,
-                                  linear.T_tracker_board, board_cov=board_cov)
+                                  linear.T_tracker_board, board_cov=board_cov, exclude=outliers)
     used = joint.frames_used
     T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
     predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
@@ -526,6 +533,10 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
                         f"{offset_range_s:g} s) is wrong: widen the offset search range if the clocks may differ by "
                         "more, and check that the tool is the marker on the endoscope")
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
+    flagged += [{"frame": int(k), "reason": f"board pose {np.degrees(e):.1f} deg-equiv from the linear solution (> "
+                 f"{np.degrees(limit):.1f}): left out of the joint refinement"} for k, e in zip(outliers,
+                                                                                                 error[error > limit],
+                                                                                                 strict=True)]
     residuals = dict(linear.residuals)
     residuals.update({"pairs": pick.tolist(), "reprojection_px": reprojection,
                       "reprojection_frames": used[ok].tolist(),
@@ -557,7 +568,8 @@ class JointRefinement:
 def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_board: np.ndarray, offset0: float,
                           T_marker_camera0: np.ndarray, T_base_board0: np.ndarray, rot_sigma_deg: float = 0.2,
                           trans_sigma_mm: float = 0.25, max_gap_s: float = sync.DEFAULT_MAX_GAP_S,
-                          margin_s: float = 0.05, board_cov: np.ndarray | None = None) -> JointRefinement:
+                          margin_s: float = 0.05, board_cov: np.ndarray | None = None,
+                          exclude: np.ndarray | None = None) -> JointRefinement:
     """Refine offset, ``T_marker_camera`` (X) and ``T_tracker_board`` (Z) together by nonlinear least squares.
 
     The tracker is the noisy sensor (0.2 deg on a marker 150 mm behind the lens moves the camera by ~0.5 mm), while
@@ -571,7 +583,8 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
     Standard deviations come from ``(J^T J)^-1`` scaled by the residual variance. With ``board_cov`` (N, 6, 6), the
     covariance of each board pose (``endocal.pose_uncertainty.pnp_covariance``), each frame's residual is whitened
     by its full covariance, the board pose's carried to the marker added to the tracker's
-    (``marker_residual_whitening``), so frames with an uncertain board pose count less.
+    (``marker_residual_whitening``), so frames with an uncertain board pose count less. Frames in ``exclude``
+    (indices) take no part.
     """
     from scipy.optimize import least_squares
 
@@ -583,6 +596,8 @@ def refine_offset_handeye(stream: PoseStream, frame_times: np.ndarray, T_camera_
     usable = np.ones(frame_times.size, bool)
     for shift in (-margin_s, 0.0, margin_s):
         usable &= interpolator(frame_times + offset0 + shift)[1]
+    if exclude is not None:
+        usable[np.asarray(exclude, dtype=np.int64)] = False
     if np.count_nonzero(usable) < 3:
         raise EndoError("fewer than 3 video frames have a tracked marker pose near them; check the offset range, "
                         "the tool name and that the marker was visible while the board was filmed")

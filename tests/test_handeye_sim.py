@@ -74,3 +74,30 @@ def test_an_offset_beyond_the_search_range_is_refused_not_saved(offset_s: float)
         calibrate_from_detections(times, corners, obj, camera, stream, offset_range_s=2.0)
     result, _ = calibrate_from_detections(times, corners, obj, camera, stream, offset_range_s=5.0)
     assert abs(result.time_offset_s - offset_s) < 0.002
+
+
+def test_flipped_board_poses_stay_out_of_the_joint_refinement(monkeypatch: pytest.MonkeyPatch) -> None:
+    """9 of 450 board poses 15 deg off (a PnP solution gone wrong): the linear solve rejects them; the joint fit,
+    which used every frame, was pulled 0.3 deg off by them (2 deg with 22) and now leaves them out."""
+    import numpy as np
+
+    import endocal.handeye as handeye
+    from endocal import geometry
+
+    times, corners, obj, camera, stream = _analytic_recording(0.137)
+    bad = np.random.default_rng(5).choice(len(times), 9, replace=False)
+    exact = handeye.board_poses_pnp
+
+    def with_flips(image_points, object_points, cam):
+        T = exact(image_points, object_points, cam)
+        for k in bad:
+            axis = T[k, :3, 0] * np.cos(0.7) + T[k, :3, 1] * np.sin(0.7)
+            T[k, :3, :3] = geometry.rotvec_to_matrix(axis * np.radians(15)) @ T[k, :3, :3]
+        return T
+
+    monkeypatch.setattr(handeye, "board_poses_pnp", with_flips)
+    result, _ = handeye.calibrate_from_detections(times, corners, obj, camera, stream)
+    rot_deg, trans_mm = bench.pose_error(result.T_marker_camera, bench.SIM_T_MARKER_CAMERA)
+    assert rot_deg < 0.1 and trans_mm < 0.2
+    assert {f["frame"] for f in result.flagged if "frame" in f} >= set(bad.tolist())
+    assert abs(result.time_offset_s - 0.137) < 0.002
