@@ -35,7 +35,8 @@ def train_cmd(
     resume: bool = typer.Option(False, "--resume", help="continue from RUN/last.pt"),
     seed: int = typer.Option(0, "--seed", help="seed of initialisation, shuffling and noise"),
     ddp: bool = typer.Option(False, "--ddp", help="DistributedDataParallel over --nproc local processes"),
-    nproc: int = typer.Option(0, "--nproc", help="processes for --ddp (default: CUDA devices, or 2 on CPU)"),
+    nproc: int = typer.Option(0, "--nproc", show_default=False,
+                              help="processes for --ddp (default: CUDA devices, or 2 on CPU)"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing run directory"),
 ) -> None:
     """Train the policy (paper recipe); the best checkpoint is chosen by sampled validation RPE."""

@@ -28,7 +28,8 @@ def parse_board(text: str, square_mm: float | None = None) -> Board:
                             f"{board.text}; give no separate square side for a ChArUco board")
         return board
     if square_mm is None:
-        raise EndoError(f"a checkerboard {text!r} needs its square side (mm); give it")
+        raise EndoError(f"a checkerboard {text!r} needs its square side (mm); give it with --square (or square_mm "
+                        "in session.toml)")
     return BoardSpec.parse(text, square_mm)
 
 
