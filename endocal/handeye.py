@@ -14,6 +14,7 @@ when the board is tracked (then ``T_base_marker = inv(T_tracker_boardmarker) @ T
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -518,6 +519,19 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     outliers = idx[error > limit]
     joint = refine_offset_handeye(stream, frame_times, T_camera_board, coarse.offset_s, linear.T_marker_camera,
                                   linear.T_tracker_board, board_cov=board_cov, exclude=outliers)
+    ambiguity = None
+    if coarse.rivals:
+        # A rhythmic motion correlates a period away almost as well: refine at each such peak, keep the best fit.
+        fits = [(coarse.offset_s, coarse.peak, joint)]
+        for lag, r in coarse.rivals:
+            with contextlib.suppress(EndoError):
+                fits.append((lag, r, refine_offset_handeye(stream, frame_times, T_camera_board, lag,
+                                                           linear.T_marker_camera, linear.T_tracker_board,
+                                                           board_cov=board_cov, exclude=outliers)))
+        fits.sort(key=lambda f: float(np.median(f[2].rot_residual_deg)))
+        joint = fits[0][2]
+        ambiguity = {"offsets_s": [f[2].time_offset_s for f in fits], "correlation": [f[1] for f in fits],
+                     "median_residual_deg": [float(np.median(f[2].rot_residual_deg)) for f in fits]}
     used = joint.frames_used
     T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
     predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
@@ -533,6 +547,12 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
                         f"{offset_range_s:g} s) is wrong: widen the offset search range if the clocks may differ by "
                         "more, and check that the tool is the marker on the endoscope")
     flagged = [dict(f, index=int(pick[f["index"]])) if "index" in f else f for f in linear.flagged]
+    if ambiguity is not None and ambiguity["median_residual_deg"][1] < 1.2 * ambiguity["median_residual_deg"][0]:
+        offsets, costs = ambiguity["offsets_s"], ambiguity["median_residual_deg"]
+        flagged.append({"method": "clock offset", "reason": (
+            f"offsets {offsets[0]:+.3f} s (kept) and {offsets[1]:+.3f} s fit almost alike (median residual "
+            f"{costs[0]:.2f} / {costs[1]:.2f} deg): the motion repeats itself, so the offset may be a period off; "
+            "record irregular tilts with pauses")})
     flagged += [{"frame": int(k), "reason": f"board pose {np.degrees(e):.1f} deg-equiv from the linear solution (> "
                  f"{np.degrees(limit):.1f}): left out of the joint refinement"} for k, e in zip(outliers,
                                                                                                  error[error > limit],
@@ -547,7 +567,8 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
                            pick[linear.inliers].tolist(), flagged, residuals, joint.time_offset_s,
                            joint.time_offset_std_s,
                            {"coarse_offset_s": coarse.offset_s, "coarse_peak": coarse.peak, "refined": True,
-                            "linear_T_marker_camera": linear.T_marker_camera})
+                            "linear_T_marker_camera": linear.T_marker_camera,
+                            **({"offset_ambiguity": ambiguity} if ambiguity is not None else {})})
     coarse.signals = sync.speed_signals(frame_times, T_camera_board[:, :3, :3], stream, joint.time_offset_s)
     return result, coarse
 

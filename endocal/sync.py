@@ -6,7 +6,7 @@ Clock model (docs/design.md): tracker time = capture (video) time + offset.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -188,6 +188,7 @@ class CoarseOffset:
     lags_s: np.ndarray
     correlation: np.ndarray
     signals: SpeedSignals | None = None
+    rivals: list[tuple[float, float]] = field(default_factory=list)  # other peaks' (lag s, r) within 10 % of it
 
 
 def rebased(stream: PoseStream, t_ref: float) -> PoseStream:
@@ -281,4 +282,19 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
         # joint refinement would settle in the wrong valley (a hand-eye 180 degrees off, with no other sign).
         raise EndoError(f"the clock offset's best match, {offset:+.3f} s, is at the edge of the search range +- "
                         f"{search_s:g} s, so the offset is probably beyond it; widen the offset search range")
-    return CoarseOffset(offset, peak, lags, correlation)
+    return CoarseOffset(offset, peak, lags, correlation,
+                        rivals=_rival_peaks(lags, correlation, offset, peak, 3 * frame_dt))
+
+
+def _rival_peaks(lags: np.ndarray, correlation: np.ndarray, offset: float, peak: float,
+                 apart_s: float, at_most: int = 4) -> list[tuple[float, float]]:
+    """The other local maxima of the correlation, more than ``apart_s`` from ``offset`` and from each other, that
+    reach 90 % of ``peak``, best first: a back-and-forth tilt at one rhythm correlates a period away almost as
+    well."""
+    c = np.nan_to_num(correlation, nan=-1.0)
+    local = np.flatnonzero((c[1:-1] >= c[:-2]) & (c[1:-1] >= c[2:]) & (c[1:-1] >= 0.9 * peak)) + 1
+    chosen: list[tuple[float, float]] = []
+    for k in local[np.argsort(c[local])[::-1]]:
+        if all(abs(lags[k] - lag) > apart_s for lag in [offset, *(r[0] for r in chosen)]):
+            chosen.append((float(lags[k]), float(c[k])))
+    return chosen[:at_most]

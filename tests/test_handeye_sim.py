@@ -33,9 +33,28 @@ def test_simulated_recording_offset_and_handeye_through_cli(tmp_path: Path) -> N
     assert out.with_suffix(".png").is_file()
 
 
-def _analytic_recording(offset_s: float, seed: int = 0):
-    """Board corners projected (0.15 px noise) along the calibration wiggle at 30 fps, and the noisy 60 Hz marker
-    log covering the video +- 1 s; tracker time = capture time + ``offset_s``."""
+def _rhythmic(freq_hz: float):
+    """A back-and-forth tilt at one rhythm (what "tilt the scope to and fro" gives): its speed repeats every period."""
+    import numpy as np
+
+    from endocal import geometry
+
+    def T_board_camera(tau, centre, radius):
+        phase = 2 * np.pi * freq_hz * tau
+        az, el, roll = (np.radians(a * np.sin(phase + p)) for a, p in ((22, 0), (15, 1), (20, 2)))
+        direction = np.stack([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)], 1)
+        z = -direction
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        R = np.stack([x, np.cross(z, x), z], 2) @ geometry.rotvec_to_matrix(np.stack([0 * roll, 0 * roll, roll], 1))
+        return geometry.from_rt(R, centre + radius * direction)
+
+    return T_board_camera
+
+
+def _analytic_recording(offset_s: float, seed: int = 0, wiggle=None):
+    """Board corners projected (0.15 px noise) along the calibration wiggle (or ``wiggle``) at 30 fps, and the noisy
+    60 Hz marker log covering the video +- 1 s; tracker time = capture time + ``offset_s``."""
     import numpy as np
 
     from endocal import geometry
@@ -44,15 +63,16 @@ def _analytic_recording(offset_s: float, seed: int = 0):
     from endocal.tracking.stream import PoseStream
 
     rng = np.random.default_rng(seed)
+    wiggle = wiggle or bench._T_board_camera
     camera = CameraModel("pinhole", 640, 640, np.array([[600.0, 0, 320], [0, 600.0, 320], [0, 0, 1]]),
                          np.array([-0.05, 0.01, 0, 0, 0]))
     obj = BoardSpec(9, 6, 2.5).object_points()
     tau_video = np.arange(450) / 30.0
-    T_camera_board = geometry.invert(bench._T_board_camera(tau_video, obj.mean(0), 45.0))
+    T_camera_board = geometry.invert(wiggle(tau_video, obj.mean(0), 45.0))
     corners = [camera.project(obj @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.15, (len(obj), 2))
                for T in T_camera_board]
     t_tracker = np.arange(offset_s - 1.0, offset_s + 16.0, 1 / 60.0)
-    T_tracker_marker = (bench.SIM_T_TRACKER_BOARD @ bench._T_board_camera(t_tracker - offset_s, obj.mean(0), 45.0)
+    T_tracker_marker = (bench.SIM_T_TRACKER_BOARD @ wiggle(t_tracker - offset_s, obj.mean(0), 45.0)
                         @ geometry.invert(bench.SIM_T_MARKER_CAMERA))
     noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(0.2), (t_tracker.size, 3)),
                                                       rng.normal(0, 0.25, (t_tracker.size, 3))], 1))
@@ -101,3 +121,15 @@ def test_flipped_board_poses_stay_out_of_the_joint_refinement(monkeypatch: pytes
     assert rot_deg < 0.1 and trans_mm < 0.2
     assert {f["frame"] for f in result.flagged if "frame" in f} >= set(bad.tolist())
     assert abs(result.time_offset_s - 0.137) < 0.002
+
+
+@pytest.mark.parametrize("freq_hz", [0.5, 0.8])
+def test_a_rhythmic_wiggle_does_not_put_the_offset_a_period_off(freq_hz: float) -> None:
+    """A to-and-fro tilt at 0.5 or 0.8 Hz correlates a period away as well as at the truth (0.5 Hz: -1.82 s had
+    the highest peak): each such peak is refined and the best fit kept."""
+    from endocal.handeye import calibrate_from_detections
+
+    times, corners, obj, camera, stream = _analytic_recording(0.137, wiggle=_rhythmic(freq_hz))
+    result, coarse = calibrate_from_detections(times, corners, obj, camera, stream)
+    assert coarse.rivals  # the correlation alone could not tell
+    assert abs(result.time_offset_s - 0.137) < 0.010
