@@ -165,6 +165,45 @@ def method_options() -> dict[str, Any]:
             "baseline": typer.Option([], "--baseline", help="baseline to run: sfm-sift (needs endo[baselines])")}
 
 
+def evaluation_options() -> dict[str, Any]:
+    """How the methods run (eval, export): SfM's mapper, image size and threads, TUM matching, the policy's device
+    and batch, and the challenge sequence of Table 1."""
+    return {"mapper": typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
+            "sfm_size": typer.Option("source", "--sfm-size", help="side (px) of SfM's undistorted frames: 'source' "
+                                     "(the video's own resolution) or a number, e.g. 160 for the policy's shard "
+                                     "frames"),
+            "sfm_threads": typer.Option(1, "--sfm-threads", help="COLMAP threads for SfM: 1 gives the same result on "
+                                        "every run; -1 uses every core (faster, but the result changes from run to "
+                                        "run)"),
+            "match": typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
+            "device": typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), "
+                                   "cuda, cpu"),
+            "batch": typer.Option(64, help="windows per policy batch"),
+            "challenge": typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's "
+                                      "breakdown)")}
+
+
+def sfm_size(text: str) -> int | None:
+    """``--sfm-size``: None for ``source``, else a whole number of pixels (EndoError otherwise)."""
+    from endocal.errors import EndoError
+
+    if text == "source":
+        return None
+    if not text.isdigit():
+        raise EndoError(f"--sfm-size {text!r} is neither 'source' nor a whole number of pixels")
+    return int(text)
+
+
+def policy_device(device: str, policies: list[Path]) -> str:
+    """``device``, checked when a policy will run on it: an unknown or missing device is one error line, not a
+    skipped policy."""
+    if policies:
+        from endotrain.train import resolve_device
+
+        resolve_device(device)
+    return device
+
+
 def window_options(verb: str) -> dict[str, Any]:
     """The window and sampling options of the commands that score or export windows (eval, export)."""
     return {"split": typer.Option("test", help=f"dataset split to {verb}"),

@@ -7,18 +7,25 @@ from typing import Any
 
 import typer
 
-from cli.common import console, dataset_argument, handle_errors, job, method_options, table, window_options
+from cli.common import (
+    console,
+    dataset_argument,
+    evaluation_options,
+    handle_errors,
+    job,
+    method_options,
+    policy_device,
+    sfm_size,
+    table,
+    window_options,
+)
 
 EXAMPLE = "Example: endo eval dataset --policy run/best.pt --baseline sfm-sift --split test --out report"
 
 DATASET = dataset_argument()
 METHODS = method_options()
 WINDOWS = window_options("evaluate")
-SFM = {"mapper": typer.Option("global", help="SfM mapper: global (GLOMAP) | incremental"),
-       "size": typer.Option("source", "--sfm-size", help="side (px) of SfM's undistorted frames: 'source' (the "
-                            "video's own resolution) or a number, e.g. 160 for the policy's shard frames"),
-       "threads": typer.Option(1, "--sfm-threads", help="COLMAP threads for SfM: 1 gives the same result on every "
-                               "run; -1 uses every core (faster, but the result changes from run to run)")}
+RUN = evaluation_options()
 
 
 def register(app: typer.Typer) -> None:
@@ -40,15 +47,15 @@ def eval_command(
     stride: int = WINDOWS["stride"],
     steps: int = WINDOWS["steps"],
     seed: int = WINDOWS["seed"],
-    batch: int = typer.Option(64, help="windows per policy batch"),
+    batch: int = RUN["batch"],
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
-    match: str = typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
-    mapper: str = SFM["mapper"],
-    sfm_size: str = SFM["size"],
-    sfm_threads: int = SFM["threads"],
+    match: str = RUN["match"],
+    mapper: str = RUN["mapper"],
+    sfm_size_px: str = RUN["sfm_size"],
+    sfm_threads: int = RUN["sfm_threads"],
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
-    challenge: str = typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's breakdown)"),
-    device: str = typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), cuda, cpu"),
+    challenge: str = RUN["challenge"],
+    device: str = RUN["device"],
     force: bool = typer.Option(False, "--force", help="replace what --out holds (an earlier report)"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
@@ -56,8 +63,8 @@ def eval_command(
     from endotrain.eval.report import write_report
 
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=_sfm_size(sfm_size), sfm_threads=sfm_threads,
-                     challenge=challenge, device=_device(device, policy))
+                     match=match, sfm_mapper=mapper, sfm_size=sfm_size(sfm_size_px), sfm_threads=sfm_threads,
+                     challenge=challenge, device=policy_device(device, policy))
     _check_out(out, force, dataset, split, plot_sequence)
     from endocal.writable import replacing_folder
 
@@ -81,26 +88,6 @@ def _check_out(out: Path, force: bool, dataset: Path, split: str, plot_sequence:
     check_out_folder(out, force, ("report.json",))
     check_report_request(out, force, dataset, split, plot_sequence)
     check_writable(out)
-
-
-def _device(device: str, policies: list[Path]) -> str:
-    """``device``, checked when a policy will run on it: an unknown or missing device is one error line, not a
-    skipped policy."""
-    if policies:
-        from endotrain.train import resolve_device
-
-        resolve_device(device)
-    return device
-
-
-def _sfm_size(text: str) -> int | None:
-    from endocal.errors import EndoError
-
-    if text == "source":
-        return None
-    if not text.isdigit():
-        raise EndoError(f"--sfm-size {text!r} is neither 'source' nor a whole number of pixels")
-    return int(text)
 
 
 def _print_tables(summary: dict[str, Any], w: int, split: str, n_sequences: int) -> None:

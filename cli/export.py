@@ -6,13 +6,25 @@ from pathlib import Path
 
 import typer
 
-from cli.common import console, dataset_argument, handle_errors, job, method_options, table, window_options
+from cli.common import (
+    console,
+    dataset_argument,
+    evaluation_options,
+    handle_errors,
+    job,
+    method_options,
+    policy_device,
+    sfm_size,
+    table,
+    window_options,
+)
 
 TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy run/best.pt --rollout --format kitti"
 
 DATASET = dataset_argument()
 METHODS = method_options()
 WINDOWS = window_options("export")
+RUN = evaluation_options()
 
 
 def register(app: typer.Typer) -> None:
@@ -42,7 +54,14 @@ def trajectories_cmd(
     stride: int = WINDOWS["stride"],
     steps: int = WINDOWS["steps"],
     seed: int = WINDOWS["seed"],
-    force: bool = typer.Option(False, "--force", help="overwrite an existing export in --out"),
+    batch: int = RUN["batch"],
+    match: str = RUN["match"],
+    mapper: str = RUN["mapper"],
+    sfm_size_px: str = RUN["sfm_size"],
+    sfm_threads: int = RUN["sfm_threads"],
+    challenge: str = RUN["challenge"],
+    device: str = RUN["device"],
+    force: bool = typer.Option(False, "--force", help="replace an earlier export in --out"),
 ) -> None:
     """Ground truth and every method's trajectories (oracle windows, rollout, aligned SfM) per sequence.
 
@@ -54,7 +73,9 @@ def trajectories_cmd(
     from endotrain.eval.export import export_trajectories
 
     check_writable(out)
-    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, rollout=rollout)
+    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
+                     match=match, sfm_mapper=mapper, sfm_size=sfm_size(sfm_size_px), sfm_threads=sfm_threads,
+                     challenge=challenge, device=policy_device(device, policy))
     with job(f"evaluating split {split}") as bar:
         result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
                                      trajectories=trajectories, baselines=baseline, force=force, progress=bar)
