@@ -273,6 +273,7 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     validate(cfg)
     if cfg.train.batch_size % info.world:
         raise EndoError(f"batch size {cfg.train.batch_size} is not divisible by {info.world} processes")
+    _check_centred(manifest, cfg)
     if info.is_main:
         _prepare_run_dir(run_dir, resume, force)
     distributed.barrier()
@@ -393,6 +394,19 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], boar
         board.epoch(row, run.policy, run.val_ds)
     if callbacks.on_epoch:
         callbacks.on_epoch(row)
+
+
+def _check_centred(manifest: dict[str, Any], cfg: Config) -> None:
+    """Rolls and mirroring map a window exactly only when the images' principal point is their centre and pixels
+    are square (as build-dataset makes them); EndoError for a dataset whose ``camera_undistorted`` is not."""
+    K = manifest.get("camera_undistorted", {}).get("K")
+    if K is None or not (cfg.train.quarter_turns or cfg.train.mirror):
+        return
+    centre = (int(manifest.get("size", 160)) - 1) / 2
+    if max(abs(K[0][2] - centre), abs(K[1][2] - centre)) > 0.5 or abs(K[0][0] - K[1][1]) > 1e-6 * K[0][0]:
+        raise EndoError(f"the dataset's images have the principal point ({K[0][2]:.1f}, {K[1][2]:.1f}) and focal "
+                        f"lengths {K[0][0]:.1f} / {K[1][1]:.1f}, so rolled or mirrored windows would not be the same "
+                        "scene; set [train] quarter_turns = false and mirror = false")
 
 
 def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",

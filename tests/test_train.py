@@ -195,6 +195,23 @@ def test_cli_errors_are_one_line(dataset_dir, tmp_path):
           "no window of 9 valid frames")
 
 
+def test_rolls_and_mirrors_need_a_centred_camera(dataset_dir, tmp_path):
+    import shutil
+
+    copy = tmp_path / "offcentre"
+    shutil.copytree(dataset_dir, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["camera_undistorted"] = {"model": "pinhole", "image_size": [64, 64], "dist": [0, 0, 0, 0, 0],
+                                      "K": [[50.0, 0, 35.0], [0, 50.0, 31.5], [0, 0, 1]], "fov_circle": None}
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    cfg = micro()
+    cfg.train.quarter_turns = True
+    with pytest.raises(EndoError, match="principal point"):
+        train(copy, tmp_path / "run", cfg, device="cpu")
+    cfg.train.quarter_turns = False  # without the rolls and mirrors the camera may be anywhere
+    assert train(copy, tmp_path / "run2", cfg, device="cpu").epochs == 1
+
+
 def test_cli_says_when_training_diverged(dataset_dir, tmp_path, monkeypatch):
     import endotrain.train
 
