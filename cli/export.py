@@ -6,25 +6,15 @@ from pathlib import Path
 
 import typer
 
-from cli.common import (
-    console,
-    dataset_argument,
-    evaluation_options,
-    handle_errors,
-    job,
-    method_options,
-    policy_device,
-    sfm_size,
-    table,
-    window_options,
-)
+from cli import common
+from cli.common import console, dataset_argument, handle_errors, job, method_options, table, window_options
 
 TRAJECTORIES_EXAMPLE = "endo export trajectories dataset --out exported --policy run/best.pt --rollout --format kitti"
 
 DATASET = dataset_argument()
 METHODS = method_options()
 WINDOWS = window_options("export")
-RUN = evaluation_options()
+RUN = common.evaluation_options()
 
 
 def register(app: typer.Typer) -> None:
@@ -74,8 +64,8 @@ def trajectories_cmd(
 
     check_writable(out)
     cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=sfm_size(sfm_size_px), sfm_threads=sfm_threads,
-                     challenge=challenge, device=policy_device(device, policy))
+                     match=match, sfm_mapper=mapper, sfm_size=common.sfm_size(sfm_size_px), sfm_threads=sfm_threads,
+                     challenge=challenge, device=common.policy_device(device, policy))
     with job(f"evaluating split {split}") as bar:
         result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
                                      trajectories=trajectories, baselines=baseline, force=force, progress=bar)
