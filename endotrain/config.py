@@ -83,6 +83,7 @@ class TrainConfig:
     quarter_turns: bool = False  # augment each window by a random 90-degree roll (endotrain.data)
     reverse_windows: bool = False  # play half of the training windows backwards (endotrain.data)
     mirror: bool = False  # reflect half of the training windows left to right (endotrain.data)
+    widen_range: bool = False  # min-max range over the rolled / mirrored windows too (endotrain.data.augmented_stats)
     window_stride: int = 1  # stride of the training windows
     val_stride: int = 1  # stride of the validation windows
     val_max_windows: int = 2048  # validation windows sampled per epoch (evenly spaced over the split); 0 = all
@@ -147,7 +148,7 @@ def preset(name: str) -> Config:
     (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
     the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, the eight rolls and
     mirrorings of each training window, sampling with the EMA of the weights and one trailing DDIM step; ``tiny``
-    learns at 1e-3, ``mid`` at 2.5e-4."""
+    learns at 1e-3, ``mid`` at 2.5e-4 over the min-max range of its augmented windows."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
@@ -161,7 +162,8 @@ def preset(name: str) -> Config:
                             state_branch_dim=64, down_dims=(128, 256), step_embed_dim=64, **cpu_model)
         # mid's rate is a quarter of tiny's: at 1e-3 it sat at the mean motion for a fifth to a third of its epochs
         # (docs/tuning.md, "The learning rate of mid").
-        train = TrainConfig(epochs=20, val_max_windows=512, **{**cpu_train, "lr": 2.5e-4})
+        # ... and normalises over the range of its rolled and mirrored windows (docs/tuning.md, "The min-max range").
+        train = TrainConfig(epochs=20, val_max_windows=512, **{**cpu_train, "lr": 2.5e-4, "widen_range": True})
     else:
         model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
                             state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)

@@ -287,7 +287,8 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images,
                              chained_flow=chained)
     val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
-    normaliser = Normaliser(augmented_stats(manifest["stats"], noise), cfg.train.normalisation)
+    stats = augmented_stats(manifest["stats"], noise) if cfg.train.widen_range else manifest["stats"]
+    normaliser = Normaliser(stats, cfg.train.normalisation)
     dataset_image_size = int(read_shard(train_ds.shard_paths[0], images=False).mask.shape[0])
 
     torch.manual_seed(cfg.train.seed)
