@@ -183,6 +183,16 @@ def evaluation_options() -> dict[str, Any]:
                                       "breakdown)")}
 
 
+def evaluation_config(policies: list[Path], *, steps: int, sfm_size_px: str, mapper: str, device: str,
+                      **options: Any) -> Any:
+    """The ``EvalConfig`` of the flags that ``window_options`` and ``evaluation_options`` declare (eval, export):
+    ``--steps 0`` is the checkpoint's own, ``--sfm-size`` parsed, the device checked where a policy will run on it."""
+    from endotrain.eval.evaluate import EvalConfig
+
+    return EvalConfig(steps=steps or None, sfm_size=sfm_size(sfm_size_px), sfm_mapper=mapper,
+                      device=policy_device(device, policies), **options)
+
+
 def sfm_size(text: str) -> int | None:
     """``--sfm-size``: None for ``source``, else a whole number of pixels (EndoError otherwise)."""
     from endocal.errors import EndoError

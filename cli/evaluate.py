@@ -10,12 +10,11 @@ import typer
 from cli.common import (
     console,
     dataset_argument,
+    evaluation_config,
     evaluation_options,
     handle_errors,
     job,
     method_options,
-    policy_device,
-    sfm_size,
     table,
     window_options,
 )
@@ -59,12 +58,12 @@ def eval_command(
     force: bool = typer.Option(False, "--force", help="replace what --out holds (an earlier report)"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
-    from endotrain.eval.evaluate import EvalConfig, evaluate
+    from endotrain.eval.evaluate import evaluate
     from endotrain.eval.report import write_report
 
-    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=sfm_size(sfm_size_px), sfm_threads=sfm_threads,
-                     challenge=challenge, device=policy_device(device, policy))
+    cfg = evaluation_config(policy, split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch,
+                            rollout=rollout, match=match, mapper=mapper, sfm_size_px=sfm_size_px,
+                            sfm_threads=sfm_threads, challenge=challenge, device=device)
     _check_out(out, force, dataset, split, plot_sequence)
     from endocal.writable import replacing_folder
 

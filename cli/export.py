@@ -59,13 +59,12 @@ def trajectories_cmd(
     windows file is endo's window RPE) and endo's figures themselves.
     """
     from endocal.writable import check_writable
-    from endotrain.eval.evaluate import EvalConfig
     from endotrain.eval.export import export_trajectories
 
     check_writable(out)
-    cfg = EvalConfig(split=split, w=w, stride=stride, steps=steps or None, seed=seed, batch=batch, rollout=rollout,
-                     match=match, sfm_mapper=mapper, sfm_size=common.sfm_size(sfm_size_px), sfm_threads=sfm_threads,
-                     challenge=challenge, device=common.policy_device(device, policy))
+    cfg = common.evaluation_config(policy, split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch,
+                                   rollout=rollout, match=match, mapper=mapper, sfm_size_px=sfm_size_px,
+                                   sfm_threads=sfm_threads, challenge=challenge, device=device)
     with job(f"evaluating split {split}") as bar:
         result = export_trajectories(dataset, out, cfg, formats=fmt, unit=unit, policies=policy,
                                      trajectories=trajectories, baselines=baseline, force=force, progress=bar)
