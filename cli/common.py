@@ -220,4 +220,7 @@ def window_options(verb: str) -> dict[str, Any]:
             "w": typer.Option(8, "--w", help="window length in steps (paper: 8)"),
             "stride": typer.Option(1, help="stride between window starts"),
             "steps": typer.Option(0, help="DDIM inference steps of the policy (0: the checkpoint's own setting)"),
+            "symmetries": typer.Option("auto", help="average the policy over the rolls and mirrors of each window "
+                                       "that it trained with: auto (the checkpoint's [diffusion] "
+                                       "average_symmetries; on in mid) | on | off"),
             "seed": typer.Option(0, help="sampling seed of the policy")}

@@ -43,6 +43,7 @@ def trajectories_cmd(
     w: int = WINDOWS["w"],
     stride: int = WINDOWS["stride"],
     steps: int = WINDOWS["steps"],
+    symmetries: str = WINDOWS["symmetries"],
     seed: int = WINDOWS["seed"],
     batch: int = RUN["batch"],
     match: str = RUN["match"],
@@ -62,7 +63,8 @@ def trajectories_cmd(
     from endotrain.eval.export import export_trajectories
 
     check_writable(out)
-    cfg = common.evaluation_config(policy, split=split, w=w, stride=stride, steps=steps, seed=seed, batch=batch,
+    cfg = common.evaluation_config(policy, split=split, w=w, stride=stride, steps=steps,
+                                   symmetries=symmetries, seed=seed, batch=batch,
                                    rollout=rollout, match=match, mapper=mapper, sfm_size_px=sfm_size_px,
                                    sfm_threads=sfm_threads, challenge=challenge, device=device)
     with job(f"evaluating split {split}") as bar:

@@ -330,7 +330,7 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
 
     Ranges: every width, count and size positive; strides, epochs and batch size at least 1; a positive learning
     rate; betas in [0, 1); non-negative noise, weight decay, EMA power, workers and threads; inference steps in
-    [1, train_steps].
+    [1, train_steps]; symmetry averaging only over maps the policy trained with.
     """
     m, d, t = cfg["model"], cfg["diffusion"], cfg["train"]
     positive = {"[model] image_size": m["image_size"], "[model] horizon": m["horizon"],
@@ -355,6 +355,9 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
         return f"[train] betas = {list(t['betas'])} must lie in [0, 1)"
     if not 1 <= d["inference_steps"] <= d["train_steps"]:
         return f"[diffusion] inference_steps = {d['inference_steps']} must lie in [1, train_steps = {d['train_steps']}]"
+    if d.get("average_symmetries") and not (t["quarter_turns"] or t["mirror"]):
+        return ("[diffusion] average_symmetries = true averages over the rolls and mirrors the policy trained with; "
+                "set [train] quarter_turns or mirror")
     return None
 
 
@@ -370,13 +373,13 @@ def check_resume(saved: Mapping[str, Any], saved_dataset: str | None, current: M
                  source: str | os.PathLike) -> None:
     """A run may be resumed only on the dataset it was trained on (``manifest_fingerprint``; older checkpoints
     without one are not checked) and with the settings it was started with: epochs may grow, and workers, threads,
-    image caching and torch.compile change no result. ``saved`` and ``current`` are resolved configs
-    (``Config.to_dict``)."""
+    image caching, torch.compile and the test-time symmetry averaging change no training result. ``saved`` and
+    ``current`` are resolved configs (``Config.to_dict``)."""
     if saved_dataset is not None and saved_dataset != dataset:
         raise EndoError(f"--resume: {source} was trained on another dataset (its splits, stats or shards differ); "
                         "resume on the dataset it was trained on, or start a new run with --force")
     free = {("train", "epochs"), ("train", "num_workers"), ("train", "cpu_threads"), ("train", "cache_images"),
-            ("train", "compile")}
+            ("train", "compile"), ("diffusion", "average_symmetries")}
     changed = [f"[{section}] {key} {saved[section].get(key)!r} -> {value!r}"
                for section in ("model", "diffusion", "train") for key, value in current[section].items()
                if (section, key) not in free and saved[section].get(key) != value]

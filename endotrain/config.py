@@ -62,6 +62,9 @@ class DiffusionConfig:
     inference_steps: int = 10
     spacing: Literal["leading", "trailing"] = "leading"  # diffusers' default (90, 80, ..., 0) or 99, 89, ..., 9
     clip_sample: bool = True  # clip x0 to [-1, 1]; requires min-max normalisation
+    # Predict each window under every roll and mirror that [train] quarter_turns and mirror taught, map the
+    # predictions back and average them (test-time averaging over the symmetry group; endotrain.policy).
+    average_symmetries: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("[diffusion] spacing", self.spacing, SPACINGS)
@@ -148,7 +151,8 @@ def preset(name: str) -> Config:
     (narrow, 48x48). ``mid`` and ``tiny`` share the CPU options of docs/tuning.md: the flow input chained through
     the window's frames, a 3x3 grid, the auxiliary regression, 5 mm / 5 deg state noise, the eight rolls and
     mirrorings of each training window, sampling with the EMA of the weights and one trailing DDIM step; ``tiny``
-    learns at 1e-3, ``mid`` at 2.5e-4 over the min-max range of its augmented windows."""
+    learns at 1e-3, ``mid`` at 2.5e-4 over the min-max range of its augmented windows and averages its prediction
+    over those rolls and mirrorings."""
     if name == "paper":
         return Config(preset="paper")
     if name not in PRESETS:
@@ -164,12 +168,14 @@ def preset(name: str) -> Config:
         # (docs/tuning.md, "The learning rate of mid").
         # ... and normalises over the range of its rolled and mirrored windows (docs/tuning.md, "The min-max range").
         train = TrainConfig(epochs=20, val_max_windows=512, **{**cpu_train, "lr": 2.5e-4, "widen_range": True})
+        # ... and averages its prediction over the eight maps (docs/tuning.md, "Averaging the eight maps at test time").
+        diffusion = DiffusionConfig(inference_steps=1, spacing="trailing", average_symmetries=True)
     else:
         model = ModelConfig(image_size=48, stem_widths=(8, 16), joint_width=64, visual_dim=128,
                             state_branch_dim=32, down_dims=(64, 128), step_embed_dim=32, **cpu_model)
         train = TrainConfig(epochs=16, val_max_windows=256, **cpu_train)
-    return Config(preset=name, model=model, diffusion=DiffusionConfig(inference_steps=1, spacing="trailing"),
-                  train=train)
+        diffusion = DiffusionConfig(inference_steps=1, spacing="trailing")
+    return Config(preset=name, model=model, diffusion=diffusion, train=train)
 
 
 def load_config(preset_name: str, overrides: str | os.PathLike | None = None, seed: int | None = None,

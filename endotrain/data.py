@@ -56,19 +56,20 @@ class TrainingNoise:
     mirror: bool = False  # reflect half of the windows left to right
 
 
+MIRROR = np.diag([-1.0, 1.0, 1.0])  # camera-frame map of a left-right image flip
+
+
 def _roll(turns: int) -> np.ndarray:
     """``Q^turns`` with ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``: the camera-frame map of one ``np.rot90``."""
     return np.linalg.matrix_power(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), turns)
 
 
-def _conjugate(state6d: np.ndarray, action6d: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """State and step actions of the trajectory whose every camera frame (the anchor's too) is mapped by ``Q``:
-    each pose becomes ``Q T Q^-1``. A rotation vector maps as an axial vector, ``det(Q) Q r``, a translation as
-    ``Q t``."""
+def conjugate6d(pose6d: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """6D poses or steps (..., 6) of the trajectory whose every camera frame (the anchor's too) is mapped by the
+    orthogonal ``Q``: each pose becomes ``Q T Q^-1``. A rotation vector maps as an axial vector, ``det(Q) Q r``, a
+    translation as ``Q t``; ``Q.T`` maps back."""
     axial = np.linalg.det(Q) * Q
-    state = np.concatenate([state6d[:3] @ axial.T, state6d[3:] @ Q.T])
-    action = np.concatenate([action6d[:, :3] @ axial.T, action6d[:, 3:] @ Q.T], axis=1).astype(action6d.dtype)
-    return state, action
+    return np.concatenate([pose6d[..., :3] @ axial.T, pose6d[..., 3:] @ Q.T], axis=-1)
 
 
 def quarter_turn(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, action6d: np.ndarray,
@@ -82,15 +83,16 @@ def quarter_turn(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, act
     ``Q dT inv(Q)``. Exact for a principal point at the image centre with square pixels, as the dataset's
     undistorted images are (docs/artifacts.md, "dataset/").
     """
-    state, action = _conjugate(state6d, action6d, _roll(turns))
+    Q = _roll(turns)
+    state, action = conjugate6d(state6d, Q), conjugate6d(action6d, Q).astype(action6d.dtype)
     return np.rot90(img_t, turns), np.rot90(img_tk, turns), state, action
 
 
 def turn_flow(flow: np.ndarray, turns: int) -> np.ndarray:
-    """The flow channels (2, S, S) of the window that ``quarter_turn`` rolls: the field turned like the images and
-    each vector ``(du, dv)`` mapped as the pixels are, to ``(dv, -du)`` per turn."""
+    """The flow channels (..., 2, S, S) of the window that ``quarter_turn`` rolls: the field turned like the images
+    and each vector ``(du, dv)`` mapped as the pixels are, to ``(dv, -du)`` per turn."""
     Q = _roll(turns)[:2, :2]
-    return np.einsum("ij,jhw->ihw", Q, np.rot90(flow, turns, axes=(1, 2))).astype(flow.dtype)
+    return np.einsum("ij,...jhw->...ihw", Q, np.rot90(flow, turns, axes=(-2, -1))).astype(flow.dtype)
 
 
 def mirror_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
@@ -100,16 +102,54 @@ def mirror_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
     becomes ``(r_x, -r_y, -r_z)``, a translation ``(-t_x, t_y, t_z)``). The sinus of one side becomes the other
     side's; exact for a principal point at the image centre, as the dataset's undistorted images are.
     """
-    state, action = _conjugate(state6d, action6d, np.diag([-1.0, 1.0, 1.0]))
+    state, action = conjugate6d(state6d, MIRROR), conjugate6d(action6d, MIRROR).astype(action6d.dtype)
     return img_t[:, ::-1], img_tk[:, ::-1], state, action
 
 
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
-    """The flow channels (2, S, S) of the window that ``mirror_window`` reflects: flipped left to right, ``du``
-    negated."""
-    out = flow[:, :, ::-1].copy()
-    out[0] *= -1
+    """The flow channels (..., 2, S, S) of the window that ``mirror_window`` reflects: flipped left to right,
+    ``du`` negated."""
+    out = flow[..., ::-1].copy()
+    out[..., 0, :, :] *= -1
     return out
+
+
+@dataclass(frozen=True)
+class WindowMap:
+    """One exact map of a window: a roll by ``turns`` x 90 deg about the optical axis (``quarter_turn``), then the
+    mirror when ``mirror`` (``mirror_window``), applied to batches; ``unmap`` takes predicted steps back."""
+
+    turns: int
+    mirror: bool
+
+    @property
+    def Q(self) -> np.ndarray:
+        """The camera-frame map ``p' = Q p``."""
+        return MIRROR @ _roll(self.turns) if self.mirror else _roll(self.turns)
+
+    def images(self, images: np.ndarray) -> np.ndarray:
+        """Mapped images (..., S, S, 3)."""
+        out = np.rot90(images, self.turns, axes=(-3, -2))
+        return np.ascontiguousarray(out[..., ::-1, :] if self.mirror else out)
+
+    def flow(self, flow: np.ndarray) -> np.ndarray:
+        """Mapped flow channels (..., 2, S, S)."""
+        out = turn_flow(flow, self.turns)
+        return np.ascontiguousarray(mirror_flow(out) if self.mirror else out)
+
+    def poses(self, pose6d: np.ndarray) -> np.ndarray:
+        """Mapped states or steps (..., 6)."""
+        return conjugate6d(pose6d, self.Q)
+
+    def unmap(self, pose6d: np.ndarray) -> np.ndarray:
+        """States or steps (..., 6) of the mapped window taken back to the original camera."""
+        return conjugate6d(pose6d, self.Q.T)
+
+
+def window_maps(quarter_turns: bool, mirror: bool) -> tuple[WindowMap, ...]:
+    """The group of maps that training with ``quarter_turns`` and ``mirror`` draws from (the identity first)."""
+    return tuple(WindowMap(turns, flip) for flip in ((False, True) if mirror else (False,))
+                 for turns in (range(4) if quarter_turns else (0,)))
 
 
 def reverse_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
@@ -267,15 +307,13 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
     ``noise``'s rolls, mirroring and reversal make (mean and std as they are).
 
     Rolls and the mirror map each rotation-vector and translation component to plus or minus another
-    (``_conjugate``), so the box of the augmented windows is the union of the mapped boxes. Without this the rolled
+    (``conjugate6d``), so the box of the augmented windows is the union of the mapped boxes. Without this the rolled
     windows of a scope that moves more sideways than up fall outside [-1, 1], where the sampler's x0 clipping
     cannot reach them.
     """
     if noise is None:
         return stats
-    maps = [_roll(k) for k in range(4)] if noise.quarter_turns else [np.eye(3)]
-    if noise.mirror:
-        maps += [np.diag([-1.0, 1.0, 1.0]) @ Q for Q in maps]
+    maps = [m.Q for m in window_maps(noise.quarter_turns, noise.mirror)]
     # A reversed window's state is a later pose of the same run (no wider); its steps are about the negated ones.
     maps_of = {"state": maps, "action": maps + [-Q for Q in maps] if noise.reverse else maps}
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T

@@ -15,7 +15,7 @@ import torch
 
 from endocal.validation import check_checkpoint, check_inference_steps, check_weights
 from endotrain.config import Config, validate
-from endotrain.data import Normaliser, images_to_tensor, resize_images
+from endotrain.data import Normaliser, WindowMap, images_to_tensor, resize_images, window_maps
 from endotrain.diffusion import DDIM
 from endotrain.model import MotionPolicyNet
 from endotrain.model.flow import chained_flow, scaled_flow
@@ -31,6 +31,7 @@ class Policy:
         self.normaliser = normaliser
         self.config = config
         self.ddim = DDIM(config.diffusion.train_steps, config.diffusion.spacing, config.diffusion.clip_sample)
+        self.average_symmetries = bool(config.diffusion.average_symmetries)
 
     @property
     def horizon(self) -> int:
@@ -71,6 +72,13 @@ class Policy:
         noise = torch.randn((1, self.horizon, 6), generator=generator).to(self.device).expand(len(state), -1, -1)
         return self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
 
+    @property
+    def maps(self) -> tuple[WindowMap, ...]:
+        """The maps ``predict`` averages over: the rolls and mirrors of training with ``average_symmetries``, else
+        the identity alone."""
+        train = self.config.train
+        return window_maps(train.quarter_turns, train.mirror) if self.average_symmetries else window_maps(False, False)
+
     @torch.no_grad()
     def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int | None = None,
                 seed: int = 0, batch_size: int = 256, frames: np.ndarray | None = None) -> np.ndarray:
@@ -79,6 +87,13 @@ class Policy:
         Images are resized to the model's size as in training; ``steps`` DDIM steps (default: the configured
         ``[diffusion] inference_steps``); ``seed`` fixes the noise. A policy that ``needs_window_frames`` also takes
         ``frames`` (B, k + 1, S, S, 3), every frame of each window from ``I_t`` to ``I_{t+k}``.
+
+        With ``average_symmetries`` each window is also predicted rolled and mirrored as in training (images, state
+        and flow mapped exactly, ``endotrain.data.WindowMap``), each prediction is mapped back and the ``maps``'
+        predictions are averaged, rotation vectors as vectors (their steps are a few degrees at most, where the
+        mean of rotation vectors and the rotations' chordal mean differ by far less than the spread averaged
+        out). The average is equivariant by construction: the rolled window gets the rolled prediction.
+        ``batch_size`` counts the mapped copies.
         """
         img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
         state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
@@ -90,23 +105,32 @@ class Policy:
         size = self.config.model.image_size
         steps = self.config.diffusion.inference_steps if steps is None else steps
         check_inference_steps(steps, self.config.diffusion.train_steps)
+        maps = self.maps
+        chunk = max(1, batch_size // len(maps))
         out = []
-        for lo in range(0, len(state6d), batch_size):
-            hi = lo + batch_size
-            a = torch.from_numpy(resize_images(img_t[lo:hi], size)).to(self.device)
-            b = torch.from_numpy(resize_images(img_tk[lo:hi], size)).to(self.device)
-            s = self.normaliser.normalise("state", torch.from_numpy(state6d[lo:hi]).to(self.device))
+        for lo in range(0, len(state6d), chunk):
+            hi = lo + chunk
+            a, b = resize_images(img_t[lo:hi], size), resize_images(img_tk[lo:hi], size)
             flow = None
             if self.needs_window_frames:
-                flow = torch.from_numpy(np.stack([scaled_flow(chained_flow(resize_images(np.asarray(w), size)))
-                                                  for w in frames[lo:hi]])).to(self.device)
-            actions = self.sample_normalised(a, b, s, steps, seed, flow)
-            out.append(self.normaliser.denormalise("action", actions.double()).cpu().numpy())
+                # Computed once and mapped, as training maps the flow of a rolled or mirrored window.
+                flow = np.stack([scaled_flow(chained_flow(resize_images(np.asarray(w), size))) for w in frames[lo:hi]])
+            mapped = {"a": np.concatenate([m.images(a) for m in maps]),
+                      "b": np.concatenate([m.images(b) for m in maps]),
+                      "s": np.concatenate([m.poses(state6d[lo:hi]) for m in maps]).astype(np.float32)}
+            flow_t = None if flow is None else torch.from_numpy(np.concatenate([m.flow(flow) for m in maps]))
+            s = self.normaliser.normalise("state", torch.from_numpy(mapped["s"]).to(self.device))
+            actions = self.sample_normalised(torch.from_numpy(mapped["a"]).to(self.device),
+                                             torch.from_numpy(mapped["b"]).to(self.device), s, steps, seed,
+                                             None if flow_t is None else flow_t.to(self.device))
+            actions = self.normaliser.denormalise("action", actions.double()).cpu().numpy()
+            per_map = actions.reshape(len(maps), -1, *actions.shape[1:])
+            out.append(np.mean([m.unmap(x) for m, x in zip(maps, per_map, strict=True)], axis=0))
         return np.concatenate(out) if out else np.zeros((0, self.horizon, 6))
 
     def describe(self) -> dict[str, Any]:
-        """Small summary for reports: preset, horizon, image size, parameter count."""
+        """Small summary for reports: preset, horizon, image size, parameter count, maps averaged."""
         from endotrain.model import count_parameters
 
         return {"preset": self.config.preset, "horizon": self.horizon, "image_size": self.config.model.image_size,
-                "parameters": count_parameters(self.model)}
+                "parameters": count_parameters(self.model), "maps_averaged": len(self.maps)}

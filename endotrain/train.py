@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from endocal.artifacts import atomic_path, header, write_json
-from endocal.dataset.contract import load_manifest
+from endocal.dataset.contract import load_manifest, off_centre_camera
 from endocal.dataset.shard import read_shard
 from endocal.dataset.validate import require_valid
 from endocal.errors import EndoError, SettingError
@@ -400,14 +400,9 @@ def _validate_and_checkpoint(run: _Run, epoch: int, done: dict[str, float], boar
 def _check_centred(manifest: dict[str, Any], cfg: Config) -> None:
     """Rolls and mirroring map a window exactly only when the images' principal point is their centre and pixels
     are square (as build-dataset makes them); EndoError for a dataset whose ``camera_undistorted`` is not."""
-    K = manifest.get("camera_undistorted", {}).get("K")
-    if K is None or not (cfg.train.quarter_turns or cfg.train.mirror):
-        return
-    centre = (int(manifest.get("size", 160)) - 1) / 2
-    if max(abs(K[0][2] - centre), abs(K[1][2] - centre)) > 0.5 or abs(K[0][0] - K[1][1]) > 1e-6 * K[0][0]:
-        raise EndoError(f"the dataset's images have the principal point ({K[0][2]:.1f}, {K[1][2]:.1f}) and focal "
-                        f"lengths {K[0][0]:.1f} / {K[1][1]:.1f}, so rolled or mirrored windows would not be the same "
-                        "scene; set [train] quarter_turns = false and mirror = false")
+    problem = off_centre_camera(manifest) if cfg.train.quarter_turns or cfg.train.mirror else None
+    if problem:
+        raise EndoError(f"{problem}; set [train] quarter_turns = false and mirror = false")
 
 
 def train(dataset_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config, device: str = "auto",

@@ -277,6 +277,9 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r5"), "--sfm-threads", "0"])
     assert res.exit_code == 2 and "--sfm-threads 0 must be -1 (every core) or >= 1" in res.output
     assert not (tmp_path / "r5").exists()
+    res = runner.invoke(app, ["eval", str(dataset), "--out", str(tmp_path / "r6"), "--symmetries", "yes"])
+    assert res.exit_code == 2 and "--symmetries 'yes' is not one of auto, on, off" in res.output
+    assert not (tmp_path / "r6").exists()
 
 
 def test_cli_eval_that_fails_midway_keeps_the_old_report(dataset: Path, tmp_path: Path,

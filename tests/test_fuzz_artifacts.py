@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from endocal import geometry as g
@@ -176,6 +176,7 @@ def session_text(draw) -> str:
 
 @FUZZ
 @given(session_text(), st.booleans())
+@example('[[sequence]]\nvideo = "\\u0000"\n', False)  # a NUL in a path: os.stat raised ValueError
 def test_session_toml_loads_or_raises_endo_error(work: Path, text: str, strict: bool) -> None:
     path = work / "session.toml"
     path.write_text(text)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -47,7 +49,9 @@ def test_mid_preset_sits_between_tiny_and_paper():
     assert 3 * sizes["tiny"] < sizes["mid"] < sizes["paper"] / 5
     mid, tiny = preset("mid"), preset("tiny")
     assert (mid.model.flow_input, mid.model.pooled_size, mid.model.aux_regression) == (True, 3, True)
-    assert mid.diffusion == tiny.diffusion and mid.train.state_noise_trans_mm == tiny.train.state_noise_trans_mm
+    # the same sampler; mid alone averages over the eight maps (tests/test_symmetries.py)
+    assert dataclasses.replace(mid.diffusion, average_symmetries=False) == tiny.diffusion
+    assert mid.train.state_noise_trans_mm == tiny.train.state_noise_trans_mm
     assert mid.train.quarter_turns and mid.train.mirror and tiny.train.quarter_turns and tiny.train.mirror
     torch.manual_seed(0)
     x, t, a, b, s = _inputs(2, 96)

@@ -210,6 +210,17 @@ def test_rolls_and_mirrors_need_a_centred_camera(dataset_dir, tmp_path):
         train(copy, tmp_path / "run", cfg, device="cpu")
     cfg.train.quarter_turns = False  # without the rolls and mirrors the camera may be anywhere
     assert train(copy, tmp_path / "run2", cfg, device="cpu").epochs == 1
+    # a policy that averages over its rolls is refused on such a dataset, and evaluated there in one pass if asked
+    from endotrain.eval.evaluate import EvalConfig, evaluate
+
+    cfg.train.quarter_turns = cfg.diffusion.average_symmetries = True
+    train(dataset_dir, tmp_path / "run3", cfg, device="cpu")
+    with pytest.raises(EndoError, match="averages over rolled and mirrored windows.*--symmetries off"):
+        evaluate(copy, EvalConfig(), policies=[tmp_path / "run3" / "best.pt"])
+    one_pass = evaluate(copy, EvalConfig(symmetries="off"), policies=[tmp_path / "run3" / "best.pt"])
+    assert one_pass.methods[0].kind == "policy" and one_pass.methods[0].settings["maps_averaged"] == 1
+    averaged = evaluate(dataset_dir, EvalConfig(), policies=[tmp_path / "run3" / "best.pt"])
+    assert averaged.methods[0].settings["maps_averaged"] == 4
 
 
 def test_cli_says_when_training_diverged(dataset_dir, tmp_path, monkeypatch):

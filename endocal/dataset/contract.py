@@ -40,6 +40,20 @@ def load_manifest(root: str | os.PathLike, require: tuple[str, ...] = ()) -> dic
     return doc
 
 
+def off_centre_camera(manifest: dict[str, Any]) -> str | None:
+    """What keeps a dataset's images from being rolled or mirrored exactly (a principal point off the image centre,
+    or non-square pixels), or None where they can be (as build-dataset makes them, or no undistorted camera
+    recorded)."""
+    K = manifest.get("camera_undistorted", {}).get("K")
+    if K is None:
+        return None
+    centre = (int(manifest.get("size", 160)) - 1) / 2
+    if max(abs(K[0][2] - centre), abs(K[1][2] - centre)) > 0.5 or abs(K[0][0] - K[1][1]) > 1e-6 * K[0][0]:
+        return (f"the dataset's images have the principal point ({K[0][2]:.1f}, {K[1][2]:.1f}) and focal lengths "
+                f"{K[0][0]:.1f} / {K[1][1]:.1f}, so rolled or mirrored windows would not be the same scene")
+    return None
+
+
 def window_starts(valid: np.ndarray, k: int, stride: int = 1) -> np.ndarray:
     """Start indices t (t = 0, stride, 2 stride, ...) of windows whose k + 1 frames t..t+k are all valid."""
     valid = np.asarray(valid, dtype=bool)

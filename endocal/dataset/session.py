@@ -109,6 +109,9 @@ def _str(entry: dict[str, Any], key: str, problems: list[str], required: bool = 
 
 
 def _file(root: Path, rel: str, key: str, problems: list[str]) -> Path:
+    if "\0" in rel:  # no file system takes it (os.stat raises ValueError)
+        problems.append(f"{key} {rel!r} holds a NUL character; give the file's path")
+        return root
     path = (root / rel).resolve() if rel else root
     if rel and not path.is_file():
         problems.append(f"{key} {path} does not exist")

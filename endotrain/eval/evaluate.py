@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
-from endocal.dataset.contract import load_manifest, window_starts, window_targets
+from endocal.dataset.contract import load_manifest, off_centre_camera, window_starts, window_targets
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError, SettingError
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
@@ -38,9 +38,11 @@ from endotrain.eval.sfm_jobs import SfMRun
 
 if TYPE_CHECKING:
     from endocal.progress import JobProgress
+    from endotrain.policy import Policy
 
 MATCHES = ("auto", "time", "index")
 MAPPERS = ("global", "incremental")
+SYMMETRIES = ("auto", "on", "off")
 
 
 class Predictor(Protocol):
@@ -63,6 +65,8 @@ class EvalConfig:
     w: int = 8
     stride: int = 1
     steps: int | None = None  # DDIM steps of the policy; None = the checkpoint's own (its [diffusion] inference_steps)
+    # Average the policy over the rolls and mirrors it trained with: auto = its [diffusion] average_symmetries.
+    symmetries: Literal["auto", "on", "off"] = "auto"
     seed: int = 0
     batch: int = 64
     rollout: bool = False
@@ -76,6 +80,9 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.match not in MATCHES:
             raise SettingError("match", "trajectory matching", self.match, f"is not one of {', '.join(MATCHES)}")
+        if self.symmetries not in SYMMETRIES:
+            raise SettingError("symmetries", "symmetry averaging", self.symmetries,
+                               f"is not one of {', '.join(SYMMETRIES)}")
         if self.sfm_mapper not in MAPPERS:
             raise SettingError("mapper", "SfM mapper", self.sfm_mapper, f"is not one of {', '.join(MAPPERS)}")
         if self.sfm_size is not None and self.sfm_size < 32:
@@ -103,6 +110,7 @@ class MethodResult:
     scale: dict[str, float] = field(default_factory=dict)
     runtime_s: dict[str, float] = field(default_factory=dict)
     inputs: dict[str, str] = field(default_factory=dict)  # seq -> what the method ran on (SfM: which frames, size)
+    settings: dict[str, Any] = field(default_factory=dict)  # how it ran (a policy: preset, size, maps averaged)
     rollout: dict[str, dict[str, float]] = field(default_factory=dict)
     confidence: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (2, N) disagreement, error
     trajectory: dict[str, np.ndarray] = field(default_factory=dict)  # seq -> (N, 4, 4) estimate, NaN where missing
@@ -316,8 +324,9 @@ def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: s
     result.trajectory[seq_id] = aligned.T_anchor_camera
 
 
-def load_policy(path: str | os.PathLike, device: str = "cpu") -> Predictor:
-    """A trained policy checkpoint through ``endotrain.policy.Policy.load`` on ``device`` (auto, cuda or cpu)."""
+def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = "auto") -> Policy:
+    """A trained policy checkpoint through ``endotrain.policy.Policy.load`` on ``device`` (auto, cuda or cpu);
+    ``symmetries`` on or off overrides its ``[diffusion] average_symmetries``."""
     try:
         from endotrain.policy import Policy
         from endotrain.train import resolve_device
@@ -325,18 +334,22 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> Predictor:
         raise EndoError(f"cannot load policies: endotrain.policy is unavailable ({err})") from None
     if not Path(path).is_file():
         raise EndoError(f"checkpoint {path} does not exist")
-    return Policy.load(path, resolve_device(device))
+    policy = Policy.load(path, resolve_device(device))
+    if symmetries != "auto":
+        policy.average_symmetries = symmetries == "on"
+    return policy
 
 
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
-                       notes: list[str], device: str = "cpu") -> list[tuple[MethodResult, Predictor]]:
+                       notes: list[str], device: str = "cpu",
+                       symmetries: str = "auto") -> list[tuple[MethodResult, Predictor]]:
     """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped."""
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in predictors.items():
         window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
     for path in policies:
         try:
-            pred = load_policy(path, device)
+            pred = load_policy(path, device, symmetries)
         except EndoError as err:
             notes.append(f"policy {path}: {err}; skipped")
             continue
@@ -347,7 +360,7 @@ def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[s
         if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
             name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
             key = f"policy-{Path(path).parent.name}-{Path(path).stem}"
-        window_predictors.append((MethodResult(name, "policy", key), pred))
+        window_predictors.append((MethodResult(name, "policy", key, settings=pred.describe()), pred))
     kept = []
     for res, pred in window_predictors:
         if int(pred.horizon) < w:
@@ -498,7 +511,12 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                            f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
-    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device)
+    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries)
+    off_centre = off_centre_camera(manifest)
+    for res, pred in window_predictors:
+        if off_centre and getattr(pred, "average_symmetries", False):
+            raise EndoError(f"{res.name} averages over rolled and mirrored windows, but {off_centre}; evaluate it "
+                            "with --symmetries off")
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
     external = _external(trajectories, manifest, shards, cfg.split, notes)
     sfm_res, K_sfm = _sfm_method(baselines, manifest, notes)

@@ -86,6 +86,8 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
         "coverage_pct": m.coverage_pct(), "windows": int(len(win["start"])),
         "per_sequence": per_seq, "bins": bins, "notes": list(m.notes),
     }
+    if m.settings:
+        out["settings"] = m.settings
     if groups:
         out["breakdown"] = groups
     if m.runtime_s:
