@@ -83,9 +83,7 @@ def quarter_turn(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, act
     ``Q dT inv(Q)``. Exact for a principal point at the image centre with square pixels, as the dataset's
     undistorted images are (docs/artifacts.md, "dataset/").
     """
-    Q = _roll(turns)
-    state, action = conjugate6d(state6d, Q), conjugate6d(action6d, Q).astype(action6d.dtype)
-    return np.rot90(img_t, turns), np.rot90(img_tk, turns), state, action
+    return WindowMap(turns, False).window(img_t, img_tk, state6d, action6d)
 
 
 def turn_flow(flow: np.ndarray, turns: int) -> np.ndarray:
@@ -102,8 +100,7 @@ def mirror_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
     becomes ``(r_x, -r_y, -r_z)``, a translation ``(-t_x, t_y, t_z)``). The sinus of one side becomes the other
     side's; exact for a principal point at the image centre, as the dataset's undistorted images are.
     """
-    state, action = conjugate6d(state6d, MIRROR), conjugate6d(action6d, MIRROR).astype(action6d.dtype)
-    return img_t[:, ::-1], img_tk[:, ::-1], state, action
+    return WindowMap(0, True).window(img_t, img_tk, state6d, action6d)
 
 
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
@@ -140,6 +137,12 @@ class WindowMap:
     def poses(self, pose6d: np.ndarray) -> np.ndarray:
         """Mapped states or steps (..., 6)."""
         return conjugate6d(pose6d, self.Q)
+
+    def window(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
+               action6d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A whole window mapped: its two images, its state and its steps (in their own dtype)."""
+        return (self.images(img_t), self.images(img_tk), self.poses(state6d),
+                self.poses(action6d).astype(action6d.dtype))
 
     def unmap(self, pose6d: np.ndarray) -> np.ndarray:
         """States or steps (..., 6) of the mapped window taken back to the original camera."""

@@ -93,12 +93,14 @@ class Policy:
         predictions are averaged, rotation vectors as vectors (their steps are a few degrees at most, where the
         mean of rotation vectors and the rotations' chordal mean differ by far less than the spread averaged
         out). The average is equivariant by construction: the rolled window gets the rolled prediction.
-        ``batch_size`` counts the mapped copies.
+        ``batch_size`` counts the mapped copies (a pass takes at least one window with its copies).
         """
         img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
         state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
         if img_t.dtype != np.uint8 or img_t.ndim != 4 or img_t.shape != img_tk.shape or len(img_t) != len(state6d):
             raise ValueError("predict expects uint8 images (B, S, S, 3) twice and states (B, 6) with the same B")
+        if batch_size < 1:
+            raise ValueError(f"batch_size {batch_size} must be at least 1")
         if self.needs_window_frames and (frames is None or np.shape(frames)[:2] != (len(img_t), self.horizon + 1)):
             raise ValueError(f"this policy reads the flow chained through each window: pass frames (B, "
                              f"{self.horizon + 1}, S, S, 3)")

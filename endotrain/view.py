@@ -29,6 +29,7 @@ from endotrain.eval.baselines.trajectory_io import discover, load_trajectory, re
 from endotrain.eval.evaluate import (
     EvalConfig,
     MethodResult,
+    check_symmetries,
     evaluate_predictor,
     evaluate_trajectory,
     load_policy,
@@ -81,6 +82,7 @@ def estimates(dataset: Path, seq: SequenceData, cfg: ViewConfig) -> list[MethodR
     if cfg.policy is not None:
         predictor = load_policy(cfg.policy, cfg.device)
         res = MethodResult(f"policy ({Path(cfg.policy).stem})", "policy", "policy")
+        check_symmetries(res.name, predictor, load_manifest(dataset))
         candidates = window_starts(seq.valid, max(int(predictor.horizon), cfg.w))
         evaluate_predictor(res, predictor, cfg.sequence, seq, candidates, ecfg)
         results.append(res)

@@ -359,13 +359,15 @@ def test_cli_export_trajectories_and_colmap(gappy: Path, tmp_path: Path, one_tor
     runner = CliRunner()
     out = tmp_path / "exp"
     args = ["export", "trajectories", str(gappy), "--out", str(out), "--policy", str(ckpt), "--rollout", "--stride",
-            "8", "--steps", "2", "--format", "tum", "--format", "kitti", "--unit", "mm"]
+            "8", "--steps", "2", "--symmetries", "on", "--format", "tum", "--format", "kitti", "--unit", "mm"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     doc = json.loads((out / "export.json").read_text())
     kinds = {(r["format"], r["method"], r["kind"]) for r in doc["files"]}
     assert ("tum", "policy-k8", "rollout") in kinds and ("kitti", "policy-k8", "windows") in kinds
     assert doc["unit"] == "mm" and doc["inputs"]["policy0"]["sha256"]
+    policy_doc = next(m for m in doc["methods"] if m["id"] == "policy-k8")
+    assert policy_doc["settings"]["maps_averaged"] == 8 and doc["config"]["eval"]["symmetries"] == "on"
     assert runner.invoke(app, args).exit_code == 2
     seq_id = doc["files"][0]["sequence"]
     res = runner.invoke(app, ["export", "colmap", str(gappy), seq_id, "--out", str(tmp_path / "colmap")])

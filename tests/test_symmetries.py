@@ -12,7 +12,7 @@ import torch
 
 from endocal.errors import EndoError
 from endotrain.config import Config, preset, validate
-from endotrain.data import Normaliser, mirror_window, quarter_turn, window_maps
+from endotrain.data import Normaliser, mirror_flow, mirror_window, quarter_turn, turn_flow, window_maps
 from endotrain.model import MotionPolicyNet
 from endotrain.policy import Policy
 
@@ -29,11 +29,13 @@ def _stats() -> dict[str, dict[str, list[float]]]:
     return {"action": stats, "state": state}
 
 
-def _policy(average: bool) -> Policy:
-    """tiny with random weights, two-frame input (no flow: the maps of the images are then exact)."""
+def _policy(average: bool, chained_flow: bool = False) -> Policy:
+    """tiny with random weights; without ``chained_flow`` it reads the two frames alone, so the maps of its inputs
+    are exact."""
     cfg = preset("tiny")
-    cfg.model.flow_input = cfg.model.chained_flow = False
-    cfg.model.aux_regression = False
+    if not chained_flow:
+        cfg.model.flow_input = cfg.model.chained_flow = False
+        cfg.model.aux_regression = False
     cfg.diffusion.average_symmetries = average
     validate(cfg)
     torch.manual_seed(0)
@@ -57,16 +59,20 @@ def test_maps_are_the_training_augmentations_and_form_the_group():
     rng = np.random.default_rng(2)
     img_t, img_tk, state = _window_batch(rng)
     steps = np.concatenate([rng.normal(0, 0.01, (3, 8, 3)), rng.normal(0, 0.4, (3, 8, 3))], axis=-1)
+    flow = rng.normal(0, 1, (3, 2, SIZE, SIZE)).astype(np.float32)
     maps = window_maps(True, True)
     assert len(maps) == 8 and (maps[0].turns, maps[0].mirror) == (0, False)
     for m in maps:
         for i in range(len(state)):
             one = quarter_turn(img_t[i], img_tk[i], state[i], steps[i], m.turns)
+            one_flow = turn_flow(flow[i], m.turns)
             if m.mirror:
-                one = mirror_window(*one)
+                one, one_flow = mirror_window(*one), mirror_flow(one_flow)
             assert np.array_equal(m.images(img_t)[i], one[0]) and np.array_equal(m.images(img_tk)[i], one[1])
             assert np.allclose(m.poses(state)[i], one[2]) and np.allclose(m.poses(steps)[i], one[3])
+            assert np.array_equal(m.flow(flow)[i], one_flow)
         assert np.allclose(m.unmap(m.poses(steps)), steps)
+        assert (m.turns, m.mirror) == (0, False) or not np.array_equal(m.flow(flow), flow)
     Qs = [m.Q for m in maps]
     assert len({tuple(np.round(Q, 6).ravel()) for Q in Qs}) == 8
     for A, B in itertools.product(Qs, Qs):
@@ -92,6 +98,29 @@ def test_averaged_policy_is_equivariant_and_a_single_pass_is_not(turns, mirror):
             assert gap < 1e-4
         else:
             assert gap > 0.05
+
+
+def test_averaged_policy_with_the_chained_flow_is_equivariant_to_its_rounding():
+    """With ``[model] chained_flow`` (as in ``mid``) the flow is computed from the frames and then mapped, so a
+    rolled or mirrored recording matches up to Farneback's rounding on the turned pixel grid."""
+    import cv2
+
+    rng = np.random.default_rng(11)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (160, 160, 3)).astype(np.float32), (0, 0), 2.0)
+    # the scene drifts and turns across the window's nine frames, differently in each of two windows
+    frames = np.stack([np.stack([cv2.warpAffine(texture, cv2.getRotationMatrix2D((70.0 + 9 * w, 85.0), (1 + w) * i,
+                                                                                   1.0 + 0.01 * i), (160, 160))
+                                 [56:104, 56:104] for i in range(9)]) for w in range(2)])
+    frames = np.clip(frames, 0, 255).astype(np.uint8)
+    state = np.array([[0.1, -0.2, 0.05, 3.0, -4.0, 10.0], [-0.3, 0.1, 0.2, -6.0, 2.0, 25.0]], np.float32)
+    for average in (True, False):
+        policy = _policy(average, chained_flow=True)
+        pred = policy.predict(frames[:, 0], frames[:, -1], state, frames=frames)
+        for g in window_maps(True, True)[1:]:
+            mapped = g.images(frames)
+            pred_g = policy.predict(mapped[:, 0], mapped[:, -1], g.poses(state).astype(np.float32), frames=mapped)
+            gap = np.abs(pred_g - g.poses(pred)).max() / np.abs(pred).max()
+            assert gap < 1e-2 if average else gap > 0.05
 
 
 def test_averaging_does_not_depend_on_the_batch():

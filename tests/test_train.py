@@ -215,12 +215,16 @@ def test_rolls_and_mirrors_need_a_centred_camera(dataset_dir, tmp_path):
 
     cfg.train.quarter_turns = cfg.diffusion.average_symmetries = True
     train(dataset_dir, tmp_path / "run3", cfg, device="cpu")
-    with pytest.raises(EndoError, match="averages over rolled and mirrored windows.*--symmetries off"):
+    with pytest.raises(EndoError, match="averages over rolled and mirrored windows.*one pass.*--symmetries off"):
         evaluate(copy, EvalConfig(), policies=[tmp_path / "run3" / "best.pt"])
     one_pass = evaluate(copy, EvalConfig(symmetries="off"), policies=[tmp_path / "run3" / "best.pt"])
     assert one_pass.methods[0].kind == "policy" and one_pass.methods[0].settings["maps_averaged"] == 1
     averaged = evaluate(dataset_dir, EvalConfig(), policies=[tmp_path / "run3" / "best.pt"])
     assert averaged.methods[0].settings["maps_averaged"] == 4
+    # --symmetries on for a policy trained without maps: one pass, said so, and not refused off-centre
+    nothing = evaluate(copy, EvalConfig(symmetries="on"), policies=[tmp_path / "run2" / "best.pt"])
+    assert nothing.methods[0].settings["maps_averaged"] == 1
+    assert any("nothing to average" in note for note in nothing.notes)
 
 
 def test_cli_says_when_training_diverged(dataset_dir, tmp_path, monkeypatch):

@@ -340,6 +340,15 @@ def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = 
     return policy
 
 
+def check_symmetries(name: str, predictor: Predictor, manifest: dict[str, Any]) -> None:
+    """EndoError when ``predictor`` averages over rolled or mirrored windows (a policy with more than one of
+    ``maps``) on a dataset whose camera those maps do not fit (``off_centre_camera``)."""
+    problem = off_centre_camera(manifest)
+    if problem and len(getattr(predictor, "maps", ())) > 1:
+        raise EndoError(f"{name} averages over rolled and mirrored windows, but {problem}; score it in one "
+                        "pass (endo eval or endo export trajectories with --symmetries off)")
+
+
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
                        notes: list[str], device: str = "cpu",
                        symmetries: str = "auto") -> list[tuple[MethodResult, Predictor]]:
@@ -360,6 +369,9 @@ def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[s
         if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
             name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
             key = f"policy-{Path(path).parent.name}-{Path(path).stem}"
+        if symmetries == "on" and len(pred.maps) == 1:
+            notes.append(f"{name}: trained without rolls or mirrors, so --symmetries on has nothing to average; "
+                         "it ran in one pass")
         window_predictors.append((MethodResult(name, "policy", key, settings=pred.describe()), pred))
     kept = []
     for res, pred in window_predictors:
@@ -512,11 +524,8 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
     window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries)
-    off_centre = off_centre_camera(manifest)
     for res, pred in window_predictors:
-        if off_centre and getattr(pred, "average_symmetries", False):
-            raise EndoError(f"{res.name} averages over rolled and mirrored windows, but {off_centre}; evaluate it "
-                            "with --symmetries off")
+        check_symmetries(res.name, pred, manifest)
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
     external = _external(trajectories, manifest, shards, cfg.split, notes)
     sfm_res, K_sfm = _sfm_method(baselines, manifest, notes)

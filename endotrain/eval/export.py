@@ -209,7 +209,8 @@ def _trajectories_doc(result: EvaluationResult, cfg: EvalConfig, dataset: str | 
     doc.update({"what": "trajectories", "dataset": str(dataset), "split": cfg.split, "w": cfg.w, "unit": unit,
                 "frame": "anchor (the camera at each sequence's first tracked frame)",
                 "methods": [{"id": m.key, "name": m.name, "kind": m.kind,
-                             "per_sequence": _figures(m, result.sequences)}
+                             "per_sequence": _figures(m, result.sequences)} | ({"settings": m.settings} if m.settings
+                                                                               else {})
                             for m in result.methods if m.kind != "sanity"],
                 "files": records, "notes": notes})
     return doc
