@@ -86,6 +86,8 @@ class TrainConfig:
     quarter_turns: bool = False  # augment each window by a random 90-degree roll (endotrain.data)
     reverse_windows: bool = False  # play half of the training windows backwards (endotrain.data)
     mirror: bool = False  # reflect half of the training windows left to right (endotrain.data)
+    brightness_jitter: float = 0.0  # log-std of a random gain on both frames of a window (endotrain.data)
+    colour_jitter: float = 0.0  # log-std of random per-channel gains on both frames of a window
     widen_range: bool = False  # min-max range over the rolled / mirrored windows too (endotrain.data.augmented_stats)
     window_stride: int = 1  # stride of the training windows
     val_stride: int = 1  # stride of the validation windows
@@ -103,6 +105,9 @@ class TrainConfig:
         _check_choice("[train] lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("[train] normalisation", self.normalisation, NORMALISATIONS)
         _check_choice("[train] compile", self.compile, COMPILE_MODES)
+        for key in ("brightness_jitter", "colour_jitter"):
+            if getattr(self, key) < 0:
+                raise EndoError(f"[train] {key} must be 0 (off) or a positive log-std, not {getattr(self, key)}")
 
 
 @dataclass

@@ -54,6 +54,8 @@ class TrainingNoise:
     quarter_turns: bool = False  # rotate each window by a random multiple of 90 deg about the optical axis
     reverse: bool = False  # play half of the windows backwards
     mirror: bool = False  # reflect half of the windows left to right
+    brightness_jitter: float = 0.0  # std of the log of a gain applied to both frames of a window
+    colour_jitter: float = 0.0  # std of the log of a per-channel gain applied to both frames of a window
 
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])  # camera-frame map of a left-right image flip
@@ -165,6 +167,17 @@ def reverse_window(img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray,
     state = matrix_to_pose6d(poses_from_steps(pose6d_to_matrix(state6d), steps)[-1])
     action = matrix_to_pose6d(invert(steps[::-1])).astype(action6d.dtype)
     return img_tk, img_t, state, action
+
+
+def jitter_gains(rng: np.random.Generator, brightness: float, colour: float) -> np.ndarray:
+    """Per-channel RGB gains (3,) of one window: a common log-normal gain of log-std ``brightness`` times
+    per-channel ones of log-std ``colour`` (a scope's exposure and white balance differ between recordings)."""
+    return np.exp(brightness * rng.standard_normal() + colour * rng.standard_normal(3))
+
+
+def apply_gains(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """uint8 RGB image (..., 3) times per-channel ``gains``, rounded and clipped to uint8."""
+    return np.clip(np.rint(image * gains.astype(np.float32)), 0, 255).astype(np.uint8)
 
 
 def state_noise(rng: np.random.Generator, rot_sigma_rad: float, trans_sigma_mm: float) -> np.ndarray:
@@ -281,6 +294,10 @@ class WindowDataset(torch.utils.data.Dataset):
             turns = int(rng.integers(0, 4)) if self.noise.quarter_turns else 0
             reverse = self.noise.reverse and rng.random() < 0.5
             mirror = self.noise.mirror and rng.random() < 0.5
+            if self.noise.brightness_jitter or self.noise.colour_jitter:
+                # the chained flow stays the recorded frames': a gain scales both sides of Farneback's equations
+                gains = jitter_gains(rng, self.noise.brightness_jitter, self.noise.colour_jitter)
+                img_t, img_tk = apply_gains(img_t, gains), apply_gains(img_tk, gains)
             if reverse:  # before the noise, so that it perturbs the reversed window's own state, T_{t+k}
                 img_t, img_tk, state, action = reverse_window(img_t, img_tk, state, action)
             state = perturb_state(state, noise)

@@ -280,7 +280,8 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     k = cfg.model.horizon
     noise = TrainingNoise(math.radians(cfg.train.state_noise_rot_deg), cfg.train.state_noise_trans_mm,
                           cfg.diffusion.train_steps, cfg.train.seed, cfg.train.quarter_turns,
-                          cfg.train.reverse_windows, cfg.train.mirror)
+                          cfg.train.reverse_windows, cfg.train.mirror, cfg.train.brightness_jitter,
+                          cfg.train.colour_jitter)
     chained = cfg.model.chained_flow
     train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
                              cfg.train.cache_images, noise, chained)

@@ -324,3 +324,36 @@ def test_augmented_windows_carry_the_chained_flow_of_their_mapped_frames(tmp_pat
         else:
             pytest.fail(f"window {index}'s images are no turn or mirror of its frames")
     assert len(seen) >= 4
+
+
+def test_photometric_jitter_scales_both_frames_by_one_gain_and_leaves_the_other_draws(tmp_path):
+    """``brightness_jitter`` / ``colour_jitter`` multiply both frames of a window by the same per-channel gains, and
+    change none of the window's other draws (state noise, timestep, noise, roll), its flow or its targets."""
+    from endotrain.data import TrainingNoise, WindowDataset
+
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
+    plain = TrainingNoise(0.05, 2.0, 100, 0, quarter_turns=True)
+    jittered = TrainingNoise(0.05, 2.0, 100, 0, quarter_turns=True, brightness_jitter=0.3, colour_jitter=0.1)
+    a = WindowDataset(root, "val", 8, 32, cache=True, noise=plain, chained_flow=True)
+    b = WindowDataset(root, "val", 8, 32, cache=True, noise=jittered, chained_flow=True)
+    gains = []
+    for index in range(0, len(a), 3):
+        item_a, item_b = a[index], b[index]
+        for key in ("state", "action", "eps", "t", "flow"):
+            assert torch.equal(item_a[key], item_b[key]), key
+        ratios = []
+        for key in ("img_t", "img_tk"):
+            src, out = item_a[key].numpy().astype(float), item_b[key].numpy().astype(float)
+            unclipped = (src > 20) & (out < 250)  # away from rounding at black and from clipping at white
+            ratios.append([np.median(out[..., c][unclipped[..., c]] / src[..., c][unclipped[..., c]])
+                           for c in range(3)])
+        assert np.allclose(ratios[0], ratios[1], rtol=0.03)  # the same gains on both frames
+        gains.append(ratios[0])
+    gains = np.log(np.array(gains))
+    assert 0.1 < gains.mean(axis=1).std() < 0.6  # the common gain's spread, log-std 0.3 drawn
+    assert np.ptp(gains, axis=1).mean() > 0.02  # the channels differ
+
+
+def test_negative_jitter_is_refused():
+    with pytest.raises(EndoError, match="brightness_jitter"):
+        TrainConfig(brightness_jitter=-0.1)
