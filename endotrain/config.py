@@ -106,7 +106,7 @@ class TrainConfig:
         _check_choice("[train] normalisation", self.normalisation, NORMALISATIONS)
         _check_choice("[train] compile", self.compile, COMPILE_MODES)
         for key in ("brightness_jitter", "colour_jitter"):
-            if getattr(self, key) < 0:
+            if not getattr(self, key) >= 0:  # also refuses nan
                 raise EndoError(f"[train] {key} must be 0 (off) or a positive log-std, not {getattr(self, key)}")
 
 

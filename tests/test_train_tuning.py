@@ -354,6 +354,9 @@ def test_photometric_jitter_scales_both_frames_by_one_gain_and_leaves_the_other_
     assert np.ptp(gains, axis=1).mean() > 0.02  # the channels differ
 
 
-def test_negative_jitter_is_refused():
+@pytest.mark.parametrize("value", [-0.1, float("nan")])
+def test_negative_or_nan_jitter_is_refused(value):
     with pytest.raises(EndoError, match="brightness_jitter"):
-        TrainConfig(brightness_jitter=-0.1)
+        TrainConfig(brightness_jitter=value)
+    with pytest.raises(EndoError, match="colour_jitter"):
+        TrainConfig(colour_jitter=value)
