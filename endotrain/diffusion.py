@@ -4,8 +4,9 @@ Forward process (Ho et al. 2020, eq. 4): ``x_t = sqrt(abar_t) x0 + sqrt(1 - abar
 Nichol & Dhariwal 2021 (eq. 17, diffusers' ``squaredcos_cap_v2``: betas capped at 0.999). Sampling is deterministic
 DDIM (eta = 0, Song et al. eq. 12): from the predicted x0 (clipped to [-1, 1]) recover eps and step to the previous
 timestep. Timestep spacing "leading" matches diffusers' ``DDIMScheduler`` default (``t = i * T // S`` for
-i = S-1..0, so 10 steps visit 90, 80, ..., 0) with ``set_alpha_to_one``: the last step returns x0 itself; "trailing"
-visits ``T - 1 - i * T // S`` (99, 89, ..., 9).
+i = S-1..0, so 10 steps visit 90, 80, ..., 0) with ``set_alpha_to_one``; "trailing" visits diffusers'
+``round(T - i * T / S) - 1`` (99, 89, ..., 9; 3 steps: 99, 66, 32). Each step goes to the next visited timestep and the
+last one returns x0 itself, for any number of steps.
 """
 
 from __future__ import annotations
@@ -37,10 +38,10 @@ class DDIM:
 
     def timesteps(self, steps: int) -> list[int]:
         """The timesteps visited by a sampler with ``steps`` steps, first to last."""
-        ratio = self.train_steps // steps
         if self.spacing == "leading":
+            ratio = self.train_steps // steps
             return [i * ratio for i in range(steps - 1, -1, -1)]
-        return [self.train_steps - 1 - i * ratio for i in range(steps)]
+        return [round(self.train_steps - i * self.train_steps / steps) - 1 for i in range(steps)]
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise`` for per-sample timesteps ``t`` (B,)."""
@@ -51,10 +52,11 @@ class DDIM:
                steps: int) -> torch.Tensor:
         """Run DDIM from ``noise`` (B, ...) with ``denoise(x_t, t) -> x0``; returns x0 (clipped when configured)."""
         x = noise
-        ratio = self.train_steps // steps
-        for t in self.timesteps(steps):
+        visited = self.timesteps(steps)
+        # Step to the next visited timestep, not t - T // S: with trailing spacing and S not dividing T the
+        # latter stops short of x0 and returns a noisy sample.
+        for t, t_prev in zip(visited, [*visited[1:], -1], strict=True):
             abar_t = float(self.alphas_cumprod[t])
-            t_prev = t - ratio
             abar_prev = float(self.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
             x0 = denoise(x, torch.full((x.shape[0],), t, device=x.device, dtype=torch.long))
             if self.clip_sample:

@@ -32,6 +32,9 @@ def test_timestep_spacings():
     assert DDIM(100, "leading").timesteps(10) == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
     assert DDIM(100, "trailing").timesteps(10) == [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
     assert DDIM(100, "leading").timesteps(100) == list(range(99, -1, -1))
+    # diffusers' trailing spacing, round(arange(T, 0, -T / S)) - 1, where S does not divide T
+    assert DDIM(100, "trailing").timesteps(3) == [99, 66, 32]
+    assert DDIM(100, "trailing").timesteps(100) == list(range(99, -1, -1))
 
 
 def test_add_noise_matches_forward_process():
@@ -46,8 +49,10 @@ def test_add_noise_matches_forward_process():
 
 
 @pytest.mark.parametrize("spacing", ["leading", "trailing"])
-@pytest.mark.parametrize("steps", [1, 10, 100])
+@pytest.mark.parametrize("steps", [1, 3, 7, 10, 30, 60, 100])
 def test_perfect_denoiser_recovers_x0(spacing, steps):
+    # Also where the step count does not divide the 100 training steps: a sampler that steps by T // S stops
+    # short of x0 there (30 trailing steps ended at t = 9, off by ~0.5).
     ddim = DDIM(100, spacing)
     x0 = torch.rand(5, 8, 6) * 1.8 - 0.9
     out = ddim.sample(lambda x, t: x0, torch.randn(5, 8, 6), steps)
