@@ -372,12 +372,18 @@ def manifest_fingerprint(manifest: Mapping[str, Any]) -> str:
 def check_resume(saved: Mapping[str, Any], saved_dataset: str | None, current: Mapping[str, Any], dataset: str,
                  source: str | os.PathLike) -> None:
     """A run may be resumed only on the dataset it was trained on (``manifest_fingerprint``; older checkpoints
-    without one are not checked) and with the settings it was started with: epochs may grow, and workers, threads,
-    image caching, torch.compile and the test-time symmetry averaging change no training result. ``saved`` and
-    ``current`` are resolved configs (``Config.to_dict``)."""
+    without one are not checked) and with the settings it was started with: epochs may grow (not under a cosine
+    rate, which decays over the run's epochs), and workers, threads, image caching, torch.compile and the test-time
+    symmetry averaging change no training result. ``saved`` and ``current`` are resolved configs
+    (``Config.to_dict``)."""
     if saved_dataset is not None and saved_dataset != dataset:
         raise EndoError(f"--resume: {source} was trained on another dataset (its splits, stats or shards differ); "
                         "resume on the dataset it was trained on, or start a new run with --force")
+    epochs = saved["train"].get("epochs"), current["train"].get("epochs")
+    if current["train"].get("lr_schedule") == "cosine" and epochs[0] != epochs[1]:
+        raise EndoError(f"--resume: {source} decays its cosine rate over {epochs[0]} epochs, and {epochs[1]} would "
+                        f"raise the rate again mid-run; resume with --epochs {epochs[0]}, or start a new run with "
+                        "--force")
     free = {("train", "epochs"), ("train", "num_workers"), ("train", "cpu_threads"), ("train", "cache_images"),
             ("train", "compile"), ("diffusion", "average_symmetries")}
     changed = [f"[{section}] {key} {saved[section].get(key)!r} -> {value!r}"

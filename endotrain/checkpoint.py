@@ -1,8 +1,12 @@
 """Policy checkpoints: one ``torch.save`` dict of plain types, readable with ``torch.load(weights_only=True)``.
 
 Layout (format ``endo.policy`` v1): ``config`` (Config.to_dict), ``normaliser`` (Normaliser.to_dict),
-``dataset_image_size``, ``model`` (state dict), ``optimizer`` (state dict), ``epoch`` (epochs completed),
-``best`` {``trans_mm``, ``rot_rad``, ``epoch``}, ``torch_rng`` (uint8 tensor). Written to a temporary name and renamed.
+``dataset_image_size``, ``model`` (state dict of the weights a Policy samples with: the EMA when ``[train]
+ema_power`` is on), ``trained_model`` (with the EMA only: the trained weights, for ``--resume``), ``optimizer`` (state
+dict), ``epoch`` (epochs completed), ``history`` (metrics.csv's rows so far), ``steps`` ((epoch, step, loss) rows),
+``windows`` ([train, validation] window counts), ``dataset`` (``manifest_fingerprint`` of the dataset trained on),
+``best`` {``trans_mm``, ``rot_rad``, ``epoch``}, ``torch_rng`` (uint8 tensor). Written to a temporary name and
+renamed.
 """
 
 from __future__ import annotations

@@ -231,8 +231,6 @@ class _Run:
     best: dict[str, float] = field(default_factory=dict)
     start_epoch: int = 0
     total_steps: int = 0
-    seen: int = 0
-    train_time: float = 0.0
     dataset: str = ""  # manifest_fingerprint of the dataset, saved in every checkpoint for --resume to compare
 
 
@@ -260,7 +258,7 @@ def _resume(run: _Run) -> None:
     run.optimiser.load_state_dict(ckpt["optimizer"])
     run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
     run.step_rows = [tuple(r) for r in ckpt["steps"]]
-    torch.set_rng_state(ckpt["torch_rng"])
+    torch.set_rng_state(ckpt["torch_rng"].cpu())  # the CPU generator's state; map_location put it on the run's device
 
 
 def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: str, resume: bool,
@@ -361,7 +359,6 @@ def _train_epoch(run: _Run, epoch: int, callbacks: Callbacks, stop_after_steps: 
         if run.info.is_main and callbacks.on_step:
             callbacks.on_step(epoch, step, run.steps_per_epoch, global_loss)
     epoch_time = time.perf_counter() - t0
-    run.seen, run.train_time = run.seen + epoch_seen, run.train_time + epoch_time
     return {"train_loss": loss_sum / max(loss_n, 1), "samples_per_s": epoch_seen / epoch_time, "epoch_s": epoch_time}
 
 
@@ -447,10 +444,15 @@ def _train(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     return _result(run)
 
 
+def _throughput(history: list[dict[str, Any]]) -> float:
+    """Training samples per second over every epoch of ``history`` (a resumed run's earlier epochs too)."""
+    return sum(r["samples_per_s"] * r["epoch_s"] for r in history) / max(sum(r["epoch_s"] for r in history), 1e-9)
+
+
 def _result(run: _Run) -> TrainResult:
     best = run.best
     return TrainResult(run_dir=run.run_dir, epochs=len(run.history), parameters=count_parameters(run.net),
-                       samples_per_s=run.seen / max(run.train_time, 1e-9), best_epoch=int(best["epoch"]),
+                       samples_per_s=_throughput(run.history), best_epoch=int(best["epoch"]),
                        best_trans_mm=float(best["trans_mm"]), best_rot_deg=math.degrees(best["rot_rad"]),
                        mean_motion_trans_mm=run.mm_trans, mean_motion_rot_deg=math.degrees(run.mm_rot),
                        train_windows=len(run.train_ds), val_windows=len(run.val_ds), history=run.history,
@@ -488,11 +490,10 @@ def train_ddp(nproc: int, dataset_dir: str | os.PathLike, run_dir: str | os.Path
             raise EndoError(f"DDP training failed: {err}") from err
     ckpt = load_checkpoint(Path(run_dir) / "last.pt")
     history, best = list(ckpt["history"]), dict(ckpt["best"])
-    total_seen = sum(r["samples_per_s"] * r["epoch_s"] for r in history)
     last = history[-1] if history else {}
     n_params = sum(v.numel() for v in ckpt["model"].values())
     return TrainResult(run_dir=Path(run_dir), epochs=len(history), parameters=n_params,
-                       samples_per_s=total_seen / max(sum(r["epoch_s"] for r in history), 1e-9),
+                       samples_per_s=_throughput(history),
                        best_epoch=int(best["epoch"]), best_trans_mm=float(best["trans_mm"]),
                        best_rot_deg=math.degrees(best["rot_rad"]),
                        mean_motion_trans_mm=float(last.get("mean_motion_trans_mm", math.nan)),

@@ -28,6 +28,7 @@ from endocal.dataset.session import load_session
 from endocal.dataset.validate import validate_dataset
 from endocal.errors import EndoError
 from endocal.handeye import HandEyeResult, read_pose_lines
+from endocal.validation import check_resume
 from endotrain.checkpoint import save_checkpoint
 from endotrain.config import Config, ModelConfig, TrainConfig, load_config
 from endotrain.data import Normaliser
@@ -347,6 +348,19 @@ def test_10_resume_refuses_another_dataset_or_changed_settings(dataset: Path, ru
     assert files_under(copy) == before
     # More epochs is what --resume is for.
     assert train(dataset, copy, micro(epochs=2), device="cpu", resume=True).epochs == 2
+
+
+def test_10_resume_refuses_more_epochs_under_a_cosine_rate() -> None:
+    # The cosine's progress is steps / (epochs x steps per epoch): more epochs would lift the rate mid-run.
+    def resolved(epochs: int, schedule: str) -> dict:
+        cfg = micro(epochs)
+        cfg.train.lr_schedule = schedule
+        return cfg.to_dict()
+
+    with pytest.raises(EndoError, match="decays its cosine rate over 1 epochs, and 3 would"):
+        check_resume(resolved(1, "cosine"), None, resolved(3, "cosine"), "sha", "run/last.pt")
+    check_resume(resolved(1, "cosine"), None, resolved(1, "cosine"), "sha", "run/last.pt")
+    check_resume(resolved(1, "constant"), None, resolved(3, "constant"), "sha", "run/last.pt")
 
 
 # ---- 11: strict config TOML ---------------------------------------------------------------------------------------

@@ -98,6 +98,11 @@ def test_resume_after_kill_continues_exactly(dataset_dir, tmp_path, ema_power):
     if ema_power:
         assert not all(torch.allclose(a["model"][k], a["trained_model"][k]) for k in a["model"])
     assert [r["epoch"] for r in resumed.history] == [1, 2]
+    # Its throughput counts epoch 1, trained before the kill, beside epoch 2.
+    epochs = resumed.history
+    seen = sum(r["samples_per_s"] * r["epoch_s"] for r in epochs)
+    assert resumed.samples_per_s == pytest.approx(seen / sum(r["epoch_s"] for r in epochs))
+    assert resumed.samples_per_s != pytest.approx(epochs[1]["samples_per_s"], rel=1e-9)
 
 
 def test_sigkilled_cli_run_resumes_from_its_last_checkpoint(dataset_dir, tmp_path):
