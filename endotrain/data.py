@@ -333,9 +333,10 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
     """
     if noise is None:
         return stats
-    maps = [m.Q for m in window_maps(noise.quarter_turns, noise.mirror)]
-    # A reversed window's state is a later pose of the same run (no wider); its steps are about the negated ones.
-    maps_of = {"state": maps, "action": maps + [-Q for Q in maps] if noise.reverse else maps}
+    maps = [(1.0, m.Q) for m in window_maps(noise.quarter_turns, noise.mirror)]
+    # A reversed window's state is a later pose of the same run (no wider); its steps are about the negated ones:
+    # both the rotation vector and the translation change sign (a sign, not -Q, which an axial vector ignores).
+    maps_of = {"state": maps, "action": maps + [(-1.0, Q) for _, Q in maps] if noise.reverse else maps}
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
     out = {key: dict(value) for key, value in stats.items()}
     for key in ("state", "action"):
@@ -343,8 +344,8 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
         new_lo, new_hi = lo.copy(), hi.copy()
         for part in (slice(0, 3), slice(3, 6)):
             box = np.where(corners, hi[part], lo[part])  # the 8 corners of this part's box
-            for Q in maps_of[key]:
-                mapped = box @ ((np.linalg.det(Q) * Q) if part.start == 0 else Q).T  # axial vs polar vector
+            for sign, Q in maps_of[key]:
+                mapped = sign * box @ ((np.linalg.det(Q) * Q) if part.start == 0 else Q).T  # axial vs polar vector
                 new_lo[part] = np.minimum(new_lo[part], mapped.min(0))
                 new_hi[part] = np.maximum(new_hi[part], mapped.max(0))
         out[key] = {**stats[key], "min": new_lo.tolist(), "max": new_hi.tolist()}

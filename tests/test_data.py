@@ -114,12 +114,13 @@ def test_normaliser_minmax_zscore_and_constant_dimensions():
     assert torch.allclose(back, x, atol=1e-6)
 
 
-@pytest.mark.parametrize("reverse", [False, True])
-def test_augmented_windows_stay_inside_the_normalised_range(dataset_dir, reverse):
+@pytest.mark.parametrize(("symmetries", "reverse"), [(True, False), (True, True), (False, True)])
+def test_augmented_windows_stay_inside_the_normalised_range(dataset_dir, symmetries, reverse):
     """Every rolled, mirrored (and reversed) training window's actions lie in [-1, 1] once normalised with the
-    widened statistics, where the sampler's x0 clipping can reach them; with the manifest's own they do not."""
+    widened statistics, where the sampler's x0 clipping can reach them; with the manifest's own they do not.
+    Reversal alone negates the rotation vector too, which the rolls and mirrorings' sign flips would hide."""
     manifest = json.loads((dataset_dir / "manifest.json").read_text())
-    noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=True, reverse=reverse, mirror=True)
+    noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=symmetries, reverse=reverse, mirror=symmetries)
     ds = WindowDataset(dataset_dir, "train", 8, 32, noise=noise)
     widened = Normaliser(augmented_stats(manifest["stats"], noise))
     plain = Normaliser(manifest["stats"])
