@@ -25,7 +25,7 @@ from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError, SettingError
 from endocal.writable import check_writable
-from endotrain.eval.baselines.trajectory_io import discover, load_trajectory, read_colmap_trajectory
+from endotrain.eval.baselines.trajectory_io import discover, load_trajectory, read_colmap_trajectory, trajectory_files
 from endotrain.eval.evaluate import (
     EvalConfig,
     MethodResult,
@@ -156,6 +156,12 @@ def write_view(dataset: str | os.PathLike, out: str | os.PathLike, cfg: ViewConf
     inputs = {"manifest": dataset / "manifest.json", "shard": path}
     if cfg.policy is not None:
         inputs["policy"] = Path(cfg.policy)
+    if cfg.sfm_report is not None:
+        models = Path(cfg.sfm_report) / "sfm" / cfg.sequence / "models"
+        inputs |= {f"sfm/{name}": file for name, file in trajectory_files(models).items()}
+    if cfg.trajectories is not None:
+        found = discover(cfg.trajectories)[cfg.sequence]
+        inputs |= {f"trajectory/{name}": file for name, file in trajectory_files(found).items()}
     doc = header(VIEW_SCHEMA, VIEW_SCHEMA_VERSION, asdict(cfg), inputs)
     errors = {entity(r.name): _frame_errors(r, cfg.w) for r in results}
     with atomic_path(out, suffix=".part.rrd") as tmp:

@@ -66,6 +66,8 @@ def test_tum_round_trip_and_scalar_last(tmp_path: Path) -> None:
         times, back = read_tum(tmp_path / f"a_{unit}.txt", unit=unit)
         np.testing.assert_allclose(back, T, atol=1e-9)
         np.testing.assert_allclose(times, np.arange(10) / 30.0)
+        # Without a unit, the one endo's header names: an --unit mm export does not come back 1000 times larger.
+        np.testing.assert_allclose(read_tum(tmp_path / f"a_{unit}.txt")[1], T, atol=1e-9)
     # The same poses in metres hold numbers 1000 times smaller than in millimetres.
     first = [np.loadtxt(tmp_path / f"a_{unit}.txt")[:, 1:4] for unit in ("m", "mm")]
     np.testing.assert_allclose(first[0] * 1000.0, first[1], atol=1e-9)

@@ -200,6 +200,11 @@ def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_pat
     assert m.covered[other][0] == 0
     assert any("S99_unknown" in n and "not in the dataset" in n for n in m.notes)
     assert any("collinear" in n for n in m.notes)
+    # The report carries the SHA-256 of each trajectory file it scored, and of no other.
+    inputs = summarize(result)["inputs"]
+    tum = inputs[f"trajectory other_slam/{seq_id}/{seq_id}.txt"]
+    assert tum["sha256"] == hashlib.sha256((folder / f"{seq_id}.txt").read_bytes()).hexdigest()
+    assert not any("S99_unknown" in name for name in inputs)
 
 
 def test_missing_pycolmap_is_one_note(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -306,7 +311,8 @@ def test_cli_eval_that_fails_midway_keeps_the_old_report(dataset: Path, tmp_path
 
 
 def test_eval_pictures_shade_the_unregistered_frames(dataset: Path, tmp_path: Path) -> None:
-    from endotrain.eval.plots import registered, runs, tracked, write_eval_plots
+    from endotrain.eval.metrics import runs
+    from endotrain.eval.plots import registered, tracked, write_eval_plots
 
     seq_id, path = next(iter(split_shards(load_manifest(dataset), dataset, "test").items()))
     seq = read_shard(path, images=False)

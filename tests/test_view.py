@@ -81,7 +81,9 @@ def test_every_frame_has_its_image_and_tracker_validity(recorded):
     assert [v[0] for v in cols["/tracker/valid"]["Scalars:scalars"]] == [float(v) for v in seq.valid]
     header = json.loads(cols["/endo/header:static"]["TextDocument:text"][0][0])
     assert header["schema"] == "endo.view" and header["config"]["sequence"] == recorded["seq_id"]
-    assert set(header["inputs"]) == {"manifest", "shard", "policy"}
+    tum = f"trajectory/{recorded['seq_id']}.txt"
+    assert set(header["inputs"]) == {"manifest", "shard", "policy", tum}
+    assert len(header["inputs"][tum]["sha256"]) == 64
 
 
 def test_true_camera_follows_the_shard_poses(recorded):

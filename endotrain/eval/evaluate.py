@@ -32,7 +32,7 @@ from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
 from endotrain.eval import metrics, sfm_jobs
 from endotrain.eval.baselines import sanity
 from endotrain.eval.baselines.alignment import align_trajectory
-from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory
+from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_trajectory, trajectory_files
 from endotrain.eval.progress import EvalProgress
 from endotrain.eval.sfm_jobs import SfMRun
 
@@ -153,6 +153,7 @@ class EvaluationResult:
     truth: dict[str, np.ndarray]  # seq -> (N, 4, 4) anchored truth (for plots)
     notes: list[str] = field(default_factory=list)
     sources: dict[str, list[str]] = field(default_factory=dict)  # policies, trajectories, baselines as asked for
+    trajectory_files: dict[str, Path] = field(default_factory=dict)  # what external trajectories were read from
 
     def window_scores(self, method: MethodResult) -> dict[str, np.ndarray]:
         """Texture and illumination score of each of a method's scored windows."""
@@ -227,8 +228,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
     n = len(seq)
     est = np.full((n, 4, 4), np.nan)
     valid = seq.valid.astype(bool)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(np.int8), [0]])))
-    runs = [(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a > k]
+    runs = [(a, b) for a, b in metrics.runs(valid) if b - a > k]
     best: tuple[int, int] | None = None
     for a, b in runs:
         est[a] = seq.pose[a]
@@ -561,4 +561,6 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     methods += [r for r, _ in sanity_rows]
     sources = {"policies": [str(p) for p in policies], "trajectories": [str(t) for t in trajectories],
                "baselines": list(baselines)}
-    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes, sources)
+    read = {f"trajectory {res.name}/{seq_id}/{name}": file for res, found in external
+            for seq_id, path in found.items() if seq_id in shards for name, file in trajectory_files(path).items()}
+    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes, sources, read)

@@ -93,13 +93,11 @@ def method_trajectories(m: MethodResult, seq: str, T_true: np.ndarray, w: int) -
 def longest_run(T: np.ndarray) -> tuple[int, int] | None:
     """First and last frame of the longest stretch of consecutive finite poses (the first such stretch on a tie);
     None without any. For a rollout it is the tracked run whose ATE endo reports."""
-    finite = np.all(np.isfinite(np.asarray(T).reshape(len(T), -1)), axis=1)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
-    if len(edges) == 0:
+    finite = metrics.runs(np.all(np.isfinite(np.asarray(T).reshape(len(T), -1)), axis=1))
+    if not finite:
         return None
-    starts, ends = edges[::2], edges[1::2]
-    best = int(np.argmax(ends - starts))
-    return int(starts[best]), int(ends[best]) - 1
+    start, end = max(finite, key=lambda run: run[1] - run[0])  # max keeps the first on a tie
+    return start, end - 1
 
 
 def evo_command(kind: str, truth: str, path: str, w: int, span: tuple[float, float] | None = None) -> str:
@@ -205,6 +203,7 @@ def _trajectories_doc(result: EvaluationResult, cfg: EvalConfig, dataset: str | 
     notes = list(result.notes) + [f"{m.name}: {n}" for m in result.methods for n in m.notes]
     config = {"eval": vars(cfg), "formats": list(formats), "unit": unit}
     inputs = {"manifest": Path(dataset) / "manifest.json"} | {f"policy{i}": p for i, p in enumerate(policies)}
+    inputs |= result.trajectory_files
     doc = header(EXPORT_SCHEMA, EXPORT_SCHEMA_VERSION, config, inputs)
     doc.update({"what": "trajectories", "dataset": str(dataset), "split": cfg.split, "w": cfg.w, "unit": unit,
                 "frame": "anchor (the camera at each sequence's first tracked frame)",

@@ -111,6 +111,7 @@ def report_summary(result: EvaluationResult) -> dict[str, Any]:
     cfg = result.config
     inputs = {"manifest": Path(result.dataset) / "manifest.json"}
     inputs |= {f"policy{i}": path for i, path in enumerate(result.sources.get("policies", []))}
+    inputs |= result.trajectory_files
     doc = header(REPORT_SCHEMA, REPORT_SCHEMA_VERSION, config={**vars(cfg), **result.sources}, inputs=inputs)
     doc.update({
         "dataset": result.dataset, "split": cfg.split, "w": cfg.w, "stride": cfg.stride,

@@ -37,15 +37,24 @@ class Trajectory:
     source: str = ""
 
 
-def read_tum(path: str | os.PathLike, unit: str = "m") -> tuple[np.ndarray, np.ndarray]:
+# The header endo's TUM writer puts first (endocal.export.trajectory.write_tum), which names the positions' unit.
+ENDO_TUM_HEADER = re.compile(r"#\s*timestamp tx ty tz qx qy qz qw \(T_world_camera, (\w+)\)\s*$")
+
+
+def read_tum(path: str | os.PathLike, unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory: times (M,) and ``T_world_camera`` (M, 4, 4, mm) (quaternion converted to scalar-first).
 
-    ``unit`` is the unit of the file's positions: metres by the format's definition, ``mm`` for endo's ``--unit mm``.
+    ``unit`` is the unit of the file's positions; by default the one endo's own header names (``endo export
+    trajectories --unit mm`` writes millimetres), else metres, the format's definition.
     """
-    scale = 1.0 / unit_factor(unit)
     path = Path(path)
+    lines = read_text(path, "trajectory").splitlines()
+    if unit is None:
+        named = ENDO_TUM_HEADER.match(lines[0].strip()) if lines else None
+        unit = named.group(1) if named else "m"
+    scale = 1.0 / unit_factor(unit)
     rows = []
-    for number, line in enumerate(read_text(path, "trajectory").splitlines(), start=1):
+    for number, line in enumerate(lines, start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -216,6 +225,18 @@ def discover(root: str | os.PathLike) -> dict[str, Path]:
         elif p.is_dir() and model_folders(p):
             found[p.name] = p
     return found
+
+
+def trajectory_files(path: Path) -> dict[str, Path]:
+    """The files a discovered trajectory's poses are read from, by a name for an artifact's inputs: the TUM file, or
+    each model folder's images file (``sparse/N``: the one ``read_colmap_images`` reads)."""
+    if not path.is_dir():
+        return {path.name: path}
+    files = {}
+    for folder in model_folders(path):
+        images = folder / "images.bin" if (folder / "images.bin").is_file() else folder / "images.txt"
+        files[images.relative_to(path).as_posix()] = images
+    return files
 
 
 def load_trajectory(path: Path, sequence: str, frame_times: np.ndarray, match: str = "auto") -> Trajectory:
