@@ -89,13 +89,11 @@ def test_scorable_starts_skip_windows_crossing_gaps() -> None:
     assert metrics.scorable_starts(np.array([25]), estimated, 8).tolist() == []
 
 
-def test_coverage_and_window_frames() -> None:
-    valid = np.ones(20, bool)
-    valid[:2] = False
-    est = np.zeros(20, bool)
-    est[2:11] = True
-    assert metrics.coverage(est, valid) == pytest.approx(100.0 * 9 / 18)
-    assert np.isnan(metrics.coverage(est, np.zeros(20, bool)))
+def test_runs_and_window_frames() -> None:
+    mask = np.zeros(20, bool)
+    mask[2:11] = mask[14:15] = mask[18:] = True
+    assert metrics.runs(mask) == [(2, 11), (14, 15), (18, 20)]
+    assert metrics.runs(np.zeros(5, bool)) == []
     frames = metrics.frames_of_windows(np.array([0, 4]), 3, 10)
     assert np.flatnonzero(frames).tolist() == [0, 1, 2, 3, 4, 5, 6, 7]
 

@@ -66,12 +66,10 @@ def scorable_starts(candidates: np.ndarray, estimated: np.ndarray, w: int) -> np
     return candidates[full & (candidates + w < len(est))]
 
 
-def coverage(estimated: np.ndarray, valid: np.ndarray) -> float:
-    """Pose coverage (%): the share of ground-truth-valid frames that receive an estimate (paper, Sec. Results)."""
-    valid = np.asarray(valid, dtype=bool)
-    if not valid.any():
-        return float("nan")
-    return 100.0 * float(np.count_nonzero(np.asarray(estimated, dtype=bool) & valid)) / float(valid.sum())
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open ``[start, end)`` index runs where ``mask`` is True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(mask, np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def frames_of_windows(starts: np.ndarray, w: int, n: int) -> np.ndarray:

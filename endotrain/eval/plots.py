@@ -21,12 +21,7 @@ import numpy as np
 
 from endocal.plots import pyplot, save_figure
 from endotrain.eval.evaluate import EvaluationResult, MethodResult
-
-
-def runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open ``[start, end)`` index runs where ``mask`` is True."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(mask, np.int8), [0]])))
-    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+from endotrain.eval.metrics import runs
 
 
 def tracked(result: EvaluationResult, seq: str) -> np.ndarray:

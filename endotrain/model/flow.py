@@ -19,17 +19,20 @@ import torch
 FLOW_SCALE = 0.05
 
 
+def _farneback(grey_a: np.ndarray, grey_b: np.ndarray) -> np.ndarray:
+    """Farneback flow (S, S, 2) in pixels between uint8 grey images at the model's size, its window an eighth of it."""
+    import cv2
+
+    return cv2.calcOpticalFlowFarneback(grey_a, grey_b, None, 0.5, 3, max(5, grey_a.shape[0] // 8), 3, 5, 1.1, 0)
+
+
 def farneback_flow(img_t: np.ndarray, img_tk: np.ndarray) -> np.ndarray:
     """Flow (B, S, S, 2) in pixels from uint8 RGB images (B, S, S, 3) ``img_t`` to ``img_tk``."""
     import cv2
 
-    size = img_t.shape[1]
-    window = max(5, size // 8)
     out = np.empty(img_t.shape[:3] + (2,), np.float32)
     for i in range(len(img_t)):
-        a = cv2.cvtColor(img_t[i], cv2.COLOR_RGB2GRAY)
-        b = cv2.cvtColor(img_tk[i], cv2.COLOR_RGB2GRAY)
-        out[i] = cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, window, 3, 5, 1.1, 0)
+        out[i] = _farneback(cv2.cvtColor(img_t[i], cv2.COLOR_RGB2GRAY), cv2.cvtColor(img_tk[i], cv2.COLOR_RGB2GRAY))
     return out
 
 
@@ -38,11 +41,10 @@ def step_flows(frames: np.ndarray) -> np.ndarray:
     settings ``farneback_flow`` uses at this size."""
     import cv2
 
-    window = max(5, frames.shape[1] // 8)
     grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
     out = np.empty((len(frames) - 1,) + frames.shape[1:3] + (2,), np.float32)
     for i, (a, b) in enumerate(zip(grey[:-1], grey[1:], strict=True)):
-        out[i] = cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, window, 3, 5, 1.1, 0)
+        out[i] = _farneback(a, b)
     return out
 
 
