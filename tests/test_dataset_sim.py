@@ -103,3 +103,31 @@ def test_sfm_source_frames_are_the_shard_view_at_source_resolution(sim, tmp_path
     changed = dict(seq.attrs, inputs_sha256=json.dumps({"video": "0" * 64}))
     with pytest.raises(Exception, match="not the video the shard was built from"):
         undistorted_source(manifest, out, item["sequence"], changed, len(seq), None, tmp_path / "changed")
+
+
+def test_sfm_without_a_workdir_leaves_no_decoded_frames_behind(sim, tmp_path, monkeypatch):
+    """An SfM run given no workdir (the API's default) decodes the source frames into a temporary folder (a memmap
+    of up to several GB on HD video) and removes it with the models when the sequence is done."""
+    import tempfile
+
+    import endotrain.eval.baselines.sfm as sfm
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.evaluate import EvalConfig, undistorted_K
+    from endotrain.eval.sfm_jobs import run_sequence
+
+    out, _, _ = sim
+    manifest = load_manifest(out)
+    item = manifest["shards"][0]
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    seen = {}
+
+    def run_sfm(images, mask, K, sequence, frames, workdir, **settings):
+        seen["files"] = sorted(p.name for p in workdir.iterdir())
+        seen["shape"] = images.shape
+        return "models"
+
+    monkeypatch.setattr(sfm, "run_sfm", run_sfm)
+    run = run_sequence(manifest, out, item["sequence"], out / item["path"], undistorted_K(manifest), EvalConfig(), None)
+    assert run.error is None and run.result == "models"
+    assert seen["files"] == ["source_frames.npy"] and seen["shape"][1] > 160  # the source resolution, decoded
+    assert list(tmp_path.iterdir()) == []

@@ -9,7 +9,9 @@ after the other (``tests/test_eval.py`` compares the two).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -40,7 +42,7 @@ class SfMRun:
 
 
 def sfm_images(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: SequenceData, K_shard: np.ndarray,
-               cfg: EvalConfig, work: Path | None, notes: list[str]) -> SfMImages:
+               cfg: EvalConfig, work: Path, notes: list[str]) -> SfMImages:
     """The frames SfM runs on: the undistorted source video (``cfg.sfm_size`` px, default its own resolution),
     or the shard frames when that size is the shard's or the source video cannot be read (said in ``notes``)."""
     shard_images = SfMImages(seq.images, seq.mask, K_shard, f"shard frames, {seq.mask.shape[0]} px")
@@ -64,11 +66,15 @@ def run_sequence(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Sequ
     try:
         if isinstance(seq, Path):
             seq = read_shard(seq)
-        work = Path(workdir) / "sfm" / seq_id if workdir is not None else None
-        sfm_in = sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, run.notes)
-        run.source = sfm_in.source
-        run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
-                             workdir=work, mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
+        # Without a workdir the decoded source frames (a memmap of up to several GB) and the models go to a
+        # temporary folder that is removed with them.
+        with (tempfile.TemporaryDirectory(prefix=f"endo-sfm-{seq_id}-") if workdir is None
+              else contextlib.nullcontext(Path(workdir) / "sfm" / seq_id)) as where:
+            work = Path(where)
+            sfm_in = sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, run.notes)
+            run.source = sfm_in.source
+            run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
+                                 workdir=work, mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
     except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
         run.error = f"{type(err).__name__}: {err}"
     return run

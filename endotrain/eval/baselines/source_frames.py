@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,12 +62,11 @@ def _check_video_hash(entry: Any, shard_attrs: dict[str, Any]) -> None:
 
 
 def undistorted_source(manifest: dict[str, Any], dataset: Path, sequence: str, shard_attrs: dict[str, Any],
-                       frames: int, size: int | None, workdir: Path | None) -> SfMImages:
+                       frames: int, size: int | None, workdir: Path) -> SfMImages:
     """Decode ``sequence``'s source video and undistort every frame to ``size`` px (None: the source resolution).
 
-    The frames go to a memmap under ``workdir`` (or a temporary folder), so a long 1080p sequence does not need
-    to fit in memory. Raises EndoError when the video is missing, changed, or has another frame count than the
-    shard.
+    The frames go to a memmap under ``workdir``, so a long 1080p sequence does not need to fit in memory. Raises
+    EndoError when the video is missing, changed, or has another frame count than the shard.
     """
     import cv2
 
@@ -83,7 +81,7 @@ def undistorted_source(manifest: dict[str, Any], dataset: Path, sequence: str, s
     _check_video_hash(entry, shard_attrs)
     side = size or source_size(camera)
     maps = undistort_maps(camera, side)
-    root = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix=f"endo-src-{sequence}-"))
+    root = Path(workdir)
     root.mkdir(parents=True, exist_ok=True)
     images = np.lib.format.open_memmap(os.fspath(root / "source_frames.npy"), mode="w+", dtype=np.uint8,
                                        shape=(frames, side, side, 3))
