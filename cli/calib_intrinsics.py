@@ -6,8 +6,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
+from rich.text import Text
 
-from cli.common import console, handle_errors, job, refuse_existing, stage_progress, table
+from cli.common import console, handle_errors, job, plain, refuse_existing, stage_progress, table
 
 EXAMPLE = ("Example: endo calib intrinsics calib.mp4 --frame-times calib.frames.csv --board 9x6 --square 2.5 --out "
            "camera.json")
@@ -31,7 +32,8 @@ def intrinsics(
     out: Path = typer.Option(Path("camera.json"), "--out", help="camera.json to write."),
     model: str = typer.Option("pinhole", "--model", help="Lens model: pinhole, fisheye or auto."),
     max_views: int = typer.Option(40, "--max-views", help="Most views used in the calibration."),
-    frame_times: Path | None = typer.Option(None, "--frame-times", help="Sidecar frame,time CSV of the video."),
+    frame_times: Path | None = typer.Option(None, "--frame-times", help="Sidecar frame,time CSV of the video "
+                                             "(not for a folder of images)."),
     fov: str = typer.Option("auto", "--fov", help="Field-of-view circle: auto, none, or cx,cy,radius (px)."),
     every: int = typer.Option(1, "--every", help="Detect the board in every N-th video frame (or image of a folder)."),
     opencv_yaml: Path | None = typer.Option(None, "--opencv-yaml", help="Also export OpenCV FileStorage YAML."),
@@ -65,7 +67,9 @@ def intrinsics(
         from endocal.export.camera import write_opencv_yaml
 
         write_opencv_yaml(result.camera, opencv_yaml, force=True)
-    console.print(_summary(result), *(f"[bold yellow]warning:[/] {w}" for w in result.report.warnings), sep="\n")
+    console.print(_summary(result))
+    for warning in result.report.warnings:
+        console.print(Text("warning: ", style="bold yellow") + Text(plain(warning)))
     console.print(f"wrote {out} and {png}" + (f" and {opencv_yaml}" if opencv_yaml is not None else ""))
 
 

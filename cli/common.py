@@ -105,7 +105,8 @@ def refuse_existing(paths: Iterable[Path], force: bool, inputs: Iterable[Path | 
             raise EndoError(f"{given} is an input of this command; write the output to another file")
     existing = [str(p) for p in paths if p.exists()]
     if existing and not force:
-        raise EndoError(f"{', '.join(existing)} exists; pass --force to overwrite it")
+        verb, them = ("exists", "it") if len(existing) == 1 else ("exist", "them")
+        raise EndoError(f"{', '.join(existing)} {verb}; pass --force to overwrite {them}")
 
 
 def stage_progress(bar: JobProgress, counted: str = "detecting corners") -> Callable[[str, int, int], None]:

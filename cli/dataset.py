@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import console, handle_errors, job, sequence_progress, table
+from cli.common import console, handle_errors, job, refuse_existing, sequence_progress, table
 
 EXAMPLE = ("Example: endo build-dataset session/session.toml --camera camera.json --handeye handeye.json --out "
            "dataset")
@@ -100,16 +100,19 @@ def validate_cmd(dataset: Path = typer.Argument(..., help="dataset folder with m
 def info_cmd(
     dataset: Path = typer.Argument(..., help="dataset folder with manifest.json"),
     contact_sheet: Path | None = typer.Option(None, "--contact-sheet",
-                                              help="also write a grid of frames (.png or .jpg)"),
+                                              help="also write a grid of frames (.png, .jpg or .jpeg)"),
     realism: bool = typer.Option(True, "--realism/--no-realism", help="also print the realism table (SIFT on "
                                  "every frame: about 5 ms a frame)"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing contact sheet"),
 ) -> None:
     """Per-split table (sequences, frames, valid %, windows, texture and brightness ranges) and the realism table."""
+    from endocal.dataset.info import check_sheet_path, dataset_info
     from endocal.dataset.info import contact_sheet as write_sheet
-    from endocal.dataset.info import dataset_info
     from endocal.writable import check_writable
 
     if contact_sheet is not None:
+        check_sheet_path(contact_sheet)
+        refuse_existing([contact_sheet], force)
         check_writable(contact_sheet.parent, "--contact-sheet")
     rows = [(i.split, i.sequences, i.frames, f"{i.valid_percent:.1f}", i.windows,
              f"{i.texture_range[0]:.1f}-{i.texture_range[1]:.1f}",
@@ -124,4 +127,4 @@ def info_cmd(
         console.print(table("realism (issue 12 definitions) against real sinus endoscopy",
                             ["figure", *figures, "real"], realism_rows(list(figures.values()))))
     if contact_sheet is not None:
-        console.print(f"contact sheet: {write_sheet(dataset, contact_sheet)}")
+        console.print(f"contact sheet: {write_sheet(dataset, contact_sheet, force=force)}")

@@ -111,6 +111,7 @@ def camera_cmd(
     from endocal.writable import check_writable
 
     out = out or camera.with_name(f"{camera.stem}.{to}.yaml")
+    common.refuse_existing([out], force, inputs=(camera,))
     check_writable(out.parent)
     path = export_camera(camera, out, to, force=force)
     console.print(f"wrote {path}")

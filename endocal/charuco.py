@@ -145,11 +145,10 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     homography and refines it with ``cornerSubPix``. Corners within ``RIM_MARGIN_PX`` of the rim of ``fov`` (or
     outside it) are dropped, not the whole view: partial views are what ChArUco is for.
     """
-    import cv2
+    from endocal.checkerboard import gray_image
 
     board, detector = _detector(spec)
-    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-    corners, ids, _, _ = detector.detectBoard(gray)
+    corners, ids, _, _ = detector.detectBoard(gray_image(image))
     if ids is None or len(ids) == 0:
         return None
     ids = np.asarray(ids, dtype=np.int64).ravel()

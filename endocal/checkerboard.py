@@ -1,11 +1,11 @@
 """Checkerboard: board geometry, corner detection in images and videos, and selection of calibration views.
 
 A board is described by its INNER corners, ``cols x rows`` (OpenCV's ``patternSize``), and its square side in mm.
-The board frame has its origin at the first inner corner, x along the ``cols`` direction, y along ``rows``, z out of
-the board (so z = 0 on it); ``BoardSpec.object_points`` lists corners row by row, in the order
-``findChessboardCornersSB`` returns them: corner 0 is the one whose outer diagonal square is white (see
-``endocal.sim.board_render``). When ``cols + rows`` is odd that fixes the order; otherwise the board is symmetric
-under a half turn and the order is only known up to it (harmless for intrinsics).
+The board frame has its origin at the first inner corner, x along the ``cols`` direction, y along ``rows``, z into
+the board, away from a camera that sees its printed side (z = x cross y; z = 0 on it); ``BoardSpec.object_points``
+lists corners row by row, in the order ``findChessboardCornersSB`` returns them: corner 0 is the one whose outer
+diagonal square is white (see ``endocal.sim.board_render``). When ``cols + rows`` is odd that fixes the order;
+otherwise the board is symmetric under a half turn and the order is only known up to it (harmless for intrinsics).
 """
 
 from __future__ import annotations
@@ -109,7 +109,8 @@ class Detection:
         return np.arange(len(self.corners)) if self.ids is None else self.ids
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
+def gray_image(image: np.ndarray) -> np.ndarray:
+    """A BGR image as OpenCV's grey; a grey image as it is."""
     import cv2
 
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
@@ -142,7 +143,7 @@ def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = 
     """
     import cv2
 
-    gray = _gray(image)
+    gray = gray_image(image)
     factor = max(1, gray.shape[1] // detect_width)
     small = gray if factor == 1 else cv2.resize(gray, None, fx=1 / factor, fy=1 / factor, interpolation=cv2.INTER_AREA)
     found, corners = cv2.findChessboardCornersSB(small, board.pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
@@ -184,7 +185,7 @@ def corner_sharpness(image: np.ndarray, corners: np.ndarray) -> float:
     """Variance of the Laplacian over the corners' bounding box (Pech-Pacheco et al. 2000): higher is sharper."""
     import cv2
 
-    gray = _gray(image)
+    gray = gray_image(image)
     h, w = gray.shape
     x0, y0 = np.floor(corners.min(0)).astype(int)
     x1, y1 = np.ceil(corners.max(0)).astype(int)

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from endocal import geometry
-from endocal.sync import PoseInterpolator, peak_lag, smooth_stream
+from endocal.pools import opencv_single_threaded
+from endocal.sync import PoseInterpolator, peak_lag, rebased, smooth_stream
 from endocal.tracking.stream import PoseStream
 
 BLOCKS = 8
@@ -205,10 +206,9 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     # Epoch times carry ~0.2 us of float64 resolution; the search works on times relative to the sequence.
     t_ref = float(frame_times[0])
     times = np.asarray(frame_times, dtype=np.float64) - t_ref
-    rebased = dataclasses.replace(stream, times=stream.times - t_ref)
     margin = search_s + 0.1
-    poses = _pose_table(rebased, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
-                        max_gap_s)
+    poses = _pose_table(rebased(stream, t_ref), T_marker_camera, times[0] + offset0_s - margin,
+                        times[-1] + offset0_s + margin, max_gap_s)
     t_first, t_second = times[tracks.first], times[tracks.second]
     coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * GRID_STEP_S)
     # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
@@ -259,13 +259,8 @@ def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 
                          if start + k in needed})
     inner = cv2.erode(mask.astype(np.uint8), np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8)) > 0
     frames = [grey.get(i) for i in range(times.size)]
-    # Small images: OpenCV's thread pool costs more than it saves, and on a loaded machine much more.
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
+    with opencv_single_threaded():
         return track_pairs(frames, K, inner, steps, every), times
-    finally:
-        cv2.setNumThreads(threads)
 
 
 def check_sequence_clock(shard_path: str | os.PathLike, stream: PoseStream, T_marker_camera: np.ndarray,

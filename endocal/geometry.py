@@ -6,7 +6,7 @@ Conventions (stated here once; every other module follows them):
   ``a``: ``p_a = T_a_b @ p_b``. The pose of ``b`` "in" ``a`` is ``T_a_b``. Composition chains frames:
   ``T_a_c = T_a_b @ T_b_c``.
 * Frames: ``tracker`` (the NDI position sensor), ``marker`` (the tracked tool on the endoscope), ``camera``
-  (optical centre, OpenCV axes: x right, y down, z forward), ``board`` (checkerboard, z out of the board), ``ref``
+  (optical centre, OpenCV axes: x right, y down, z forward), ``board`` (checkerboard, z into the board), ``ref``
   (optional reference tool on the specimen), ``anchor`` (the camera at a sequence's first valid frame).
 * Hand-eye result is ``T_marker_camera`` (eye-in-hand); ``T_tracker_camera = T_tracker_marker @ T_marker_camera``.
 * Units inside the code: millimetres, radians, seconds. Degrees appear only in reports.

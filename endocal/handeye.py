@@ -47,6 +47,9 @@ MIN_AXIS_SPREAD = 0.1
 DUPLICATE_ROT_DEG = 0.2
 DUPLICATE_TRANS_FRAC = 0.002
 SCREW_FLOOR_DEG = 0.5
+# Pairs the solvers and the pairwise motion tests see at most (evenly spread): their cost grows with the square of
+# the pairs (OpenCV's solvers stack a block per two pairs): 3000 pairs took minutes and gigabytes.
+MAX_SOLVE_PAIRS = 100
 # A joint refinement whose median frame misses by more than this settled at a wrong clock offset (sound
 # recordings: 0.3 deg / 0.5 mm simulated, about 1 deg / a few mm real; a wrong offset: 15 deg / 30 mm).
 MAX_MEDIAN_ROT_DEG = 5.0
@@ -88,7 +91,9 @@ class HandEyeResult:
             "T_tracker_board": self.T_tracker_board,
             "T_boardmarker_board": self.T_boardmarker_board,
             "time_offset_s": float(self.time_offset_s),
-            "time_offset_std_s": None if self.time_offset_std_s is None else float(self.time_offset_std_s),
+            # null, not NaN (no JSON): an offset whose uncertainty could not be computed reads back as unmeasured.
+            "time_offset_std_s": (float(self.time_offset_std_s) if self.time_offset_std_s is not None
+                                  and np.isfinite(self.time_offset_std_s) else None),
             "method": self.method,
             "methods": self.methods,
             "inliers": [int(i) for i in self.inliers],
@@ -177,54 +182,72 @@ def _score(rot: np.ndarray, trans: np.ndarray, depth: float) -> float:
     return float(np.sqrt(np.mean(rot**2 + (trans / depth) ** 2)))
 
 
-def motion_check(T_base_marker: np.ndarray) -> None:
-    """Refuse motion that cannot determine a hand-eye: too little rotation or rotation about one axis only."""
+def spread(n: int, count: int) -> np.ndarray:
+    """At most ``count`` indices evenly spread over ``range(n)``, the first and the last included."""
+    return np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
+
+
+def motion_check(T_base_marker: np.ndarray, max_pairs: int = MAX_SOLVE_PAIRS) -> None:
+    """Refuse motion that cannot determine a hand-eye: too little rotation or rotation about one axis only.
+
+    The motions tested: every pose's from the first, and those between each two of ``max_pairs`` evenly spread
+    poses (of all poses, up to ``max_pairs``)."""
     rotvecs = geometry.matrix_to_rotvec(geometry.relative(T_base_marker[0], T_base_marker)[:, :3, :3])
-    pairwise = geometry.matrix_to_rotvec(geometry.relative(T_base_marker[:, None], T_base_marker[None])[..., :3, :3])
-    angles = np.linalg.norm(pairwise, axis=-1)
-    if np.degrees(angles.max()) < MIN_ROTATION_DEG:
-        raise EndoError(f"the marker rotates at most {np.degrees(angles.max()):.2f} deg between poses; "
+    some = T_base_marker[spread(len(T_base_marker), max_pairs)]
+    pairwise = geometry.matrix_to_rotvec(geometry.relative(some[:, None], some[None])[..., :3, :3])
+    motions = np.concatenate([rotvecs, pairwise.reshape(-1, 3)])
+    largest = float(np.degrees(np.linalg.norm(motions, axis=-1).max()))
+    if largest < MIN_ROTATION_DEG:
+        raise EndoError(f"the marker rotates at most {largest:.2f} deg between poses; "
                         f"hand-eye needs more than {MIN_ROTATION_DEG:.0f} deg: {MOTION_ADVICE}")
-    s = np.linalg.svd(np.concatenate([rotvecs, pairwise.reshape(-1, 3)]), compute_uv=False)
+    s = np.linalg.svd(motions, compute_uv=False)
     if s[1] < MIN_AXIS_SPREAD * s[0]:
         raise EndoError("every motion rotates about nearly one axis (second axis spread "
                         f"{s[1] / s[0]:.3f} < {MIN_AXIS_SPREAD}); the hand-eye is not determined: {MOTION_ADVICE}")
 
 
 def find_duplicates(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float) -> list[tuple[int, int]]:
-    """Pairs ``(i, j)`` (j < i kept) whose marker and camera poses both barely differ: they add no motion."""
-    kept: list[int] = []
+    """Pairs ``(i, j)`` (j < i kept, the first such) whose marker and camera poses both barely differ: they add no
+    motion."""
+    from scipy.spatial import cKDTree
+
+    radius = DUPLICATE_TRANS_FRAC * depth
+    # The board moves between two views by the distance of its positions in the camera: only the views within the
+    # radius of each other (a k-d tree finds them) can be duplicates, so the work grows with the views, not their
+    # square. The radius is widened by a hair so that the test below, on the relative pose, alone decides.
+    positions = T_camera_board[:, :3, 3]
+    near = cKDTree(positions).query_ball_point(positions, radius * (1.0 + 1e-9))
+    kept = np.zeros(T_base_marker.shape[0], bool)
     duplicates = []
-    for i in range(T_base_marker.shape[0]):
-        match = None
-        for j in kept:
+    for i, others in enumerate(near):
+        j = np.array(sorted(k for k in others if k < i and kept[k]), dtype=np.int64)
+        if j.size:
             dG = geometry.relative(T_base_marker[j], T_base_marker[i])
             dC = geometry.relative(T_camera_board[j], T_camera_board[i])
-            small = (np.degrees(geometry.geodesic_angle(dG)) < DUPLICATE_ROT_DEG
-                     and np.degrees(geometry.geodesic_angle(dC)) < DUPLICATE_ROT_DEG
-                     and np.linalg.norm(dC[:3, 3]) < DUPLICATE_TRANS_FRAC * depth)
-            if small:
-                match = j
-                break
-        if match is None:
-            kept.append(i)
-        else:
-            duplicates.append((i, match))
+            small = np.flatnonzero((np.degrees(geometry.geodesic_angle(dG)) < DUPLICATE_ROT_DEG)
+                                   & (np.degrees(geometry.geodesic_angle(dC)) < DUPLICATE_ROT_DEG)
+                                   & (np.linalg.norm(dC[:, :3, 3], axis=-1) < radius))
+            if small.size:
+                duplicates.append((i, int(j[small[0]])))
+                continue
+        kept[i] = True
     return duplicates
 
 
-def screw_scores(T_base_marker: np.ndarray, T_camera_board: np.ndarray) -> np.ndarray:
+def screw_scores(T_base_marker: np.ndarray, T_camera_board: np.ndarray,
+                 max_pairs: int = MAX_SOLVE_PAIRS) -> np.ndarray:
     """Per pose: median over the others of |angle(A_ij) - angle(B_ij)| (rad), the screw-angle invariant.
 
     With A_ij = inv(G_j) G_i and B_ij = C_j inv(C_i), AX = XB implies equal rotation angles whatever X is
-    (Chen 1991), so a pose whose motions disagree with everyone else's is an outlier before any solve.
+    (Chen 1991), so a pose whose motions disagree with everyone else's is an outlier before any solve. The others
+    are ``max_pairs`` evenly spread poses (all of them up to ``max_pairs``).
     """
-    A = geometry.relative(T_base_marker[None], T_base_marker[:, None])
-    B = T_camera_board[None] @ geometry.invert(T_camera_board)[:, None]
+    others = spread(len(T_base_marker), max_pairs)
+    A = geometry.relative(T_base_marker[others][None], T_base_marker[:, None])
+    B = T_camera_board[others][None] @ geometry.invert(T_camera_board)[:, None]
     mismatch = np.abs(geometry.geodesic_angle(A) - geometry.geodesic_angle(B))
-    n = mismatch.shape[0]
-    off = ~np.eye(n, dtype=bool)
-    return np.array([np.median(mismatch[i, off[i]]) for i in range(n)])
+    off = others[None, :] != np.arange(len(T_base_marker))[:, None]
+    return np.array([np.median(row[keep]) for row, keep in zip(mismatch, off, strict=True)])
 
 
 def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float, rng: np.random.Generator,
@@ -251,9 +274,12 @@ def _ransac(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float,
     return best_err <= max(5.0 * 1.4826 * best_med, np.radians(0.2))
 
 
-def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: float,
-               flagged: list[dict[str, Any]]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-    """Run each named method: ``{name: (X, Z, consistency score)}``; failures are appended to ``flagged``."""
+def _solve_all(names: tuple[str, ...], G: np.ndarray, C: np.ndarray, depth: float, flagged: list[dict[str, Any]],
+               max_pairs: int) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """Run each named method on ``max_pairs`` evenly spread pairs (all up to ``max_pairs``): ``{name: (X, Z,
+    consistency score)}``; failures are appended to ``flagged``."""
+    pick = spread(len(G), max_pairs)
+    G, C = G[pick], C[pick]
     solutions: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     for name in names:
         try:
@@ -311,17 +337,17 @@ def _prepare_pairs(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray,
 
 
 def _reject_outliers(G: np.ndarray, C: np.ndarray, depth: float, robust: bool, seed: int,
-                     flagged: list[dict[str, Any]]) -> np.ndarray:
+                     flagged: list[dict[str, Any]], max_pairs: int) -> np.ndarray:
     """Indices of the pairs kept before solving: near-duplicates dropped, the motion checked and, with ``robust``,
     pairs failing the screw-angle invariant or outside the LMedS consensus flagged (reasons go to ``flagged``)."""
     keep = np.ones(G.shape[0], bool)
     for i, j in find_duplicates(G, C, depth):
         keep[i] = False
         flagged.append({"index": i, "reason": f"near-duplicate of pair {j} (no new motion)"})
-    motion_check(G[keep])
+    motion_check(G[keep], max_pairs)
     if robust and np.count_nonzero(keep) >= 5:
         idx = np.flatnonzero(keep)
-        scores = screw_scores(G[idx], C[idx])
+        scores = screw_scores(G[idx], C[idx], max_pairs)
         limit = max(4.0 * float(np.median(scores)), np.radians(SCREW_FLOOR_DEG))
         for k in np.flatnonzero(scores > limit):
             keep[idx[k]] = False
@@ -341,7 +367,7 @@ def _reject_outliers(G: np.ndarray, C: np.ndarray, depth: float, robust: bool, s
 
 def _residual_refit(G: np.ndarray, C: np.ndarray, depth: float, names: tuple[str, ...], inliers: np.ndarray,
                     solutions: dict[str, tuple[np.ndarray, np.ndarray, float]], chosen: str,
-                    flagged: list[dict[str, Any]]) -> tuple[np.ndarray, dict[str, Any], str]:
+                    flagged: list[dict[str, Any]], max_pairs: int) -> tuple[np.ndarray, dict[str, Any], str]:
     """Residual test of the chosen solution: a pair more than 2.5 robust sigmas off is dropped and all re-solved."""
     rot, trans = pose_residuals(G[inliers], C[inliers], *solutions[chosen][:2])
     error = np.sqrt(rot**2 + (trans / depth) ** 2)
@@ -351,7 +377,7 @@ def _residual_refit(G: np.ndarray, C: np.ndarray, depth: float, names: tuple[str
             flagged.append({"index": int(inliers[k]), "reason": f"residual {np.degrees(error[k]):.2f} deg-equiv "
                             f"> {np.degrees(limit):.2f} (2.5 robust sigmas) after the {chosen} solve"})
         inliers = inliers[error <= limit]
-        solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged)
+        solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged, max_pairs)
         chosen = min(solutions, key=lambda k: solutions[k][2])
     return inliers, solutions, chosen
 
@@ -372,8 +398,8 @@ def _method_summary(G: np.ndarray, C: np.ndarray, depth: float, X: np.ndarray,
 
 
 def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, method: str = "auto",
-                  T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True,
-                  seed: int = 0) -> HandEyeResult:
+                  T_tracker_boardmarker: np.ndarray | None = None, robust: bool = True, seed: int = 0,
+                  max_pairs: int = MAX_SOLVE_PAIRS) -> HandEyeResult:
     """Hand-eye ``T_marker_camera`` from N paired poses (marker in tracker, board in camera).
 
     ``method="auto"`` runs every OpenCV method and keeps the one with the smallest board-pose consistency residual
@@ -382,17 +408,20 @@ def solve_handeye(T_tracker_marker: np.ndarray, T_camera_board: np.ndarray, meth
     with ``robust`` outliers are flagged by the screw-angle invariant, by a LMedS consensus of minimal solves and, after
     the solve, by a 2.5-robust-sigma test on each pair's residual (then everything is solved again without them).
     With a tracked board pass its marker poses as ``T_tracker_boardmarker``; the board pose is then returned as
-    ``T_boardmarker_board``.
+    ``T_boardmarker_board``. Of more than ``max_pairs`` pairs, the solvers and the pairwise motion tests (axis spread,
+    screw angles) see ``max_pairs`` evenly spread ones, since their cost grows with the square of the pairs; the
+    duplicate, consensus and residual tests and the residuals cover every pair.
     """
     G, C, depth = _prepare_pairs(T_tracker_marker, T_camera_board, T_tracker_boardmarker)
     check_method(method)
     flagged: list[dict[str, Any]] = []
-    inliers = _reject_outliers(G, C, depth, robust, seed, flagged)
+    inliers = _reject_outliers(G, C, depth, robust, seed, flagged, max_pairs)
     names = METHODS if method == "auto" else (method,)
-    solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged)
+    solutions = _solve_all(names, G[inliers], C[inliers], depth, flagged, max_pairs)
     chosen = min(solutions, key=lambda k: solutions[k][2])
     if robust and inliers.size >= 6:
-        inliers, solutions, chosen = _residual_refit(G, C, depth, names, inliers, solutions, chosen, flagged)
+        inliers, solutions, chosen = _residual_refit(G, C, depth, names, inliers, solutions, chosen, flagged,
+                                                     max_pairs)
     X, Z, _ = solutions[chosen]
     methods = _method_summary(G[inliers], C[inliers], depth, X, solutions)
     rot, trans = pose_residuals(G, C, X, Z)
@@ -492,8 +521,7 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     """
     from endocal.pose_uncertainty import pnp_covariance
 
-    if method != "auto" and method not in METHODS:
-        raise EndoError(f"unknown hand-eye method {method!r}; choose auto or one of {', '.join(METHODS)}")
+    check_method(method)
     frame_times = np.asarray(frame_times, dtype=np.float64)
     image_points = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in image_points]
     object_points = per_view(object_points, len(image_points))
@@ -507,8 +535,8 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     if idx.size < 3:
         raise EndoError("fewer than 3 frames have a tracked marker pose; check the tool name and that the marker "
                         "was visible")
-    pick = idx[np.unique(np.linspace(0, idx.size - 1, min(max_pairs, idx.size)).round().astype(int))]
-    linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method)
+    pick = idx[spread(idx.size, max_pairs)]
+    linear = solve_handeye(T_tracker_marker[pick], T_camera_board[pick], method=method, max_pairs=max_pairs)
     board_cov = pnp_covariance(T_camera_board, image_points, object_points, camera) if weight_by_board else None
     # A flipped PnP pose is 40-60 deg off: the soft-L1 loss of the joint fit still lets a few per cent of them pull
     # the hand-eye by degrees, so frames the linear solution does not explain stay out of it.
@@ -530,8 +558,9 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
                                                            board_cov=board_cov, exclude=outliers)))
         fits.sort(key=lambda f: float(np.median(f[2].rot_residual_deg)))
         joint = fits[0][2]
-        ambiguity = {"offsets_s": [f[2].time_offset_s for f in fits], "correlation": [f[1] for f in fits],
-                     "median_residual_deg": [float(np.median(f[2].rot_residual_deg)) for f in fits]}
+        if len(fits) > 1:  # else every rival's refinement failed: nothing to compare the kept offset with
+            ambiguity = {"offsets_s": [f[2].time_offset_s for f in fits], "correlation": [f[1] for f in fits],
+                         "median_residual_deg": [float(np.median(f[2].rot_residual_deg)) for f in fits]}
     used = joint.frames_used
     T_tracker_marker, ok = sync.interpolate_poses(stream, frame_times[used] + joint.time_offset_s)
     predicted = geometry.invert(joint.T_marker_camera) @ geometry.invert(T_tracker_marker[ok]) @ joint.T_base_board
@@ -677,7 +706,8 @@ def reprojection_rms(T_camera_board: np.ndarray, image_points: np.ndarray | Sequ
 
 def solve_pose_files(marker_poses: str | os.PathLike, board_poses: str | os.PathLike,
                      board_marker_poses: str | os.PathLike | None = None, method: str = "auto") -> HandEyeResult:
-    """``solve_handeye`` on pose files (``read_pose_lines``) whose lines pair by order."""
+    """``solve_handeye`` on pose files (``read_pose_lines``) whose lines pair by order: of thousands of pairs its
+    solvers see ``MAX_SOLVE_PAIRS`` evenly spread ones, while every pair is still tested and given its residual."""
     T_tracker_marker = read_pose_lines(marker_poses)
     T_camera_board = read_pose_lines(board_poses)
     T_tracker_boardmarker = None if board_marker_poses is None else read_pose_lines(board_marker_poses)

@@ -419,7 +419,8 @@ def parse_fov(text: str) -> str | FovCircle | None:
 
 def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: int,
               progress: Callable[[str, int, int], None]) -> FovCircle | None:
-    """``estimate_fov`` on ``fov_samples`` frames spread over a video or a folder of images."""
+    """``estimate_fov`` on ``fov_samples`` frames spread over a video or a folder of images (between ``fov_samples``
+    and twice as many where the container does not tell the video's length)."""
     from endocal.checkerboard import list_images, read_image
     from endocal.video import VideoReader
 
@@ -434,6 +435,10 @@ def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: 
     for index, _, frame in reader:
         if index % step == 0:
             samples.append(frame.max(axis=2))
+            if total <= 0 and len(samples) == 2 * fov_samples:
+                # Length unknown: every other sample is dropped and the step doubled, so the samples stay spread
+                # over the frames so far and their memory bounded however long the video is.
+                samples, step = samples[::2], 2 * step
         progress("finding field of view", index + 1, total)
     return estimate_fov(samples)
 
@@ -461,10 +466,14 @@ def calibrate_recording(source: str | os.PathLike, board: Board, model: str = "p
     source = Path(source)
     if not source.exists():
         raise EndoError(f"{source} does not exist; give a board video or a folder of images")
+    if source.is_dir() and frame_times is not None:
+        # Intrinsics need no times, and an image folder has no container whose frames the file would count.
+        raise EndoError(f"--frame-times {frame_times} is for a video, and {source} is a folder of images; leave it "
+                        "out here (endo calib handeye takes the images' capture times)")
     report_progress = progress if progress is not None else (lambda stage, done, total: None)
     if fov == "auto":
         fov = _auto_fov(source, frame_times, fov_samples, report_progress)
-    found = detect_recording(source, board, fov, frame_times=None if source.is_dir() else frame_times, every=every,
+    found = detect_recording(source, board, fov, frame_times=frame_times, every=every,
                              cache_beside=cache_beside,
                              progress=lambda done, total: report_progress("detecting corners", done, total))
     detections, image_size, total = found.detections, found.image_size, found.frames_seen

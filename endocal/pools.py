@@ -1,10 +1,12 @@
 """The project's worker processes: their start method (build-dataset's pool, the simulator's specimen pool, the SfM
-baseline's sequences) and how many cores they may use."""
+baseline's sequences), how many cores they may use, and OpenCV kept out of the way of the project's own threads."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
+from collections.abc import Iterator
 from multiprocessing.context import BaseContext
 
 
@@ -29,3 +31,18 @@ def usable_cores() -> int:
     if hasattr(os, "sched_getaffinity"):
         return max(1, len(os.sched_getaffinity(0)))
     return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def opencv_single_threaded() -> Iterator[None]:
+    """OpenCV without its thread pool inside the block: its per-frame calls are on small images, where the pool costs
+    more than it saves (on a loaded machine much more), and the caller's own threads and processes are the
+    parallelism."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)

@@ -108,9 +108,3 @@ class FovScores:
         texture = cv2.sumElems(magnitude)[0] / n_inner if n_inner else 0.0
         brightness = cv2.sumElems(gray)[0] / n_mask if n_mask else float("nan")
         return float(texture), float(brightness)
-
-
-def illumination_change(brightness: np.ndarray, w: int) -> np.ndarray:
-    """``|b[t + w] - b[t]|`` for every t with t + w in range: shape (N - w,)."""
-    b = np.asarray(brightness, dtype=np.float64)
-    return np.abs(b[w:] - b[:-w])

@@ -156,6 +156,8 @@ class SpeedSignals:
 
 
 def _pair_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> np.ndarray:
+    """Angular speed (rad/s) between each two consecutive rotations (N-1,); NaN where they are further apart than
+    ``max_dt_s`` or not ahead in time, or where a rotation is not finite."""
     dt = np.diff(times)
     speed = geometry.geodesic_angle(R[:-1], R[1:]) / np.where(dt > 0, dt, np.nan)
     speed[dt > max_dt_s] = np.nan
@@ -207,10 +209,9 @@ def angular_speed(times: np.ndarray, R: np.ndarray, max_dt_s: float) -> tuple[np
     Pairs further apart than ``max_dt_s`` (a missing frame) or with a non-finite rotation are dropped. The magnitude
     is the same for two rigidly joined frames (camera and marker), which is what makes it usable before hand-eye.
     """
-    dt = np.diff(times)
-    angle = geometry.geodesic_angle(R[:-1], R[1:])
-    keep = (dt > 0) & (dt <= max_dt_s) & np.isfinite(angle)
-    return 0.5 * (times[:-1] + times[1:])[keep], angle[keep] / dt[keep]
+    speed = _pair_speed(times, R, max_dt_s)
+    keep = ~np.isnan(speed)
+    return 0.5 * (times[:-1] + times[1:])[keep], speed[keep]
 
 
 def peak_lag(lags: np.ndarray, score: np.ndarray) -> float | None:

@@ -129,3 +129,14 @@ def test_simulator_refuses_a_clock_shift_for_an_unknown_sequence(tmp_path):
     with pytest.raises(EndoError, match="unknown sequences S09_L_pre"):
         simulate_session(tmp_path / "a", "tiny", clock_shifts={"S09_L_pre": 0.04})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_estimate_without_an_uncertainty_is_judged_against_the_floor():
+    """max(nan, 8 ms) is nan, and no gap is larger than 3 x nan: a NaN std used to silence the warning."""
+    from endocal.clock import ClockEstimate
+    from endocal.dataset.build import CLOCK_SCATTER_S, clock_disagrees
+
+    assert clock_disagrees(ClockEstimate(0.300, float("nan"), 60, 0.4), 0.0)
+    assert not clock_disagrees(ClockEstimate(0.9 * 3 * CLOCK_SCATTER_S, float("nan"), 60, 0.4), 0.0)
+    assert clock_disagrees(ClockEstimate(0.300, 0.05, 60, 0.4), 0.0)
+    assert not clock_disagrees(ClockEstimate(0.300, 0.2, 60, 0.4), 0.0)

@@ -561,3 +561,17 @@ def test_realism_table_of_each_split_is_that_of_its_shards(built):
         assert fig == realism_figures([s.images for s in shards], shards[0].mask)
         assert fig.frames == sum(len(s) for s in shards)
         assert fig.pairs == sum(max(len(s) - 4, 0) for s in shards)
+
+
+def test_contact_sheet_is_replaced_with_force(built, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out, _, _ = built
+    sheet = tmp_path / "sheet.jpg"
+    sheet.write_bytes(b"mine")
+    result = CliRunner().invoke(app, ["dataset", "info", str(out), "--no-realism", "--contact-sheet", str(sheet),
+                                      "--force"])
+    assert result.exit_code == 0, result.output
+    assert cv2_image_shape(sheet)[1] == 6 * 64 and not list(tmp_path.glob(".*part*"))

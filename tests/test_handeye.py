@@ -161,3 +161,48 @@ def test_cli_pose_file_mode_errors(tmp_path: Path) -> None:
                                    "--out", str(tmp_path / "h.json")])
     assert run.exit_code == 2 and "half turn" in run.output
     assert not (tmp_path / "h.json").exists()
+
+
+def test_an_offset_std_that_failed_is_written_as_null_and_read_back(tmp_path: Path) -> None:
+    """A joint refinement whose offset std failed (NaN) wrote a bare NaN: not JSON, and refused when read back."""
+    T_tracker_marker, T_camera_board, _, _ = _synthetic(8, np.eye(3))
+    result = solve_handeye(T_tracker_marker, T_camera_board)
+    result.time_offset_std_s = float("nan")
+    result.save(tmp_path / "he.json")
+
+    def no_constants(name: str) -> None:
+        raise AssertionError(f"{name} is not JSON")
+
+    doc = json.loads((tmp_path / "he.json").read_text(), parse_constant=no_constants)
+    assert doc["time_offset_std_s"] is None
+    assert HandEyeResult.load(tmp_path / "he.json").time_offset_std_s is None
+
+
+def test_a_pose_file_of_3000_pairs_is_solved_in_seconds(tmp_path: Path) -> None:
+    """Pairwise tests and OpenCV's solvers grow with the square of the pairs: 3000 took minutes and gigabytes, and
+    now a few seconds on evenly spread pairs, every pair still checked for duplicates, consensus and residuals."""
+    import time
+
+    from endocal.handeye import solve_pose_files
+
+    rng = np.random.default_rng(7)
+    n = 3000
+    X = geometry.from_rt(geometry.rotvec_to_matrix(np.array([0.2, 0.5, -0.1])), np.array([5.0, -10.0, 140.0]))
+    Z = geometry.from_rt(geometry.rotvec_to_matrix(np.array([1.0, 0.1, 0.3])), np.array([50.0, 20.0, -1300.0]))
+    T_board_camera = geometry.from_rt(geometry.rotvec_to_matrix(rng.normal(0, 0.3, (n, 3))),
+                                      rng.normal(0, 20, (n, 3)) + [0, 0, -60])
+    noise = geometry.pose6d_to_matrix(np.concatenate([rng.normal(0, np.radians(0.05), (n, 3)),
+                                                      rng.normal(0, 0.05, (n, 3))], 1))
+    T_camera_board = geometry.invert(T_board_camera @ noise)
+    T_tracker_marker = Z @ T_board_camera @ geometry.invert(X)
+    T_camera_board[17], T_tracker_marker[17] = T_camera_board[16], T_tracker_marker[16]  # a repeated line
+    marker, board = tmp_path / "marker.txt", tmp_path / "board.txt"
+    np.savetxt(marker, T_tracker_marker.reshape(n, 16))
+    np.savetxt(board, T_camera_board.reshape(n, 16))
+    start = time.perf_counter()
+    result = solve_pose_files(marker, board)
+    assert time.perf_counter() - start < 60
+    rot, trans = bench.pose_error(result.T_marker_camera, X)
+    assert rot < 0.05 and trans < 0.5
+    assert any(f.get("index") == 17 and "near-duplicate of pair 16" in f["reason"] for f in result.flagged)
+    assert len(result.residuals["rotation_deg"]) == n and len(result.inliers) > 0.95 * n

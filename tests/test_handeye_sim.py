@@ -133,3 +133,33 @@ def test_a_rhythmic_wiggle_does_not_put_the_offset_a_period_off(freq_hz: float) 
     result, coarse = calibrate_from_detections(times, corners, obj, camera, stream)
     assert coarse.rivals  # the correlation alone could not tell
     assert abs(result.time_offset_s - 0.137) < 0.010
+
+
+def test_rival_peaks_whose_refinements_all_fail_leave_the_first_fit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The correlation has a rival peak, but the refinement there fails (too few tracked frames near it): the fit
+    at the main peak is kept and no offset ambiguity is reported (it used to read a second fit that was not there)."""
+    import endocal.handeye as handeye
+    from endocal import sync
+    from endocal.errors import EndoError
+
+    times, corners, obj, camera, stream = _analytic_recording(0.137)
+    real_coarse, real_refine = sync.coarse_offset, handeye.refine_offset_handeye
+    rival_s = 1.5
+
+    def with_rival(*args, **kwargs):
+        coarse = real_coarse(*args, **kwargs)
+        coarse.rivals = [(rival_s, 0.95 * coarse.peak)]
+        return coarse
+
+    def failing_at_rival(stream, frame_times, T_camera_board, offset0, *args, **kwargs):
+        if offset0 == rival_s:
+            raise EndoError("fewer than 3 video frames have a tracked marker pose near them")
+        return real_refine(stream, frame_times, T_camera_board, offset0, *args, **kwargs)
+
+    monkeypatch.setattr(sync, "coarse_offset", with_rival)
+    monkeypatch.setattr(handeye, "refine_offset_handeye", failing_at_rival)
+    result, coarse = handeye.calibrate_from_detections(times, corners, obj, camera, stream)
+    assert coarse.rivals == [(rival_s, pytest.approx(0.95 * coarse.peak))]
+    assert abs(result.time_offset_s - 0.137) < 0.002
+    assert "offset_ambiguity" not in result.extra
+    assert not any(f.get("method") == "clock offset" for f in result.flagged)

@@ -423,3 +423,46 @@ def test_calibration_flags_refused_before_any_work(tmp_path, command, extra, sai
     result = run([*args, "--out", tmp_path / "out.json", *(a.format(tmp=tmp_path) for a in extra)])
     assert said in one_line_error(result, 2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["camera.json"]
+
+
+@pytest.fixture
+def no_dataset_work(monkeypatch):
+    """``endo dataset info`` fails the test if it starts reading the dataset."""
+    import endocal.dataset.info
+
+    def started(*args, **kwargs):
+        raise AssertionError("the dataset was read before the contact sheet was checked")
+
+    monkeypatch.setattr(endocal.dataset.info, "dataset_info", started)
+
+
+@pytest.mark.parametrize("name", ["sheet.txt", "sheet"])
+def test_contact_sheet_of_no_image_format_is_refused_before_the_work(tmp_path, no_dataset_work, name):
+    """A .txt sheet was a cv2 traceback after the whole realism pass."""
+    line = one_line_error(run(["dataset", "info", tmp_path / "dataset", "--contact-sheet", tmp_path / name]), 2)
+    assert "is not an image format" in line and "name it .png, .jpg or .jpeg" in line
+    assert not list(tmp_path.iterdir())
+
+
+def test_existing_contact_sheet_is_kept_without_force(tmp_path, no_dataset_work):
+    sheet = tmp_path / "sheet.png"
+    sheet.write_bytes(b"mine")
+    line = one_line_error(run(["dataset", "info", tmp_path / "dataset", "--contact-sheet", sheet]), 2)
+    assert line.endswith(f"{sheet} exists; pass --force to overwrite it") and sheet.read_bytes() == b"mine"
+
+
+def test_export_camera_never_overwrites_its_own_input(tmp_path):
+    camera = write_camera(tmp_path / "cam.json")
+    before = camera.read_bytes()
+    line = one_line_error(run(["export", "camera", camera, "--to", "ros", "--out", camera, "--force"]), 2)
+    assert "is an input of this command" in line and camera.read_bytes() == before
+
+
+def test_several_existing_outputs_are_named_in_one_plural_line(tmp_path):
+    poses = tmp_path / "poses.txt"
+    poses.write_text("")
+    out = tmp_path / "he.json"
+    out.write_text("{}")
+    out.with_suffix(".png").write_bytes(b"png")
+    line = one_line_error(run(["calib", "handeye", "--marker-poses", poses, "--board-poses", poses, "--out", out]), 2)
+    assert line.endswith(f"{out}, {out.with_suffix('.png')} exist; pass --force to overwrite them")

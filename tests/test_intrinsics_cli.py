@@ -127,8 +127,10 @@ def test_fronto_parallel_views_are_degenerate(tmp_path):
     assert_refused(run(video, "--square", 2.5, "--out", out), out, "degenerate")
 
 
-def test_image_folder_input(tmp_path):
+def test_image_folder_input(tmp_path, monkeypatch):
     import cv2
+
+    import endocal.intrinsics
 
     renderer = BoardRenderer(PINHOLE, 1)
     rng = np.random.default_rng(4)
@@ -137,8 +139,23 @@ def test_image_folder_input(tmp_path):
     for k, T in enumerate(calibration_poses(PINHOLE, 10, seed=5)):
         cv2.imwrite(str(folder / f"view_{k:02d}.png"), renderer.render(BOARD, T, noise_std=1.0, rng=rng))
     out = tmp_path / "camera.json"
+    times = tmp_path / "images.frames.csv"
+    times.write_text("frame,time\n" + "".join(f"{k},{k / 30}\n" for k in range(10)))
+    # The images have no container whose frames the file could count, and intrinsics need no times.
+    assert_refused(run(folder, "--square", 2.5, "--out", out, "--fov", "none", "--frame-times", times), out,
+                   "is for a video")
+    calibrate = endocal.intrinsics.calibrate_recording
+
+    def with_a_warning(*args, **kwargs):
+        result = calibrate(*args, **kwargs)
+        result.report.warnings.append("corners miss the [rim]")
+        return result
+
+    monkeypatch.setattr(endocal.intrinsics, "calibrate_recording", with_a_warning)
     result = run(folder, "--square", 2.5, "--out", out, "--fov", "none")
     assert result.exit_code == 0, result.output
+    # The console prints without markup: the warning's label was printed as "[bold yellow]warning:[/]".
+    assert "warning: corners miss the [rim]" in result.output and "[bold" not in result.output
     got = CameraModel.load(out)
     assert abs(got.fx / PINHOLE.fx - 1) < 0.01 and abs(got.cx - PINHOLE.cx) < 3
     report = json.loads(out.read_text())["report"]

@@ -82,3 +82,28 @@ def test_estimate_fov_none_for_full_frame_images():
     dark_room = np.zeros((480, 640), np.uint8)
     dark_room[150:300, 200:480] = 200
     assert estimate_fov([dark_room]) is None
+
+
+def test_fov_samples_stay_few_and_spread_when_the_container_has_no_length(monkeypatch, tmp_path):
+    """A container that reports 0 frames (a stream, some MKVs) made the field-of-view pass keep every frame."""
+    import endocal.intrinsics
+    import endocal.video
+
+    n, kept = 1000, []
+
+    class Unsized:
+        frame_count_hint = 0
+
+        def __init__(self, path, frame_times=None):
+            pass
+
+        def __iter__(self):
+            # Each frame carries its index, which survives the per-pixel maximum over the channels.
+            return ((i, i / 30.0, np.full((2, 2, 3), i, np.uint16)) for i in range(n))
+
+    monkeypatch.setattr(endocal.video, "VideoReader", Unsized)
+    monkeypatch.setattr(endocal.intrinsics, "estimate_fov", lambda frames: kept.extend(int(f[0, 0]) for f in frames))
+    endocal.intrinsics._auto_fov(tmp_path / "stream.mkv", None, 24, lambda stage, done, total: None)
+    assert 24 <= len(kept) < 48
+    steps = np.diff(kept)
+    assert kept[0] == 0 and (steps == steps[0]).all() and kept[-1] > n - 2 * steps[0]

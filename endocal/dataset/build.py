@@ -18,8 +18,9 @@ Per sequence (docs/design.md, "Dataset on disk"):
    (``endocal.scores``) are computed on that undistorted S x S image over the FOV mask (not on the raw frame);
 5. once the shards are written (or kept), each sequence's own clock offset is re-estimated from its shard's images
    and tracker log (``endocal.clock``; ``clock_check=False`` turns it off), reported in the manifest and the build
-   summary, and a warning is returned when it is more than 5 ms from the offset the sequence was built with: the
-   clocks drift over a session, and a restarted capture card shifts them.
+   summary, and a warning is returned when it is more than three uncertainties (each at least 8 ms, so at least
+   24 ms) from the offset the sequence was built with: the clocks drift over a session, and a restarted capture card
+   shifts them.
 
 Decoding (one decoder thread per video) and the remap to S x S run in a background thread (the full frame is
 remapped while still in cache and only the small image crosses threads) so they overlap scoring and writing; each
@@ -70,7 +71,7 @@ from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
-from endocal.pools import usable_cores, worker_context
+from endocal.pools import opencv_single_threaded, usable_cores, worker_context
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 from endocal.validation import check_build_options
@@ -80,10 +81,9 @@ if TYPE_CHECKING:
     from endocal.clock import ClockEstimate
 
 COMPRESSIONS = (None, "lzf", "gzip")
-CLOCK_WARN_S = 0.005  # a sequence's own offset further than this from the one it is built with is reported
-# ... and further than 3 uncertainties, each at least 8 ms: the check's standard error comes from 8 blocks and is
-# itself uncertain by ~30 %, and sharp images can report a few ms where the tracker's noise leaves ~10 ms
-# (docs/tuning.md).
+# A sequence's own offset further than 3 uncertainties, each at least this, from the one it is built with is
+# reported: the check's standard error comes from 8 blocks and is itself uncertain by ~30 %, and sharp images can
+# report a few ms where the tracker's noise leaves ~10 ms (docs/tuning.md).
 CLOCK_SCATTER_S = 0.008
 SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the undistorted SxS image"
 
@@ -288,20 +288,6 @@ class _Job:
     handeye: HandEyeResult
     config: BuildConfig
     attrs: dict[str, Any]
-
-
-@contextlib.contextmanager
-def _opencv_single_threaded() -> Iterator[None]:
-    """OpenCV without its thread pool inside the block: its per-frame calls are on small images, where the pool costs
-    more than it saves, and the build's own threads and processes are the parallelism."""
-    import cv2
-
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(threads)
 
 
 def _write_sequence(job: _Job, report: Callable[[int, int], None],
@@ -579,7 +565,7 @@ def _run_in_process(jobs: list[_Job], progress: ProgressFn | None
         return still
 
     finishing: list[tuple[_Job, cf.Future]] = []
-    with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=1) as finisher:
+    with opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=1) as finisher:
         for job in jobs:
             finishing = collect(finishing, wait=False)
             try:
@@ -737,18 +723,18 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
 
 
 def clock_disagrees(clock: Any, time_offset_s: float) -> bool:
-    """Whether a sequence's own clock estimate contradicts the offset it is built with."""
-    gap = abs(clock.offset_s - time_offset_s)
-    return gap > CLOCK_WARN_S and gap > 3.0 * max(clock.std_s, CLOCK_SCATTER_S)
+    """Whether a sequence's own clock estimate contradicts the offset it is built with: more than three
+    uncertainties apart, each at least ``CLOCK_SCATTER_S`` (an unknown uncertainty, NaN, counts as that floor)."""
+    std = clock.std_s if np.isfinite(clock.std_s) else 0.0
+    return abs(clock.offset_s - time_offset_s) > 3.0 * max(std, CLOCK_SCATTER_S)
 
 
 def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
                   checked: dict[str, _Checked], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
-    (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset is more than
-    ``CLOCK_WARN_S`` and more than three uncertainties (at least ``CLOCK_SCATTER_S``) from the one it was built
-    with."""
+    (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset contradicts the one
+    it was built with (``clock_disagrees``)."""
     from endocal.clock import check_sequence_clock
 
     def own_clock(summary: SequenceSummary) -> ClockEstimate | None:
@@ -760,7 +746,7 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
     if config.clock_check:
         # One sequence a thread: the tracking (OpenCV, single-threaded here) and the offset search (numpy) run
         # without the GIL, so the sequences share the cores.
-        with _opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=usable_cores()) as pool:
+        with opencv_single_threaded(), cf.ThreadPoolExecutor(max_workers=usable_cores()) as pool:
             clocks = list(pool.map(own_clock, summaries))
     warnings = []
     for summary, clock in zip(summaries, clocks, strict=True):

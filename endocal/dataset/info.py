@@ -73,15 +73,30 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
     return np.concatenate([tile, strip], axis=0)
 
 
-def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_sequence: int = 6) -> Path:
-    """Write an image grid (format from the extension): one row per sequence (id and split above it),
-    ``per_sequence`` evenly spaced frames, each labelled with its frame index and capture time from the sequence's
-    first frame; untracked frames are tinted red, as the legend on top says."""
+SHEET_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def check_sheet_path(path: str | os.PathLike) -> Path:
+    """``path`` as a contact sheet's: an EndoError unless it ends in one of ``SHEET_SUFFIXES`` (any case)."""
+    path = Path(path)
+    if path.suffix.lower() not in SHEET_SUFFIXES:
+        raise EndoError(f"contact sheet {path}: {path.suffix or 'no extension'!r} is not an image format endo "
+                        "writes; name it .png, .jpg or .jpeg")
+    return path
+
+
+def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_sequence: int = 6,
+                  force: bool = True) -> Path:
+    """Write an image grid (format from the extension, ``check_sheet_path``; an existing file only with ``force``):
+    one row per sequence (id and split above it), ``per_sequence`` evenly spaced frames, each labelled with its frame
+    index and capture time from the sequence's first frame; untracked frames are tinted red, as the legend on top
+    says."""
     import cv2
     import h5py
 
     from endocal.artifacts import atomic_path
 
+    png = check_sheet_path(png)
     root = Path(dataset_dir)
     doc = load_manifest(root)
     rows = []
@@ -110,12 +125,8 @@ def contact_sheet(dataset_dir: str | os.PathLike, png: str | os.PathLike, per_se
                 (24, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
     sheet = np.concatenate([legend, *rows], axis=0)
-    png = Path(png)
-    with atomic_path(png, suffix=f".part{png.suffix}") as tmp:
-        ok, data = cv2.imencode(png.suffix or ".png", sheet)
-        if not ok:
-            raise EndoError(f"cannot write a {png.suffix!r} image; name the contact sheet .png or .jpg")
-        tmp.write_bytes(data.tobytes())
+    with atomic_path(png, force=force) as tmp:
+        tmp.write_bytes(cv2.imencode(png.suffix, sheet)[1].tobytes())
     return png
 
 

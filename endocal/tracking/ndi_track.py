@@ -95,7 +95,7 @@ def read_ndi_track_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ
     """Read an NDI Track CSV into one ``PoseStream`` per tool, keyed by short tool name (``meta['label']`` = full).
 
     Times are the Time column as logged (``timing="time"``, what the writer wrote, exactly) or, with
-    ``timing="frame"``, the frame counter fitted to the Time column (``checks.frame_timing``: no host jitter, NDI's
+    ``timing="frame"``, the frame counter fitted to the Time column (``samples.frame_timing``: no host jitter, NDI's
     advice); without a Time column they are ``frame / rate_hz``. A tool absent from a row gets a missing sample at
     that row's frame. Incomplete (truncated) blocks are dropped and counted in
     ``meta['dropped_blocks']`` with a warning; samples are missing whenever the state is not OK or any value is
