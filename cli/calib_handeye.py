@@ -46,14 +46,14 @@ def _inputs(**paths: Path | None) -> dict[str, Path]:
 
 def _video_mode(video: Path, tracker: Path, camera: Path, tool: str, reference_tool: str, board: str | None,
                 square: float | None, frame_times: Path | None, offset_range: float, method: str,
-                use_cache: bool, tracker_rate: float | None) -> RecordingHandEye:
+                use_cache: bool, tracker_options: dict[str, object]) -> RecordingHandEye:
     """Hand-eye from a board video or image folder and its tracker log (``handeye_from_recording``)."""
     from endocal.handeye_recording import handeye_from_recording
 
     with job("detecting corners", plain_every=10) as bar:
         return handeye_from_recording(video, tracker, camera, tool=tool, reference_tool=reference_tool, board=board,
                                       square_mm=square, frame_times=frame_times, offset_range_s=offset_range,
-                                      method=method, use_cache=use_cache, tracker_rate_hz=tracker_rate,
+                                      method=method, use_cache=use_cache, tracker_options=tracker_options,
                                       progress=stage_progress(bar))
 
 
@@ -61,7 +61,7 @@ def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker
            board_poses: Path | None, board_marker_poses: Path | None, tool: str, reference_tool: str,
            board: str | None, square: float | None, frame_times: Path | None, offset_range: float,
            method: str, use_cache: bool,
-           tracker_rate: float | None) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path], dict]:
+           tracker_options: dict[str, object]) -> tuple[HandEyeResult, CoarseOffset | None, dict[str, Path], dict]:
     """The mode the flags ask for (pose files, or a video with its tracker log): result, offset curve, inputs and
     the board used."""
     from endocal.errors import EndoError
@@ -79,7 +79,7 @@ def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker
     if video is None or tracker is None or camera is None:
         raise EndoError("give a video with --tracker and --camera, or --marker-poses and --board-poses")
     run = _video_mode(video, tracker, camera, tool, reference_tool, board, square, frame_times, offset_range, method,
-                      use_cache, tracker_rate)
+                      use_cache, tracker_options)
     inputs = _inputs(video=video if video.is_file() else None, tracker=tracker, camera=camera,
                      frame_times=frame_times)
     return run.result, run.coarse, inputs, {"board": run.board.text, "square_mm": run.board.square_mm}
@@ -97,6 +97,13 @@ def handeye(
     frame_times: Path = typer.Option(None, "--frame-times", help="sidecar frame,time CSV (capture clock); required "
                                      "for an image folder (row k: the k-th image by name)"),
     offset_range: float = typer.Option(2.0, "--offset-range", help="clock offset search range +- (s)"),
+    tracker_format: str = typer.Option("auto", "--tracker-format", help="the tracker log's format: auto, ndi_track, "
+                                       "ndi_capi, plus, csv (generic, with --columns) or tum"),
+    columns: str = typer.Option(None, "--columns", help="a csv log's column order, e.g. \"t tx ty tz qw qx qy qz\" "
+                                "(names: docs/formats.md)"),
+    position_scale: float = typer.Option(None, "--position-scale", help="a csv or tum log's positions to mm (1000 "
+                                         "for metres; default 1, tum's 1000)"),
+    time_scale: float = typer.Option(None, "--time-scale", help="a csv or tum log's times to s (1e-9 for ns)"),
     tracker_rate: float = typer.Option(None, "--tracker-rate", help="the tracker's rate (Hz) for an NDI log timed by "
                                        "its frame counter (no Time column, standard CAPI); default 60"),
     marker_poses: Path = typer.Option(None, "--marker-poses", help="T_tracker_marker, one 4x4 per line"),
@@ -112,14 +119,21 @@ def handeye(
     files."""
     import math
 
-    from endocal.errors import SettingError
+    from endocal.errors import EndoError, SettingError
     from endocal.handeye import check_method
     from endocal.handeye_plots import plot_handeye
+    from endocal.tracking.read import format_key_problems, format_options
     from endocal.writable import check_writable
 
     check_method(method)
-    if tracker_rate is not None and not (math.isfinite(tracker_rate) and tracker_rate > 0):
-        raise SettingError("tracker_rate", "tracker rate", tracker_rate, "must be above 0 Hz")
+    flags = {"format": "--tracker-format", "rate_hz": "--tracker-rate"}
+    given = {"columns": columns, "position_scale": position_scale, "time_scale": time_scale, "rate_hz": tracker_rate}
+    problems = format_key_problems(tracker_format, given,
+                                   lambda key: flags.get(key, "--" + key.replace("_", "-")))
+    if problems:
+        raise EndoError("; ".join(problems))
+    tracker_options = format_options(tracker_format, columns or "", position_scale,
+                                     1.0 if time_scale is None else time_scale, tracker_rate)
     if not (math.isfinite(offset_range) and 0 < offset_range <= 60):
         raise SettingError("offset_range", "clock offset search range", offset_range,
                            "must be above 0 and at most 60 s")
@@ -129,9 +143,10 @@ def handeye(
     check_writable(out.parent)
     result, coarse, inputs, board_used = _solve(video, tracker, camera, marker_poses, board_poses, board_marker_poses,
                                                 tool, reference_tool, board, square, frame_times, offset_range, method,
-                                                not no_cache, tracker_rate)
+                                                not no_cache, tracker_options)
     config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
-              "method": method, "tracker_rate_hz": tracker_rate}
+              "method": method, "tracker_rate_hz": tracker_rate,
+              "tracker_format": {k: v for k, v in tracker_options.items() if k != "rate_hz"}}
     result.save(out, config=config, inputs=inputs, force=True)
     plot_handeye(png, result, coarse)
     _summary(result)

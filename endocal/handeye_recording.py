@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from endocal.boards import Board, describe, resolve_board
 from endocal.errors import EndoError
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Mapping
 
     from endocal.camera import CameraModel
     from endocal.handeye import HandEyeResult
@@ -39,15 +39,16 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
                            tool: str, reference_tool: str | None = None, board: str | None = None,
                            square_mm: float | None = None, frame_times: str | os.PathLike | None = None,
                            offset_range_s: float = 2.0, method: str = "auto", use_cache: bool = True,
-                           tracker_rate_hz: float | None = None,
+                           tracker_options: Mapping[str, Any] | None = None,
                            progress: Callable[[str, int, int], None] | None = None) -> RecordingHandEye:
     """``endocal.handeye.calibrate_from_detections`` on the board corners of every frame of ``source``.
 
     ``source`` is a video, or a folder of images in name order whose capture times are row k of ``frame_times``
     (required then). ``board``/``square_mm`` may only confirm the board stored in camera.json. With ``use_cache``
-    the corner detections are read from (or written to) the cache beside camera.json. ``tracker_rate_hz`` times an
-    NDI log that only counts frames (``read_tracker``'s ``rate_hz``). ``progress(stage, done,
-    total)`` follows the detection (total 0: unknown).
+    the corner detections are read from (or written to) the cache beside camera.json. ``tracker_options`` are
+    ``read_tracker``'s keywords for the log (``endocal.tracking.read.format_options``: its format, a generic log's
+    columns and units, an NDI log's rate). ``progress(stage, done, total)`` follows the detection (total 0:
+    unknown).
     """
     from endocal.camera import CameraModel
     from endocal.detections import detect_recording
@@ -67,7 +68,7 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
     camera = CameraModel.load(camera_json)
     if not source.is_dir():  # a wrong camera.json is said before minutes of corner detection, not after
         _check_size(open_video(source, frame_times).size, camera, source, camera_json)
-    streams = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None, rate_hz=tracker_rate_hz)
+    streams = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None, **(tracker_options or {}))
     stream = next(iter(streams.values()))
     found = detect_recording(source, spec, camera.fov, frame_times=frame_times,
                              cache_beside=camera_json if use_cache else None,

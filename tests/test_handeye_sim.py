@@ -31,6 +31,31 @@ def test_simulated_recording_offset_and_handeye_through_cli(tmp_path: Path) -> N
     rot_board, trans_board = bench.pose_error(result.T_tracker_board, truth["T_tracker_board"])
     assert rot_board < 0.2 and trans_board < 1.0
     assert out.with_suffix(".png").is_file()
+    # The same log as a lab's generic CSV (milliseconds, metres, scalar-first quaternion, dropouts left out), named
+    # by flags: the same hand-eye and offset (the corners come from the cache beside camera.json).
+    import numpy as np
+
+    from endocal import geometry
+    from endocal.tracking import read_tracker
+
+    stream = read_tracker(truth["tracker"], tool="Endoscope")["Endoscope"]
+    ok = stream.ok & np.all(np.isfinite(stream.T_tracker_tool.reshape(len(stream.times), -1)), axis=1)
+    q = geometry.matrix_to_quat(stream.T_tracker_tool[ok, :3, :3])
+    rows = np.column_stack([stream.times[ok] * 1e3, stream.T_tracker_tool[ok, :3, 3] / 1e3, q])
+    generic = tmp_path / "log.csv"
+    generic.write_text("time_ms,x_m,y_m,z_m,qw,qx,qy,qz\n" + "".join(",".join(f"{v:.17g}" for v in r) + "\n"
+                                                                    for r in rows))
+    args = ["calib", "handeye", str(truth["video"]), "--tracker", str(generic), "--camera", str(truth["camera"]),
+            "--board", "9x6", "--square", "2.5", "--frame-times", str(truth["frame_times"]), "--out",
+            str(tmp_path / "csv.json")]
+    refused = CliRunner().invoke(app, [*args, "--position-scale", "1000"])
+    assert refused.exit_code != 0 and "--position-scale applies to generic logs only" in refused.output
+    run = CliRunner().invoke(app, [*args, "--tracker-format", "csv", "--columns", "t tx ty tz qw qx qy qz",
+                                   "--position-scale", "1000", "--time-scale", "0.001"])
+    assert run.exit_code == 0, run.output
+    again = HandEyeResult.load(tmp_path / "csv.json")
+    assert abs(again.time_offset_s - result.time_offset_s) < 1e-6
+    assert max(bench.pose_error(again.T_marker_camera, result.T_marker_camera)) < 1e-4
 
 
 def _rhythmic(freq_hz: float):

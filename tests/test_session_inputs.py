@@ -178,11 +178,11 @@ def test_an_ndi_log_without_times_builds_at_its_rate_hz(tmp_path):
 
 @pytest.mark.parametrize(("keys", "message"), [
     ({"format": "csv", "columns": "t tx ty tz qw qx qy qz", "rate_hz": 20.0}, "'rate_hz' applies to NDI logs"),
-    ({"rate_hz": -20.0}, "'rate_hz' must be > 0"),
+    ({"rate_hz": -20.0}, "'rate_hz' must be a finite number > 0"),
     ({"format": "xls"}, "format 'xls' is not one of"),
     ({"format": "csv"}, "needs 'columns'"),
     ({"position_scale": 1000.0}, "applies to generic logs only"),
-    ({"format": "tum", "time_scale": -1.0}, "'time_scale' must be > 0"),
+    ({"format": "tum", "time_scale": -1.0}, "'time_scale' must be a finite number > 0"),
     ({"time_offset": "40ms"}, "'time_offset' must be a number"),
 ])
 def test_session_tracker_keys_are_checked(tmp_path, keys, message):

@@ -19,7 +19,6 @@ SESSION_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
 SIDES = ("left", "right")
 PHASES = ("pre", "intra", "post")
-TRACKER_FORMATS = ("auto", "ndi_track", "ndi_capi", "plus", "csv", "tum")
 
 
 @dataclass(frozen=True)
@@ -51,12 +50,9 @@ class SequenceEntry:
 
     def tracker_options(self) -> dict[str, Any]:
         """Keyword arguments of ``endocal.tracking.read_tracker`` for this sequence's log (besides the tools)."""
-        options: dict[str, Any] = {"fmt": self.format, "rate_hz": self.rate_hz}
-        if self.format in ("csv", "tum"):
-            options.update(position_scale=self.position_scale, time_scale=self.time_scale)
-            if self.columns:
-                options["columns"] = self.columns
-        return options
+        from endocal.tracking.read import format_options
+
+        return format_options(self.format, self.columns, self.position_scale, self.time_scale, self.rate_hz)
 
 
 @dataclass
@@ -130,26 +126,18 @@ def _number(entry: dict[str, Any], key: str, problems: list[str], default: float
 
 def _tracker_keys(entry: dict[str, Any], problems: list[str]) -> dict[str, Any]:
     """The sequence's tracker-format keys and time offset, checked (``SequenceEntry`` fields)."""
+    from endocal.tracking.read import format_key_problems
+
     fmt = _str(entry, "format", problems, required=False) or "auto"
-    if fmt not in TRACKER_FORMATS:
-        problems.append(f"format {fmt!r} is not one of {', '.join(TRACKER_FORMATS)}")
-    columns = _str(entry, "columns", problems, required=False)
-    position_scale = _number(entry, "position_scale", problems, 1000.0 if fmt == "tum" else 1.0)
-    time_scale = _number(entry, "time_scale", problems, 1.0)
-    generic = fmt in ("csv", "tum")
-    for key in ("columns", "position_scale", "time_scale"):
-        if key in entry and not generic:
-            problems.append(f"'{key}' applies to generic logs only; set format = \"csv\" (or \"tum\")")
-    if fmt == "csv" and not columns:
-        problems.append("format \"csv\" needs 'columns', e.g. \"t tx ty tz qw qx qy qz\"")
-    rate_hz = _number(entry, "rate_hz", problems, None)
-    if "rate_hz" in entry and fmt not in ("auto", "ndi_track", "ndi_capi"):
-        problems.append(f"'rate_hz' applies to NDI logs timed by their frame counter, not to format {fmt!r}")
-    for key, value in (("position_scale", position_scale), ("time_scale", time_scale), ("rate_hz", rate_hz)):
-        if value is not None and value <= 0:
-            problems.append(f"'{key}' must be > 0, got {value:g}")
-    return {"format": fmt, "columns": columns, "position_scale": position_scale, "time_scale": time_scale,
-            "time_offset": _number(entry, "time_offset", problems, None), "rate_hz": rate_hz}
+    given = {"columns": _str(entry, "columns", problems, required=False) or None,
+             "position_scale": _number(entry, "position_scale", problems, None),
+             "time_scale": _number(entry, "time_scale", problems, None),
+             "rate_hz": _number(entry, "rate_hz", problems, None)}
+    problems += format_key_problems(fmt, given, lambda key: "format" if key == "format" else f"'{key}'")
+    position_scale = given["position_scale"] or (1000.0 if fmt == "tum" else 1.0)
+    return {"format": fmt, "columns": given["columns"] or "", "position_scale": position_scale,
+            "time_scale": given["time_scale"] or 1.0, "time_offset": _number(entry, "time_offset", problems, None),
+            "rate_hz": given["rate_hz"]}
 
 
 def _parse_split(raw_split: Any, problems: list[tuple[str, str]]) -> tuple[dict[str, list[str]], dict[str, str]]:

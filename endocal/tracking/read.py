@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,42 @@ from endocal.errors import EndoError
 from endocal.tracking.stream import PoseStream
 
 FORMATS = ("ndi_track", "ndi_capi", "plus", "csv", "tum")
+GENERIC = ("csv", "tum")  # the formats whose columns, units and time scale are the user's to give
+
+
+def format_key_problems(fmt: str, given: dict[str, object], name: Callable[[str], str]) -> list[str]:
+    """What is wrong with a tracker log's format keys: ``fmt`` (auto or one of ``FORMATS``) and those ``given``
+    (``columns``, ``position_scale``, ``time_scale``, ``rate_hz``; None for unset). ``name(key)`` is how the
+    caller's user writes a key (``'columns'`` in session.toml, ``--columns`` on the command line)."""
+    problems = []
+    if fmt != "auto" and fmt not in FORMATS:
+        problems.append(f"{name('format')} {fmt!r} is not one of auto, {', '.join(FORMATS)}")
+    for key in ("columns", "position_scale", "time_scale"):
+        if given.get(key) is not None and fmt not in GENERIC:
+            problems.append(f"{name(key)} applies to generic logs only; set {name('format')} csv (or tum)")
+    if fmt == "csv" and not given.get("columns"):
+        problems.append(f"{name('format')} csv needs {name('columns')}, e.g. \"t tx ty tz qw qx qy qz\"")
+    if given.get("rate_hz") is not None and fmt not in ("auto", "ndi_track", "ndi_capi"):
+        problems.append(f"{name('rate_hz')} applies to NDI logs timed by their frame counter, not to format {fmt!r}")
+    for key in ("position_scale", "time_scale", "rate_hz"):
+        value = given.get(key)
+        if isinstance(value, (int, float)) and not (math.isfinite(value) and value > 0):
+            problems.append(f"{name(key)} must be a finite number > 0, got {value:g}")
+    return problems
+
+
+def format_options(fmt: str, columns: str = "", position_scale: float | None = None, time_scale: float = 1.0,
+                   rate_hz: float | None = None) -> dict[str, object]:
+    """``read_tracker``'s keyword arguments (besides the tools) for a log in ``fmt`` with those keys; a generic
+    log's positions default to mm, a TUM file's to metres (its format's unit)."""
+    options: dict[str, object] = {"fmt": fmt, "rate_hz": rate_hz}
+    if fmt in GENERIC:
+        default_scale = 1000.0 if fmt == "tum" else 1.0
+        options.update(position_scale=default_scale if position_scale is None else position_scale,
+                       time_scale=time_scale)
+        if columns:
+            options["columns"] = columns
+    return options
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -38,10 +76,12 @@ def detect_format(path: str | os.PathLike) -> str:
         # Eight numbers a line are TUM's t tx ty tz qx qy qz qw, EuRoC's scalar-first order, or a lab's own:
         # guessing would turn a 45-degree rotation into a 180-degree one without a word.
         raise EndoError(f"{path}: eight numbers a line but no TUM header ('# timestamp tx ty tz qx qy qz qw'); name "
-                        "the format: format = \"tum\" (scalar-last quaternion, metres) or format = \"csv\" with "
-                        "columns = \"t tx ty tz qw qx qy qz\" (your order) in session.toml")
+                        "the format: tum (scalar-last quaternion, metres) or csv with its columns in your order, "
+                        "e.g. \"t tx ty tz qw qx qy qz\" (session.toml: format and columns; endo calib handeye: "
+                        "--tracker-format and --columns)")
     raise EndoError(f"{path}: not a tracker log endo recognises (NDI Track / CAPI CSV, PLUS .igs.mha/.nrrd, TUM); "
-                    f"check the file, or name its format with read_tracker(fmt=one of {', '.join(FORMATS)})")
+                    f"check the file, or name its format, one of {', '.join(FORMATS)} (session.toml: format; endo "
+                    "calib handeye: --tracker-format)")
 
 
 def _read_format(path: Path, fmt: str, **options) -> dict[str, PoseStream]:
