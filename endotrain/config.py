@@ -21,6 +21,7 @@ from endocal.errors import EndoError
 from endocal.validation import config_problem, setting
 
 SPACINGS = ("leading", "trailing")
+FLOW_ESTIMATORS = ("farneback", "dis", "both")
 LR_SCHEDULES = ("constant", "cosine")
 NORMALISATIONS = ("minmax", "zscore")
 COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
@@ -51,7 +52,12 @@ class ModelConfig:
     # That flow is chained through the window's intermediate frames (needs flow_input); with cache_images the
     # neighbour flows are held in RAM too, 8 bytes a pixel against the images' 3.
     chained_flow: bool = False
+    # What measures that flow: "farneback" (the presets'), "dis" or "both" (endotrain.model.flow.estimators).
+    flow_estimator: Literal["farneback", "dis", "both"] = "farneback"
     aux_regression: bool = False  # a linear head regresses x0 from the condition too (added to the loss, weight 1)
+
+    def __post_init__(self) -> None:
+        _check_choice("[model] flow_estimator", self.flow_estimator, FLOW_ESTIMATORS)
 
 
 @dataclass
@@ -208,7 +214,8 @@ def validate(cfg: Config) -> None:
     problem = config_problem(cfg.to_dict())
     if problem:
         raise EndoError(f"{problem}; fix the config")
-    cfg.diffusion.__post_init__()  # the TOML overrides are applied after construction
+    cfg.model.__post_init__()  # the TOML overrides are applied after construction
+    cfg.diffusion.__post_init__()
     cfg.train.__post_init__()
     if cfg.train.normalisation == "zscore" and cfg.diffusion.clip_sample:
         raise EndoError("z-score normalisation with clip_sample = true clips real actions; set clip_sample = false")

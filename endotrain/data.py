@@ -20,7 +20,7 @@ from endocal.dataset.contract import load_manifest, window_starts, window_target
 from endocal.dataset.shard import read_shard
 from endocal.errors import EndoError
 from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
-from endotrain.model.flow import chained_flow, compose_flows, scaled_flow, step_flows
+from endotrain.model.flow import chained_flow, compose_flows, estimators, scaled_flow, step_flows
 
 
 def resize_images(images: np.ndarray, size: int) -> np.ndarray:
@@ -200,9 +200,11 @@ class WindowDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root: str | os.PathLike, split: str, horizon: int, image_size: int, stride: int = 1,
-                 cache: bool = False, noise: TrainingNoise | None = None, chained_flow: bool = False) -> None:
+                 cache: bool = False, noise: TrainingNoise | None = None, chained_flow: bool = False,
+                 flow_estimator: str = "farneback") -> None:
         self.root = Path(root)
         self.chained_flow = chained_flow
+        self.flow_estimator = flow_estimator
         manifest = load_manifest(self.root)
         if split not in manifest["splits"]:
             raise EndoError(f"{self.root}/manifest.json has no {split!r} split")
@@ -237,11 +239,12 @@ class WindowDataset(torch.utils.data.Dataset):
         self._files: dict[int, Any] = {}
         self._pid = -1
         self._cache: list[np.ndarray] | None = None
-        self._steps: list[np.ndarray] | None = None
+        self._steps: list[list[np.ndarray]] | None = None  # per sequence, per estimator
         if cache:
             self._cache = [resize_images(read_shard(p).images, image_size) for p in self.shard_paths]
             if chained_flow:  # every window's chained flow composes these neighbour flows
-                self._steps = [step_flows(images) for images in self._cache]
+                self._steps = [[step_flows(images, name) for name in estimators(flow_estimator)]
+                               for images in self._cache]
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -274,10 +277,11 @@ class WindowDataset(torch.utils.data.Dataset):
     def _flow(self, seq: int, t: int) -> np.ndarray:
         """The window's flow chained through its frames, as encoder channels (2, S, S)."""
         if self._steps is not None:
-            return scaled_flow(compose_flows(self._steps[seq][t:t + self.horizon]))
+            flows = [compose_flows(steps[t:t + self.horizon]) for steps in self._steps[seq]]
+            return scaled_flow(flows[0] if len(flows) == 1 else np.stack(flows))
         frames = self._images(seq)[t:t + self.horizon + 1]
-        return scaled_flow(chained_flow(frames if self._cache is not None else resize_images(frames,
-                                                                                             self.image_size)))
+        frames = frames if self._cache is not None else resize_images(frames, self.image_size)
+        return scaled_flow(chained_flow(frames, self.flow_estimator))
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         seq, t = int(self.seq_index[index]), int(self.starts[index])

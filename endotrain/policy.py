@@ -116,7 +116,9 @@ class Policy:
             flow = None
             if self.needs_window_frames:
                 # Computed once and mapped, as training maps the flow of a rolled or mirrored window.
-                flow = np.stack([scaled_flow(chained_flow(resize_images(np.asarray(w), size))) for w in frames[lo:hi]])
+                estimator = self.config.model.flow_estimator
+                flow = np.stack([scaled_flow(chained_flow(resize_images(np.asarray(w), size), estimator))
+                                 for w in frames[lo:hi]])
             mapped = {"a": np.concatenate([m.images(a) for m in maps]),
                       "b": np.concatenate([m.images(b) for m in maps]),
                       "s": np.concatenate([m.poses(state6d[lo:hi]) for m in maps]).astype(np.float32)}

@@ -125,7 +125,8 @@ def state_ablation(checkpoint: str | os.PathLike, dataset: str | os.PathLike, sp
     permuted across windows: is the state input used at all?"""
     policy = Policy.load(checkpoint)
     windows = WindowDataset(dataset, split, policy.horizon, policy.config.model.image_size, cache=True,
-                            chained_flow=policy.config.model.chained_flow)
+                            chained_flow=policy.config.model.chained_flow,
+                            flow_estimator=policy.config.model.flow_estimator)
     steps = policy.config.diffusion.inference_steps
     own, _ = validation_rpe(policy, windows, steps, seed)
     perm = np.random.default_rng(seed).permutation(len(windows))
@@ -281,10 +282,11 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
                           cfg.train.reverse_windows, cfg.train.mirror, cfg.train.brightness_jitter,
                           cfg.train.colour_jitter)
     chained = cfg.model.chained_flow
+    estimator = cfg.model.flow_estimator
     train_ds = WindowDataset(dataset_dir, "train", k, cfg.model.image_size, cfg.train.window_stride,
-                             cfg.train.cache_images, noise, chained)
+                             cfg.train.cache_images, noise, chained, estimator)
     val_full = WindowDataset(dataset_dir, "val", k, cfg.model.image_size, cfg.train.val_stride, cfg.train.cache_images,
-                             chained_flow=chained)
+                             chained_flow=chained, flow_estimator=estimator)
     val_ds = Subset(val_full, _evenly(len(val_full), cfg.train.val_max_windows))
     stats = augmented_stats(manifest["stats"], noise) if cfg.train.widen_range else manifest["stats"]
     normaliser = Normaliser(stats, cfg.train.normalisation)

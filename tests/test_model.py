@@ -11,7 +11,7 @@ import torch
 from endocal.errors import EndoError
 from endotrain.config import preset
 from endotrain.model import MotionPolicyNet, count_parameters
-from endotrain.model.flow import FLOW_SCALE, farneback_flow, flow_channels
+from endotrain.model.flow import FLOW_SCALE, flow_channels, two_frame_flow
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -104,7 +104,7 @@ def test_flow_input_measures_a_known_image_shift():
     o = size // 2
     img_t = big[o:o + size, o:o + size][None]
     img_tk = big[o - dy:o - dy + size, o - dx:o - dx + size][None]  # content moves by (+dx, +dy) pixels
-    flow = farneback_flow(img_t, img_tk)[0]
+    flow = two_frame_flow(img_t, img_tk)[0]
     inner = flow[8:-8, 8:-8].reshape(-1, 2)
     assert np.allclose(np.median(inner, axis=0), (dx, dy), atol=0.25)
     as_tensor = flow_channels(torch.from_numpy(img_t).permute(0, 3, 1, 2) / 127.5 - 1,

@@ -229,14 +229,14 @@ def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
 def test_chained_flow_follows_a_shift_the_two_frame_flow_misses():
     """Textured content moving 2 px a frame: over 8 frames (16 px at 48 px) Farneback between the two end frames
     is out of its reach, the flow chained through the frames between recovers the shift."""
-    from endotrain.model.flow import chained_flow, farneback_flow
+    from endotrain.model.flow import chained_flow, two_frame_flow
 
     rng = np.random.default_rng(0)
     texture = _blurred_noise(rng, 200)
     frames = np.stack([texture[60:108, 60 + 2 * i:108 + 2 * i] for i in range(9)])
     inner = (slice(8, -20), slice(8, -20))  # away from where content leaves the view
     chained = np.median(chained_flow(frames)[inner], axis=(0, 1))
-    direct = np.median(farneback_flow(frames[:1], frames[-1:])[0][inner], axis=(0, 1))
+    direct = np.median(two_frame_flow(frames[:1], frames[-1:])[0][inner], axis=(0, 1))
     assert np.allclose(chained, [-16.0, 0.0], atol=0.5)
     assert np.linalg.norm(direct - [-16.0, 0.0]) > 5.0
 
@@ -360,3 +360,65 @@ def test_negative_or_nan_jitter_is_refused(value):
         TrainConfig(brightness_jitter=value)
     with pytest.raises(EndoError, match="colour_jitter"):
         TrainConfig(colour_jitter=value)
+
+
+def test_dis_flow_estimator_reaches_data_and_policy(tmp_path):
+    """``[model] flow_estimator = "dis"``: the cached and the read windows carry DIS's chained flow (not
+    Farneback's), a trained policy recomputes the same at inference, and an unknown estimator is one error."""
+    from endocal.dataset.shard import read_shard
+    from endotrain.data import WindowDataset, resize_images
+    from endotrain.eval.evaluate import EvalConfig, predict_windows
+    from endotrain.model.flow import chained_flow, scaled_flow
+    from endotrain.policy import Policy
+
+    with pytest.raises(EndoError, match=r"\[model\] flow_estimator"):
+        validate(Config(model=ModelConfig(flow_input=True, chained_flow=True, flow_estimator="lucas-kanade")))
+    torch.set_num_threads(1)
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
+    cached = WindowDataset(root, "val", 8, 32, cache=True, chained_flow=True, flow_estimator="dis")
+    read = WindowDataset(root, "val", 8, 32, chained_flow=True, flow_estimator="dis")
+    t = int(cached.starts[0])
+    frames = resize_images(read_shard(cached.shard_paths[cached.seq_index[0]]).images[t:t + 9], 32)
+    dis = scaled_flow(chained_flow(frames, "dis"))
+    assert np.allclose(cached[0]["flow"].numpy(), dis, atol=1e-5)
+    assert np.allclose(read[0]["flow"].numpy(), dis, atol=1e-5)
+    assert np.abs(dis - scaled_flow(chained_flow(frames))).max() > 1e-2  # not Farneback's
+    cfg = Config(preset="micro",
+                 model=ModelConfig(image_size=32, stem_widths=(8, 16), joint_width=32, visual_dim=32,
+                                   state_branch_dim=16, down_dims=(16, 32), step_embed_dim=16, flow_input=True,
+                                   chained_flow=True, flow_estimator="dis"),
+                 train=TrainConfig(epochs=1, batch_size=8, lr=1e-3, num_workers=0, cache_images=True,
+                                   val_max_windows=8))
+    train(root, tmp_path / "run", cfg, device="cpu")
+    policy = Policy.load(tmp_path / "run" / "best.pt")
+    assert policy.config.model.flow_estimator == "dis"
+    seq = read_shard(WindowDataset(root, "test", 8, 32).shard_paths[0])
+    starts = np.array([0, 5])
+    frames = seq.images[starts[:, None] + np.arange(9)]
+    args = (seq.images[starts], seq.images[starts + 8], seq.pose6d[starts])
+    with_dis = policy.predict(*args, frames=frames)
+    assert np.allclose(predict_windows(policy, seq, starts, EvalConfig()), with_dis)
+    policy.config.model.flow_estimator = "farneback"  # the same weights fed Farneback's flow predict otherwise
+    assert not np.allclose(policy.predict(*args, frames=frames), with_dis, atol=1e-4)
+
+
+def test_both_flow_estimators_feed_farneback_then_dis(tmp_path):
+    """``flow_estimator = "both"``: each window carries the two chained flows (Farneback's, then DIS's), each
+    rolled and mirrored with the window as its own estimator's is, and the encoder reads their four channels."""
+    from endotrain.data import TrainingNoise, WindowDataset
+    from endotrain.model.encoders import FLOW_GRID
+
+    root = make_dataset(tmp_path / "ds", frames={"train": 30, "val": 20, "test": 20})
+    noise = TrainingNoise(0.0, 0.0, 100, 0, quarter_turns=True, mirror=True)
+    both, farneback, dis = (WindowDataset(root, "val", 8, 32, cache=True, chained_flow=True, flow_estimator=name,
+                                          noise=noise) for name in ("both", "farneback", "dis"))
+    for index in (0, len(both) - 1):
+        flow = both[index]["flow"].numpy()
+        assert flow.shape == (2, 2, 32, 32)
+        assert np.array_equal(flow[0], farneback[index]["flow"].numpy())
+        assert np.array_equal(flow[1], dis[index]["flow"].numpy())
+    encoder = PairEncoder((8, 16), 32, 32, 8, flow=True, pooled_size=3, flow_estimator="both")
+    assert encoder.stem[0][0].in_channels == 3 + 4
+    assert encoder.head[1].in_features == 32 * 9 + 4 * FLOW_GRID**2
+    images = torch.zeros(2, 3, 32, 32)
+    assert encoder(images, images, torch.from_numpy(np.stack([flow, flow]))).shape == (2, 32)

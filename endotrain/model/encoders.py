@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from endotrain.model.flow import estimators
+
 FLOW_GRID = 4  # cells per side of the flow average that skips to the head
 
 
@@ -50,12 +52,15 @@ class PairEncoder(nn.Module):
     """
 
     def __init__(self, stem_widths: tuple[int, int], joint_width: int, out_dim: int, groups: int,
-                 difference: bool = False, pooled_size: int = 1, flow: bool = False) -> None:
+                 difference: bool = False, pooled_size: int = 1, flow: bool = False,
+                 flow_estimator: str = "farneback") -> None:
         super().__init__()
         w0, w1 = stem_widths
         self.difference = difference
         self.flow = flow
-        self.stem = nn.Sequential(_conv(3 + 3 * difference + 2 * flow, w0, 7, groups), _conv(w0, w1, 3, groups),
+        self.flow_estimator = flow_estimator
+        flow_channels = 2 * len(estimators(flow_estimator)) if flow else 0
+        self.stem = nn.Sequential(_conv(3 + 3 * difference + flow_channels, w0, 7, groups), _conv(w0, w1, 3, groups),
                                   ResBlock(w1, groups), ResBlock(w1, groups))
         self.joint = nn.Sequential(ResBlock(2 * w1, groups), ResBlock(2 * w1, groups),
                                    _conv(2 * w1, joint_width, 3, groups),
@@ -63,7 +68,7 @@ class PairEncoder(nn.Module):
         self.pool = nn.AdaptiveAvgPool2d(pooled_size)
         # With the flow, its average over a FLOW_GRID x FLOW_GRID grid also skips straight to the head: camera motion
         # is close to a linear function of it (rotation and sideways motion: a shift; advancing: an expansion).
-        head_in = joint_width * pooled_size**2 + (2 * FLOW_GRID**2 if flow else 0)
+        head_in = joint_width * pooled_size**2 + flow_channels * FLOW_GRID**2
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(head_in, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
 
     def forward(self, img_t: torch.Tensor, img_tk: torch.Tensor, flow: torch.Tensor | None = None) -> torch.Tensor:
@@ -78,9 +83,9 @@ class PairEncoder(nn.Module):
         elif flow is None:
             from endotrain.model.flow import flow_channels
 
-            flow = flow_channels(img_t, img_tk)
+            flow = flow_channels(img_t, img_tk, self.flow_estimator)
         if flow is not None:
-            flow = flow.to(dtype=img_t.dtype)
+            flow = flow.to(dtype=img_t.dtype).flatten(1, -3)  # both estimators: (B, 2, 2, S, S) -> (B, 4, S, S)
             extra.append(flow)
         if extra:
             pair = torch.cat(extra, dim=1)

@@ -19,7 +19,7 @@ class MotionPolicyNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.pair_encoder = PairEncoder(tuple(cfg.stem_widths), cfg.joint_width, cfg.visual_dim, cfg.n_groups,
-                                        cfg.difference_image, cfg.pooled_size, cfg.flow_input)
+                                        cfg.difference_image, cfg.pooled_size, cfg.flow_input, cfg.flow_estimator)
         self.state_encoder = StateEncoder(cfg.state_branch_dim)
         self.fusion = GatedFusion(2 * cfg.state_branch_dim, cfg.visual_dim)
         self.unet = ConditionalUnet1D(ACTION_DIM, 2 * cfg.state_branch_dim, tuple(cfg.down_dims), cfg.kernel_size,
