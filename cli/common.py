@@ -184,14 +184,15 @@ def evaluation_options() -> dict[str, Any]:
                                       "breakdown)")}
 
 
-def evaluation_config(policies: list[Path], *, steps: int, sfm_size_px: str, mapper: str, device: str,
-                      **options: Any) -> Any:
+def evaluation_config(policies: list[Path], *, steps: int, noise_draws: int, sfm_size_px: str, mapper: str,
+                      device: str, **options: Any) -> Any:
     """The ``EvalConfig`` of the flags that ``window_options`` and ``evaluation_options`` declare (eval, export):
-    ``--steps 0`` is the checkpoint's own, ``--sfm-size`` parsed, the device checked where a policy will run on it."""
+    ``--steps 0`` and ``--noise-draws 0`` are the checkpoint's own, ``--sfm-size`` parsed, the device checked where
+    a policy will run on it."""
     from endotrain.eval.evaluate import EvalConfig
 
-    return EvalConfig(steps=steps or None, sfm_size=sfm_size(sfm_size_px), sfm_mapper=mapper,
-                      device=policy_device(device, policies), **options)
+    return EvalConfig(steps=steps or None, noise_draws=noise_draws or None, sfm_size=sfm_size(sfm_size_px),
+                      sfm_mapper=mapper, device=policy_device(device, policies), **options)
 
 
 def sfm_size(text: str) -> int | None:
@@ -224,4 +225,7 @@ def window_options(verb: str) -> dict[str, Any]:
             "symmetries": typer.Option("auto", help="average the policy over the rolls and mirrors of each window "
                                        "that it trained with: auto (the checkpoint's [diffusion] "
                                        "average_symmetries; on in mid) | on | off"),
+            "noise_draws": typer.Option(0, "--noise-draws",
+                                        help="average each window's prediction over this many sampling noises (0: "
+                                             "the checkpoint's own [diffusion] noise_draws, 1 in every preset)"),
             "seed": typer.Option(0, help="sampling seed of the policy")}

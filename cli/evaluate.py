@@ -46,6 +46,7 @@ def eval_command(
     stride: int = WINDOWS["stride"],
     steps: int = WINDOWS["steps"],
     symmetries: str = WINDOWS["symmetries"],
+    noise_draws: int = WINDOWS["noise_draws"],
     seed: int = WINDOWS["seed"],
     batch: int = RUN["batch"],
     rollout: bool = typer.Option(False, "--rollout", help="also run autoregressive rollouts (ATE, drift)"),
@@ -63,8 +64,9 @@ def eval_command(
     from endotrain.eval.report import write_report
 
     cfg = evaluation_config(policy, split=split, w=w, stride=stride, steps=steps, symmetries=symmetries,
-                            seed=seed, batch=batch, rollout=rollout, match=match, mapper=mapper,
-                            sfm_size_px=sfm_size_px, sfm_threads=sfm_threads, challenge=challenge, device=device)
+                            noise_draws=noise_draws, seed=seed, batch=batch, rollout=rollout, match=match,
+                            mapper=mapper, sfm_size_px=sfm_size_px, sfm_threads=sfm_threads, challenge=challenge,
+                            device=device)
     _check_out(out, force, dataset, split, plot_sequence)
     from endocal.writable import replacing_folder
 

@@ -44,6 +44,7 @@ def trajectories_cmd(
     stride: int = WINDOWS["stride"],
     steps: int = WINDOWS["steps"],
     symmetries: str = WINDOWS["symmetries"],
+    noise_draws: int = WINDOWS["noise_draws"],
     seed: int = WINDOWS["seed"],
     batch: int = RUN["batch"],
     match: str = RUN["match"],
@@ -64,7 +65,7 @@ def trajectories_cmd(
 
     check_writable(out)
     cfg = common.evaluation_config(policy, split=split, w=w, stride=stride, steps=steps,
-                                   symmetries=symmetries, seed=seed, batch=batch,
+                                   symmetries=symmetries, noise_draws=noise_draws, seed=seed, batch=batch,
                                    rollout=rollout, match=match, mapper=mapper, sfm_size_px=sfm_size_px,
                                    sfm_threads=sfm_threads, challenge=challenge, device=device)
     with job(f"evaluating split {split}") as bar:

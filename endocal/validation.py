@@ -330,7 +330,8 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
 
     Ranges: every width, count and size positive; strides, epochs and batch size at least 1; a positive learning
     rate; betas in [0, 1); non-negative noise, weight decay, EMA power, workers and threads; inference steps in
-    [1, train_steps]; symmetry averaging only over maps the policy trained with.
+    [1, train_steps]; a whole number of noise draws, at least 1; symmetry averaging only over maps the policy trained
+    with.
     """
     m, d, t = cfg["model"], cfg["diffusion"], cfg["train"]
     positive = {"[model] image_size": m["image_size"], "[model] horizon": m["horizon"],
@@ -355,6 +356,9 @@ def config_problem(cfg: Mapping[str, Mapping[str, Any]]) -> str | None:
         return f"[train] betas = {list(t['betas'])} must lie in [0, 1)"
     if not 1 <= d["inference_steps"] <= d["train_steps"]:
         return f"[diffusion] inference_steps = {d['inference_steps']} must lie in [1, train_steps = {d['train_steps']}]"
+    draws = d.get("noise_draws", 1)
+    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+        return f"[diffusion] noise_draws = {draws!r} must be a whole number, at least 1"
     if d.get("average_symmetries") and not (t["quarter_turns"] or t["mirror"]):
         return ("[diffusion] average_symmetries = true averages over the rolls and mirrors the policy trained with; "
                 "set [train] quarter_turns or mirror")

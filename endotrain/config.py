@@ -71,6 +71,9 @@ class DiffusionConfig:
     # Predict each window under every roll and mirror that [train] quarter_turns and mirror taught, map the
     # predictions back and average them (test-time averaging over the symmetry group; endotrain.policy).
     average_symmetries: bool = False
+    # Sample each window from this many initial noises and average the x0s (a Monte-Carlo estimate of the posterior
+    # mean), taking the sampler's seed out of a comparison; on mid it scored as a typical single draw (docs/tuning.md).
+    noise_draws: int = 1
 
     def __post_init__(self) -> None:
         _check_choice("[diffusion] spacing", self.spacing, SPACINGS)

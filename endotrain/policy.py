@@ -32,6 +32,7 @@ class Policy:
         self.config = config
         self.ddim = DDIM(config.diffusion.train_steps, config.diffusion.spacing, config.diffusion.clip_sample)
         self.average_symmetries = bool(config.diffusion.average_symmetries)
+        self.noise_draws = config.diffusion.noise_draws
 
     @property
     def horizon(self) -> int:
@@ -60,17 +61,23 @@ class Policy:
 
     @torch.no_grad()
     def sample_normalised(self, img_t: torch.Tensor, img_tk: torch.Tensor, state: torch.Tensor, steps: int,
-                          seed: int, flow: torch.Tensor | None = None) -> torch.Tensor:
+                          seed: int, flow: torch.Tensor | None = None, draws: int = 1) -> torch.Tensor:
         """DDIM sample of normalised actions (B, k, 6) from uint8 images (B, S, S, 3) at the model size and
         normalised states (B, 6), all on the device; ``flow`` (B, 2, S, S) the chained flow where the model reads it.
 
-        Every window starts from the same noise ``randn(k, 6)`` of ``seed``, so a window's prediction depends only on
-        its own inputs and the seed, never on the other windows in its batch.
+        Every window starts from the same noises ``randn(draws, k, 6)`` of ``seed``, so a window's prediction
+        depends only on its own inputs and the seed, never on the other windows in its batch. With ``draws`` > 1
+        the images are encoded once and the draws' x0s are averaged (``[diffusion] noise_draws``).
         """
+        if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+            raise ValueError(f"draws {draws!r} must be a whole number, at least 1")
         cond = self.model.condition(images_to_tensor(img_t), images_to_tensor(img_tk), state, flow)
         generator = torch.Generator().manual_seed(seed)
-        noise = torch.randn((1, self.horizon, 6), generator=generator).to(self.device).expand(len(state), -1, -1)
-        return self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
+        noise = torch.randn((draws, 1, self.horizon, 6), generator=generator).to(self.device)
+        noise = noise.expand(-1, len(state), -1, -1).reshape(draws * len(state), self.horizon, 6)
+        cond = cond.repeat(draws, *([1] * (cond.dim() - 1)))
+        x0 = self.ddim.sample(lambda x, t: self.model.denoise(x, t, cond), noise.contiguous(), steps)
+        return x0.reshape(draws, len(state), self.horizon, 6).mean(dim=0)
 
     @property
     def maps(self) -> tuple[WindowMap, ...]:
@@ -93,7 +100,9 @@ class Policy:
         predictions are averaged, rotation vectors as vectors (their steps are a few degrees at most, where the
         mean of rotation vectors and the rotations' chordal mean differ by far less than the spread averaged
         out). The average is equivariant by construction: the rolled window gets the rolled prediction.
-        ``batch_size`` counts the mapped copies (a pass takes at least one window with its copies).
+        With ``noise_draws`` > 1 each copy is sampled from that many noises and the samples are averaged.
+        ``batch_size`` counts the mapped copies the image encoder sees (a pass takes at least one window with its
+        copies); the denoiser, small beside it, runs ``noise_draws`` times as many rows.
         """
         img_t, img_tk = np.asarray(img_t), np.asarray(img_tk)
         state6d = np.asarray(state6d, dtype=np.float32).reshape(-1, 6)
@@ -126,15 +135,16 @@ class Policy:
             s = self.normaliser.normalise("state", torch.from_numpy(mapped["s"]).to(self.device))
             actions = self.sample_normalised(torch.from_numpy(mapped["a"]).to(self.device),
                                              torch.from_numpy(mapped["b"]).to(self.device), s, steps, seed,
-                                             None if flow_t is None else flow_t.to(self.device))
+                                             None if flow_t is None else flow_t.to(self.device), self.noise_draws)
             actions = self.normaliser.denormalise("action", actions.double()).cpu().numpy()
             per_map = actions.reshape(len(maps), -1, *actions.shape[1:])
             out.append(np.mean([m.unmap(x) for m, x in zip(maps, per_map, strict=True)], axis=0))
         return np.concatenate(out) if out else np.zeros((0, self.horizon, 6))
 
     def describe(self) -> dict[str, Any]:
-        """Small summary for reports: preset, horizon, image size, parameter count, maps averaged."""
+        """Small summary for reports: preset, horizon, image size, parameter count, maps and noise draws averaged."""
         from endotrain.model import count_parameters
 
         return {"preset": self.config.preset, "horizon": self.horizon, "image_size": self.config.model.image_size,
-                "parameters": count_parameters(self.model), "maps_averaged": len(self.maps)}
+                "parameters": count_parameters(self.model), "maps_averaged": len(self.maps),
+                "noise_draws": self.noise_draws}

@@ -69,7 +69,8 @@ class TensorBoardLog:
             s = policy.normaliser.normalise("state", torch.from_numpy(state).to(policy.device))
             pred = policy.sample_normalised(torch.from_numpy(img_t).to(policy.device),
                                             torch.from_numpy(img_tk).to(policy.device), s,
-                                            self.cfg.diffusion.inference_steps, self.cfg.train.val_seed, flow)
+                                            self.cfg.diffusion.inference_steps, self.cfg.train.val_seed, flow,
+                                            policy.noise_draws)
             pred = policy.normaliser.denormalise("action", pred.double()).cpu().numpy()
             self.writer.add_figure("val/windows", validation_windows_figure(img_t, img_tk, pred, action), epoch)
         self.writer.flush()

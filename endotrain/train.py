@@ -111,7 +111,7 @@ def validation_rpe(policy: Policy, dataset: WindowDataset | Subset, steps: int, 
         s = policy.normaliser.normalise("state", state.to(policy.device))
         flow = batch["flow"].to(policy.device) if "flow" in batch else None
         pred = policy.sample_normalised(batch["img_t"].to(policy.device), batch["img_tk"].to(policy.device), s,
-                                        steps, seed, flow)
+                                        steps, seed, flow, policy.noise_draws)
         pred = policy.normaliser.denormalise("action", pred.double()).cpu().numpy()
         t_mm, r_rad = window_rpe(pred, batch["action"].numpy(), policy.horizon)
         trans.append(t_mm)

@@ -147,3 +147,41 @@ def test_averaging_needs_the_maps_the_policy_trained_with():
     old = preset("mid").to_dict()
     del old["diffusion"]["average_symmetries"]
     assert not Config.from_dict(old).diffusion.average_symmetries
+
+
+def test_noise_draws_average_the_samples_of_the_seeds_noises():
+    """With ``[diffusion] noise_draws`` = 3 a window's sample is the mean of the three samples that start from the
+    seed's three noises ``randn(3, k, 6)``, its images encoded once; one draw is the single sample from ``randn(k,
+    6)``, and averaging changes the prediction (the denoiser reads its noise)."""
+    from endotrain.data import images_to_tensor
+
+    rng = np.random.default_rng(5)
+    img_t, img_tk, state = _window_batch(rng, 4)
+    policy = _policy(False)
+    s = policy.normaliser.normalise("state", torch.from_numpy(state))
+    a, b = torch.from_numpy(img_t), torch.from_numpy(img_tk)
+    steps, k = 3, policy.horizon
+    with torch.no_grad():
+        cond = policy.model.condition(images_to_tensor(a), images_to_tensor(b), s, None)
+        noises = torch.randn((3, k, 6), generator=torch.Generator().manual_seed(11))
+        each = [policy.ddim.sample(lambda x, t: policy.model.denoise(x, t, cond),
+                                   noise.expand(len(state), -1, -1).contiguous(), steps) for noise in noises]
+        single = policy.sample_normalised(a, b, s, steps, seed=11)
+        averaged = policy.sample_normalised(a, b, s, steps, seed=11, draws=3)
+    assert torch.allclose(single, each[0], atol=1e-6)
+    assert torch.allclose(averaged, torch.stack(each).mean(0), atol=1e-6)
+    assert (averaged - single).abs().max() > 1e-3
+    # predict reads the policy's setting
+    policy.noise_draws = 3
+    three = policy.predict(img_t, img_tk, state, steps=steps, seed=11)
+    policy.noise_draws = 1
+    one = policy.predict(img_t, img_tk, state, steps=steps, seed=11)
+    assert np.allclose(three, policy.normaliser.denormalise("action", averaged.double()).numpy(), atol=1e-5)
+    assert not np.allclose(three, one, atol=1e-4)
+    for bad in (0, 2.5, True):
+        cfg = preset("tiny")
+        cfg.diffusion.noise_draws = bad
+        with pytest.raises(EndoError, match="noise_draws"):
+            validate(cfg)
+    with pytest.raises(ValueError, match="draws"):
+        policy.sample_normalised(a, b, s, steps, seed=11, draws=0)

@@ -73,6 +73,15 @@ def test_run_dir_checkpoints_and_policy_api(dataset_dir, tmp_path):
     assert not np.allclose(pred, policy.predict(a, b, s, seed=1))
     lo, hi = (np.asarray(policy.normaliser.stats["action"][k]) for k in ("min", "max"))
     assert np.all(pred >= lo - 1e-6) and np.all(pred <= hi + 1e-6)  # x0 clipped to [-1, 1] before denormalising
+    # endo eval --noise-draws: the report says how many samples each window averaged, and they change its figure
+    from endotrain.eval.evaluate import EvalConfig, evaluate
+
+    one, three = (evaluate(dataset_dir, EvalConfig(noise_draws=n, steps=10), policies=[run / "best.pt"]).methods[0]
+                  for n in (None, 3))
+    assert one.settings["noise_draws"] == 1 and three.settings["noise_draws"] == 3
+    assert not np.allclose(np.concatenate(one.trans_mm), np.concatenate(three.trans_mm))
+    with pytest.raises(EndoError, match="noise draws"):
+        EvalConfig(noise_draws=0)
 
 
 @pytest.mark.parametrize("ema_power", [0.0, 0.75])

@@ -67,6 +67,7 @@ class EvalConfig:
     steps: int | None = None  # DDIM steps of the policy; None = the checkpoint's own (its [diffusion] inference_steps)
     # Average the policy over the rolls and mirrors it trained with: auto = its [diffusion] average_symmetries.
     symmetries: Literal["auto", "on", "off"] = "auto"
+    noise_draws: int | None = None  # samples averaged per window; None = the checkpoint's own [diffusion] noise_draws
     seed: int = 0
     batch: int = 64
     rollout: bool = False
@@ -93,6 +94,9 @@ class EvalConfig:
             raise SettingError("batch", "batch of windows", self.batch, "must be at least 1")
         if self.steps is not None and self.steps < 1:
             raise SettingError("steps", "DDIM step count", self.steps, "must be at least 1 (or the checkpoint's own)")
+        if self.noise_draws is not None and self.noise_draws < 1:
+            raise SettingError("noise_draws", "noise draws", self.noise_draws,
+                               "must be at least 1 (or the checkpoint's own)")
 
 
 @dataclass
@@ -324,9 +328,11 @@ def evaluate_trajectory(result: MethodResult, traj: Trajectory | None, seq_id: s
     result.trajectory[seq_id] = aligned.T_anchor_camera
 
 
-def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = "auto") -> Policy:
+def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = "auto",
+                noise_draws: int | None = None) -> Policy:
     """A trained policy checkpoint through ``endotrain.policy.Policy.load`` on ``device`` (auto, cuda or cpu);
-    ``symmetries`` on or off overrides its ``[diffusion] average_symmetries``."""
+    ``symmetries`` on or off overrides its ``[diffusion] average_symmetries``, ``noise_draws`` its
+    ``[diffusion] noise_draws``."""
     try:
         from endotrain.policy import Policy
         from endotrain.train import resolve_device
@@ -337,6 +343,8 @@ def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = 
     policy = Policy.load(path, resolve_device(device))
     if symmetries != "auto":
         policy.average_symmetries = symmetries == "on"
+    if noise_draws is not None:
+        policy.noise_draws = noise_draws
     return policy
 
 
@@ -350,15 +358,15 @@ def check_symmetries(name: str, predictor: Predictor, manifest: dict[str, Any]) 
 
 
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
-                       notes: list[str], device: str = "cpu",
-                       symmetries: str = "auto") -> list[tuple[MethodResult, Predictor]]:
+                       notes: list[str], device: str = "cpu", symmetries: str = "auto",
+                       noise_draws: int | None = None) -> list[tuple[MethodResult, Predictor]]:
     """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped."""
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in predictors.items():
         window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
     for path in policies:
         try:
-            pred = load_policy(path, device, symmetries)
+            pred = load_policy(path, device, symmetries, noise_draws)
         except EndoError as err:
             notes.append(f"policy {path}: {err}; skipped")
             continue
@@ -523,7 +531,8 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                            f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
-    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries)
+    window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries,
+                                           cfg.noise_draws)
     for res, pred in window_predictors:
         check_symmetries(res.name, pred, manifest)
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
