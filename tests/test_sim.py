@@ -75,6 +75,12 @@ def test_tracker_noise_dropouts_and_clock():
     query = start + offset + np.arange(0, 60, 1 / 30)
     tracked = tracked_at(stream, query)
     assert 0.5 < tracked.mean() < 1.0
+    # The same seed without noise loses the same stretches (the dropouts are part of the truth, not of the noise),
+    # up to one sample at each edge: without noise the samples sit up to a period later.
+    clean = simulate_tracker(still, start, end, T_marker_camera, offset, np.random.default_rng(2), noise=False,
+                             dropout_interval_s=8.0)
+    assert len(clean.ok) == len(ok) and np.count_nonzero(clean.ok != ok) <= len(edges)
+    assert np.count_nonzero(tracked_at(clean, query) != tracked) <= len(edges)
 
 
 def test_renderer_frame_truth(scene):

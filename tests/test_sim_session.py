@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from endocal import geometry
 from endocal.errors import EndoError
 from endocal.sim import session as sim_session
+from endocal.sim.presets import PRESETS
 from endocal.sim.session import load_truth, simulate_session
 from endocal.sync import interpolate_poses
 from endocal.tracking import read_tracker
@@ -152,6 +153,9 @@ def test_calibration_alone_is_the_sessions(tiny, tmp_path):
     np.testing.assert_allclose(alone["T_marker_camera"], truth["T_marker_camera"], atol=1e-12)
     assert alone["time_offset_s"] == truth["time_offset_s"]
     assert (tmp_path / "tracker.csv").read_bytes() == (tiny / "calibration" / "tracker.csv").read_bytes()
+    # a Preset object, as simulate_session takes one
+    again = sim_session.simulate_session_calibration(tmp_path / "preset", PRESETS["tiny"], seed=3, noise=False)
+    np.testing.assert_array_equal(again["T_tracker_camera"], alone["T_tracker_camera"])
 
 
 def test_workers_start_after_opencv_ran_threads(tmp_path):

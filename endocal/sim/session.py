@@ -28,7 +28,7 @@ from endocal.sim.nasal import operated, sample_shape, voxelise_shape
 from endocal.sim.presets import Preset, get_preset, make_camera
 from endocal.sim.render import EndoscopeRenderer
 from endocal.sim.scene import make_textures
-from endocal.sim.tracker import TOOL_NAME, file_time, simulate_tracker, tracked_at
+from endocal.sim.tracker import TOOL_NAME, TRACKER_RATE_HZ, file_time, simulate_tracker, tracked_at
 from endocal.textfile import cv_path
 from endocal.writable import replacing_folder
 
@@ -360,7 +360,7 @@ def _write_manifests(root: Path, config: Preset, seed: int, noise: bool, plan: _
         "T_tracker_board": plan.T_tracker_board,
         "board": config.board.to_dict(),
         "tool": TOOL_NAME,
-        "tracker_rate_hz": 60.0,
+        "tracker_rate_hz": TRACKER_RATE_HZ,
         "fps": config.fps,
         "split": split,
         "sequences": truth_sequences,
@@ -402,12 +402,12 @@ def _session_rig(config: Preset, rng: np.random.Generator) -> tuple[CameraModel,
     return camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start
 
 
-def simulate_session_calibration(out_dir: str | os.PathLike, preset: str = "demo", seed: int = 0,
+def simulate_session_calibration(out_dir: str | os.PathLike, preset: str | Preset = "demo", seed: int = 0,
                                  noise: bool = True) -> dict[str, Any]:
     """Only the calibration recording of ``simulate_session(preset=preset, seed=seed)``, identical to the one a
     whole session writes (same camera, hand-eye, offset, board pose and frames), into ``out_dir``; returns its truth
     (``endocal.sim.calibration.simulate_calibration``). For studies of calibration alone, without the sequences."""
-    config = get_preset(preset)
+    config = preset if isinstance(preset, Preset) else get_preset(preset)
     session_seed, calib_seed = np.random.SeedSequence(int(seed)).spawn(2)
     camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start = _session_rig(
         config, np.random.default_rng(session_seed))

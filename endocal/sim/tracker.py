@@ -3,10 +3,11 @@
 Clock model (DESIGN.md): tracker time = capture time + ``time_offset_s``. The tracker samples at ``rate_hz`` on its
 own clock; each sample's marker pose is the true camera pose at the corresponding capture time composed with the
 hand-eye transform, ``T_tracker_marker = T_tracker_camera @ inv(T_marker_camera)``. With noise: a random sampling
-phase, 0.3 ms timestamp jitter, 0.25 mm RMS position and 0.2 deg RMS orientation noise (docs/formats.md, "Noise to
-expect") and an RMS fit-error column. Without noise the sampling is phase-locked to the video (every frame time
-maps exactly onto a tracker sample), so replaying the log reproduces the true poses to rounding. Line-of-sight
-dropouts (0.2-2 s) are State Missing in both cases.
+phase, 0.3 ms timestamp jitter (a quiet host: docs/formats.md, "Noise to expect", quotes 0.5-3 ms), 0.25 mm RMS
+position and 0.2 deg RMS orientation noise (ibid.) and an RMS fit-error column. Without noise the sampling is
+phase-locked to the video (every frame time maps exactly onto a tracker sample), so replaying the log reproduces the
+true poses to rounding. Line-of-sight dropouts (0.2-2 s) are State Missing in both cases, over the same stretches
+for the same generator state.
 """
 
 from __future__ import annotations
@@ -57,10 +58,19 @@ def simulate_tracker(pose: PoseFunction, capture_start_s: float, capture_end_s: 
     """
     period = 1.0 / rate_hz
     n_margin = int(np.ceil(margin_s * rate_hz))
-    first_capture = capture_start_s - n_margin * period
-    if noise:
-        first_capture += rng.uniform(-period, 0.0)
-    n = int(np.floor((capture_end_s + margin_s - first_capture) * rate_hz)) + 1
+
+    def samples(first: float) -> int:
+        return int(np.floor((capture_end_s + margin_s - first) * rate_hz)) + 1
+
+    # The noise is drawn with or without ``noise``, so the dropouts drawn after it are the same in both cases.
+    first_noisy = capture_start_s - n_margin * period + rng.uniform(-period, 0.0)
+    n_noisy = samples(first_noisy)
+    jitter = rng.normal(0.0, 3e-4, n_noisy)
+    rotvec = rng.normal(0.0, np.deg2rad(ROTATION_NOISE_DEG) / np.sqrt(3), (n_noisy, 3))
+    shift = rng.normal(0.0, POSITION_NOISE_MM / np.sqrt(3), (n_noisy, 3))
+    rms_noisy = np.clip(rng.normal(0.22, 0.07, n_noisy), 0.1, 0.45)
+    first_capture = first_noisy if noise else capture_start_s - n_margin * period
+    n = n_noisy if noise else samples(first_capture)
     k = np.arange(n)
     capture_times = first_capture + k * period
     tracker_times = capture_times + time_offset_s
@@ -68,12 +78,10 @@ def simulate_tracker(pose: PoseFunction, capture_start_s: float, capture_end_s: 
     T_tracker_marker = pose(capture_times) @ T_camera_marker
     rms = np.full(n, 0.2)
     if noise:
-        tracker_times = tracker_times + rng.normal(0.0, 3e-4, n)
-        rotvec = rng.normal(0.0, np.deg2rad(ROTATION_NOISE_DEG) / np.sqrt(3), (n, 3))
-        shift = rng.normal(0.0, POSITION_NOISE_MM / np.sqrt(3), (n, 3))
+        tracker_times = tracker_times + jitter
         T_tracker_marker = T_tracker_marker @ geometry.pose6d_to_matrix(np.concatenate([rotvec, np.zeros((n, 3))], 1))
         T_tracker_marker[:, :3, 3] += shift
-        rms = np.clip(rng.normal(0.22, 0.07, n), 0.1, 0.45)
+        rms = rms_noisy
     # The NDI writer keeps 1e-7 s; round here so the truth is computed on exactly the times the file holds.
     tracker_times = file_time(tracker_times, 7)
     lost = dropout_mask(rng, capture_times, dropout_interval_s, protect=(capture_times[0], capture_start_s + 0.5))
