@@ -153,6 +153,16 @@ def test_sanity_rows_score_the_true_motion(dataset: Path) -> None:
     assert const["trans_mm"].mean() < ident["trans_mm"].mean()
 
 
+def test_a_longer_horizon_than_the_datasets_is_scored_on_the_same_windows(dataset: Path) -> None:
+    # A checkpoint with k = 12 on a dataset built for k = 8 reads I_{t+12}: the candidates reach that far for every
+    # method, so all are scored on the same windows.
+    result = evaluate(dataset, EvalConfig(), predictors={"Long": Oracle(dataset, horizon=12)})
+    starts = {m.name: np.concatenate(m.start) for m in result.methods}
+    assert len(starts) == 3 and len(starts["Long"]) > 0
+    assert all(np.array_equal(s, starts["Long"]) for s in starts.values())
+    assert method(result, "Long").windows()["trans_mm"].max() < 1e-9
+
+
 def test_short_horizon_checkpoint_is_skipped_and_a_missing_one_refused(dataset: Path, tmp_path: Path) -> None:
     result = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset, horizon=4)})
     assert [m.name for m in result.methods] == ["Identity (no motion)", "Constant mean motion"]

@@ -1,10 +1,10 @@
 """``endo eval``: the paper's evaluation protocol (docs/design.md, "Evaluation protocol") over a dataset split.
 
-Every method is scored on the same candidate windows: starts t (stride s) whose frames t..t+K are all tracked,
-K = max(dataset horizon, w). A window predictor (the policy under the ORACLE state, the sanity rows) predicts the
-k step actions at t from (I_t, I_{t+k}, T_t); its relative motion over w steps is the product of the first w
-(paper, eq. 1). External trajectories and the SfM baseline are Sim(3)-aligned per sequence (per sub-model) and a
-window is scored only when all its frames t..t+w are registered in one model. Coverage is the share of tracked
+Every method is scored on the same candidate windows: starts t (stride s) whose frames t..t+K are all tracked, K =
+max(dataset horizon, w, every policy's k). A window predictor (the policy under the ORACLE state, the sanity rows)
+predicts the k step actions at t from (I_t, I_{t+k}, T_t); its relative motion over w steps is the product of the
+first w (paper, eq. 1). External trajectories and the SfM baseline are Sim(3)-aligned per sequence (per sub-model)
+and a window is scored only when all its frames t..t+w are registered in one model. Coverage is the share of tracked
 frames that receive a finite estimate (a window predictor's window at t gives t..t+k theirs). Texture and
 illumination bins are the bottom and top 25% of the scores of ALL candidate windows of the split (one global
 distribution, shared by every method). Table 1 averages the sequences' means (``endotrain.eval.report``).
@@ -529,10 +529,12 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     if cfg.challenge is not None and cfg.challenge not in shards:
         raise SettingError("challenge", "challenge sequence", cfg.challenge,
                            f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
-    K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w)
     notes: list[str] = []
     window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries,
                                            cfg.noise_draws)
+    # A policy reads I_{t+k}: with a k beyond the dataset's horizon (a checkpoint of another build) the candidates
+    # must reach that far too, or it would be scored on fewer windows than the other methods.
+    K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w, *(int(p.horizon) for _, p in window_predictors))
     for res, pred in window_predictors:
         check_symmetries(res.name, pred, manifest)
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
