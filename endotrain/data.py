@@ -338,8 +338,9 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
     if noise is None:
         return stats
     maps = [(1.0, m.Q) for m in window_maps(noise.quarter_turns, noise.mirror)]
-    # A reversed window's state is a later pose of the same run (no wider); its steps are about the negated ones:
-    # both the rotation vector and the translation change sign (a sign, not -Q, which an axial vector ignores).
+    # A reversed window's state is a later pose of the same run (no wider); its steps are the inverted ones: the
+    # rotation vector changes sign (a sign, not -Q, which an axial vector ignores), the translation t becomes
+    # -R^T t, within |R^T t - t| <= angle * |t| of -t (the margin added below).
     maps_of = {"state": maps, "action": maps + [(-1.0, Q) for _, Q in maps] if noise.reverse else maps}
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
     out = {key: dict(value) for key, value in stats.items()}
@@ -352,6 +353,10 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
                 mapped = sign * box @ ((np.linalg.det(Q) * Q) if part.start == 0 else Q).T  # axial vs polar vector
                 new_lo[part] = np.minimum(new_lo[part], mapped.min(0))
                 new_hi[part] = np.maximum(new_hi[part], mapped.max(0))
+        if key == "action" and noise.reverse:
+            margin = np.linalg.norm(np.maximum(-lo[:3], hi[:3])) * np.linalg.norm(np.maximum(-lo[3:], hi[3:]))
+            new_lo[3:] -= margin
+            new_hi[3:] += margin
         out[key] = {**stats[key], "min": new_lo.tolist(), "max": new_hi.tolist()}
     return out
 

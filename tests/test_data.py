@@ -130,7 +130,7 @@ def test_augmented_windows_stay_inside_the_normalised_range(dataset_dir, symmetr
         actions = torch.stack([ds[i]["action"].double() for i in range(len(ds))])
         worst_widened = max(worst_widened, widened.normalise("action", actions).abs().max().item())
         worst_plain = max(worst_plain, plain.normalise("action", actions).abs().max().item())
-    assert worst_widened <= 1.0 + 1e-5 + (0.05 if reverse else 0.0)  # a reversed step is -R^T t, about -t
+    assert worst_widened <= 1.0 + 1e-5  # a reversed step's -R^T t too, through the margin around -t
     assert worst_plain > 1.05
     assert augmented_stats(manifest["stats"], TrainingNoise(0.0, 0.0, 100, 0)) == manifest["stats"]
 
