@@ -49,9 +49,11 @@ def read_frame_times(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarra
                 raise ValueError
         except ValueError:
             raise EndoError(f"{csv_path}:{lineno}: expected 'frame,time' (integer, seconds), got {line!r}") from None
+    if not frames:
+        raise EndoError(f"{csv_path} lists no frames after its header; give the sidecar of a recording that has frames")
     frames_arr = np.asarray(frames, dtype=np.int64)
     times_arr = np.asarray(times, dtype=np.float64)
-    if frames_arr.size and (np.any(np.diff(frames_arr) <= 0) or np.any(~np.isfinite(times_arr))):
+    if (np.any(np.diff(frames_arr) <= 0) or np.any(~np.isfinite(times_arr))):
         raise EndoError(f"{csv_path}: frame indices must increase and times must be finite numbers")
     backwards = np.flatnonzero(np.diff(times_arr) <= 0)
     if backwards.size:

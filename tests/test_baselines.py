@@ -79,6 +79,9 @@ def test_tum_round_trip_and_scalar_last(tmp_path: Path) -> None:
     (tmp_path / "c.txt").write_text("0 1 2 3 0 0 0\n")
     with pytest.raises(EndoError, match="has 7 values"):
         read_tum(tmp_path / "c.txt")
+    (tmp_path / "d.txt").write_text("# timestamp tx ty tz qx qy qz qw (T_world_camera, cm)\n0 1 2 3 0 0 0 1\n")
+    with pytest.raises(EndoError, match=r"d\.txt: its header names the unit 'cm'"):
+        read_tum(tmp_path / "d.txt")
 
 
 @pytest.mark.parametrize("fmt", ["txt", "bin"])
@@ -101,6 +104,26 @@ def test_colmap_models_inverted_and_segmented(tmp_path: Path, fmt: str) -> None:
     np.testing.assert_allclose(aligned.T_anchor_camera[aligned.estimated], T[aligned.estimated], atol=1e-8)
     with pytest.raises(EndoError, match="has 25 frames"):
         read_colmap_trajectory(tmp_path / "S1", "S1", 25)
+
+
+@pytest.mark.parametrize("fmt", ["txt", "bin"])
+@pytest.mark.parametrize("bad", [0.0, np.nan])
+def test_colmap_image_without_a_rotation_is_one_error_naming_it(tmp_path: Path, fmt: str, bad: float) -> None:
+    path = tmp_path / "S1" / "sparse" / "0" / f"images.{fmt}"
+    (write_images_txt if fmt == "txt" else write_images_bin)(path, [f"{i:06d}.png" for i in range(3)], walk(3))
+    # Image 2's quaternion (cam_from_world's qvec, scalar-first) becomes (bad, bad, bad, bad).
+    if fmt == "txt":
+        lines = path.read_text().splitlines()
+        parts = lines[4].split()
+        lines[4] = " ".join([parts[0], *[repr(bad)] * 4, *parts[5:]])
+        path.write_text("\n".join(lines) + "\n")
+    else:
+        data = bytearray(path.read_bytes())
+        first_image = struct.calcsize("<i7di") + len("000000.png\0") + 8 + 2 * struct.calcsize("<ddq")
+        struct.pack_into("<4d", data, 8 + first_image + 4, *[bad] * 4)
+        path.write_bytes(bytes(data))
+    with pytest.raises(EndoError, match=r"image '000001.png' has a zero or non-finite quaternion"):
+        read_colmap_trajectory(tmp_path / "S1", "S1", 3)
 
 
 def test_colmap_reader_reads_what_pycolmap_writes(tmp_path: Path) -> None:

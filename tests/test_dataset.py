@@ -218,6 +218,21 @@ def test_shard_windows_match_stats_windows(built):
         np.testing.assert_allclose(w.actions6d, actions[list(windows.starts).index(w.t)], atol=1e-12)
 
 
+def test_a_specimen_moved_to_another_split_rebuilds_its_shards(tmp_path):
+    session, _ = make_session(tmp_path / "s")
+    out = tmp_path / "dataset"
+    args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
+    build_dataset(*args, BuildConfig(size=32, horizon=2))
+    text = session.read_text()
+    session.write_text(text.replace('val = ["S02"]', 'val = ["S03"]').replace('test = ["S03"]', 'test = ["S02"]'))
+    result = build_dataset(*args, BuildConfig(size=32, horizon=2))
+    assert [s.status for s in result.sequences] == ["kept", "kept", "built", "built"]
+    # The shards' split attribute follows the manifest's, which a kept shard would have left stale.
+    for seq_id, split in (("S01_L_pre", "train"), ("S02_L_pre", "test"), ("S03_L_pre", "val")):
+        assert read_shard(out / "shards" / seq_id[:3] / f"{seq_id}.h5", images=False).attrs["split"] == split
+    assert validate_dataset(out).ok
+
+
 def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
     session, _ = make_session(tmp_path / "s")
     out = tmp_path / "dataset"

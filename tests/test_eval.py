@@ -217,6 +217,26 @@ def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_pat
     assert not any("S99_unknown" in name for name in inputs)
 
 
+def test_two_trajectory_folders_of_one_name_are_two_methods(dataset: Path, tmp_path: Path) -> None:
+    paths = split_shards(load_manifest(dataset), dataset, "test")
+    seq_id = next(iter(paths))
+    seq = read_shard(paths[seq_id], images=False)
+    # runs/a/traj holds the truth, runs/b/traj a trajectory 5 mm off along x at every other frame.
+    wobble = seq.pose.copy()
+    wobble[::2, 0, 3] += 5.0
+    for run, poses in (("a", seq.pose), ("b", wobble)):
+        write_tum(tmp_path / run / "traj" / f"{seq_id}.txt", seq.time[seq.valid], poses[seq.valid], unit="m")
+    result = evaluate(dataset, EvalConfig(), trajectories=[tmp_path / "a" / "traj", tmp_path / "b" / "traj"])
+    a, b = method(result, "traj"), method(result, "b/traj")
+    assert (a.key, b.key) == ("traj-traj", "traj-b-traj")
+    assert a.windows()["trans_mm"].max() < 1e-6 < b.windows()["trans_mm"].mean()
+    # Each folder's file is recorded as an input, not only the last one's.
+    inputs = summarize(result)["inputs"]
+    assert {f"trajectory traj/{seq_id}/{seq_id}.txt", f"trajectory b/traj/{seq_id}/{seq_id}.txt"} <= set(inputs)
+    with pytest.raises(EndoError, match="given twice"):
+        evaluate(dataset, EvalConfig(), trajectories=[tmp_path / "a" / "traj", tmp_path / "a" / "traj"])
+
+
 def test_missing_pycolmap_is_one_note(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import endotrain.eval.baselines.sfm as sfm
 

@@ -78,6 +78,10 @@ def test_sidecar_mismatch_and_bad_csv(tmp_path):
     garbage.write_text("frame,time\n0,abc\n")
     with pytest.raises(EndoError, match="garbage.csv:2"):
         read_frame_times(garbage)
+    empty = tmp_path / "empty.csv"
+    empty.write_text("frame,time\n")
+    with pytest.raises(EndoError, match="empty.csv lists no frames"):
+        read_frame_times(empty)
 
 
 def test_write_refuses_mismatched_times_and_overwrite(tmp_path):

@@ -480,9 +480,11 @@ def _input_hashes(entry: SequenceEntry, camera_path: Path, handeye_path: Path) -
     return hashes
 
 
-def _build_key(hashes: dict[str, str], entry: SequenceEntry, config: BuildConfig) -> str:
+def _build_key(hashes: dict[str, str], entry: SequenceEntry, split: str, config: BuildConfig) -> str:
     described = {k: v for k, v in entry.to_dict().items() if k not in ("video", "tracker", "frame_times")}
-    text = json.dumps({"inputs": hashes, "entry": described, "config": config.shard_key_config()}, sort_keys=True)
+    # The split is a shard attribute, so a specimen moved to another split rebuilds its shards.
+    text = json.dumps({"inputs": hashes, "entry": described, "split": split, "config": config.shard_key_config()},
+                      sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -690,8 +692,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     for entry in good:
         shard = _shard_path(out_dir, entry)
         hashes = _input_hashes(entry, camera_path, handeye_path)
-        key = _build_key(hashes, entry, config)
         split = usable.split_of(entry.specimen) or ""
+        key = _build_key(hashes, entry, split, config)
         if not config.force and _shard_is_current(shard, key):
             kept.append((entry, split, shard))
             continue

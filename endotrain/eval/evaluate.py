@@ -409,10 +409,18 @@ def _sanity_rows(manifest: dict[str, Any], dataset: Path, k: int) -> list[tuple[
 def _external(trajectories: Sequence[str | os.PathLike], manifest: dict[str, Any], shards: dict[str, Path],
               split: str, notes: list[str]) -> list[tuple[MethodResult, dict[str, Path]]]:
     """One method per folder of external trajectories, with the files it holds for each sequence."""
-    external = []
+    external: list[tuple[MethodResult, dict[str, Path]]] = []
     for folder in trajectories:
         found = discover(folder)
-        res = MethodResult(Path(folder).name, "trajectory", f"traj-{Path(folder).name}")
+        folder_path = Path(folder)
+        name, key = folder_path.name, f"traj-{folder_path.name}"
+        if any(r.name == name for r, _ in external):  # runs/a/traj and runs/b/traj
+            name, key = f"{folder_path.parent.name}/{name}", f"traj-{folder_path.parent.name}-{name}"
+        if any(r.key == key for r, _ in external) or \
+                sum(Path(f).resolve() == folder_path.resolve() for f in trajectories) > 1:
+            raise EndoError(f"--trajectories {folder}: given twice, or another folder gives the same method name "
+                            f"{name!r}; give each method's folder once, under a distinct name")
+        res = MethodResult(name, "trajectory", key)
         for seq_id in sorted(set(found) - set(shards)):
             where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
                 "not in the dataset"

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from endocal.errors import EndoError
-from endocal.export.trajectory import unit_factor
+from endocal.export.trajectory import UNITS, unit_factor
 from endocal.geometry import from_rt, invert, quat_to_matrix
 from endocal.textfile import read_text
 
@@ -52,6 +52,9 @@ def read_tum(path: str | os.PathLike, unit: str | None = None) -> tuple[np.ndarr
     if unit is None:
         named = ENDO_TUM_HEADER.match(lines[0].strip()) if lines else None
         unit = named.group(1) if named else "m"
+        if unit not in UNITS:
+            raise EndoError(f"{path}: its header names the unit {unit!r}, not one of {', '.join(UNITS)}; "
+                            "rewrite the positions in m or mm")
     scale = 1.0 / unit_factor(unit)
     rows = []
     for number, line in enumerate(lines, start=1):
@@ -79,9 +82,15 @@ def read_tum(path: str | os.PathLike, unit: str | None = None) -> tuple[np.ndarr
     return data[:, 0], from_rt(R, data[:, 1:4] * scale)
 
 
-def _colmap_pose(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    """``T_world_camera`` from COLMAP's ``cam_from_world`` (scalar-first quaternion and translation)."""
-    return invert(from_rt(quat_to_matrix(np.asarray(qvec_wxyz, dtype=np.float64)), np.asarray(tvec, np.float64)))
+def _colmap_pose(qvec_wxyz: np.ndarray, tvec: np.ndarray, path: Path, name: str) -> np.ndarray:
+    """``T_world_camera`` from COLMAP's ``cam_from_world`` (scalar-first quaternion and translation) of image
+    ``name`` in ``path``."""
+    try:
+        R_camera_world = quat_to_matrix(np.asarray(qvec_wxyz, dtype=np.float64))
+    except ValueError:
+        raise EndoError(f"{path}: image {name!r} has a zero or non-finite quaternion; remove that image or "
+                        "re-export the model") from None
+    return invert(from_rt(R_camera_world, np.asarray(tvec, np.float64)))
 
 
 def _read_images_txt(path: Path) -> list[tuple[str, np.ndarray]]:
@@ -102,14 +111,15 @@ def _read_images_txt(path: Path) -> list[tuple[str, np.ndarray]]:
         except ValueError:
             raise EndoError(f"{path}: line '{lines[i][:60]}' is not an images.txt pose line "
                             "(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME)") from None
-        out.append((" ".join(parts[9:]), _colmap_pose(q, t)))
+        name = " ".join(parts[9:])
+        out.append((name, _colmap_pose(q, t, path, name)))
         i += 2
     return out
 
 
 def _read_images_bin(path: Path) -> list[tuple[str, np.ndarray]]:
     data = path.read_bytes()
-    out = []
+    poses = []
     try:
         (count,) = struct.unpack_from("<Q", data, 0)
         off = 8
@@ -121,10 +131,10 @@ def _read_images_bin(path: Path) -> list[tuple[str, np.ndarray]]:
             off = end + 1
             (num_points,) = struct.unpack_from("<Q", data, off)
             off += 8 + 24 * num_points
-            out.append((name, _colmap_pose(np.array(values[1:5]), np.array(values[5:8]))))
+            poses.append((name, np.array(values[1:5]), np.array(values[5:8])))
     except (struct.error, ValueError):
         raise EndoError(f"{path} is not a COLMAP images.bin (truncated or another format); re-export it") from None
-    return out
+    return [(name, _colmap_pose(q, t, path, name)) for name, q, t in poses]
 
 
 def read_colmap_images(model_dir: str | os.PathLike) -> list[tuple[str, np.ndarray]]:
