@@ -225,6 +225,12 @@ def validate(cfg: Config) -> None:
     widths = (*cfg.model.stem_widths, cfg.model.joint_width, *cfg.model.down_dims)
     if any(w % cfg.model.n_groups for w in widths):
         raise EndoError(f"every width {widths} must be a multiple of n_groups = {cfg.model.n_groups}")
+    if cfg.model.kernel_size < 1 or cfg.model.kernel_size % 2 == 0:
+        # The U-Net pads by kernel_size // 2, which keeps the horizon's length only for odd kernels.
+        raise EndoError(f"[model] kernel_size = {cfg.model.kernel_size} must be odd (e.g. 3 or 5)")
+    if cfg.model.step_embed_dim < 4 or cfg.model.step_embed_dim % 2:
+        # Half sines, half cosines over frequencies spaced by 1 / (dim / 2 - 1).
+        raise EndoError(f"[model] step_embed_dim = {cfg.model.step_embed_dim} must be even and at least 4")
     if cfg.model.horizon % 2 ** (len(cfg.model.down_dims) - 1):
         raise EndoError(f"horizon {cfg.model.horizon} must be divisible by 2^(levels-1) of down_dims")
     if cfg.model.chained_flow and not cfg.model.flow_input:

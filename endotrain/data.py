@@ -338,7 +338,8 @@ def augmented_stats(stats: dict[str, dict[str, Any]], noise: TrainingNoise | Non
     if noise is None:
         return stats
     maps = [(1.0, m.Q) for m in window_maps(noise.quarter_turns, noise.mirror)]
-    # A reversed window's state is a later pose of the same run (no wider); its steps are the inverted ones: the
+    # A reversed window's state is its end pose, which may lie outside the starts' range (a sequence's last k frames
+    # start no window); states are not clipped, so their range stays. Its steps are the inverted ones: the
     # rotation vector changes sign (a sign, not -Q, which an axial vector ignores), the translation t becomes
     # -R^T t, within |R^T t - t| <= angle * |t| of -t (the margin added below).
     maps_of = {"state": maps, "action": maps + [(-1.0, Q) for _, Q in maps] if noise.reverse else maps}

@@ -4,7 +4,9 @@ x0-prediction objective: for a window with normalised actions x0, draw t and eps
 and minimise ``||f(x_t, t, I_t, I_{t+k}, s~) - x0||^2`` with ``s~`` the state under zero-mean Gaussian SE(3) noise.
 After every epoch the policy is sampled (DDIM, fixed seed) on the validation split; the checkpoint with the lowest
 mean translation RPE over k steps becomes ``best.pt``. All randomness of an epoch is a function of (seed, epoch, window
-index), so CPU runs are reproducible, a resumed run continues exactly, and N DDP processes follow the 1-process curve.
+index), so CPU runs are reproducible, a resumed run continues exactly, and N DDP processes follow the 1-process curve
+when the training windows divide into N equal shares (else DistributedSampler repeats a few windows to even them out,
+so each epoch's last steps differ).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from endocal.dataset.contract import load_manifest, off_centre_camera
 from endocal.dataset.shard import read_shard
 from endocal.dataset.validate import require_valid
 from endocal.errors import EndoError, SettingError
-from endocal.validation import check_resume, manifest_fingerprint
+from endocal.validation import check_checkpoint, check_resume, check_weights, manifest_fingerprint
 from endotrain import distributed
 from endotrain.checkpoint import load_checkpoint, save_checkpoint
 from endotrain.config import Config, validate
@@ -246,17 +248,32 @@ def _device(device: str, cfg: Config) -> tuple[torch.device, distributed.DistInf
     return dev, info
 
 
+RESUME_KEYS = ("optimizer", "epoch", "history", "best", "steps", "torch_rng")
+
+
 def _resume(run: _Run) -> None:
-    ckpt = load_checkpoint(run.run_dir / "last.pt", map_location=run.dev)
+    source = run.run_dir / "last.pt"
+    ckpt = load_checkpoint(source, map_location=run.dev)
+    check_checkpoint(ckpt, source)
+    missing = [k for k in RESUME_KEYS if k not in ckpt]
+    if missing:
+        raise EndoError(f"{source} has no {', '.join(missing)} to resume from (it was edited or is a best.pt copied "
+                        "over it); start a new run with --force")
     if ckpt["config"]["model"] != run.cfg.to_dict()["model"]:
         raise EndoError(f"{run.run_dir}/last.pt was trained with another architecture (preset "
                         f"{ckpt['config']['preset']!r}); resume with the same preset and config or use --force")
     check_resume(Config.from_dict(ckpt["config"]).to_dict(), ckpt.get("dataset"), run.cfg.to_dict(), run.dataset,
                  run.run_dir / "last.pt")
+    check_weights(run.net.state_dict(), ckpt.get("trained_model", ckpt["model"]), source)
+    check_weights(run.net.state_dict(), ckpt["model"], source)
     run.net.load_state_dict(ckpt.get("trained_model", ckpt["model"]))
     if run.ema is not None:
         run.ema.module.load_state_dict(ckpt["model"])
-    run.optimiser.load_state_dict(ckpt["optimizer"])
+    try:
+        run.optimiser.load_state_dict(ckpt["optimizer"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise EndoError(f"{source}: its optimiser state does not fit the network ({err}); start a new run with "
+                        "--force") from None
     run.start_epoch, run.history, run.best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
     run.step_rows = [tuple(r) for r in ckpt["steps"]]
     torch.set_rng_state(ckpt["torch_rng"].cpu())  # the CPU generator's state; map_location put it on the run's device

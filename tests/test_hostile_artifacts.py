@@ -350,6 +350,27 @@ def test_10_resume_refuses_another_dataset_or_changed_settings(dataset: Path, ru
     assert train(dataset, copy, micro(epochs=2), device="cpu", resume=True).epochs == 2
 
 
+@pytest.mark.parametrize("damage", ["no config", "no optimiser", "no history", "weights of another shape"])
+def test_10_resume_from_a_damaged_last_pt_is_one_error(dataset: Path, run: Path, tmp_path: Path,
+                                                       damage: str) -> None:
+    import torch
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    ckpt = torch.load(copy / "last.pt", weights_only=True)
+    if damage == "weights of another shape":
+        name = next(iter(ckpt["model"]))
+        ckpt["model"][name] = torch.zeros(3, 1)
+        ckpt.get("trained_model", {}).pop(name, None)
+    else:
+        del ckpt[{"no config": "config", "no optimiser": "optimizer", "no history": "history"}[damage]]
+    torch.save(ckpt, copy / "last.pt")
+    text = {"no config": "checkpoint has no config", "no optimiser": "has no optimizer to resume from",
+            "no history": "has no history to resume from", "weights of another shape": "the weights do not match"}
+    with pytest.raises(EndoError, match=text[damage]):
+        train(dataset, copy, micro(epochs=2), device="cpu", resume=True)
+
+
 def test_10_resume_refuses_more_epochs_under_a_cosine_rate() -> None:
     # The cosine's progress is steps / (epochs x steps per epoch): more epochs would lift the rate mid-run.
     def resolved(epochs: int, schedule: str) -> dict:
@@ -379,6 +400,11 @@ def test_10_resume_refuses_more_epochs_under_a_cosine_rate() -> None:
     ("[model]\nstem_widths = 8", "[model] stem_widths must be a non-empty list"),
     ("[model]\nn_groups = 0", "[model] n_groups = 0 must be positive"),
     ("[diffusion]\ninference_steps = 500", "inference_steps = 500 must lie in [1, train_steps = 100]"),
+    # These passed and then broke the network: an even kernel changes the horizon's length in the U-Net, an odd
+    # step embedding does not fit its layer, and 2 divides by zero in the frequencies (NaN embeddings).
+    ("[model]\nkernel_size = 4", "[model] kernel_size = 4 must be odd"),
+    ("[model]\nstep_embed_dim = 31", "[model] step_embed_dim = 31 must be even and at least 4"),
+    ("[model]\nstep_embed_dim = 2", "[model] step_embed_dim = 2 must be even and at least 4"),
 ])
 def test_11_config_toml_values_are_not_coerced(tmp_path: Path, line: str, text: str) -> None:
     path = tmp_path / "over.toml"

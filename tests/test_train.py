@@ -193,6 +193,14 @@ def test_cli_errors_are_one_line(dataset_dir, tmp_path):
         assert result.exit_code == 2, result.output
         assert text in result.output and len(result.output.strip().splitlines()) == 1, result.output
 
+    # The config file's seed holds unless --seed is given.
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["train"]["seed"] == 0
+    (tmp_path / "seeded.toml").write_text(MICRO_TOML + "seed = 7\n")
+    for args, seed in (((), 7), (("--seed", "3"), 3)):
+        run = tmp_path / f"seeded{seed}"
+        assert _cli(str(dataset_dir), "--out", str(run), "--preset", "tiny", "--config", str(tmp_path / "seeded.toml"),
+                    "--epochs", "1", "--device", "cpu", *args).exit_code == 0
+        assert json.loads((run / "config.json").read_text())["config"]["train"]["seed"] == seed
     fails(_cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--device", "cpu"),
           "exists; pass --resume")
     fails(_cli(str(dataset_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--resume", "--device", "cpu"),
