@@ -58,9 +58,9 @@ def read_frame_times(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarra
     backwards = np.flatnonzero(np.diff(times_arr) <= 0)
     if backwards.size:
         k = int(backwards[0]) + 1
-        raise EndoError(f"{csv_path}:{k + 2}: frame {frames_arr[k]} is at {times_arr[k]!r} s, not after frame "
-                        f"{frames_arr[k - 1]} ({times_arr[k - 1]!r} s); {backwards.size} time(s) repeat or go back, "
-                        "so the frame rate is undefined: fix the capture clock or rewrite the file")
+        raise EndoError(f"{csv_path}:{k + 2}: frame {frames_arr[k]} is at {float(times_arr[k])!r} s, not after "
+                        f"frame {frames_arr[k - 1]} ({float(times_arr[k - 1])!r} s); {backwards.size} time(s) repeat "
+                        "or go back, so the frame rate is undefined: fix the capture clock or rewrite the file")
     return frames_arr, times_arr
 
 

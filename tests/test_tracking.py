@@ -279,6 +279,64 @@ def test_capi_standard_layout(tmp_path: Path) -> None:
     np.testing.assert_allclose(scope.rms[scope.ok], 0.2)
 
 
+@pytest.mark.parametrize("layout", ["capi", "ndi_track", "ndi_track_first_row"])
+def test_a_missing_last_marker_written_with_empty_fields_keeps_the_pose(tmp_path: Path, layout: str) -> None:
+    # NDI's sample writes a missing marker as 'Missing,,,': the trailing empty fields belong to a whole block.
+    q, markers = "0.7071,0,0,0.7071", lambda k: ["OK,1,2,3"] * 3 + ["Missing,,," if k in short else "OK,1,2,3"]
+    short = (0, 3) if layout == "ndi_track_first_row" else (1, 3)
+    if layout == "capi":
+        header = "#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers"
+        block = "Scope,{f},0A,0,Enabled," + q + ",{x},20,-1500,0.2,4,{m}"
+    else:
+        header = "#Tools,Tool,Frame,Time [sec],Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers"
+        block = "Port 0x01: Scope s/n:1,{f},{t:.6f},1,OK," + q + ",{x},20,-1500,0.2,4,{m}"
+    rows = [f"1,{block.format(f=1000 + k, t=1.7e9 + k / 60, x=10 + k, m=','.join(markers(k)))}" for k in range(5)]
+    path = tmp_path / "log.csv"
+    path.write_text("\n".join([header, *rows]) + "\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "dropped incomplete block" either
+        scope = read_tracker(path, tool="Scope")["Scope"]
+    np.testing.assert_array_equal(scope.frame, [1000, 1001, 1002, 1003, 1004])
+    assert scope.ok.all()
+    np.testing.assert_allclose(scope.T_tracker_tool[:, 0, 3], [10, 11, 12, 13, 14])
+
+
+def test_capi_fork_with_host_time_columns_is_read_by_its_header(tmp_path: Path) -> None:
+    header = ("#Tools,ToolInfo,Frame#,PortHandle,Face#,timespec_s,timespec_ns,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,"
+              "Error,#Markers")
+    rows = [f"1,Scope,{1000 + 3 * k},0A,0,1700000000,{50_000_000 * k},Enabled,0.7071,0,0,0.7071,{10 + k},20,-1500,"
+            "0.2,0" for k in range(5)]
+    path = tmp_path / "fork.csv"
+    path.write_text("\n".join([header, *rows]) + "\n")
+    assert detect_format(path) == "ndi_capi"
+    scope = read_tracker(path, tool="Scope")["Scope"]
+    assert scope.meta["time_source"] == "host_time" and scope.ok.all()
+    np.testing.assert_allclose(scope.times - 1.7e9, 0.05 * np.arange(5), atol=1e-6)
+    np.testing.assert_array_equal(scope.frame, 1000 + 3 * np.arange(5))
+    np.testing.assert_allclose(scope.T_tracker_tool[:, 0, 3], [10, 11, 12, 13, 14])
+    np.testing.assert_allclose(scope.T_tracker_tool[0, :3, :3], geometry.rotvec_to_matrix(np.array([0, 0, np.pi / 2])),
+                               atol=1e-4)
+    # A rate does not time a log that carries its own times: a warning for the fork, an error for a TUM file.
+    with pytest.warns(UserWarning, match="rate_hz = 20 is not used"):
+        read_tracker(path, tool="Scope", rate_hz=20.0)
+    tum = tmp_path / "traj.tum"
+    tum.write_text("\ufeff# timestamp tx ty tz qx qy qz qw\n0.5 0.01 0.02 0.03 0 0 0 1\n0.6 0.01 0.02 0.03 0 0 0 1\n")
+    assert detect_format(tmp_path / "traj.tum") == "tum"
+    bom_txt = tmp_path / "traj.txt"  # a TUM file saved with a BOM is still recognised by its header
+    bom_txt.write_bytes(tum.read_bytes())
+    assert detect_format(bom_txt) == "tum"
+    with pytest.raises(EndoError, match="is a tum log, which carries its own times"):
+        read_tracker(bom_txt, rate_hz=20.0)
+
+
+def test_decimal_commas_are_named(tmp_path: Path) -> None:
+    for sep in (";", "\t"):
+        path = tmp_path / "euro.csv"
+        path.write_text(sep.join(["0,5", "10,25", "-3,5", "100,75", "1,0", "0", "0", "0"]) + "\n")
+        with pytest.raises(EndoError, match="decimal commas"):
+            read_tracker(path, fmt="csv", columns="t tx ty tz qw qx qy qz")
+
+
 def test_generic_csv_column_orders(tmp_path: Path) -> None:
     R = geometry.rotvec_to_matrix(np.array([0.1, -0.4, 0.3]))
     q = geometry.matrix_to_quat(R)

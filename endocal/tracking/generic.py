@@ -43,6 +43,10 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
         text = line.strip()
         if not text or text.startswith("#") or not re.match(r"^[-+.\d]", text):
             continue
+        if re.search(r"[;\t]", text) and any(re.fullmatch(r"[-+]?\d+,\d+", f.strip())
+                                             for f in re.split(r"[;\t]", text)):
+            raise EndoError(f"{path}: {text[:40]!r} writes decimal commas (a European locale's export); export it "
+                            "again with '.' as the decimal mark")
         fields = [f for f in re.split(r"[,;\s]+", text) if f != ""]
         if len(fields) < len(names):
             continue

@@ -2,6 +2,8 @@
 
 Standard layout: header ``#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers,
 State,Tx,Ty,Tz``; each row is the tool count then one block per tool (``{State,Tx,Ty,Tz} x Markers`` closing it).
+Forks that add columns to the block (host time ``timespec_s,timespec_ns`` after ``Face#``) are read by the names in
+their header, and timed by that host clock.
 Fork layout (data/ndi_aurora_custom_csv): a preamble, a header ``Sample:,Hour,Minutes,Seconds,ms,Xa,Ya,Za,qoa,qxa,qya,
 qza,Xb,...`` (tools a..d, position before a scalar-first quaternion), missing tools written as all zeros and a truncated
 last row.
@@ -12,6 +14,7 @@ from __future__ import annotations
 import os
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,14 +24,32 @@ from endocal.tracking.samples import finish_stream, parse_number, poses_from_qua
 from endocal.tracking.stream import PoseStream
 
 DEFAULT_RATE_HZ = 60.0
-_N_BLOCK = 5 + 7 + 2  # ToolInfo, Frame#, PortHandle, Face#, TransformStatus, pose, Error, Markers
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a tool block's fields sit, counted from its ToolInfo: the sample's layout (``STANDARD``) or a fork's,
+    read from its header (host-time columns ``timespec_s``, ``timespec_ns`` after ``Face#``)."""
+
+    frame: int = 1
+    port: int = 2
+    status: int = 4
+    pose: int = 5  # Q0, Qx, Qy, Qz, Tx, Ty, Tz, Error
+    markers: int = 13  # the marker count, last field before the {State, Tx, Ty, Tz} x Markers
+    host_s: int | None = None
+    host_ns: int | None = None
+
+    @property
+    def length(self) -> int:
+        return self.markers + 1
+
+
+STANDARD = _Layout()
 
 
 def _split(line: str) -> list[str]:
-    fields = [f.strip() for f in line.split(",")]
-    while fields and fields[-1] == "":
-        fields.pop()
-    return fields
+    # Trailing empty fields stay: a missing last marker is written 'Missing,,,' and closes a whole block.
+    return [f.strip() for f in line.split(",")]
 
 
 def _count(text: str) -> int:
@@ -52,9 +73,29 @@ def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ)
         head = _split(line)
         if head and head[0].lower().startswith("sample"):
             return _read_fork(path, head, lines[i + 1:])
-        if head and head[0].lower().startswith("#tools"):
-            return _read_standard(path, lines[i + 1:], rate_hz)
-    raise EndoError(f"{path}: no CAPI header ('#Tools,...' or 'Sample:,Hour,...') found; pass fmt= for this file")
+        if "transformstatus" in (name.lower() for name in head):
+            return _read_standard(path, lines[i + 1:], rate_hz, _layout(path, head))
+    raise EndoError(f"{path}: no CAPI header ('#Tools,ToolInfo,Frame#,...,TransformStatus,...' or 'Sample:,Hour,...') "
+                    "found; is it a CAPI log? (docs/formats.md lists the formats endo reads)")
+
+
+def _layout(path: Path, head: list[str]) -> _Layout:
+    """The first tool block's layout named by a ``...,ToolInfo,Frame#,...,TransformStatus,Q0,...`` header."""
+    names = [name.lower() for name in head]
+    try:
+        start = names.index("toolinfo")
+        where = {key: names.index(key, start) - start for key in ("frame#", "porthandle", "transformstatus", "q0")}
+        markers = next(k for k in range(start + where["q0"] + 8, len(names)) if names[k] in ("markers", "#markers"))
+    except (ValueError, StopIteration):
+        raise EndoError(f"{path}: the CAPI header {','.join(head[:6])},... lacks ToolInfo, Frame#, PortHandle, "
+                        "TransformStatus, Q0 ... Error or Markers; is it a CAPI log?") from None
+    if names[start + where["q0"]:start + where["q0"] + 8] != ["q0", "qx", "qy", "qz", "tx", "ty", "tz", "error"]:
+        raise EndoError(f"{path}: the CAPI header's pose columns are not Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error")
+    host = [names.index(key, start) - start if key in names[start:] else None for key in ("timespec_s", "timespec_ns")]
+    if (host[0] is None) != (host[1] is None):
+        raise EndoError(f"{path}: the CAPI header has only one of timespec_s and timespec_ns")
+    return _Layout(where["frame#"], where["porthandle"], where["transformstatus"], where["q0"], markers - start,
+                   host[0], host[1])
 
 
 def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseStream]:
@@ -96,36 +137,42 @@ def _read_fork(path: Path, head: list[str], lines: list[str]) -> dict[str, PoseS
     return streams
 
 
-def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, PoseStream]:
+def _read_standard(path: Path, lines: list[str], rate_hz: float, layout: _Layout = STANDARD
+                   ) -> dict[str, PoseStream]:
     samples: dict[str, list[dict]] = {}
     truncated = bad_counts = 0
     for line in lines:
         fields = _split(line)
         if not fields or np.isnan(parse_number(fields[0])):
             continue
-        pos, frame_of_row = 1, None
+        pos, frame_of_row, host_of_row = 1, None, np.nan
         seen = set()
         n_tools = _count(fields[0])
         bad_counts += n_tools < 0
         for _ in range(n_tools):
-            if pos + _N_BLOCK > len(fields):
+            if pos + layout.length > len(fields):
                 truncated += 1
                 break
-            block = fields[pos:pos + _N_BLOCK]
-            n_markers = _count(block[-1])
-            end = pos + _N_BLOCK + 4 * n_markers
-            if n_markers < 0 or end > len(fields) or _count(block[1]) < 0:
+            block = fields[pos:pos + layout.length]
+            n_markers = _count(block[layout.markers])
+            end = pos + layout.length + 4 * n_markers
+            if n_markers < 0 or end > len(fields) or _count(block[layout.frame]) < 0:
                 truncated += 1
                 break
-            label, frame = block[0] or block[2], parse_number(block[1])
+            label, frame = block[0] or block[layout.port], parse_number(block[layout.frame])
+            host = np.nan if layout.host_s is None else (
+                parse_number(block[layout.host_s]) + 1e-9 * parse_number(block[layout.host_ns]))
             frame_of_row = frame if frame_of_row is None else frame_of_row
-            samples.setdefault(label, []).append({"frame": frame, "state": block[4],
-                                                  "values": [parse_number(v) for v in block[5:13]]})
+            host_of_row = host if np.isnan(host_of_row) else host_of_row
+            samples.setdefault(label, []).append({
+                "frame": frame, "host": host, "state": block[layout.status],
+                "values": [parse_number(v) for v in block[layout.pose:layout.pose + 8]]})
             seen.add(label)
             pos = end
         for label in samples.keys() - seen:
             if frame_of_row is not None:
-                samples[label].append({"frame": frame_of_row, "state": "Missing", "values": [np.nan] * 8})
+                samples[label].append({"frame": frame_of_row, "host": host_of_row, "state": "Missing",
+                                       "values": [np.nan] * 8})
     if not samples:
         raise EndoError(f"{path}: no CAPI tool blocks found under the '#Tools' header")
     if truncated:
@@ -138,8 +185,11 @@ def _read_standard(path: Path, lines: list[str], rate_hz: float) -> dict[str, Po
         values = np.array([r["values"] for r in rows])
         status = np.array([r["state"] for r in rows], dtype=object)
         T, ok = poses_from_quat(values[:, 0:4], values[:, 4:7], statuses_ok(status), source=f"{path} {label}")
+        host = np.array([r["host"] for r in rows], dtype=np.float64)
+        # A fork's host clock (seconds + nanoseconds) times its samples as the NDI Track Time column does.
+        timed_by_host = layout.host_s is not None and bool(np.isfinite(host).any())
         meta = {"label": label, "format": "ndi_capi", "source": str(path), "truncated_blocks": truncated,
-                "time_source": "frame"}
-        streams[label] = finish_stream(label, frame / float(rate_hz), T, ok, status,
+                "time_source": "host_time" if timed_by_host else "frame"}
+        streams[label] = finish_stream(label, host if timed_by_host else frame / float(rate_hz), T, ok, status,
                                        np.where(ok, values[:, 7], np.nan), frame.astype(np.int64), meta, str(path))
     return streams

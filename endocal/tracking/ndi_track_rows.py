@@ -41,10 +41,8 @@ def _is_number(text: str) -> bool:
 
 
 def _fields(line: str) -> list[str]:
-    fields = [f.strip() for f in line.split(",")]
-    while fields and fields[-1] == "":
-        fields.pop()
-    return fields
+    # Trailing empty fields stay: a missing last marker is written 'Missing,,,' and closes a whole block.
+    return [f.strip() for f in line.split(",")]
 
 
 def _whole(text: str) -> int | None:

@@ -23,17 +23,19 @@ _TRANSFORM = re.compile(r"^(\w+?)To(\w+?)Transform$")
 
 
 def _header_lines(path: Path) -> list[str]:
-    """Text header lines: MetaImage stops at ``ElementDataFile``, NRRD at the first blank line."""
-    raw = path.read_bytes()
-    is_nrrd = raw.startswith(b"NRRD")
+    """Text header lines: MetaImage stops at ``ElementDataFile``, NRRD at the first blank line. Read line by line,
+    so a tracked video buffer's pixel block (gigabytes) is never loaded."""
     lines = []
-    for line in raw.split(b"\n"):
-        text = line.decode("latin-1").rstrip("\r")
-        if is_nrrd and not text.strip():
-            break
-        lines.append(text)
-        if text.startswith("ElementDataFile"):
-            break
+    with open(path, "rb") as f:
+        is_nrrd = f.read(4) == b"NRRD"
+        f.seek(0)
+        for line in f:
+            text = line.decode("latin-1").rstrip("\r\n")
+            if is_nrrd and not text.strip():
+                break
+            lines.append(text)
+            if text.startswith("ElementDataFile"):
+                break
     return lines
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -58,7 +59,7 @@ def detect_format(path: str | os.PathLike) -> str:
     name = path.name.lower()
     if name.endswith((".mha", ".mhd", ".nrrd")):
         return "plus"
-    with open(path, errors="replace") as f:
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
         head = [f.readline() for _ in range(12)]
     text = "".join(head)
     if not text.strip(" \t\r\n,;\ufeff"):
@@ -157,7 +158,10 @@ def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = 
     if not path.is_file():
         raise EndoError(f"tracker log {path} does not exist")
     fmt = detect_format(path) if fmt == "auto" else fmt
-    if rate_hz is not None and fmt in ("ndi_track", "ndi_capi"):
+    if rate_hz is not None:
+        if fmt not in ("ndi_track", "ndi_capi"):
+            raise EndoError(f"{path} is a {fmt} log, which carries its own times: rate_hz applies to NDI logs timed "
+                            "by their frame counter; remove it")
         options["rate_hz"] = rate_hz
     if fmt in ("csv", "tum") and tool:
         options.setdefault("tool", tool)  # a one-tool trajectory takes the name it is asked for
@@ -172,6 +176,9 @@ def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = 
     if tool:
         selected = find_tool(streams, tool, path)
         streams = {selected.tool: selected}
+    if rate_hz is not None and all(s.meta.get("time_source") != "frame" for s in streams.values()):
+        warnings.warn(f"{path} has a Time column, which times its samples: rate_hz = {rate_hz:g} is not used",
+                      stacklevel=2)
     for name, stream in streams.items():
         if stream.n_ok == 0 and (tool or len(streams) == 1):
             raise EndoError(f"{path}: tool {name!r} has no OK sample in {len(stream)}; was it visible to the tracker?")
