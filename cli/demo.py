@@ -129,7 +129,8 @@ def run_demo(out: Path, fast: bool = False, seed: int = 0, epochs: int | None = 
     rows, metrics = compare_with_truth(session, camera_json, handeye_json, dataset, out / "report")
     own, shuffled = state_ablation(run / "best.pt", dataset)
     metrics.update(policy_own_state_mm=own, policy_shuffled_state_mm=shuffled)
-    rows.append(("policy", "test RPE, states shuffled across windows (mm)", f"{shuffled:.3f}",
+    # Pooled over the windows, as report.json's windows_trans_mm (the row above is Table 1's mean of the sequences').
+    rows.append(("policy", "test RPE over the windows pooled, states shuffled across windows (mm)", f"{shuffled:.3f}",
                  f"own states {own:.3f}", f"ratio {shuffled / own:.3f}"))
     summary = {"rows": rows, "metrics": metrics, "timings": timings, "seconds": time.perf_counter() - started}
     _write_summary(out, summary, fast, seed, epochs)

@@ -237,6 +237,15 @@ def test_two_trajectory_folders_of_one_name_are_two_methods(dataset: Path, tmp_p
         evaluate(dataset, EvalConfig(), trajectories=[tmp_path / "a" / "traj", tmp_path / "a" / "traj"])
 
 
+@pytest.mark.parametrize("coverage, note", [(100.0, ""), (99.96, ""), (99.6, " (99.6 % covered)"),
+                                            (62.4, " (62 % covered)"), (0.4, " (0.4 % covered)"),
+                                            (0.01, " (<0.1 % covered)"), (0.0, " (0 % covered)")])
+def test_table2_coverage_note_never_rounds_to_full_or_empty(coverage: float, note: str) -> None:
+    from endotrain.eval.report import _with_coverage
+
+    assert _with_coverage("1.00 ± 0.10", coverage) == "1.00 ± 0.10" + note
+
+
 def test_missing_pycolmap_is_one_note(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import endotrain.eval.baselines.sfm as sfm
 
@@ -267,6 +276,14 @@ def test_report_files(dataset: Path, tmp_path: Path) -> None:
     assert "Texture low" in t2 and "Oracle" in t2
     with pytest.raises(Exception, match="--force"):
         write_report(result, out)
+    # The demo's rows read Table 1's figures, which a version 1 report (windows pooled) does not hold.
+    from endotrain.eval.truth import report_vs_baselines
+
+    assert report_vs_baselines(out)[1]["mean_motion_trans_mm"] == pytest.approx(
+        next(m for m in doc["methods"] if m["id"] == "mean-motion")["trans_mm"]["mean"])
+    (out / "report.json").write_text(json.dumps({**doc, "schema_version": 1}))
+    with pytest.raises(EndoError, match="version 1 report, whose figures pool the windows"):
+        report_vs_baselines(out)
 
 
 def test_cli_eval(dataset: Path, tmp_path: Path) -> None:

@@ -182,7 +182,10 @@ def table2_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 def _with_coverage(cell: str, coverage_pct: float | None) -> str:
     if coverage_pct is None or not np.isfinite(coverage_pct) or coverage_pct >= 99.95:
         return cell
-    return f"{cell} ({coverage_pct:.0f} % covered)"
+    # Whole percent, but never 100 for a bin with a window missing, nor 0 for one with a window scored.
+    shown = f"{coverage_pct:.0f}" if 0.5 <= coverage_pct < 99.5 or coverage_pct == 0 else \
+        f"{coverage_pct:.1f}" if coverage_pct >= 0.05 else "<0.1"
+    return f"{cell} ({shown} % covered)"
 
 
 def markdown(cols: list[str], rows: list[list[str]]) -> str:

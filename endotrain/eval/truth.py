@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from endocal.errors import EndoError
 from endocal.geometry import anchor, geodesic_angle, invert
 
 Row = tuple[str, str, str, str, str]
@@ -96,6 +97,10 @@ def report_vs_baselines(report: str | os.PathLike) -> tuple[list[Row], dict[str,
     from endotrain.eval.report import REPORT_SCHEMA, REPORT_SCHEMA_VERSION
 
     doc = read_json(Path(report) / "report.json", REPORT_SCHEMA, REPORT_SCHEMA_VERSION)
+    if doc["schema_version"] < 2:
+        # Version 1 pooled the windows in trans_mm; the rows below are Table 1's means of the sequences' means.
+        raise EndoError(f"{report}/report.json is a version {doc['schema_version']} report, whose figures pool the "
+                        "windows; run endo eval again")
     methods = {m["id"]: m for m in doc["methods"]}
     policy = next((m for key, m in methods.items() if key.startswith("policy-")), None)
     mean_motion = methods["mean-motion"]
