@@ -409,6 +409,14 @@ def test_sfm_baseline_loses_track_in_low_texture(dataset: Path, tmp_path: Path,
     assert coverage["low"] < coverage["high"]
     assert sfm["trans_mm"]["mean"] < 0.5  # where it does register, the rendered views are reconstructed well
     assert (tmp_path / "sfm" / crossing / "models" / "0" / "images.bin").is_file()
+    # The work folder keeps the gated models only, and every image they register sees at least 15 points.
+    import pycolmap
+
+    for seq_dir in (tmp_path / "sfm").iterdir():
+        assert sorted(p.name for p in seq_dir.iterdir()) == ["models"]
+        for model in (seq_dir / "models").iterdir():
+            rec = pycolmap.Reconstruction(str(model))
+            assert min(rec.images[i].num_points3D for i in rec.reg_image_ids()) >= 15
     # This dataset has no session to go back to: SfM says it ran on the shard frames instead of the source video.
     assert all(ps["input"] == "shard frames, 128 px" for ps in sfm["per_sequence"].values())
     assert any("SfM ran on the shard frames" in n for n in sfm["notes"])

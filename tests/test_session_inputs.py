@@ -12,6 +12,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -108,6 +109,21 @@ def test_build_dataset_from_plus_tracked_video_buffers(tmp_path):
     expected = g.anchor(T_tracker_camera, 0)
     np.testing.assert_allclose(seq.pose[seq.valid], expected[seq.valid], atol=1e-6)
     assert seq.attrs["time_offset_s"] == 0.0
+    # The SfM baseline decodes the same buffer at the source resolution, frame for frame as the shard holds them.
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.evaluate import EvalConfig, undistorted_K
+    from endotrain.eval.sfm_jobs import sfm_images
+
+    manifest, notes = load_manifest(tmp_path / "ds"), []
+    shard = read_shard(tmp_path / "ds" / "shards" / "S01" / "S01_plus.h5")
+    source = sfm_images(manifest, tmp_path / "ds", "S01_plus", shard, undistorted_K(manifest), EvalConfig(),
+                        tmp_path / "work", notes)
+    side = source.images.shape[1]
+    assert notes == [] and source.source == f"undistorted source video, {side}x{side} px" and side > 32
+    assert len(source.images) == len(shard.images)
+    resized = np.stack([cv2.resize(im, (32, 32), interpolation=cv2.INTER_AREA) for im in source.images])
+    errors = [np.abs(resized.astype(float) - np.roll(shard.images, r, axis=0)).mean() for r in (0, 1)]
+    assert errors[0] < 0.5 * errors[1]  # frame for frame, not one frame off
 
 
 def _write_metre_csv(path: Path, times: np.ndarray, T_tracker_tool: np.ndarray) -> None:

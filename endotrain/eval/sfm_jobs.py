@@ -24,7 +24,7 @@ import numpy as np
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError
 from endocal.pools import usable_cores, worker_context
-from endotrain.eval.baselines.source_frames import SfMImages, undistorted_source
+from endotrain.eval.baselines.source_frames import SOURCE_FRAMES, SfMImages, undistorted_source
 
 if TYPE_CHECKING:
     from endotrain.eval.baselines.sfm import SfMResult
@@ -75,6 +75,9 @@ def run_sequence(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Sequ
             run.source = sfm_in.source
             run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
                                  workdir=work, mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
+            del sfm_in
+            # The decoded source video's memmap is scratch too: a report keeps only the models.
+            (work / SOURCE_FRAMES).unlink(missing_ok=True)
     except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
         run.error = f"{type(err).__name__}: {err}"
     return run

@@ -100,15 +100,26 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
         traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
     if own_tmp:
         shutil.rmtree(root, ignore_errors=True)
+    else:
+        # What stays in a workdir (a report's sfm/<seq>/) is the gated models: the PNGs, the database and the
+        # mapper's own output are a copy of the video several times over.
+        for scratch in (image_dir, root / "sparse"):
+            shutil.rmtree(scratch, ignore_errors=True)
+        database.unlink(missing_ok=True)
+        mask_path.unlink(missing_ok=True)
     return SfMResult(traj, used, runtime, len(ordered))
 
 
 def _deregister_weak_images(rec: Any, min_points: int) -> int:
-    """Deregister the images of ``rec`` seen by fewer than ``min_points`` 3-D points; returns how many."""
-    weak = [rec.images[i] for i in rec.reg_image_ids() if rec.images[i].num_points3D < min_points]
-    for image in weak:
-        rec.deregister_frame(image.frame_id)
-    return len(weak)
+    """Deregister the images of ``rec`` seen by fewer than ``min_points`` 3-D points, until none is left (a
+    deregistered image takes the points it shared with its neighbours, which can then fall below the bar);
+    returns how many."""
+    removed = 0
+    while weak := [rec.images[i] for i in rec.reg_image_ids() if rec.images[i].num_points3D < min_points]:
+        for image in weak:
+            rec.deregister_frame(image.frame_id)
+        removed += len(weak)
+    return removed
 
 
 def _reconstruct(root: Path, image_dir: Path, mask_path: Path, database: Path, K: np.ndarray, mapper: str,

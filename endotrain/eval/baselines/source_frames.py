@@ -18,6 +18,8 @@ import numpy as np
 
 from endocal.errors import EndoError
 
+SOURCE_FRAMES = "source_frames.npy"  # the decoded, undistorted frames' memmap in the SfM work folder
+
 
 @dataclass
 class SfMImages:
@@ -71,7 +73,7 @@ def undistorted_source(manifest: dict[str, Any], dataset: Path, sequence: str, s
     import cv2
 
     from endocal.camera import CameraModel, undistort_maps
-    from endocal.video import VideoReader
+    from endocal.video import open_video
 
     cam_doc = manifest.get("camera") or {}
     camera = CameraModel.from_dict(cam_doc.get("camera", cam_doc))
@@ -83,10 +85,10 @@ def undistorted_source(manifest: dict[str, Any], dataset: Path, sequence: str, s
     maps = undistort_maps(camera, side)
     root = Path(workdir)
     root.mkdir(parents=True, exist_ok=True)
-    images = np.lib.format.open_memmap(os.fspath(root / "source_frames.npy"), mode="w+", dtype=np.uint8,
+    images = np.lib.format.open_memmap(os.fspath(root / SOURCE_FRAMES), mode="w+", dtype=np.uint8,
                                        shape=(frames, side, side, 3))
     decoded = 0
-    for index, _time_s, frame_bgr in VideoReader(entry.video, entry.frame_times):
+    for index, _time_s, frame_bgr in open_video(entry.video, entry.frame_times):
         if index >= frames:
             break
         images[index] = cv2.cvtColor(maps.apply(frame_bgr), cv2.COLOR_BGR2RGB)
