@@ -93,7 +93,7 @@ def table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> 
 
 def refuse_existing(paths: Iterable[Path], force: bool, inputs: Iterable[Path | None] = ()) -> None:
     """Stop before any work when an output exists and ``--force`` was not given, when two outputs are one file, or
-    when an output is one of the command's ``inputs`` (``--force`` or not)."""
+    when an output is one of the command's ``inputs`` or lies inside an input folder (``--force`` or not)."""
     paths = list(paths)
     resolved = [p.resolve() for p in paths]
     for i, path in enumerate(resolved):
@@ -103,6 +103,9 @@ def refuse_existing(paths: Iterable[Path], force: bool, inputs: Iterable[Path | 
     for path, given in zip(resolved, paths, strict=True):
         if path in read:
             raise EndoError(f"{given} is an input of this command; write the output to another file")
+        folder = next((f for f in read if f.is_dir() and path.is_relative_to(f)), None)
+        if folder is not None:  # a report PNG written among a folder's images becomes one of them on the next run
+            raise EndoError(f"{given} is inside the input folder {folder}; write the outputs outside it")
     existing = [str(p) for p in paths if p.exists()]
     if existing and not force:
         verb, them = ("exists", "it") if len(existing) == 1 else ("exist", "them")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from endocal.charuco import CharucoSpec
+from endocal.charuco import CharucoSpec, mm_text
 from endocal.checkerboard import BoardSpec
 from endocal.errors import EndoError
 
@@ -24,8 +24,9 @@ def parse_board(text: str, square_mm: float | None = None) -> Board:
     if text.strip().lower().startswith("charuco:"):
         board = CharucoSpec.parse(text)
         if square_mm is not None and abs(square_mm - board.square_mm) > 1e-9:
-            raise EndoError(f"a square side of {square_mm:g} mm disagrees with the {board.square_mm:g} mm squares of "
-                            f"{board.text}; give no separate square side for a ChArUco board")
+            raise EndoError(f"a square side of {mm_text(square_mm)} mm disagrees with the "
+                            f"{mm_text(board.square_mm)} mm squares of {board.text}; give no separate square side "
+                            "for a ChArUco board")
         return board
     if square_mm is None:
         raise EndoError(f"a checkerboard {text!r} needs its square side (mm); give it with --square (or square_mm "
@@ -87,4 +88,4 @@ def describe(board: Board) -> str:
     """A board in words, for messages: ``9x6 checkerboard of 2.5 mm squares`` or its ChArUco ``--board`` text."""
     if isinstance(board, CharucoSpec):
         return f"ChArUco board {board.text}"
-    return f"{board.text} checkerboard of {board.square_mm:g} mm squares"
+    return f"{board.text} checkerboard of {mm_text(board.square_mm)} mm squares"

@@ -29,6 +29,12 @@ RIM_MARGIN_PX = 3.0
 MIN_CORNERS = 6
 
 
+def mm_text(value: float) -> str:
+    """A length as written in a board string: every digit it has (``:g`` rounds to six, so the text of a 2.1234567 mm
+    board would describe another board), no trailing zeros (3, not 3.0)."""
+    return np.format_float_positional(float(value), trim="-")
+
+
 @dataclass(frozen=True)
 class CharucoSpec:
     """A ChArUco board: ``squares_x`` x ``squares_y`` squares of ``square_mm``, markers of ``marker_mm`` from
@@ -72,7 +78,8 @@ class CharucoSpec:
     @property
     def text(self) -> str:
         """The ``--board`` string of this board."""
-        return f"charuco:{self.squares_x}x{self.squares_y}:{self.square_mm:g}:{self.marker_mm:g}:{self.dictionary}"
+        return (f"charuco:{self.squares_x}x{self.squares_y}:{mm_text(self.square_mm)}:{mm_text(self.marker_mm)}:"
+                f"{self.dictionary}")
 
     @property
     def n_corners(self) -> int:

@@ -233,6 +233,13 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
+def check_same_size(path: Path, image: np.ndarray, first_path: Path, first: np.ndarray) -> None:
+    """EndoError unless ``image`` (read from ``path``) has the size of ``first``, the folder's first image."""
+    if image.shape[:2] != first.shape[:2]:
+        raise EndoError(f"{path.name} is {image.shape[1]}x{image.shape[0]} px but {first_path.name}, the folder's "
+                        f"first image, is {first.shape[1]}x{first.shape[0]}; a recording's images are one size")
+
+
 def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
                      progress_callback: Callable[[int], None] | None = None,
                      every: int = 1) -> tuple[list[Detection], tuple[int, int]]:
@@ -241,14 +248,13 @@ def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
     if every < 1:
         raise EndoError(f"the frame step must be at least 1, got {every}")
     detections = []
-    size = None
+    size = first = None
     for index in range(0, len(paths), every):
         path = paths[index]
         image = read_image(path)
-        if size is None:
-            size = (image.shape[1], image.shape[0])
-        elif (image.shape[1], image.shape[0]) != size:
-            raise EndoError(f"{path.name} is {image.shape[1]}x{image.shape[0]}, the others {size[0]}x{size[1]}")
+        if first is None:
+            first, size = image, (image.shape[1], image.shape[0])
+        check_same_size(path, image, paths[0], first)
         found = board.detect(image, fov)
         if found is not None:
             ids, corners = found

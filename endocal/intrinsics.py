@@ -28,6 +28,7 @@ from endocal.geometry import angle_between, pose6d_to_matrix
 CALIBRATION_MODELS = ("pinhole", "fisheye", "auto")
 PINHOLE_PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 FISHEYE_PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
+MIN_VIEWS = 6  # board views a calibration needs after outliers are dropped (calibrate_intrinsics)
 
 
 @dataclass
@@ -302,7 +303,7 @@ def fold_radius(camera: CameraModel) -> float | None:
 
 def calibrate_intrinsics(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
                          image_size: tuple[int, int], model: str = "pinhole", *, flags: int | None = None,
-                         view_ids: Sequence[Any] | None = None, min_views: int = 6,
+                         view_ids: Sequence[Any] | None = None, min_views: int = MIN_VIEWS,
                          min_tilt_spread_deg: float = 10.0, outlier_factor: float = 3.0, outlier_min_px: float = 1.0,
                          fov: FovCircle | None = None) -> tuple[CameraModel, IntrinsicsReport]:
     """Calibrate a camera from board views: returns the camera model and its ``IntrinsicsReport``.
@@ -421,13 +422,16 @@ def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: 
               progress: Callable[[str, int, int], None]) -> FovCircle | None:
     """``estimate_fov`` on ``fov_samples`` frames spread over a video or a folder of images (between ``fov_samples``
     and twice as many where the container does not tell the video's length)."""
-    from endocal.checkerboard import list_images, read_image
+    from endocal.checkerboard import check_same_size, list_images, read_image
     from endocal.video import VideoReader
 
     if source.is_dir():
         paths = list_images(source)
         picks = np.unique(np.linspace(0, len(paths) - 1, min(fov_samples, len(paths))).round().astype(int))
-        return estimate_fov([read_image(paths[k]) for k in picks])
+        images = [read_image(paths[k]) for k in picks]
+        for k, image in zip(picks, images, strict=True):
+            check_same_size(paths[k], image, paths[picks[0]], images[0])
+        return estimate_fov(images)
     reader = VideoReader(source, frame_times)
     total = len(reader) if frame_times is not None else reader.frame_count_hint
     step = max(1, total // fov_samples)
@@ -461,8 +465,9 @@ def calibrate_recording(source: str | os.PathLike, board: Board, model: str = "p
 
     if model not in CALIBRATION_MODELS:
         raise EndoError(f"unknown camera model {model!r}; choose one of {', '.join(CALIBRATION_MODELS)}")
-    if max_views < 3:
-        raise SettingError("max_views", "most views", max_views, "is too few: a calibration needs at least 3")
+    if max_views < MIN_VIEWS:
+        raise SettingError("max_views", "most views", max_views,
+                           f"is too few: a calibration needs at least {MIN_VIEWS}")
     source = Path(source)
     if not source.exists():
         raise EndoError(f"{source} does not exist; give a board video or a folder of images")

@@ -271,8 +271,9 @@ def coarse_offset(frame_times: np.ndarray, R_camera_board: np.ndarray, stream: P
         denom = np.sqrt(np.sum(a * a) * np.sum(b * b))
         correlation[i] = np.sum(a * b) / denom if denom > 0 else np.nan
     if not np.any(np.isfinite(correlation)):
-        raise EndoError("the tracker log does not overlap the video within the offset search range; check the clocks "
-                        f"or widen the offset search range (now +- {search_s} s)")
+        raise EndoError("the tracker log does not cover a third of the video's board frames at any offset within "
+                        f"+- {search_s} s; check that the log spans the recording, the clocks, or widen the offset "
+                        "search range")
     offset = peak_lag(lags, correlation)
     peak = float(np.nanmax(correlation))
     if peak < 0.3:

@@ -29,6 +29,10 @@ def test_parse_and_round_trip():
     assert board_from_dict({"cols": 9, "rows": 6, "square_mm": 2.5}) == BoardSpec(9, 6, 2.5)
     assert parse_board("9x6", 2.5) == BoardSpec(9, 6, 2.5)
     assert parse_board(CHARUCO.text) == CHARUCO == parse_board(CHARUCO.text, 3.0)
+    # Its text keeps every digit: with :g a 2.1234567 mm board read back as another board, 2.12346 mm.
+    fine = CharucoSpec(11, 8, 2.1234567, 1.5, "DICT_5X5_100")
+    assert fine.text == "charuco:11x8:2.1234567:1.5:DICT_5X5_100"
+    assert parse_board(fine.text) == fine == parse_board(fine.text, 2.1234567)
     for bad, square in (("9x6", None), (CHARUCO.text, 2.5), ("charuco:11x8:3.0:3.5:DICT_5X5_100", None),
                         ("charuco:11x8:3.0:2.2:DICT_NOPE", None), ("charuco:20x20:3.0:2.2:DICT_4X4_50", None),
                         ("charuco:11x8:3.0", None)):

@@ -160,3 +160,15 @@ def test_image_folder_input(tmp_path, monkeypatch):
     assert abs(got.fx / PINHOLE.fx - 1) < 0.01 and abs(got.cx - PINHOLE.cx) < 3
     report = json.loads(out.read_text())["report"]
     assert all(v.startswith("view_") and v.endswith(".png") for v in report["views"])
+    # Outputs among the images would be read as images on the next run: refused, --force or not.
+    inside = folder / "camera.json"
+    assert_refused(run(folder, "--square", 2.5, "--out", inside, "--fov", "none", "--force"), inside,
+                   "is inside the input folder")
+    # An image of another size is named, with the size it should have, also by the automatic FOV pass.
+    cv2.imwrite(str(folder / "view_99.png"), np.zeros((40, 64, 3), np.uint8))
+    for fov in ("auto", "none"):
+        assert_refused(run(folder, "--square", 2.5, "--out", tmp_path / "other.json", "--fov", fov),
+                       tmp_path / "other.json", "view_99.png is 64x40 px but view_00.png, the folder's first image, is")
+    # A calibration needs 6 views: fewer is refused before any work, not blamed on the recording afterwards.
+    assert_refused(run(folder, "--square", 2.5, "--out", tmp_path / "few.json", "--max-views", "5"),
+                   tmp_path / "few.json", "needs at least 6")
