@@ -101,6 +101,8 @@ def refuse_existing(paths: Iterable[Path], force: bool, inputs: Iterable[Path | 
             raise EndoError(f"{paths[i]} is given for two outputs; choose another name for one of them")
     read = {p.resolve() for p in inputs if p is not None}
     for path, given in zip(resolved, paths, strict=True):
+        if path.is_dir():
+            raise EndoError(f"{given} is a folder; give the output a file name")
         if path in read:
             raise EndoError(f"{given} is an input of this command; write the output to another file")
         folder = next((f for f in read if f.is_dir() and path.is_relative_to(f)), None)

@@ -34,10 +34,14 @@ def demo(
     Every stage prints what it recovered next to the simulator's truth, then the paper's two tables.
     """
     from endocal.errors import SettingError
-    from endocal.writable import check_out_folder
+    from endocal.writable import check_out_folder, remove_stale_parts
 
     if epochs is not None and epochs < 1:  # said now, not after minutes of simulating and calibrating
         raise SettingError("epochs", "training epochs", epochs, "must be at least 1")
+    if seed < 0:
+        raise SettingError("seed", "seed", seed, "must not be negative")
+    # A demo killed while simulating leaves the session's temporary folder in --out, and nothing else of its own.
+    remove_stale_parts(out / "session")
     check_out_folder(out, force, ("demo_summary.json", "session/session.toml"))
     summary = run_demo(out, fast=fast, seed=seed, epochs=epochs)
     rule("endo demo: recovered vs truth", style="bold")
@@ -68,6 +72,8 @@ def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:
         code = get_command(app).main(args, prog_name="endo", standalone_mode=False)
     except SystemExit as err:
         code = err.code
+    if code == 130:  # Ctrl-C: the command has said what it kept; the demo stops as interrupted, not as failed
+        raise typer.Exit(130)
     if code not in (None, 0):
         raise EndoError(f"the demo stopped: `endo {shlex.join(args)}` failed (exit {code}); see the message above")
     timings.append((" ".join(args[:2]) if args[0] == "calib" else args[0], time.perf_counter() - started))

@@ -196,6 +196,46 @@ def test_validate_catches_leaked_stats_and_tampered_shard(built, tmp_path):
     assert any("SHA-256" in p and "S03_L_pre" in p for p in problems)
 
 
+def test_validate_catches_edited_counts_camera_times_and_a_split_leak(built, tmp_path):
+    import shutil
+
+    from endocal.artifacts import sha256_file
+
+    out, _, _ = built
+
+    def problems_after(edit) -> list[str]:
+        copy = tmp_path / f"copy{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(out, copy)
+        doc = json.loads((copy / "manifest.json").read_text())
+        edit(doc, copy)
+        (copy / "manifest.json").write_text(json.dumps(doc))
+        report = validate_dataset(copy)
+        assert not report.ok
+        return report.problems
+
+    def fewer_tracked(doc, root):
+        doc["shards"][0]["valid_frames"] -= 5
+
+    def camera_edited(doc, root):
+        doc["camera_undistorted"]["K"][0][0] += 10.0
+
+    def times_reversed(doc, root):  # the shard's own hash recomputed: only the check of the times can tell
+        path = root / doc["shards"][1]["path"]
+        with h5py.File(path, "r+") as f:
+            f["time"][...] = f["time"][()][::-1]
+        doc["shards"][1]["sha256"] = sha256_file(path)
+        (path.parent / (path.name + ".sha256")).unlink(missing_ok=True)
+
+    def val_in_train(doc, root):
+        doc["splits"]["train"].append(doc["splits"]["val"].pop())
+
+    assert any("tracked frames in the shard" in p for p in problems_after(fewer_tracked))
+    assert any("camera_undistorted's K" in p for p in problems_after(camera_edited))
+    assert any("frame times must be finite" in p for p in problems_after(times_reversed))
+    # A split leak is a failed check of the report (endo dataset validate exits 1), not an unreadable dataset.
+    assert any("belongs to val" in p for p in problems_after(val_in_train))
+
+
 def test_shard_windows_match_stats_windows(built):
     out, _, _ = built
     doc = json.loads((out / "manifest.json").read_text())

@@ -74,3 +74,19 @@ def test_demo_refuses_zero_epochs_before_any_work(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "d"), "--epochs", "0"])
     assert result.exit_code == 2 and "epochs" in result.output
     assert not (tmp_path / "d").exists()  # nothing simulated or calibrated first
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "d"), "--seed", "-1"])
+    assert result.exit_code == 2 and "seed" in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "d").exists()
+
+
+def test_demo_reruns_over_what_a_demo_killed_while_simulating_left(tmp_path, monkeypatch):
+    import cli.demo
+
+    # A kill -9 during the simulate stage leaves only the session's temporary folder (of a process now gone).
+    stale = tmp_path / "d" / ".session.pid999999999.x1.part"
+    stale.mkdir(parents=True)
+    (stale / "S01_L_pre.mp4").write_bytes(b"half")
+    monkeypatch.setattr(cli.demo, "run_demo", lambda *a, **k: (_ for _ in ()).throw(SystemExit(7)))
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "d")])
+    assert result.exit_code == 7, result.output  # past the folder check, into the demo itself
+    assert not stale.exists()

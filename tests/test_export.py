@@ -316,6 +316,11 @@ def test_ros_camera_info_loads_with_plain_yaml(tmp_path: Path) -> None:
         assert "sha256" in path.read_text().splitlines()[0]
         with pytest.raises(EndoError, match="--force"):
             export_camera(src, path, "ros")
+    # A newline in the comment (it names the camera.json, whose name may hold one) stays a comment.
+    from endocal.export.camera import write_ros_yaml
+
+    odd = write_ros_yaml(camera, tmp_path / "odd.yaml", comment="export of cam\nx: 1.json")
+    assert "x" not in yaml.safe_load(odd.read_text())
 
 
 def test_cli_export_camera_to_opencv_reads_back(tmp_path: Path) -> None:
@@ -339,6 +344,11 @@ def test_cli_export_camera_to_opencv_reads_back(tmp_path: Path) -> None:
         assert runner.invoke(app, ["export", "camera", str(src), "--to", "opencv", "--force"]).exit_code == 0
     res = runner.invoke(app, ["export", "camera", str(src), "--to", "matlab"])
     assert res.exit_code == 2 and "not one of ros, opencv" in res.output
+    # A folder as --out is refused before the work, --force or not (it failed at the rename, naming a .part file).
+    (tmp_path / "folder").mkdir()
+    res = runner.invoke(app, ["export", "camera", str(src), "--to", "ros", "--out", str(tmp_path / "folder"),
+                              "--force"])
+    assert res.exit_code == 2 and "is a folder; give the output a file name" in res.output
 
 
 def test_cli_export_trajectories_and_colmap(gappy: Path, tmp_path: Path, one_torch_thread: None) -> None:

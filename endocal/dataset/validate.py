@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from endocal.artifacts import sha256_file
-from endocal.dataset.contract import load_manifest, window_starts
+from endocal.artifacts import read_json, sha256_file
+from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, load_manifest, window_starts
 from endocal.dataset.hashcache import HashCache
 from endocal.dataset.session import SPLITS
 from endocal.dataset.shard import pose6d_of, read_shard_arrays
@@ -72,6 +72,12 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
         report.problems.append(f"{name}: {n} frames in the shard, {item.get('frames')} in the manifest")
     if int(len(window_starts(valid, horizon))) != item.get("windows", -1):
         report.problems.append(f"{name}: window count differs from the manifest")
+    times = arrays["time"]
+    if not np.all(np.isfinite(times)) or np.any(np.diff(times) < 0):
+        report.problems.append(f"{name}: frame times must be finite and never go back")
+    if "valid_frames" in item and int(valid.sum()) != item["valid_frames"]:
+        report.problems.append(f"{name}: {int(valid.sum())} tracked frames in the shard, {item['valid_frames']} in "
+                               "the manifest")
     if np.any(np.isfinite(pose[~valid])) or not np.all(np.isfinite(pose[valid])):
         report.problems.append(f"{name}: poses must be finite exactly where valid (NaN elsewhere)")
     elif valid.any():
@@ -86,29 +92,32 @@ def _check_shard(report: ValidationReport, root: Path, item: dict[str, Any], siz
 
 
 def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False) -> ValidationReport:
-    """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame and window counts,
-    NaN exactly at invalid frames, identity at the first valid frame (anchoring), pose6d == 6D(pose), every
-    sequence in exactly one split, and the stats recomputed from the TRAIN shards equal to the manifest's.
+    """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame, tracked-frame and
+    window counts, finite frame times that never go back, NaN exactly at invalid frames, identity at the first valid
+    frame (anchoring), pose6d == 6D(pose), every sequence in exactly one split (the manifest's split contract, a
+    problem of the report when broken), ``camera_undistorted`` equal to the camera's at the shard size, and the
+    stats recomputed from the TRAIN shards equal to the manifest's.
 
     With ``cache_hashes`` a shard is re-hashed only when its size or mtime changed since the last check
     (``endocal.dataset.hashcache``); a shard that cannot be read is a problem of the report, not an exception."""
     root = Path(dataset_dir)
     cache = HashCache(root) if cache_hashes else None
-    doc = load_manifest(root, require=("camera", "handeye"))
     report = ValidationReport(root)
+    try:
+        doc = load_manifest(root, require=("camera", "handeye"))
+    except EndoError as err:
+        # A manifest that reads but breaks its contract (a sequence in two splits, a specimen split across two, a
+        # split naming no shard) is a failed check; one that cannot be read at all stays an error.
+        read_json(root / "manifest.json", DATASET_SCHEMA, DATASET_SCHEMA_VERSION)
+        report.problems.append(str(err))
+        return report
     horizon, size = int(doc["horizon"]), int(doc.get("size", 0))
     splits = doc["splits"]
-    owner: dict[str, str] = {}
+    # check_manifest (in load_manifest) has held the split contract: disjoint splits, each id with a shard.
+    owner = {seq: name for name in SPLITS for seq in splits.get(name, [])}
     for name in SPLITS:
         if not splits.get(name):
             report.problems.append(f"split {name!r} is empty")
-        for seq in splits.get(name, []):
-            if seq in owner:
-                report.problems.append(f"sequence {seq} is in split {owner[seq]} and {name}")
-            owner[seq] = name
-    listed = {item.get("sequence") for item in doc["shards"]}
-    for seq in sorted(set(owner) - listed):
-        report.problems.append(f"sequence {seq} is in a split but has no shard")
     train = []
     for item in doc["shards"]:
         if item.get("sequence") not in owner:
@@ -123,6 +132,7 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
             train.append((arrays["pose"], arrays["pose6d"], arrays["valid"]))
     if cache is not None:
         cache.save()
+    _check_undistorted_camera(report, doc, size)
     recomputed = dataset_stats(train, horizon)
     if stats_equal(recomputed, doc["stats"]):
         report.passed("stats")
@@ -130,6 +140,28 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
         report.problems.append("stats recomputed from the train shards differ from manifest.json "
                                "(a non-train sequence leaked in, or a shard changed); rebuild it with force")
     return report
+
+
+def _check_undistorted_camera(report: ValidationReport, doc: dict[str, Any], size: int) -> None:
+    """``camera_undistorted`` (the shard images' K, which view, export and SfM read) is what the manifest's camera
+    gives at its size (``endocal.camera.undistorted_camera``)."""
+    from endocal.camera import CameraModel, undistorted_camera
+
+    if "camera_undistorted" not in doc:
+        return
+    try:
+        block = doc["camera"]
+        expected = undistorted_camera(CameraModel.from_dict(block.get("camera", block)), size).to_dict()
+        recorded = doc["camera_undistorted"]
+        same = np.allclose(np.asarray(recorded["K"], float), np.asarray(expected["K"], float), rtol=1e-9, atol=1e-9)
+    except (EndoError, KeyError, TypeError, ValueError, AttributeError) as err:
+        report.problems.append(f"camera_undistorted or camera in manifest.json cannot be read ({err}); rebuild it")
+        return
+    if not same:
+        report.problems.append("camera_undistorted's K is not the manifest camera's at the shard size (edited?); "
+                               "rebuild the dataset")
+    else:
+        report.passed("camera")
 
 
 def require_valid(dataset_dir: str | os.PathLike) -> None:

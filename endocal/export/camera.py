@@ -54,7 +54,8 @@ def write_ros_yaml(camera: CameraModel, path: str | os.PathLike, force: bool = F
                    camera_name: str = "endoscope") -> Path:
     """Write ``camera`` as a ROS ``camera_info`` YAML (atomic; an existing file only with ``force``), ``comment`` as
     a YAML comment at the top."""
-    lines = [f"# {comment}"] if comment else []
+    # Every line of the comment is one: a newline in it (a file name can hold one) would start YAML content.
+    lines = [f"# {line}" for line in comment.splitlines()] if comment else []
     for key, value in ros_camera_info(camera, camera_name).items():
         if isinstance(value, dict):
             lines.append(f"{key}:")
