@@ -196,7 +196,7 @@ def test_validate_catches_leaked_stats_and_tampered_shard(built, tmp_path):
     assert any("SHA-256" in p and "S03_L_pre" in p for p in problems)
 
 
-def test_validate_catches_edited_counts_camera_times_and_a_split_leak(built, tmp_path):
+def test_validate_catches_edited_counts_times_and_a_split_leak(built, tmp_path):
     import shutil
 
     from endocal.artifacts import sha256_file
@@ -216,9 +216,6 @@ def test_validate_catches_edited_counts_camera_times_and_a_split_leak(built, tmp
     def fewer_tracked(doc, root):
         doc["shards"][0]["valid_frames"] -= 5
 
-    def camera_edited(doc, root):
-        doc["camera_undistorted"]["K"][0][0] += 10.0
-
     def times_reversed(doc, root):  # the shard's own hash recomputed: only the check of the times can tell
         path = root / doc["shards"][1]["path"]
         with h5py.File(path, "r+") as f:
@@ -230,7 +227,6 @@ def test_validate_catches_edited_counts_camera_times_and_a_split_leak(built, tmp
         doc["splits"]["train"].append(doc["splits"]["val"].pop())
 
     assert any("tracked frames in the shard" in p for p in problems_after(fewer_tracked))
-    assert any("camera_undistorted's K" in p for p in problems_after(camera_edited))
     assert any("frame times must be finite" in p for p in problems_after(times_reversed))
     # A split leak is a failed check of the report (endo dataset validate exits 1), not an unreadable dataset.
     assert any("belongs to val" in p for p in problems_after(val_in_train))

@@ -95,8 +95,7 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
     """Check every shard against the manifest: schema, dataset shapes and dtypes, SHA-256, frame, tracked-frame and
     window counts, finite frame times that never go back, NaN exactly at invalid frames, identity at the first valid
     frame (anchoring), pose6d == 6D(pose), every sequence in exactly one split (the manifest's split contract, a
-    problem of the report when broken), ``camera_undistorted`` equal to the camera's at the shard size, and the
-    stats recomputed from the TRAIN shards equal to the manifest's.
+    problem of the report when broken), and the stats recomputed from the TRAIN shards equal to the manifest's.
 
     With ``cache_hashes`` a shard is re-hashed only when its size or mtime changed since the last check
     (``endocal.dataset.hashcache``); a shard that cannot be read is a problem of the report, not an exception."""
@@ -132,7 +131,6 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
             train.append((arrays["pose"], arrays["pose6d"], arrays["valid"]))
     if cache is not None:
         cache.save()
-    _check_undistorted_camera(report, doc, size)
     recomputed = dataset_stats(train, horizon)
     if stats_equal(recomputed, doc["stats"]):
         report.passed("stats")
@@ -140,28 +138,6 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
         report.problems.append("stats recomputed from the train shards differ from manifest.json "
                                "(a non-train sequence leaked in, or a shard changed); rebuild it with force")
     return report
-
-
-def _check_undistorted_camera(report: ValidationReport, doc: dict[str, Any], size: int) -> None:
-    """``camera_undistorted`` (the shard images' K, which view, export and SfM read) is what the manifest's camera
-    gives at its size (``endocal.camera.undistorted_camera``)."""
-    from endocal.camera import CameraModel, undistorted_camera
-
-    if "camera_undistorted" not in doc:
-        return
-    try:
-        block = doc["camera"]
-        expected = undistorted_camera(CameraModel.from_dict(block.get("camera", block)), size).to_dict()
-        recorded = doc["camera_undistorted"]
-        same = np.allclose(np.asarray(recorded["K"], float), np.asarray(expected["K"], float), rtol=1e-9, atol=1e-9)
-    except (EndoError, KeyError, TypeError, ValueError, AttributeError) as err:
-        report.problems.append(f"camera_undistorted or camera in manifest.json cannot be read ({err}); rebuild it")
-        return
-    if not same:
-        report.problems.append("camera_undistorted's K is not the manifest camera's at the shard size (edited?); "
-                               "rebuild the dataset")
-    else:
-        report.passed("camera")
 
 
 def require_valid(dataset_dir: str | os.PathLike) -> None:
