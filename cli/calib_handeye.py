@@ -100,7 +100,7 @@ def handeye(
     tracker_format: str = typer.Option("auto", "--tracker-format", help="the tracker log's format: auto, ndi_track, "
                                        "ndi_capi, plus, csv (generic, with --columns) or tum"),
     columns: str = typer.Option(None, "--columns", help="a csv log's column order, e.g. \"t tx ty tz qw qx qy qz\" "
-                                "(names: docs/formats.md)"),
+                                "(names: t tx ty tz qw qx qy qz status frame rms, _ to skip one; docs/formats.md)"),
     position_scale: float = typer.Option(None, "--position-scale", help="a csv or tum log's positions to mm (1000 "
                                          "for metres; default 1, tum's 1000)"),
     time_scale: float = typer.Option(None, "--time-scale", help="a csv or tum log's times to s (1e-9 for ns)"),

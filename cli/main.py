@@ -7,8 +7,13 @@ a diffusion policy that predicts short-horizon camera motion. Try `endo demo` fi
 from __future__ import annotations
 
 import importlib
+import os
 
 import typer
+
+# FFmpeg's own log lines ("moov atom not found", once per open attempt) would come before endo's one-line error on
+# stderr; fatal ones still show. OpenCV reads this when it first opens a video; a user's own setting wins.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
 
 app = typer.Typer(
     name="endo",

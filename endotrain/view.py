@@ -89,6 +89,9 @@ def estimates(dataset: Path, seq: SequenceData, cfg: ViewConfig) -> list[MethodR
     sources = []
     if cfg.sfm_report is not None:
         models = Path(cfg.sfm_report) / "sfm" / cfg.sequence / "models"
+        if models.parent.is_dir() and not models.is_dir():
+            raise EndoError(f"SfM registered no model of {cfg.sequence} in {cfg.sfm_report} ({models.parent} holds "
+                            "none), so there is no SfM trajectory to show; leave out --sfm-report")
         if not models.is_dir():
             raise EndoError(f"{models} does not exist; run endo eval --baseline sfm-sift --out {cfg.sfm_report} first")
         sources.append(("SfM (SIFT)", "sfm", read_colmap_trajectory(models, cfg.sequence, len(seq))))

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole pipeline on your own recordings (edit the paths). Each step reads only the previous steps' files.
 # Run it once; a step that stopped can be rerun alone (steps 1-2 and 4-6 refuse to overwrite their output without
-# --force, step 3 resumes and rebuilds only what changed).
+# --force, step 3 resumes and rebuilds only what changed, and its contact sheet is drawn again).
 set -euo pipefail
 S=recordings            # folder holding session.toml and the videos / tracker logs it names
 OUT=work
@@ -20,9 +20,9 @@ endo calib handeye "$S/calibration/calib.mp4" --frame-times "$S/calibration/cali
 endo build-dataset "$S/session.toml" --camera "$OUT/camera.json" --handeye "$OUT/handeye.json" \
     --out "$OUT/dataset" --workers 2
 endo dataset validate "$OUT/dataset"
-endo dataset info "$OUT/dataset" --contact-sheet "$OUT/dataset_frames.png"
+endo dataset info "$OUT/dataset" --contact-sheet "$OUT/dataset_frames.png" --force
 
-# 4. Train (the paper's recipe wants a GPU; --preset tiny runs on a 2-core CPU in minutes, --preset mid in 20-25).
+# 4. Train (the paper's recipe wants a GPU; --preset tiny runs on a 2-core CPU in minutes, --preset mid in 13-17 minutes).
 endo train "$OUT/dataset" --out "$OUT/run" --preset paper --device cuda
 
 # 5. Evaluate against the sanity rows and the SfM baseline (pip install -e ".[baselines]" in endo's checkout).

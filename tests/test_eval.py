@@ -161,6 +161,14 @@ def test_a_longer_horizon_than_the_datasets_is_scored_on_the_same_windows(datase
     assert len(starts) == 3 and len(starts["Long"]) > 0
     assert all(np.array_equal(s, starts["Long"]) for s in starts.values())
     assert method(result, "Long").windows()["trans_mm"].max() < 1e-9
+    # A k = 8 checkpoint beside it keeps the coverage it has alone: the candidates stop 12 frames before each run's
+    # end, but it still predicts the frames up to the end (it lost 14 % of them to the other checkpoint's k).
+    alone = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset)})
+    beside = evaluate(dataset, EvalConfig(), predictors={"Short": Oracle(dataset),
+                                                         "Long": Oracle(dataset, horizon=12)})
+    assert method(alone, "Short").coverage_pct() == pytest.approx(100.0)
+    assert method(beside, "Short").coverage_pct() == pytest.approx(100.0)
+    assert len(method(beside, "Short").windows()["start"]) < len(method(alone, "Short").windows()["start"])
 
 
 def test_short_horizon_checkpoint_is_skipped_and_a_missing_one_refused(dataset: Path, tmp_path: Path) -> None:
@@ -170,6 +178,10 @@ def test_short_horizon_checkpoint_is_skipped_and_a_missing_one_refused(dataset: 
     # A mistyped --policy path must not give a report without the policy (issue 14, item 13).
     with pytest.raises(EndoError, match="missing.pt does not exist"):
         evaluate(dataset, EvalConfig(), policies=[tmp_path / "missing.pt"])
+    # Nor may a file that is no checkpoint (it was skipped with a note, exit 0).
+    (tmp_path / "camera.json").write_text("{}")
+    with pytest.raises(EndoError, match="camera.json is not a readable endo checkpoint"):
+        evaluate(dataset, EvalConfig(), policies=[tmp_path / "camera.json"])
 
 
 def test_rollout_of_the_oracle_has_no_drift(dataset: Path) -> None:
@@ -181,6 +193,33 @@ def test_rollout_of_the_oracle_has_no_drift(dataset: Path) -> None:
     assert all(s["drift_per_100mm"] > 1.0 for s in noisy.values())
     conf = summarize(result)["methods"][1]["confidence"]
     assert conf["frames"] > 50 and np.isfinite(conf["spearman_disagreement_vs_error"])
+
+
+class Diverging(Oracle):
+    """The oracle, but its prediction for the window at frame 8 of each sequence is NaN (a diverged sample)."""
+
+    def __init__(self, dataset: Path) -> None:
+        super().__init__(dataset)
+        self.start: dict[bytes, int] = {}
+        for path in split_shards(load_manifest(dataset), dataset, "test").values():
+            seq = read_shard(path)
+            self.start |= {seq.images[t].tobytes(): t for t in range(len(seq))}
+
+    def predict(self, img_t: np.ndarray, img_tk: np.ndarray, state6d: np.ndarray, steps: int = 10,
+                seed: int = 0) -> np.ndarray:
+        out = super().predict(img_t, img_tk, state6d, steps, seed)
+        out[[self.start[im.tobytes()] == 8 for im in img_t]] = np.nan
+        return out
+
+
+def test_a_diverged_prediction_ends_its_rollout_run_with_a_note(dataset: Path) -> None:
+    # It crashed the whole evaluation (the next state was NaN).
+    result = evaluate(dataset, EvalConfig(rollout=True), predictors={"Diverging": Diverging(dataset)})
+    m = method(result, "Diverging")
+    assert sum("the rollout predicted non-finite motion" in n for n in m.notes) == len(result.sequences)
+    for seq_id, rolled in m.rollout_trajectory.items():
+        assert np.isfinite(rolled[:9]).all() and np.isnan(rolled[9:17]).all(), seq_id
+        assert m.rollout[seq_id]["ate_se3_mm"] < 1e-9
 
 
 def test_external_trajectories_aligned_scored_and_checked(dataset: Path, tmp_path: Path) -> None:
@@ -295,16 +334,19 @@ def test_cli_eval(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "rep"
     manifest = load_manifest(dataset)
     challenge = manifest["splits"]["test"][0]
-    (tmp_path / "nope.pt").write_bytes(b"not a checkpoint")  # unreadable: a note, the other methods still run
-    args = ["eval", str(dataset), "--out", str(out), "--policy", str(tmp_path / "nope.pt"), "--stride", "2",
-            "--challenge", challenge]
+    # An unreadable checkpoint is refused before any work (it was a note, and a report without it read complete).
+    (tmp_path / "nope.pt").write_bytes(b"not a checkpoint")
+    args = ["eval", str(dataset), "--out", str(out), "--stride", "2", "--challenge", challenge]
+    res = runner.invoke(app, [*args, "--policy", str(tmp_path / "nope.pt")])
+    assert res.exit_code == 2 and "nope.pt is not a readable endo checkpoint" in res.output, res.output
+    assert not out.exists()
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "Window RPE" in res.output and "nope.pt" in res.output and "Per sequence" in res.output
+    assert "Window RPE" in res.output and "Per sequence" in res.output
     header_row = (out / "table1.md").read_text().splitlines()[0]
     assert f"Challenge {challenge}" in header_row and "Other 1" in header_row
     doc = json.loads((out / "report.json").read_text())
-    assert doc["config"]["policies"] == [str(tmp_path / "nope.pt")] and "sha256" in doc["inputs"]["policy0"]
+    assert doc["config"]["policies"] == [] and "sha256" in doc["inputs"]["manifest"]
     ident = doc["methods"][0]["breakdown"]
     assert ident["challenge"]["sequences"] == [challenge] and ident["others"]["windows"] > 0
     res = runner.invoke(app, args)
@@ -505,10 +547,11 @@ def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Pa
         paths.append(save_checkpoint(tmp_path / f"k{k}.pt", {"config": cfg.to_dict(), "model": net.state_dict(),
                                                              "normaliser": Normaliser(stats).to_dict()}))
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    result = evaluate(dataset, EvalConfig(stride=8, steps=2), policies=[*paths, tmp_path / "bad.pt"])
+    with pytest.raises(EndoError, match="bad.pt is not a readable endo checkpoint"):
+        evaluate(dataset, EvalConfig(stride=8, steps=2), policies=[*paths, tmp_path / "bad.pt"])
+    result = evaluate(dataset, EvalConfig(stride=8, steps=2), policies=paths)
     names = [m.name for m in result.methods]
     assert names == ["Policy (k8)", "Identity (no motion)", "Constant mean motion"]
     pol = method(result, "Policy (k8)").windows()
     assert len(pol["start"]) > 0 and np.all(np.isfinite(pol["trans_mm"]))
     assert any("horizon k=4" in n for n in result.notes)
-    assert any("bad.pt" in n for n in result.notes)

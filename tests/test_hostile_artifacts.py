@@ -473,7 +473,8 @@ def test_20_policy_load_mismatched_config_or_missing_normaliser(dataset: Path, t
     torch.save(ckpt, tmp_path / "nonorm.pt")
     with pytest.raises(EndoError, match="no normaliser"):
         Policy.load(tmp_path / "nonorm.pt")
-    # Through endo eval the damaged checkpoint is one note; the other methods are still scored.
+    # Through endo eval the damaged checkpoint is one error line before any work, and no report.
     out = tmp_path / "report"
     result = cli("eval", dataset, "--out", out, "--policy", tmp_path / "wider.pt")
-    assert result.exit_code == 0 and "weights do not match" in result.output, result.output
+    assert result.exit_code == 2 and "weights do not match" in result.output, result.output
+    assert not out.exists()

@@ -167,6 +167,19 @@ def test_video_path_with_byte_0xff_is_refused_not_a_segfault(session, tmp_path):
     assert not out.exists()
 
 
+def test_a_file_that_is_no_video_is_one_line_without_ffmpegs_own(tmp_path):
+    # FFmpeg printed "moov atom not found" on stderr before endo's error, once per open attempt.
+    video = tmp_path / "notes.mp4"
+    video.write_text("not a video\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "calib", "intrinsics", str(video), "--square", "2.5",
+                           "--out", str(tmp_path / "camera.json")], cwd=REPO, capture_output=True, timeout=300,
+                          env=dict(env, PYTHONPATH=str(REPO)))
+    stderr = proc.stderr.decode("utf-8", "replace")
+    assert proc.returncode == 2 and stderr.strip().splitlines() == [
+        f"error: cannot open video {video} (not a video, or a codec OpenCV lacks); re-encode it as mp4"], stderr
+
+
 # ---- 17: text that is not UTF-8, symlink loops --------------------------------------------------------------------
 
 

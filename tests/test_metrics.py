@@ -108,16 +108,29 @@ def test_window_scores_follow_the_paper() -> None:
 
 
 def test_quartile_bins_over_the_global_distribution() -> None:
-    scores = np.arange(100, dtype=float)
+    scores = np.arange(100, dtype=float)[::-1]
+    ranks = metrics.score_ranks(scores)
     bins = metrics.quartile_bins(scores)
-    assert bins.low(scores).sum() == 25 and bins.high(scores).sum() == 25
-    errors = np.r_[np.full(50, 1.0), np.full(50, 3.0)]
-    cmp = metrics.compare_bins(errors, scores, bins)
+    assert bins.low(ranks).sum() == 25 and bins.high(ranks).sum() == 25
+    assert (bins.low_max, bins.high_min) == (24.0, 75.0)
+    errors = np.r_[np.full(50, 3.0), np.full(50, 1.0)]
+    cmp = metrics.compare_bins(errors, ranks, bins)
     assert (cmp.low.mean, cmp.high.mean, cmp.delta) == (1.0, 3.0, 2.0)
     assert cmp.low.n == cmp.high.n == 25
-    # A method scoring only some windows is binned with the global thresholds, not its own.
-    part = metrics.compare_bins(errors[40:], scores[40:], bins)
+    # A method scoring only some windows is binned with the global ranks, not its own.
+    part = metrics.compare_bins(errors[:60], ranks[:60], bins)
     assert part.low.n == 0 and part.high.n == 25
+
+
+def test_quartile_bins_hold_a_quarter_also_where_scores_tie() -> None:
+    # Frozen frames: 40 % of the illumination changes are exactly 0; all-equal scores. By value, every tied window
+    # joined the bin (40 % in the "bottom 25 %"; both bins all 100 windows, one set, |High - Low| a silent 0).
+    for scores in (np.r_[np.zeros(40), np.arange(1.0, 61.0)], np.full(100, 2.0)):
+        ranks = metrics.score_ranks(scores)
+        bins = metrics.quartile_bins(scores)
+        low, high = bins.low(ranks), bins.high(ranks)
+        assert low.sum() == high.sum() == 25 and not (low & high).any()
+    assert metrics.quartile_bins(np.zeros(0)).count == 0
 
 
 def test_summary_statistics() -> None:

@@ -228,3 +228,14 @@ def test_the_shipped_example_session_loads(tmp_path):
                 (tmp_path / entry[key]).write_text("placeholder")
     session = load_session(tmp_path / "session.toml")
     assert {s.specimen for s in session.sequences} >= {"C01", "C04", "C05"}
+
+
+def test_the_skip_bad_hint_is_given_only_where_it_helps() -> None:
+    from endocal.dataset.session import format_problems
+
+    only_sequences = format_problems("s.toml", [("S01", "video missing"), ("S02", "log empty")])
+    assert only_sequences.splitlines()[0].endswith("fix them (or leave those sequences out: build-dataset --skip-bad):")
+    # A broken camera.json is not fixed by leaving sequences out (the hint said so, and --skip-bad still exited 2).
+    with_camera = format_problems("s.toml", [("", "camera: bad.json is not valid JSON"), ("S01", "video missing")])
+    assert with_camera.splitlines()[0] == "session s.toml: 2 problem(s); fix them:"
+    assert "--skip-bad" not in format_problems("s.toml", [("S01", "failed")], what="build of session")

@@ -3,6 +3,7 @@ and refusal of bad input without leaving anything half-written."""
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 
@@ -120,6 +121,18 @@ def test_crash_midway_leaves_no_partial_session(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk full"):
         simulate_session(out, preset="tiny")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_changed_preset_is_recorded_and_two_frame_sequences_work(tmp_path):
+    # A preset changed with dataclasses.replace was recorded as plain "tiny"; sequences of two frames crashed after
+    # rendering (three thumbnails from two frames).
+    preset = dataclasses.replace(PRESETS["tiny"], frames=(2, 2), calib_duration_s=2.0)
+    simulate_session(tmp_path / "s", preset, seed=0, noise=False, preview=True)
+    config = load_truth(tmp_path / "s")["config"]
+    assert config["preset"] == "tiny" and config["preset_settings"]["frames"] == [2, 2]
+    assert config["preset_settings"]["calib_duration_s"] == 2.0
+    assert config["preset_settings"]["board"] == PRESETS["tiny"].board.to_dict()
+    assert (tmp_path / "s" / "preview.png").is_file()
 
 
 def test_cli_errors_are_one_line():

@@ -70,6 +70,12 @@ def recorded(tmp_path_factory):
     for bad, words in ((root / "slam", "is a folder"), (root / "micro.toml" / "seq.rrd", "is a file, not a folder")):
         res = runner.invoke(app, [*args[:-3], str(bad), "--device", "cpu"])
         assert res.exit_code == 2 and words in res.output, res.output
+    # A report whose SfM registered nothing on the sequence: its sfm/<seq>/ holds no models. The error said to run
+    # endo eval --baseline sfm-sift, which had been run.
+    (root / "report" / "sfm" / seq_id).mkdir(parents=True)
+    res = runner.invoke(app, ["view", str(dataset), "--sequence", seq_id, "--sfm-report", str(root / "report"),
+                              "--out", str(root / "sfm.rrd")])
+    assert res.exit_code == 2 and "SfM registered no model" in res.output and "run endo eval" not in res.output
     result = evaluate(dataset, EvalConfig(device="cpu"), policies=[root / "run" / "best.pt"],
                       trajectories=[root / "slam"])
     return {"columns": _columns(out), "seq": seq, "seq_id": seq_id, "result": result}

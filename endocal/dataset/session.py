@@ -88,8 +88,11 @@ class Session:
 
 
 def format_problems(path: Path | str, problems: list[tuple[str, str]], what: str = "session") -> str:
-    """The message of the one EndoError that reports all problems of a session, one per line."""
-    lines = [f"{what} {path}: {len(problems)} problem(s); fix them (or skip the bad sequences to leave them out):"]
+    """The message of the one EndoError that reports all problems of a session, one per line; it names
+    ``--skip-bad`` only where every problem is a sequence's (that flag leaves sequences out, nothing else)."""
+    skip = what == "session" and all(seq for seq, _ in problems)
+    hint = "fix them (or leave those sequences out: build-dataset --skip-bad)" if skip else "fix them"
+    lines = [f"{what} {path}: {len(problems)} problem(s); {hint}:"]
     lines += [f"  - {seq + ': ' if seq else ''}{msg}" for seq, msg in problems]
     return "\n".join(lines)
 

@@ -9,6 +9,7 @@ so an interrupted run leaves nothing that looks finished.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -129,8 +130,8 @@ def simulate_sequence(video_path: Path, tracker_path: Path, scene_rng: np.random
             inside = renderer.in_fov
             rich_fraction[i] = float(np.mean(frame.rich_label[inside]))
             state["depth"] = float(np.median(frame.depth[inside]))
-            if i in (0, n_frames // 2, n_frames - 1):
-                thumbs.append(frame.image)
+            # start, mid, end: one frame is more than one of them in a sequence of one or two frames
+            thumbs.extend([frame.image] * (0, n_frames // 2, n_frames - 1).count(i))
             if progress is not None:
                 progress(i + 1)
             yield frame.image
@@ -351,8 +352,10 @@ def _write_manifests(root: Path, config: Preset, seed: int, noise: bool, plan: _
     split = {"train": specimens[:n_train], "val": specimens[n_train:n_train + n_val],
              "test": specimens[n_train + n_val:]}
     (root / "session.toml").write_text(session_toml(f"sim-{config.name}-{seed}", config, split, entries))
-    doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "seed": seed, "noise": noise,
-                                                      "clock_shifts": plan.clock_shifts})
+    # The preset's settings too: a dataclasses.replace'd preset keeps the name it was made from.
+    settings = {**dataclasses.asdict(config), "board": config.board.to_dict()}
+    doc = header(TRUTH_SCHEMA, TRUTH_SCHEMA_VERSION, {"preset": config.name, "preset_settings": settings,
+                                                      "seed": seed, "noise": noise, "clock_shifts": plan.clock_shifts})
     doc.update({
         "camera": plan.camera.to_dict(),
         "T_marker_camera": plan.T_marker_camera,

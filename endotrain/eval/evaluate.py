@@ -160,18 +160,20 @@ class EvaluationResult:
     trajectory_files: dict[str, Path] = field(default_factory=dict)  # what external trajectories were read from
 
     def window_scores(self, method: MethodResult) -> dict[str, np.ndarray]:
-        """Texture and illumination score of each of a method's scored windows."""
+        """Texture and illumination score of each of a method's scored windows, and their global ranks (the keys
+        ``texture_rank``, ``illum_rank``: what the quartile bins are drawn by)."""
         win = method.windows()
-        tex = np.zeros(len(win["start"]))
-        ill = np.zeros(len(win["start"]))
+        keys = ("texture", "illum", "texture_rank", "illum_rank")
+        out = {key: np.zeros(len(win["start"]), np.int64 if key.endswith("_rank") else np.float64) for key in keys}
         for seq in self.sequences:
             sel = win["sequence"] == seq
             if not sel.any():
                 continue
             sc = self.scores[seq]
             pos = np.searchsorted(sc["start"], win["start"][sel])
-            tex[sel], ill[sel] = sc["texture"][pos], sc["illum"][pos]
-        return {"texture": tex, "illum": ill}
+            for key in keys:
+                out[key][sel] = sc[key][pos]
+        return out
 
 
 def split_shards(manifest: dict[str, Any], dataset: Path, split: str) -> dict[str, Path]:
@@ -222,11 +224,13 @@ def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray,
     return np.concatenate(out) if out else np.zeros((0, k, 6))
 
 
-def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, float]]:
+def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, float], int]:
     """Autoregressive rollout over each tracked run: the state at t is the predictor's OWN estimate, it predicts
-    k steps, the estimate at t + k becomes the next state. Starts from the true pose at each run's first frame.
+    k steps, the estimate at t + k becomes the next state. Starts from the true pose at each run's first frame; a
+    run ends early at a non-finite prediction (a diverged step has no state to go on from).
 
-    Returns the estimate (N, 4, 4; NaN where none) and ATE (Sim(3) and SE(3)) and drift over the longest run.
+    Returns the estimate (N, 4, 4; NaN where none), ATE (Sim(3) and SE(3)) and drift over the longest run, and the
+    number of runs cut short by a non-finite prediction.
     """
     k = predictor.horizon
     n = len(seq)
@@ -234,6 +238,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
     valid = seq.valid.astype(bool)
     runs = [(a, b) for a, b in metrics.runs(valid) if b - a > k]
     best: tuple[int, int] | None = None
+    diverged = 0
     for a, b in runs:
         est[a] = seq.pose[a]
         t = a
@@ -243,6 +248,9 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
                                                 steps=cfg.steps, seed=cfg.seed,
                                                 **_window_frames(predictor, seq, np.array([t]), k)),
                               dtype=np.float64).reshape(k, 6)
+            if not np.isfinite(pred).all():
+                diverged += 1
+                break
             T = est[t]
             for i, dT in enumerate(pose6d_to_matrix(pred), start=1):
                 T = T @ dT
@@ -251,7 +259,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
         if best is None or t + 1 - a > best[1] - best[0]:
             best = (a, t + 1)
     if best is None or best[1] - best[0] < 3:
-        return est, {}
+        return est, {}, diverged
     sl = slice(*best)
     stats: dict[str, float] = {"frames": float(best[1] - best[0])}
     for label, with_scale in (("sim3", True), ("se3", False)):
@@ -262,7 +270,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
         stats[f"ate_{label}_mm"] = ate.ate_rmse_mm
         stats["drift_per_100mm"] = ate.drift_per_100mm
         stats["path_mm"] = ate.path_length_mm
-    return est, stats
+    return est, stats, diverged
 
 
 def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, seq: SequenceData,
@@ -285,9 +293,15 @@ def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, 
     else:
         trans = rot = np.zeros(0)
     result.add(seq_id, starts, trans, rot)
-    # A window estimates the k frames after t whatever w is scored: a shorter w must not lower the coverage.
-    result.covered[seq_id] = (int(np.count_nonzero(metrics.frames_of_windows(starts, k, n) & seq.valid)),
-                              int(seq.valid.sum()))
+    # A window estimates the k frames after t whatever w is scored: a shorter w must not lower the coverage. Nor
+    # may a longer horizon of another checkpoint in the run: the candidates reach its k frames ahead, so the last
+    # windows of each run that this predictor can make alone are predicted too, for the coverage only.
+    own = np.setdiff1d(window_starts(seq.valid, k, cfg.stride), candidates)
+    if len(own):
+        extra = predict_windows(predictor, seq, own, cfg)
+        own = own[np.isfinite(extra).reshape(len(own), -1).all(axis=1)]
+    reached = metrics.frames_of_windows(np.concatenate([starts, own]), k, n)
+    result.covered[seq_id] = (int(np.count_nonzero(reached & seq.valid)), int(seq.valid.sum()))
     est = np.full((n, 4, 4), np.nan)
     if len(starts):
         # Each frame's estimate for plots: the window that starts w frames earlier (oracle state at its start).
@@ -296,7 +310,10 @@ def evaluate_predictor(result: MethodResult, predictor: Predictor, seq_id: str, 
         result.confidence[seq_id] = np.stack([dis, err])
     result.trajectory[seq_id] = est
     if cfg.rollout:
-        rolled, stats = rollout(predictor, seq, cfg)
+        rolled, stats, diverged = rollout(predictor, seq, cfg)
+        if diverged:
+            result.notes.append(f"{seq_id}: the rollout predicted non-finite motion; {diverged} of its tracked "
+                                "runs end there")
         result.rollout_trajectory[seq_id] = rolled
         if stats:
             result.rollout[seq_id] = stats
@@ -360,19 +377,20 @@ def check_symmetries(name: str, predictor: Predictor, manifest: dict[str, Any]) 
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
                        notes: list[str], device: str = "cpu", symmetries: str = "auto",
                        noise_draws: int | None = None) -> list[tuple[MethodResult, Predictor]]:
-    """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped."""
+    """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped.
+    A checkpoint that cannot be loaded is an EndoError before any work: a report without the policy the user named
+    would read as complete."""
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in predictors.items():
         window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
     for path in policies:
         try:
             pred = load_policy(path, device, symmetries, noise_draws)
-        except EndoError as err:
-            notes.append(f"policy {path}: {err}; skipped")
-            continue
-        except Exception as err:  # a corrupt checkpoint must not stop the other methods
-            notes.append(f"policy {path}: could not be loaded ({type(err).__name__}: {err}); skipped")
-            continue
+        except EndoError:
+            raise
+        except Exception as err:
+            raise EndoError(f"policy {path} could not be loaded ({type(err).__name__}: {err}); pass a run's "
+                            "best.pt or last.pt") from None
         name, key = f"Policy ({Path(path).stem})", f"policy-{Path(path).stem}"
         if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
             name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
@@ -470,9 +488,14 @@ def _candidates(shards: dict[str, Path], k: int, cfg: EvalConfig
     if not any(len(c) for c in candidates.values()):
         raise EndoError(f"no sequence of split {cfg.split!r} has {k + 1} consecutive tracked frames, so no window "
                         f"of w = {cfg.w} can be scored; evaluate a shorter window")
-    all_tex = np.concatenate([s["texture"] for s in scores.values()])
-    all_ill = np.concatenate([s["illum"] for s in scores.values()])
-    return candidates, scores, {"texture": metrics.quartile_bins(all_tex), "illum": metrics.quartile_bins(all_ill)}
+    bins = {}
+    for score in ("texture", "illum"):
+        every = np.concatenate([s[score] for s in scores.values()])
+        ranks = np.split(metrics.score_ranks(every), np.cumsum([len(s[score]) for s in scores.values()])[:-1])
+        for s, r in zip(scores.values(), ranks, strict=True):
+            s[f"{score}_rank"] = r
+        bins[score] = metrics.quartile_bins(every)
+    return candidates, scores, bins
 
 
 def _score_sfm(sfm_res: MethodResult, run: SfMRun, seq_id: str, seq: SequenceData, cand: np.ndarray,

@@ -115,29 +115,46 @@ def window_scores(texture: np.ndarray, brightness: np.ndarray, starts: np.ndarra
 
 @dataclass(frozen=True)
 class QuartileBins:
-    """Thresholds of the bottom and top quartile of a score over the GLOBAL test window distribution."""
+    """The bottom and top quartile of a score over the GLOBAL test window distribution, by rank.
+
+    A window belongs to a bin by its rank among all candidate windows (``score_ranks``), so each bin holds
+    ``count`` windows also where scores tie at the edge (frozen frames give many zero illumination changes; by value
+    every tied window would join the bin). ``low_max`` and ``high_min`` are the edge scores, for display.
+    """
 
     low_max: float
     high_min: float
+    count: int
+    total: int
 
-    def low(self, scores: np.ndarray) -> np.ndarray:
-        """Mask of the scores in the bottom bin (``<= low_max``)."""
-        return np.asarray(scores) <= self.low_max
+    def low(self, ranks: np.ndarray) -> np.ndarray:
+        """Mask of the windows (given by their global ``ranks``) in the bottom bin."""
+        return np.asarray(ranks) < self.count
 
-    def high(self, scores: np.ndarray) -> np.ndarray:
-        """Mask of the scores in the top bin (``>= high_min``)."""
-        return np.asarray(scores) >= self.high_min
+    def high(self, ranks: np.ndarray) -> np.ndarray:
+        """Mask of the windows (given by their global ``ranks``) in the top bin."""
+        return np.asarray(ranks) >= self.total - self.count
+
+
+def score_ranks(global_scores: np.ndarray) -> np.ndarray:
+    """Rank (0 = lowest) of each of ``global_scores``; ties keep their order (sequence, then start)."""
+    order = np.argsort(np.asarray(global_scores, dtype=np.float64), kind="stable")
+    ranks = np.empty(order.size, np.int64)
+    ranks[order] = np.arange(order.size)
+    return ranks
 
 
 def quartile_bins(global_scores: np.ndarray, q: float = 0.25) -> QuartileBins:
-    """Bottom-``q`` and top-``q`` thresholds of ``global_scores`` (every candidate test window, all sequences).
+    """Bottom-``q`` and top-``q`` bins of ``global_scores`` (every candidate test window, all sequences), each of
+    ``round(q * N)`` windows.
 
     Computing them once over all candidate windows, not per method, puts every method's windows in the same bins.
     """
-    s = np.asarray(global_scores, dtype=np.float64)
-    if s.size == 0:
-        return QuartileBins(float("nan"), float("nan"))
-    return QuartileBins(float(np.quantile(s, q)), float(np.quantile(s, 1.0 - q)))
+    s = np.sort(np.asarray(global_scores, dtype=np.float64))
+    count = int(round(q * s.size))
+    if count == 0:
+        return QuartileBins(float("nan"), float("nan"), 0, int(s.size))
+    return QuartileBins(float(s[count - 1]), float(s[s.size - count]), count, int(s.size))
 
 
 @dataclass(frozen=True)
@@ -157,10 +174,10 @@ class BinComparison:
         return {"low": self.low.to_dict(), "high": self.high.to_dict(), "delta": self.delta}
 
 
-def compare_bins(errors: np.ndarray, scores: np.ndarray, bins: QuartileBins) -> BinComparison:
-    """Summaries of ``errors`` for the windows whose score falls in the low and the high bin."""
+def compare_bins(errors: np.ndarray, ranks: np.ndarray, bins: QuartileBins) -> BinComparison:
+    """Summaries of ``errors`` for the windows whose global score rank falls in the low and the high bin."""
     errors = np.asarray(errors, dtype=np.float64)
-    return BinComparison(error_summary(errors[bins.low(scores)]), error_summary(errors[bins.high(scores)]))
+    return BinComparison(error_summary(errors[bins.low(ranks)]), error_summary(errors[bins.high(ranks)]))
 
 
 @dataclass(frozen=True)

@@ -25,16 +25,13 @@ REPORT_SCHEMA = "endo.eval"
 REPORT_SCHEMA_VERSION = 2  # 2: Table 1 averages the sequences' means (the paper's "All (6)")
 
 
-def _bin_coverage(result: EvaluationResult, score: str, method_scores: np.ndarray) -> dict[str, float]:
-    """Share (%) of the split's candidate windows in the low and the high bin of ``score`` that the method scored:
-    a method that registers no low-texture window has no error there, and this says so."""
-    every = np.concatenate([s[score] for s in result.scores.values()])
+def _bin_coverage(result: EvaluationResult, score: str, method_ranks: np.ndarray) -> dict[str, float]:
+    """Share (%) of the split's candidate windows in the low and the high bin of ``score`` that the method scored
+    (``method_ranks``: its windows' global ranks): a method that registers no low-texture window has no error
+    there, and this says so."""
     bins = result.bins[score]
-    out = {}
-    for label, in_bin in (("low", bins.low), ("high", bins.high)):
-        total = int(np.count_nonzero(in_bin(every)))
-        out[label] = 100.0 * np.count_nonzero(in_bin(method_scores)) / total if total else float("nan")
-    return out
+    return {label: 100.0 * np.count_nonzero(in_bin(method_ranks)) / bins.count if bins.count else float("nan")
+            for label, in_bin in (("low", bins.low), ("high", bins.high))}
 
 
 def _over_sequences(per_seq: dict[str, dict[str, Any]], members: list[str], key: str) -> dict[str, float | int]:
@@ -74,9 +71,10 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
                              "coverage_pct": m.coverage_pct(members), "windows": int(sel.sum())}
     bins = {}
     for score in ("texture", "illum"):
-        bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], sc[score], result.bins[score]).to_dict(),
-                       "rot_deg": metrics.compare_bins(win["rot_deg"], sc[score], result.bins[score]).to_dict(),
-                       "coverage_pct": _bin_coverage(result, score, sc[score])}
+        ranks = sc[f"{score}_rank"]
+        bins[score] = {"trans_mm": metrics.compare_bins(win["trans_mm"], ranks, result.bins[score]).to_dict(),
+                       "rot_deg": metrics.compare_bins(win["rot_deg"], ranks, result.bins[score]).to_dict(),
+                       "coverage_pct": _bin_coverage(result, score, ranks)}
     out: dict[str, Any] = {
         "id": m.key, "name": m.name, "kind": m.kind,
         "trans_mm": _over_sequences(per_seq, result.sequences, "trans_mm"),
@@ -117,8 +115,9 @@ def report_summary(result: EvaluationResult) -> dict[str, Any]:
         "dataset": result.dataset, "split": cfg.split, "w": cfg.w, "stride": cfg.stride,
         "sequences": result.sequences,
         "candidate_windows": {s: int(len(v["start"])) for s, v in result.scores.items()},
-        "bins": {k: {"low_max": b.low_max, "high_min": b.high_min,
-                     "definition": "bottom / top 25% of all candidate windows of the split"}
+        "bins": {k: {"low_max": b.low_max, "high_min": b.high_min, "windows": b.count,
+                     "definition": "bottom / top 25% of all candidate windows of the split, by rank (ties in "
+                                   "sequence and start order)"}
                  for k, b in result.bins.items()},
         "aggregates": {"trans_mm, rot_deg": "mean and std of the per-sequence means over the sequences with a scored "
                                             "window, n of them (the paper's Table 1, All)",
@@ -306,7 +305,7 @@ def plot_bins(result: EvaluationResult, path: Path) -> None:
             means, stds = [], []
             for m in result.methods:
                 win = m.windows()
-                sel = getattr(result.bins[score], which)(result.window_scores(m)[score])
+                sel = getattr(result.bins[score], which)(result.window_scores(m)[f"{score}_rank"])
                 s = metrics.error_summary(win["trans_mm"][sel])
                 means.append(s.mean)
                 stds.append(s.std)
