@@ -8,12 +8,22 @@ from __future__ import annotations
 
 import importlib
 import os
+import warnings
 
 import typer
 
 # FFmpeg's own log lines ("moov atom not found", once per open attempt) would come before endo's one-line error on
 # stderr; fatal ones still show. OpenCV reads this when it first opens a video; a user's own setting wins.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
+
+
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  line: str | None = None) -> str:
+    """A warning as one line for the user ("warning: ..."), not Python's file, line number and source line."""
+    return f"warning: {message}\n"
+
+
+warnings.formatwarning = _warning_line
 
 app = typer.Typer(
     name="endo",

@@ -27,6 +27,10 @@ if TYPE_CHECKING:
     from endocal.boards import Board
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# A corner farther than this share of the local square size from where its 3 x 3 neighbourhood puts it was misplaced
+# by the detector (``grid_residuals``). Measured: real laparoscope detections (tests/data, 14 x 10) at most 0.073,
+# exact projections through the demo lens 0.009, corners the detector put 1.9-8.7 px from the truth 0.14-0.80.
+GRID_TOLERANCE = 0.12
 
 
 @dataclass(frozen=True)
@@ -139,7 +143,8 @@ def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = 
     fallback; both are refined by ``cornerSubPix`` on the full-resolution image. Images wider than twice
     ``detect_width`` are searched at an integer reduction (the search, not the refinement, is what costs time on HD
     frames). A detection with any corner, or any square of its outer ring, outside ``fov`` is rejected (the rim of
-    an endoscope image is unreliable).
+    an endoscope image is unreliable), and so is one with a corner off the grid its neighbours make
+    (``grid_residuals`` above ``GRID_TOLERANCE``: the detector sometimes misplaces one corner by part of a square).
     """
     import cv2
 
@@ -169,6 +174,8 @@ def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = 
                                (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)).reshape(-1, 2)
     if classic:
         corners = _orient(gray, corners, board)
+    if grid_residuals(corners, board.rows, board.cols).max(initial=0.0) > GRID_TOLERANCE:
+        return None
     if fov is not None:
         # The outer ring of squares (one spacing beyond the corner grid) must lie inside the FOV too: where it is
         # cut by the rim, the black surround next to the white margin mimics a row of squares and the detector can
@@ -179,6 +186,38 @@ def detect_corners(image: np.ndarray, board: BoardSpec, fov: FovCircle | None = 
         if np.any(np.hypot(ring[:, 0] - fov.cx, ring[:, 1] - fov.cy) > fov.radius):
             return None
     return corners
+
+
+def grid_residuals(corners: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows, cols) distance of each corner from where the homography of the other 8 corners of its 3 x 3 block
+    (the block centred on it, moved inwards at the border) puts it, over the block's mean corner spacing.
+
+    A lens bends the grid, but over two squares a homography follows it (exact projections through the demo lens:
+    at most 0.009); a corner the detector put a fraction of a square off breaks it. Zeros for boards under 3 x 3.
+    """
+    import cv2
+
+    out = np.zeros((rows, cols))
+    if rows < 3 or cols < 3:
+        return out
+    grid = np.asarray(corners, dtype=np.float64).reshape(rows, cols, 2)
+    jj, ii = np.meshgrid(np.arange(3.0), np.arange(3.0))
+    unit = np.stack([jj.ravel(), ii.ravel()], 1)
+    for r in range(rows):
+        for c in range(cols):
+            r0, c0 = min(max(r - 1, 0), rows - 3), min(max(c - 1, 0), cols - 3)
+            block = grid[r0:r0 + 3, c0:c0 + 3]
+            k = (r - r0) * 3 + (c - c0)
+            others = np.delete(np.arange(9), k)
+            H, _ = cv2.findHomography(unit[others], block.reshape(9, 2)[others], 0)
+            if H is None:
+                out[r, c] = np.inf
+                continue
+            p = H @ np.array([unit[k, 0], unit[k, 1], 1.0])
+            spacing = np.mean(np.r_[np.linalg.norm(np.diff(block, axis=0), axis=2).ravel(),
+                                    np.linalg.norm(np.diff(block, axis=1), axis=2).ravel()])
+            out[r, c] = np.linalg.norm(p[:2] / p[2] - block.reshape(9, 2)[k]) / max(spacing, 1e-9)
+    return out
 
 
 def corner_sharpness(image: np.ndarray, corners: np.ndarray) -> float:

@@ -29,8 +29,8 @@ from endocal.errors import EndoError
 CACHE_SCHEMA = "endo.corners"
 CACHE_SCHEMA_VERSION = 1
 # Bump when a detector change moves corners or changes the views detected, so older caches are not reused (2: the
-# frame step applies to a folder of images too).
-DETECTOR_VERSION = 2
+# frame step applies to a folder of images too; 3: a detection with a corner off its neighbours' grid is rejected).
+DETECTOR_VERSION = 3
 ProgressFn = Callable[[int, int], None]
 
 

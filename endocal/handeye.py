@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,10 @@ METHODS = AXXB_METHODS + AXZB_METHODS
 # Motion needed for a determined hand-eye (Tsai & Lenz 1989: at least two motions with non-parallel rotation axes).
 MIN_ROTATION_DEG = 5.0
 MIN_AXIS_SPREAD = 0.1
+# Below this the hand-eye is determined but weakly: +-30 deg about one axis with +-4-6 deg about another (spread
+# 0.10-0.11) left the rotation 0.06-1.2 deg off under 0.2 deg of tracker noise, +-10 deg (0.26) at most 0.15 deg.
+# The presets' calibration motions spread 0.2-0.64.
+WARN_AXIS_SPREAD = 0.15
 DUPLICATE_ROT_DEG = 0.2
 DUPLICATE_TRANS_FRAC = 0.002
 SCREW_FLOOR_DEG = 0.5
@@ -188,7 +193,8 @@ def spread(n: int, count: int) -> np.ndarray:
 
 
 def motion_check(T_base_marker: np.ndarray, max_pairs: int = MAX_SOLVE_PAIRS) -> None:
-    """Refuse motion that cannot determine a hand-eye: too little rotation or rotation about one axis only.
+    """Refuse motion that cannot determine a hand-eye: too little rotation or rotation about one axis only; warn
+    where the second axis is barely there (``WARN_AXIS_SPREAD``).
 
     The motions tested: every pose's from the first, and those between each two of ``max_pairs`` evenly spread
     poses (of all poses, up to ``max_pairs``)."""
@@ -204,6 +210,10 @@ def motion_check(T_base_marker: np.ndarray, max_pairs: int = MAX_SOLVE_PAIRS) ->
     if s[1] < MIN_AXIS_SPREAD * s[0]:
         raise EndoError("every motion rotates about nearly one axis (second axis spread "
                         f"{s[1] / s[0]:.3f} < {MIN_AXIS_SPREAD}); the hand-eye is not determined: {MOTION_ADVICE}")
+    if s[1] < WARN_AXIS_SPREAD * s[0]:
+        warnings.warn(f"the motions rotate mostly about one axis (second axis spread {s[1] / s[0]:.3f} < "
+                      f"{WARN_AXIS_SPREAD}): the hand-eye rotation may be off by up to a degree; {MOTION_ADVICE}",
+                      stacklevel=2)
 
 
 def find_duplicates(T_base_marker: np.ndarray, T_camera_board: np.ndarray, depth: float) -> list[tuple[int, int]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import _handeye_data as bench
@@ -113,6 +114,22 @@ def test_degenerate_motion_is_refused_with_advice() -> None:
     T_tracker_marker, T_camera_board, _, _ = _synthetic(10, np.eye(3) * 0.01)
     with pytest.raises(EndoError, match="rotates at most"):
         solve_handeye(T_tracker_marker, T_camera_board)
+
+
+def test_motion_about_one_axis_and_a_little_of_another_warns() -> None:
+    # +-30 deg about z with a +-3.5 deg wobble about x (spread 0.125): solvable, but a review measured up to 1.2 deg
+    # of error from such motion under 0.2 deg of tracker noise; it passed without a word.
+    rng = np.random.default_rng(3)
+    three_axes = _synthetic(30, np.eye(3))
+    X, Z = three_axes[2], three_axes[3]
+    rotvecs = np.c_[rng.uniform(-3.5, 3.5, 30), np.zeros(30), rng.uniform(-30, 30, 30)] * np.pi / 180
+    T_board_camera = geometry.from_rt(geometry.rotvec_to_matrix(rotvecs), rng.normal(0, 20, (30, 3)) + [0, 0, -60])
+    with pytest.warns(UserWarning, match="mostly about one axis.*tilting"):
+        narrow = solve_handeye(Z @ T_board_camera @ geometry.invert(X), geometry.invert(T_board_camera))
+    assert bench.pose_error(narrow.T_marker_camera, X)[0] < 1e-6  # noise-free: still exact
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        solve_handeye(three_axes[0], three_axes[1])
 
 
 def test_save_load_round_trip_and_pose_lines(tmp_path: Path) -> None:

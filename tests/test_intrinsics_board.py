@@ -118,3 +118,45 @@ def test_hd_frames_are_searched_reduced_and_refined_at_full_resolution():
     assert corners is not None
     err = np.linalg.norm(corners - truth(camera, T), axis=1)
     assert err.mean() < 0.15 and err.max() < 0.5, (err.mean(), err.max())
+
+
+def test_grid_residuals_follow_lenses_and_real_detections_but_catch_a_misplaced_corner():
+    from pathlib import Path
+
+    from endocal.checkerboard import GRID_TOLERANCE, grid_residuals
+
+    # Exact projections through both lenses, tilted boards inside the FOV: a homography over two squares follows
+    # the lens's bend to a small share of the tolerance.
+    for camera, distance in ((PINHOLE, 32), (FISHEYE, 22)):
+        for tilt in ((0, 0), (40, -30), (55, 45), (0, 65)):
+            corners = truth(camera, pose(*tilt, 20, distance))
+            assert grid_residuals(corners, BOARD.rows, BOARD.cols).max() < GRID_TOLERANCE / 3, (camera.model, tilt)
+    # Real laparoscope detections (scikit-surgery's 14 x 10 board, tests/data): all well within it.
+    files = sorted((Path(__file__).parent / "data" / "sksurgery_laparoscope_calibration" / "left").glob("*.txt"))
+    assert len(files) == 9
+    for path in files:
+        real = np.loadtxt(path)
+        residuals = grid_residuals(real, 10, 14)
+        assert residuals.max() < 0.65 * GRID_TOLERANCE, path.name
+        # One corner moved by a fifth of its square, as the detector misplaces one on blurred, small squares.
+        moved = real.copy()
+        spacing = np.linalg.norm(real[45] - real[46])
+        moved[45] += 0.2 * spacing * np.array([0.6, 0.8])
+        bad = grid_residuals(moved, 10, 14)
+        assert bad.max() > GRID_TOLERANCE and np.unravel_index(bad.argmax(), bad.shape) == (3, 3), path.name
+
+
+def test_a_detection_with_a_corner_off_the_grid_is_rejected(monkeypatch):
+    T = pose(20, -15, 30, 32)
+    image = BoardRenderer(PINHOLE, supersample=2).render(BOARD, T)
+    assert detect_corners(image, BOARD) is not None
+    refine = cv2.cornerSubPix
+
+    def misplacing(gray, corners, *args):
+        out = refine(gray, corners, *args)
+        # A fifth of a square, as the detector misplaced one corner on about 2 % of the demo's recorded views.
+        out[20] += 0.2 * np.linalg.norm(out[21] - out[20])
+        return out
+
+    monkeypatch.setattr(cv2, "cornerSubPix", misplacing)
+    assert detect_corners(image, BOARD) is None
