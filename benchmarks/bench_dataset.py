@@ -108,6 +108,9 @@ def main() -> None:
         runs: dict[str, list[tuple[int, float, float]]] = {"dec": [], "dec1": [], "b1": [], "b2": [], "lzf": [],
                                                            "clk": []}
         loads = []
+        # Untimed: the first decode also starts the decoder and reads the files from disk (half the rate of later
+        # rounds), and the first round's decode is a ratio's denominator.
+        decode_rate(args.session)
         for _ in range(args.repeat):
             runs["dec"].append(decode_rate(args.session))
             runs["dec1"].append(decode_rate(args.session, threads=1))

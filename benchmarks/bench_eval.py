@@ -42,7 +42,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--no-sfm", action="store_true")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (0: torch's default; on a shared machine it oversubscribes the "
+                             "cores, 5 against 72 windows/s at a load of 3-4)")
     args = parser.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     from endocal.dataset.contract import load_manifest
     from endotrain.eval.baselines.sfm import pycolmap_missing

@@ -152,7 +152,11 @@ def peer_recording(folder: Path, offset_s: float = 0.121, seed: int = 1) -> None
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["cache"]:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("part", nargs="?", choices=["cache"], help="cache: only the detection-cache timing")
+    if parser.parse_args().part == "cache":
         with tempfile.TemporaryDirectory() as tmp:
             cache_timing(Path(tmp))
     else:

@@ -13,9 +13,9 @@ training split, each with its ratio to the constant mean motion in translation:
 - ``state kNN``: the mean motion of the k nearest training states (anchored poses; k picked on validation).
 - ``two-view``: rotation only, from the essential matrix of the dense flow with the dataset's K (RANSAC, 1 px), as a
   feature-free geometric method would get it, next to the identity's rotation error.
-- from ``report/windows.csv`` when present: the policy's ratio, and that of an oracle that takes SfM-SIFT's error
-  wherever SfM registered the window and the constant mean motion elsewhere (what a policy that matched SfM on its
-  windows and fell back to the mean elsewhere would reach).
+- from ``report/windows.csv`` when present: the policy's ratio, and that of an oracle that takes, on each window
+  SfM-SIFT registered, the smaller of SfM's and the constant mean motion's errors, and the mean motion's elsewhere (an
+  upper bound on what a policy that matched SfM on its windows and fell back to the mean elsewhere would reach).
 
 These estimators show a lower bound on what the inputs carry; a trained network may extract more. When they sit at
 the mean motion, a policy's margin over it has to come from cues that dense flow and a state lookup miss. The

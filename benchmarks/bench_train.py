@@ -3,7 +3,9 @@
 Prints, per preset: parameters; training samples/s (the EMA update of the weights included where the preset has
 one, and its share of the step); data-loader windows/s against what the training step consumes
 (the loader must deliver at least 3x); inference latency per window at the preset's own, 10 and 100 DDIM steps
-(batch 1); batched inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160
+(batch 1, the model alone: the chained flow given, one pass), and at the preset's own end to end as ``endo eval``
+predicts (``Policy.predict`` on uint8 frames: the chained flow computed, the rolls and mirrors averaged where the
+preset averages them); batched inference windows/s. Runs on a synthetic dataset at the dataset size of 160x160
 (tests/_synthetic.py).
 
     python benchmarks/bench_train.py [--presets tiny mid paper] [--paper-steps 1] [--device cpu] [--threads N]
@@ -46,7 +48,8 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
     step_net = net if compile_mode == "off" else torch.compile(net, mode=compile_mode)
     warm_up = 1 if compile_mode == "off" else 3
-    batches = iter(loader)
+    # The loader is gone through again as often as the steps need (the synthetic dataset has few batches).
+    batches = (batch for _ in iter(int, 1) for batch in loader)
     seen, elapsed, ema_elapsed = 0, 0.0, 0.0
     for i in range(steps + warm_up):
         batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
@@ -61,6 +64,9 @@ def _train_rate(net: MotionPolicyNet, loader: torch.utils.data.DataLoader, norm:
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if device.type == "cuda":
+            # The step runs asynchronously: without this wait its GPU time would be counted as the EMA update's.
+            torch.cuda.synchronize()
         t_ema = time.perf_counter()
         if ema is not None:
             ema.update(net, i)
@@ -80,6 +86,24 @@ def _loader_rate(loader: torch.utils.data.DataLoader, batches: int) -> float:
     t0 = time.perf_counter()
     n = sum(len(next(it)["action"]) for _ in range(batches))
     return n / (time.perf_counter() - t0)
+
+
+def _predict_latency(policy: Policy, root: Path, reps: int = 3) -> float:
+    """Milliseconds per window of ``Policy.predict`` at batch 1 on the first test window's uint8 frames."""
+    from endocal.dataset.shard import read_shard_arrays
+
+    manifest = load_manifest(root)
+    shard = next(s for s in manifest["shards"] if s["sequence"] in manifest["splits"]["test"])
+    arrays = read_shard_arrays(root / shard["path"], ("images", "pose6d"))
+    k = policy.horizon
+    frames = arrays["images"][None, :k + 1]
+    args = (frames[:, 0], frames[:, k], arrays["pose6d"][None, 0])
+    window = frames if policy.needs_window_frames else None
+    policy.predict(*args, frames=window)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        policy.predict(*args, frames=window)
+    return (time.perf_counter() - t0) / reps * 1e3
 
 
 def bench(name: str, root: Path, train_steps: int, device: torch.device, compile_mode: str = "off") -> None:
@@ -110,6 +134,7 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
         for _ in range(reps):
             policy.sample_normalised(a, b, s, steps, 0, flow)
         latency[steps] = (time.perf_counter() - t0) / reps * 1e3
+    end_to_end = _predict_latency(policy, root)
     batch = 64 if name == "tiny" or device.type == "cuda" else 16
     big = next(iter(torch.utils.data.DataLoader(ds, batch_size=batch)))
     bs = norm.normalise("state", big["state"].to(device))
@@ -118,11 +143,13 @@ def bench(name: str, root: Path, train_steps: int, device: torch.device, compile
                              big["flow"].to(device) if "flow" in big else None)
     batched = batch / (time.perf_counter() - t0)
     own_latency = "" if own in (10, 100) else f"{latency[own]:7.1f} ms @{own} ({cfg.diffusion.spacing}, the preset's), "
+    maps = len(policy.maps)
     print(f"{name:6s} params {count_parameters(net) / 1e6:6.2f} M | train {rate:7.1f} samples/s "
           f"({cfg.train.batch_size / rate:6.2f} s/step, {train_steps} steps, EMA update {100 * ema_share:4.1f} %) | "
           f"loader {load:8.1f} windows/s "
           f"(ratio {load / rate:6.1f}, workers {cfg.train.num_workers}, cache {cfg.train.cache_images}) | "
-          f"latency/window {own_latency}{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps | "
+          f"latency/window, model alone {own_latency}{latency[10]:7.1f} ms @10, {latency[100]:7.1f} ms @100 DDIM steps"
+          f"; end to end {end_to_end:7.1f} ms @{own} (flow computed, {maps} map{'s' if maps > 1 else ''} averaged) | "
           f"batched ({batch}) {batched:7.1f} windows/s @10", flush=True)
 
 

@@ -1,6 +1,10 @@
-"""Run every benchmark and print one table of all their figures, with the machine they ran on.
+"""Run the quick benchmarks and print one table of all their figures, with the machine they ran on.
 
-    python benchmarks/run_all.py [--only render train ...] [--markdown BENCHMARKS.md]
+    python benchmarks/run_all.py [--only render train ...] [--markdown /tmp/run_all.md]
+
+``BENCHMARKS`` lists the six it runs (render, hand-eye, tracking, dataset, train, eval); the others (clock, hand-eye
+over seeds, realism, motion cues, flow truth) need demo folders or run for long and are run on their own.
+``--markdown`` writes a new file (it refuses one that exists: BENCHMARKS.md is written by hand around these figures).
 
 Each benchmark script prints its own figures (ratios measured side by side in one run, medians or best-of-N where
 it repeats); this runner collects them into one table per machine. Timings on shared machines are noisy: compare
@@ -28,7 +32,7 @@ BENCHMARKS: list[tuple[str, str, list[str]]] = [
     ("tracking", "bench_tracking.py", ["--repeat", "1"]),
     ("dataset", "bench_dataset.py", ["--repeat", "1"]),
     ("train", "bench_train.py", ["--threads", "1"]),
-    ("eval", "bench_eval.py", []),
+    ("eval", "bench_eval.py", ["--threads", "1"]),
 ]
 
 
@@ -88,6 +92,8 @@ def main() -> None:
     parser.add_argument("--timeout", type=float, default=1200.0, help="seconds allowed per benchmark")
     parser.add_argument("--markdown", type=Path, help="also write the table as Markdown to this file")
     args = parser.parse_args()
+    if args.markdown is not None and args.markdown.exists():
+        parser.error(f"{args.markdown} exists; give a new file for --markdown")
     chosen = [b for b in BENCHMARKS if args.only is None or b[0] in args.only]
     host = machine()
     print(f"machine: {host}")
