@@ -92,7 +92,7 @@ def handeye(
     reference_tool: str = typer.Option("", "--reference-tool", help="optional reference tool"),
     camera: Path = typer.Option(None, "--camera", help="camera.json from endo calib intrinsics"),
     board: str = typer.Option(None, "--board", help="board (default: camera.json's; must agree with it): inner "
-                              "corners COLSxROWS or charuco:SQUARESxSQUARES:SQUARE_MM:MARKER_MM:DICT"),
+                              "corners COLSxROWS or charuco:SQUARESxSQUARES:SQUARE_MM:MARKER_MM:DICT[:legacy]"),
     square: float = typer.Option(None, "--square", help="checkerboard square size (mm; default: camera.json's)"),
     frame_times: Path = typer.Option(None, "--frame-times", help="sidecar frame,time CSV (capture clock); required "
                                      "for an image folder (row k: the k-th image by name)"),

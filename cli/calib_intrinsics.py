@@ -27,7 +27,8 @@ def register(calib_app: typer.Typer) -> None:
 def intrinsics(
     input_path: Path = typer.Argument(..., metavar="INPUT", help="Board video file, or a folder of images."),
     board: str = typer.Option("9x6", "--board", help="Checkerboard INNER corners COLSxROWS, or ChArUco e.g. "
-                              "charuco:11x8:3.0:2.2:DICT_5X5_100 (squares, square mm, marker mm, dictionary)."),
+                              "charuco:11x8:3.0:2.2:DICT_5X5_100 (squares, square mm, marker mm, dictionary; "
+                              "append :legacy for a board in OpenCV's pre-4.6 layout)."),
     square: float | None = typer.Option(None, "--square", help="Checkerboard square side in mm."),
     out: Path = typer.Option(Path("camera.json"), "--out", help="camera.json to write."),
     model: str = typer.Option("pinhole", "--model", help="Lens model: pinhole, fisheye or auto."),

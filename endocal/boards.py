@@ -1,7 +1,7 @@
 """One board definition for every calibration step: parse ``--board``, store it in camera.json, read it back.
 
 A board is an ``endocal.checkerboard.BoardSpec`` (inner corners ``COLSxROWS`` plus a square side) or an
-``endocal.charuco.CharucoSpec`` (``charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT``). Both answer the same questions:
+``endocal.charuco.CharucoSpec`` (``charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT[:legacy]``). Both answer the same questions:
 ``detect(image, fov) -> (ids, corners) | None`` (corner ids index ``object_points``, so a partial view counts),
 ``object_points(ids)``, ``n_corners``, ``orientation_unique``, ``text`` and ``to_dict``.
 """
@@ -39,7 +39,7 @@ def board_from_dict(d: dict[str, Any]) -> Board:
     try:
         if d.get("type", "checkerboard") == "charuco":
             return CharucoSpec(int(d["squares_x"]), int(d["squares_y"]), float(d["square_mm"]), float(d["marker_mm"]),
-                               str(d["dictionary"]))
+                               str(d["dictionary"]), bool(d.get("legacy", False)))
         return BoardSpec(int(d["cols"]), int(d["rows"]), float(d["square_mm"]))
     except (KeyError, TypeError, ValueError) as err:
         raise EndoError(f"board block {d!r} is incomplete ({type(err).__name__}: {err})") from None

@@ -351,10 +351,17 @@ def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 
     median deviations off; kept only if the points lie on it within 1 % of the radius, else the first circle
     stands), shrunk by ``margin_px`` to drop the blurred rim.
     """
+    return fit_fov_circle(images, margin_px)[0]
+
+
+def fit_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> tuple[FovCircle, bool]:
+    """``detect_fov_circle``'s circle and whether its rim fit held: False when the lit region's edge is not a
+    circle (a board in a dark room, a glint behind a capped lens), where the circle is only the lit region's."""
     stack = _grey_stack(images)
     peak, level = fov_brightness(list(stack), 90.0 if len(stack) >= 10 else 100.0)
     cx, cy, radius = _lit_region_circle(peak, level)
     points = _edge_points(peak, cx, cy, radius)
+    held = False
     if len(points) >= 8:
         fit = fit_circle(points)
         for _ in range(2):
@@ -362,7 +369,7 @@ def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 
             points = points[off <= max(3.0 * float(np.median(off)), 0.5)]
             fit = fit_circle(points)
         off = np.abs(np.hypot(points[:, 0] - fit[0], points[:, 1] - fit[1]) - fit[2])
-        # A lit region that is not a disc (a board in a dark room) keeps its first circle, for callers to judge.
-        if float(np.median(off)) <= 0.01 * fit[2]:
+        held = float(np.median(off)) <= 0.01 * fit[2]
+        if held:
             cx, cy, radius = fit
-    return FovCircle(cx, cy, radius - margin_px)
+    return FovCircle(cx, cy, radius - margin_px), held

@@ -5,9 +5,10 @@ chessboard of ``squares_x`` x ``squares_y`` squares with an ArUco marker in ever
 names the chessboard corners around it, so a view that shows only part of the board still gives identified corners,
 and corners can be found right up to the rim of an endoscope's field of view.
 
-Board frame (OpenCV >= 4.6 layout, not the legacy one): origin at the board's outer top-left corner, x along a row
-of squares, y down the rows, z into the board; square (i, j) spans ``[i, i+1] x [j, j+1]`` square sides and is black
-when ``i + j`` is even; chessboard corner ``id`` (0 .. (squares_x-1)(squares_y-1) - 1) sits at
+Board frame (OpenCV >= 4.6 layout): origin at the board's outer top-left corner, x along a row of squares, y down
+the rows, z into the board; square (i, j) spans ``[i, i+1] x [j, j+1]`` square sides and is black when ``i + j`` is
+even (``black_parity``; OpenCV's legacy layout, boards printed before 4.6, starts with a white square where the
+number of rows is even: the ``:legacy`` suffix); chessboard corner ``id`` (0 .. (squares_x-1)(squares_y-1) - 1) sits at
 ``((id % (squares_x-1)) + 1, (id // (squares_x-1)) + 1) * square_mm``; markers fill the white squares row by row with
 ids 0, 1, 2, ... and a margin of ``(square_mm - marker_mm) / 2`` on each side.
 """
@@ -38,13 +39,15 @@ def mm_text(value: float) -> str:
 @dataclass(frozen=True)
 class CharucoSpec:
     """A ChArUco board: ``squares_x`` x ``squares_y`` squares of ``square_mm``, markers of ``marker_mm`` from
-    the OpenCV predefined dictionary ``dictionary`` (e.g. ``DICT_5X5_100``)."""
+    the OpenCV predefined dictionary ``dictionary`` (e.g. ``DICT_5X5_100``), in OpenCV's legacy layout with
+    ``legacy``."""
 
     squares_x: int
     squares_y: int
     square_mm: float
     marker_mm: float
     dictionary: str
+    legacy: bool = False
 
     def __post_init__(self) -> None:
         import cv2
@@ -64,22 +67,30 @@ class CharucoSpec:
 
     @classmethod
     def parse(cls, text: str) -> CharucoSpec:
-        """A board from ``charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT`` (e.g. ``charuco:11x8:3.0:2.2:DICT_5X5_100``)."""
-        m = re.fullmatch(r"\s*charuco:(\d+)[xX](\d+):([0-9.]+):([0-9.]+):(\w+)\s*", text)
+        """A board from ``charuco:SXxSY:SQUARE_MM:MARKER_MM:DICT[:legacy]`` (e.g.
+        ``charuco:11x8:3.0:2.2:DICT_5X5_100``)."""
+        m = re.fullmatch(r"\s*charuco:(\d+)[xX](\d+):([0-9.]+):([0-9.]+):(\w+?)(:legacy)?\s*", text,
+                         flags=re.IGNORECASE)
         if not m:
             raise EndoError(f"ChArUco board {text!r} not understood; give charuco:SQUARESxSQUARES:SQUARE_MM:"
-                            "MARKER_MM:DICTIONARY, e.g. charuco:11x8:3.0:2.2:DICT_5X5_100")
+                            "MARKER_MM:DICTIONARY[:legacy], e.g. charuco:11x8:3.0:2.2:DICT_5X5_100")
         try:
             square, marker = float(m.group(3)), float(m.group(4))
         except ValueError:
             raise EndoError(f"ChArUco board {text!r}: square and marker sides must be numbers (mm)") from None
-        return cls(int(m.group(1)), int(m.group(2)), square, marker, m.group(5).upper())
+        return cls(int(m.group(1)), int(m.group(2)), square, marker, m.group(5).upper(), m.group(6) is not None)
 
     @property
     def text(self) -> str:
         """The ``--board`` string of this board."""
         return (f"charuco:{self.squares_x}x{self.squares_y}:{mm_text(self.square_mm)}:{mm_text(self.marker_mm)}:"
-                f"{self.dictionary}")
+                f"{self.dictionary}{':legacy' if self.legacy else ''}")
+
+    @property
+    def black_parity(self) -> int:
+        """Square (i, j) is black when ``(i + j) % 2`` equals this: 0, or 1 on a legacy board with an even number of
+        rows (OpenCV's ``setLegacyPattern``). Markers fill the other squares, numbered row by row."""
+        return int(self.legacy and self.squares_y % 2 == 0)
 
     @property
     def n_corners(self) -> int:
@@ -99,9 +110,10 @@ class CharucoSpec:
                          np.zeros(ids.size)], 1)
 
     def to_dict(self) -> dict[str, Any]:
-        """``{type, squares_x, squares_y, square_mm, marker_mm, dictionary}`` as stored in camera.json."""
+        """``{type, squares_x, squares_y, square_mm, marker_mm, dictionary, legacy}`` as stored in camera.json."""
         return {"type": "charuco", "squares_x": self.squares_x, "squares_y": self.squares_y,
-                "square_mm": self.square_mm, "marker_mm": self.marker_mm, "dictionary": self.dictionary}
+                "square_mm": self.square_mm, "marker_mm": self.marker_mm, "dictionary": self.dictionary,
+                "legacy": self.legacy}
 
     def marker_bits(self) -> np.ndarray:
         """Marker cell colours (n_markers, k+2, k+2) bool, True = white, border cells included, row 0 at the top."""
@@ -134,12 +146,17 @@ def _detector(spec: CharucoSpec) -> tuple[Any, Any]:
 
     board = cv2.aruco.CharucoBoard((spec.squares_x, spec.squares_y), spec.square_mm, spec.marker_mm,
                                    cv_dictionary(spec.dictionary))
+    board.setLegacyPattern(spec.legacy)
     params = cv2.aruco.DetectorParameters()
     # Sub-pixel marker corners make the per-corner local homographies, and so the chessboard-corner start points,
     # more accurate under strong lens distortion.
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     charuco = cv2.aruco.CharucoParameters()
-    charuco.minMarkers = 1
+    # A corner next to one detected marker only (minMarkers 1) is often misplaced: on rendered fisheye partial views
+    # 58 of 334 such corners were over 1 px off, up to 8 px, against none over 1.31 px of those next to two. Few of
+    # them have enough trusted neighbours for a local-grid check, and the rim coverage they add costs more than it
+    # gives: the mapping error over the FOV doubled with them (0.17 against 0.08 px mean).
+    charuco.minMarkers = 2
     return board, cv2.aruco.CharucoDetector(board, charuco, params)
 
 

@@ -252,11 +252,17 @@ def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Boar
 
 
 def list_images(folder: str | Path) -> list[Path]:
-    """Image files of a folder, sorted by name."""
+    """Image files of a folder in natural name order: numbers compare by value (``frame_2`` before ``frame_10``), as
+    a frame-times file's rows follow them; zero-padded names keep their plain order."""
     folder = Path(folder)
     if not folder.is_dir():
         raise EndoError(f"{folder} is not a folder of images")
-    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def natural(path: Path) -> tuple[list[tuple[int, int | str]], str]:
+        parts = [(0, int(part)) if part.isdigit() else (1, part) for part in re.split(r"(\d+)", path.name) if part]
+        return parts, path.name
+
+    paths = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural)
     if not paths:
         raise EndoError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
     return paths

@@ -29,8 +29,10 @@ from endocal.errors import EndoError
 CACHE_SCHEMA = "endo.corners"
 CACHE_SCHEMA_VERSION = 1
 # Bump when a detector change moves corners or changes the views detected, so older caches are not reused (2: the
-# frame step applies to a folder of images too; 3: a detection with a corner off its neighbours' grid is rejected).
-DETECTOR_VERSION = 3
+# frame step applies to a folder of images too; 3: a detection with a corner off its neighbours' grid is rejected;
+# 4: ChArUco corners need two detected markers). OpenCV's version is in the key as well: its detectors change between
+# releases (before 4.14 ChArUco corners came out half a pixel off).
+DETECTOR_VERSION = 4
 ProgressFn = Callable[[int, int], None]
 
 
@@ -59,10 +61,13 @@ def source_sha256(source: str | os.PathLike) -> str:
 
 
 def cache_key(source_sha: str, board: Board, fov: FovCircle | None, every: int) -> tuple[str, dict[str, Any]]:
-    """``(hex key, settings)``: SHA-256 of the recording's hash, the board and the detector settings."""
+    """``(hex key, settings)``: SHA-256 of the recording's hash, the board, the detector settings and OpenCV's
+    version."""
+    import cv2
+
     settings = {"source_sha256": source_sha, "board": board_dict(board), "every": int(every),
                 "fov": None if fov is None else [round(fov.cx, 6), round(fov.cy, 6), round(fov.radius, 6)],
-                "detector_version": DETECTOR_VERSION}
+                "detector_version": DETECTOR_VERSION, "opencv": cv2.__version__}
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest(), settings
 
 
@@ -116,13 +121,13 @@ def load_cache(path: str | os.PathLike, key: str) -> tuple[RecordingDetections, 
 def _detect(source: Path, board: Board, fov: FovCircle | None, frame_times: str | os.PathLike | None, every: int,
             progress: ProgressFn) -> RecordingDetections:
     from endocal.checkerboard import detect_in_images, detect_in_video, list_images
-    from endocal.video import VideoReader
+    from endocal.video import open_video
 
     if source.is_dir():
         paths = list_images(source)
         dets, size = detect_in_images(paths, board, fov, lambda i: progress(i + 1, len(paths)), every=every)
         return RecordingDetections(dets, len(paths), size, False)
-    reader = VideoReader(source, frame_times)
+    reader = open_video(source, frame_times)
     total = len(reader) if frame_times is not None else reader.frame_count_hint
     dets = detect_in_video(reader, board, fov, lambda i: progress(i + 1, total), every=every)
     return RecordingDetections(dets, len(reader), reader.size, False)

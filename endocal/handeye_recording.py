@@ -66,7 +66,16 @@ def handeye_from_recording(source: str | os.PathLike, tracker: str | os.PathLike
         raise EndoError(f"{source} is a folder of images: give its frame-times file, a frame,time CSV with one "
                         "capture time per image in name order")
     camera = CameraModel.load(camera_json)
-    if not source.is_dir():  # a wrong camera.json is said before minutes of corner detection, not after
+    # A wrong camera.json or frame-times file is said before minutes of corner detection, not after.
+    if source.is_dir():
+        from endocal.checkerboard import list_images
+        from endocal.video import read_frame_times
+
+        images, rows = len(list_images(source)), len(read_frame_times(frame_times)[1])
+        if rows != images:
+            raise EndoError(f"{frame_times} lists {rows} frames, the folder {source} has {images} images; give the "
+                            "frame-times file of this folder (one row per image, in name order)")
+    else:
         _check_size(open_video(source, frame_times).size, camera, source, camera_json)
     streams = read_tracker(tracker, tool=tool, reference_tool=reference_tool or None, **(tracker_options or {}))
     stream = next(iter(streams.values()))

@@ -369,13 +369,15 @@ def calibrate_intrinsics(object_points: Sequence[np.ndarray], image_points: Sequ
 
 
 def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
-    """The endoscope's FOV circle from sample frames, or None when the image has no dark surround.
+    """The endoscope's FOV circle from sample frames, or None when the image has no dark surround or its lit part is
+    not a disc.
 
     A circular field of view leaves the image corners black in every frame; if any corner patch is bright in the
     per-pixel maximum, the image is full-frame and there is no circle to find. A found circle must be bright
-    (in the per-pixel maximum) over 90% of its area.
+    (in the per-pixel maximum) over 90% of its area, and its rim must be a circle (``fit_fov_circle``): a lit
+    square passes the first test (91 % of its area-equivalent circle is lit), not the second.
     """
-    from endocal.camera import detect_fov_circle, fov_brightness
+    from endocal.camera import fit_fov_circle, fov_brightness
 
     peak, level = fov_brightness(list(frames))
     h, w = peak.shape
@@ -383,7 +385,9 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
     corners = [peak[:p, :p], peak[:p, -p:], peak[-p:, :p], peak[-p:, -p:]]
     if any(float(np.median(c)) > level for c in corners):
         return None
-    fov = detect_fov_circle(list(frames))
+    fov, rim_is_circle = fit_fov_circle(list(frames))
+    if not rim_is_circle:
+        return None
     # A real field of view is bright all over; a circle fitted around whatever was lit (a board moving in a dark
     # room) is not, and would wrongly reject detections.
     inside = fov.mask(w, h)
@@ -423,7 +427,7 @@ def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: 
     """``estimate_fov`` on ``fov_samples`` frames spread over a video or a folder of images (between ``fov_samples``
     and twice as many where the container does not tell the video's length)."""
     from endocal.checkerboard import check_same_size, list_images, read_image
-    from endocal.video import VideoReader
+    from endocal.video import open_video
 
     if source.is_dir():
         paths = list_images(source)
@@ -432,7 +436,7 @@ def _auto_fov(source: Path, frame_times: str | os.PathLike | None, fov_samples: 
         for k, image in zip(picks, images, strict=True):
             check_same_size(paths[k], image, paths[picks[0]], images[0])
         return estimate_fov(images)
-    reader = VideoReader(source, frame_times)
+    reader = open_video(source, frame_times)
     total = len(reader) if frame_times is not None else reader.frame_count_hint
     step = max(1, total // fov_samples)
     samples = []
@@ -484,7 +488,8 @@ def calibrate_recording(source: str | os.PathLike, board: Board, model: str = "p
     detections, image_size, total = found.detections, found.image_size, found.frames_seen
     if not detections:
         raise EndoError(f"the {describe(board)} was found in none of the {total} frames; check the board (a "
-                        "checkerboard's INNER corners, cols x rows) and that the board is visible")
+                        "checkerboard's INNER corners, cols x rows; a ChArUco board printed by OpenCV before 4.6 with "
+                        "an even number of rows needs the :legacy suffix) and that the board is visible")
     selected = select_views(detections, image_size, max_views=max_views, board=board)
     camera, report = calibrate_intrinsics([board.object_points(detections[k].corner_ids) for k in selected],
                                           [detections[k].corners for k in selected], image_size, model,

@@ -70,7 +70,11 @@ class PlusVideoReader:
         if keys.get("ElementType") != "MET_UCHAR" or self._channels not in (1, 3):
             raise EndoError(f"{self.path}: only 8-bit grey or RGB images are read (ElementType "
                             f"{keys.get('ElementType')}, {self._channels} channels); export the video as MET_UCHAR")
-        if width * height <= 1 or keys.get("ElementDataFile") != "LOCAL":
+        data_file = keys.get("ElementDataFile", "")
+        if width * height > 1 and data_file not in ("", "LOCAL"):
+            raise EndoError(f"{self.path} keeps its pixels in a separate file ({data_file}), which is not read; save "
+                            "the buffer with ElementDataFile = LOCAL (PLUS's default, e.g. from fCal or 3D Slicer)")
+        if width * height <= 1 or data_file != "LOCAL":
             raise EndoError(f"{self.path} holds no image data (a tracker-only buffer?); give the tracked video "
                             "buffer, or this file as the tracker log only")
         self._compressed = keys.get("CompressedData", "False").lower() == "true"

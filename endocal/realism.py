@@ -12,7 +12,9 @@ grey = BT.601 luma, statistics over the FOV pixels):
   at 1 px; the share of pairs with fewer than 15 inliers (fewer than 8 matches count as failed);
 * SIFT keypoints per frame: p5 / p50 / p95.
 
-``REAL`` holds the real figures; ``TARGETS`` the bands a simulated session must reach.
+``REAL`` holds the real figures; ``TARGETS`` the bands a simulated session must reach. The texture score is a mean
+per pixel and SIFT finds more at more pixels, so frames of another size are compared at ``REALISM_SIZE``
+(``realism_figures`` resizes them).
 """
 
 from __future__ import annotations
@@ -102,12 +104,20 @@ class _Accumulator:
     inliers: list[int]
 
 
+REALISM_SIZE = 160
+
+
 def realism_figures(sequences: Iterable[np.ndarray], mask: np.ndarray, rgb: bool = True) -> RealismFigures:
     """The realism table of frame sequences: each an (N, S, S, 3) uint8 stack (RGB, or BGR with ``rgb=False``)
-    already cropped to the FOV and resized (160 x 160 for the issue's figures); ``mask`` (S, S) bool is the FOV."""
+    already cropped to the FOV; ``mask`` (S, S) bool is the FOV. Frames of another size than ``REALISM_SIZE`` are
+    resized to it (area averaging; the mask keeps the pixels at least half inside), where the figures are defined."""
     import cv2
 
     mask = np.asarray(mask, bool)
+    size = (REALISM_SIZE, REALISM_SIZE)
+    resize = mask.shape != size
+    if resize:
+        mask = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) >= 0.5
     mask_u8 = mask.astype(np.uint8)
     sift = cv2.SIFT_create()
     acc = _Accumulator([], [], [], 0.0, 0.0, 0, [], [])
@@ -115,6 +125,8 @@ def realism_figures(sequences: Iterable[np.ndarray], mask: np.ndarray, rgb: bool
     for frames in sequences:
         feats = []
         for image in frames:
+            if resize:
+                image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
             gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY if rgb else cv2.COLOR_BGR2GRAY)
             inside = gray[mask]
             acc.texture.append(texture_score(image[..., ::-1] if rgb else image, mask))

@@ -58,9 +58,10 @@ def texture_score(image: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 
 def brightness_score(image: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Mean grey level (0-255) over ``mask``."""
+    """Mean grey level (0-255) over ``mask`` (boolean or 0/1)."""
     gray = _gray(image)
-    return float(gray[mask].mean()) if mask is not None else float(gray.mean())
+    # A 0/1 uint8 mask would index rows 0 and 1, not select pixels.
+    return float(gray[np.asarray(mask, bool)].mean()) if mask is not None else float(gray.mean())
 
 
 class FovScores:

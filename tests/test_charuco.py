@@ -40,17 +40,37 @@ def test_parse_and_round_trip():
             parse_board(bad, square)
 
 
-def test_rendered_pattern_is_opencvs_board_image():
+@pytest.mark.parametrize("text", ["charuco:11x8:3.0:2.2:DICT_5X5_100", "charuco:11x8:3.0:2.2:DICT_5X5_100:legacy",
+                                  "charuco:10x7:3.0:2.2:DICT_4X4_50:legacy"])
+def test_rendered_pattern_is_opencvs_board_image(text):
     """The renderer's texture against ``CharucoBoard.generateImage`` at 60 px per square: equal but for the
-    pixels OpenCV rounds at marker-cell edges."""
-    ppm = 60
-    v, u = np.mgrid[0:8 * ppm, 0:11 * ppm]
-    black, on_board = charuco_pattern(CHARUCO, ((u + 0.5) * 3.0 / ppm).astype(np.float32),
+    pixels OpenCV rounds at marker-cell edges (OpenCV's legacy layout too: an even number of rows starts white)."""
+    board = CharucoSpec.parse(text)
+    nx, ny, ppm = board.squares_x, board.squares_y, 60
+    v, u = np.mgrid[0:ny * ppm, 0:nx * ppm]
+    black, on_board = charuco_pattern(board, ((u + 0.5) * 3.0 / ppm).astype(np.float32),
                                       ((v + 0.5) * 3.0 / ppm).astype(np.float32))
-    cv_board = cv2.aruco.CharucoBoard((11, 8), 3.0, 2.2, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_100))
-    reference = cv_board.generateImage((11 * ppm, 8 * ppm), marginSize=0, borderBits=1) < 128
+    cv_board = cv2.aruco.CharucoBoard((nx, ny), 3.0, 2.2,
+                                      cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary)))
+    cv_board.setLegacyPattern(board.legacy)
+    reference = cv_board.generateImage((nx * ppm, ny * ppm), marginSize=0, borderBits=1) < 128
     assert on_board.all()
     assert np.mean(reference != black) < 0.03
+    assert board_from_dict(board_dict(board)) == board == parse_board(board.text)
+
+
+def test_legacy_board_is_detected_only_as_legacy():
+    """A board printed in OpenCV's pre-4.6 layout with 8 rows has its black and white squares swapped: read as the
+    current layout it is not found at all."""
+    legacy = CharucoSpec.parse("charuco:11x8:3.0:2.2:DICT_5X5_100:LEGACY")
+    assert legacy.legacy and legacy.text.endswith(":legacy") and legacy != CHARUCO
+    T = pose(15, -10, 30, 30.0, board=legacy)
+    image = BoardRenderer(PINHOLE, supersample=2).render(legacy, T)
+    ids, corners = legacy.detect(image)
+    assert len(ids) > 50
+    truth = PINHOLE.project(legacy.object_points(ids) @ T[:3, :3].T + T[:3, 3])
+    assert np.linalg.norm(corners - truth, axis=1).max() < 0.5
+    assert CHARUCO.detect(image) is None
 
 
 @pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])

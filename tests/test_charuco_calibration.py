@@ -62,6 +62,23 @@ def mapping_error_px(truth: CameraModel, estimate: CameraModel) -> np.ndarray:
     return np.linalg.norm(estimate.project(truth.unproject(pixels)) - pixels, axis=1)
 
 
+def test_no_misplaced_corner_in_partial_fisheye_views():
+    """A corner next to one detected marker only was often misplaced: with OpenCV's minMarkers = 1, 58 of 334 such
+    corners over these 30 views were more than 1 px from the truth and 28 more than 2 px (up to 8 px)."""
+    camera = wide_fisheye()
+    renderer = BoardRenderer(camera, supersample=2)
+    rng = np.random.default_rng(0)
+    errors = []
+    for T in partial_views(camera, 30):
+        found = CHARUCO.detect(renderer.render(CHARUCO, T, blur_sigma_px=0.6, noise_std=2.0, rng=rng), camera.fov)
+        if found is not None:
+            ids, corners = found
+            errors.append(np.linalg.norm(corners - camera.project(CHARUCO.object_points(ids) @ T[:3, :3].T
+                                                                  + T[:3, 3]), axis=1))
+    errors = np.concatenate(errors)
+    assert len(errors) > 600 and np.median(errors) < 0.15 and errors.max() < 1.5, (len(errors), errors.max())
+
+
 @pytest.mark.slow
 def test_fisheye_from_partial_charuco_views_only(tmp_path):
     camera = wide_fisheye()
@@ -130,6 +147,23 @@ def test_handeye_from_charuco_video_and_image_folder(tmp_path):
     assert run.exit_code == 2 and "calibrated with" in run.output and not (tmp_path / "bad.json").exists()
     run = runner.invoke(app, ["calib", "handeye", str(folder), *common[:4], "--out", str(tmp_path / "bad.json")])
     assert run.exit_code == 2 and "frame-times" in run.output
+
+
+def test_a_folder_and_frame_times_that_disagree_are_refused_before_detection(tmp_path):
+    """The count was checked after every image had been searched for corners: minutes on a real folder."""
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(5):
+        cv2.imwrite(str(folder / f"{k}.png"), np.zeros((48, 64, 3), np.uint8))
+    (tmp_path / "ft.csv").write_text("frame,time\n0,0.0\n1,0.1\n2,0.2\n")
+    CameraModel("pinhole", 64, 48, [[50, 0, 32], [0, 50, 24], [0, 0, 1]], np.zeros(5), None).save(
+        tmp_path / "camera.json")
+    (tmp_path / "tracker.csv").write_text("not read\n")
+    run = runner.invoke(app, ["calib", "handeye", str(folder), "--tracker", str(tmp_path / "tracker.csv"),
+                              "--camera", str(tmp_path / "camera.json"), "--frame-times", str(tmp_path / "ft.csv"),
+                              "--board", "9x6", "--square", "2.5", "--out", str(tmp_path / "he.json")])
+    assert run.exit_code == 2 and "lists 3 frames" in run.output and "has 5 images" in run.output, run.output
+    assert not (tmp_path / "he.json").exists() and not list(tmp_path.glob("camera.corners-*"))
 
 
 def test_detection_cache_is_keyed_and_reused(tmp_path):

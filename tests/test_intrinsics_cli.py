@@ -172,3 +172,15 @@ def test_image_folder_input(tmp_path, monkeypatch):
     # A calibration needs 6 views: fewer is refused before any work, not blamed on the recording afterwards.
     assert_refused(run(folder, "--square", 2.5, "--out", tmp_path / "few.json", "--max-views", "5"),
                    tmp_path / "few.json", "needs at least 6")
+
+
+def test_image_folders_are_listed_in_natural_order(tmp_path):
+    """A frame-times file's row k belongs to the k-th image: with plain string order frame_10.png came third and got
+    frame_2's time."""
+    import cv2
+
+    from endocal.checkerboard import list_images
+
+    for k in (0, 1, 2, 9, 10, 11, 100):
+        cv2.imwrite(str(tmp_path / f"frame_{k}.png"), np.zeros((4, 4), np.uint8))
+    assert [p.stem for p in list_images(tmp_path)] == [f"frame_{k}" for k in (0, 1, 2, 9, 10, 11, 100)]

@@ -82,6 +82,13 @@ def test_estimate_fov_none_for_full_frame_images():
     dark_room = np.zeros((480, 640), np.uint8)
     dark_room[150:300, 200:480] = 200
     assert estimate_fov([dark_room]) is None
+    # A lit square's area-equivalent circle is 91 % lit, yet its edge is no circle; nor is a capped scope's glint.
+    square = np.zeros((480, 640), np.uint8)
+    square[140:340, 220:420] = 150
+    assert estimate_fov([square] * 3) is None
+    glint = np.zeros((480, 640), np.uint8)
+    glint[(xx - 300) ** 2 + (yy - 200) ** 2 <= 3**2] = 255
+    assert estimate_fov([glint]) is None
 
 
 def test_fov_samples_stay_few_and_spread_when_the_container_has_no_length(monkeypatch, tmp_path):
@@ -94,7 +101,7 @@ def test_fov_samples_stay_few_and_spread_when_the_container_has_no_length(monkey
     class Unsized:
         frame_count_hint = 0
 
-        def __init__(self, path, frame_times=None):
+        def __init__(self, path, *options):
             pass
 
         def __iter__(self):

@@ -7,6 +7,7 @@ import pytest
 
 from endocal.camera import FovCircle
 from endocal.realism import REAL, TARGETS, meets_targets, realism_figures, realism_rows
+from endocal.scores import texture_score
 
 S = 160
 
@@ -60,3 +61,20 @@ def test_real_figures_meet_their_own_targets():
     rows = realism_rows([REAL, REAL])
     assert len(rows) == len(REAL.as_dict()) and all(len(r) == 4 for r in rows)
     assert ("red / green mean ratio", "1.60", "1.60", "1.60") in rows
+
+
+def test_frames_of_another_size_are_scored_at_160(mask):
+    """The figures are defined at 160 x 160: a 96 px dataset's texture score of one scene was 28 where 22 at 160."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    big = np.stack([cv2.GaussianBlur(rng.uniform(0, 255, (2 * S, 2 * S, 3)).astype(np.float32), (0, 0), 2.5)
+                    for _ in range(8)])
+    big = np.clip((big - 127.5) * 6 + 127.5, 0, 255).astype(np.uint8)
+    big_mask = FovCircle(S - 0.5, S - 0.5, 0.94 * S).mask(2 * S, 2 * S)
+    fig = realism_figures([big], big_mask)
+    small = np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_AREA) for f in big])
+    small_mask = cv2.resize(big_mask.astype(np.float32), (S, S), interpolation=cv2.INTER_AREA) >= 0.5
+    assert fig == realism_figures([small], small_mask)
+    native = np.median([texture_score(f[..., ::-1], big_mask) for f in big])
+    assert fig.texture_p50 > 1.5 * native  # halving the size doubles a blurred image's gradients

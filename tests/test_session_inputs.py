@@ -52,6 +52,20 @@ def test_plus_video_reader_gives_the_fixture_frames_and_times():
     np.testing.assert_allclose(endoscope.T_tracker_tool[7], fixture.endoscope_pose(7), atol=1e-8)
 
 
+def test_calibration_corner_detection_reads_a_tracked_buffer(tmp_path):
+    """``endo calib handeye BUFFER.igs.mha --tracker BUFFER.igs.mha`` read the buffer's size, then failed to open it
+    for the corner detection ("cannot open video"): the detection opened every video with OpenCV."""
+    from endocal.checkerboard import BoardSpec
+    from endocal.detections import detect_recording
+    from endocal.intrinsics import _auto_fov
+
+    found = detect_recording(FIXTURE, BoardSpec(9, 6, 2.5), None, cache_beside=tmp_path / "camera.json")
+    assert found.frames_seen == len(WITH_IMAGE) and found.image_size == (fixture.W, fixture.H)
+    # The field of view found in the same buffer: the fixture's disc of radius 16 px at (24, 20), less the 2 px rim.
+    fov = _auto_fov(FIXTURE, None, 8, lambda *_: None)
+    assert abs(fov.cx - 24) < 0.5 and abs(fov.cy - 20) < 0.5 and abs(fov.radius - 14) < 1, fov
+
+
 def test_plus_video_reader_on_a_real_compressed_tracked_buffer():
     reader = PlusVideoReader(NWIRE)
     frames = list(reader)

@@ -229,6 +229,19 @@ def test_plus_left_handed_matrix_is_refused(tmp_path: Path) -> None:
         read_tracker(path)
 
 
+def test_plus_column_major_matrix_is_refused(tmp_path: Path) -> None:
+    """A transposed matrix has a proper rotation (its transpose) and the translation in its bottom row: it was read
+    as a pose with no translation, the rotation inverted, and no word."""
+    T = geometry.from_rt(geometry.rotvec_to_matrix(np.array([0.1, 0.2, 0.3])), np.array([10.0, -20.0, 300.0]))
+    path = tmp_path / "col.igs.mha"
+    path.write_text("ObjectType = Image\nSeq_Frame0000_ProbeToTrackerTransform = "
+                    + " ".join(f"{v:.12g}" for v in T.T.ravel())
+                    + "\nSeq_Frame0000_ProbeToTrackerTransformStatus = OK\nSeq_Frame0000_Timestamp = 1.0\n"
+                    "ElementDataFile = LOCAL\n")
+    with pytest.raises(EndoError, match="column-major"):
+        read_tracker(path)
+
+
 def test_aurora_fork_zero_tools_and_truncated_row_are_missing() -> None:
     assert detect_format(AURORA) == "ndi_capi"
     with pytest.warns(UserWarning, match="truncated"):
@@ -356,6 +369,16 @@ def test_generic_csv_column_orders(tmp_path: Path) -> None:
     np.testing.assert_allclose(s.T_tracker_tool[0, :3, :3], R, atol=1e-12)
     with pytest.raises(EndoError, match="missing"):
         read_tracker(ros, fmt="csv", columns="t qw qx qy tx ty tz")
+    # Empty fields and quoted text keep their columns: runs of delimiters were merged, which shifted the columns
+    # after a ROS export's blank frame_id (the pose came out rotated by 180 deg), and a quoted "OK" read as missing.
+    blank = tmp_path / "blank.csv"
+    blank.write_text(f'1.0,0,,100,-50,300,{q[1]},{q[2]},{q[3]},{q[0]},"Partially Out of Volume"\n'
+                     f'1.1,1,,100,-50,300,{q[1]},{q[2]},{q[3]},{q[0]},"OK"\n')
+    s = read_tracker(blank, fmt="csv", columns="t frame _ tx ty tz qx qy qz qw status")["tool"]
+    np.testing.assert_allclose(s.T_tracker_tool[1, :3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(s.T_tracker_tool[1, :3, 3], [100, -50, 300])
+    assert s.ok.tolist() == [False, True] and s.frame.tolist() == [0, 1]
+    assert s.status.tolist() == ["Partially Out of Volume", "OK"]
 
 
 def test_duplicates_dropped_and_nan_quaternion_missing(tmp_path: Path) -> None:

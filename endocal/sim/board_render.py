@@ -37,15 +37,15 @@ def checkerboard_pattern(board: BoardSpec, x_board: np.ndarray, y_board: np.ndar
 
 def charuco_pattern(board: CharucoSpec, x_board: np.ndarray, y_board: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(black, on_board)`` masks of board-frame points (mm) on a ChArUco board (``endocal.charuco`` layout): black
-    squares where ``i + j`` is even, each white square's marker cells from the dictionary, a white margin one
-    square wide."""
+    squares where ``(i + j) % 2`` is the board's ``black_parity``, each white square's marker cells from the
+    dictionary, a white margin one square wide."""
     sq = np.float32(board.square_mm)
     ix = np.floor(x_board / sq).astype(np.int64)
     iy = np.floor(y_board / sq).astype(np.int64)
     nx, ny = board.squares_x, board.squares_y
     on_pattern = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
     on_board = (ix >= -1) & (ix <= nx) & (iy >= -1) & (iy <= ny)
-    black = on_pattern & ((ix + iy) % 2 == 0)
+    black = on_pattern & ((ix + iy) % 2 == board.black_parity)
     cells = board.marker_bits()
     k = cells.shape[1]
     margin = np.float32(0.5 * (board.square_mm - board.marker_mm))
@@ -54,7 +54,8 @@ def charuco_pattern(board: CharucoSpec, x_board: np.ndarray, y_board: np.ndarray
     cx = np.floor((x_board - ix * sq - margin) / cell).astype(np.int64)
     cy = np.floor((y_board - iy * sq - margin) / cell).astype(np.int64)
     in_marker = on_pattern & ~black & (cx >= 0) & (cx < k) & (cy >= 0) & (cy < k)
-    # White squares are numbered row by row: square (ix, iy) is white when ix + iy is odd.
+    # White squares are numbered row by row (they alternate, so the count before square n of the row-major order is
+    # n // 2 in either layout).
     marker_id = (iy * nx + ix) // 2
     ids = marker_id[in_marker]
     black[in_marker] = ~cells[ids, cy[in_marker], cx[in_marker]]

@@ -6,6 +6,7 @@ The caller names every column, e.g. TUM ``"t tx ty tz qx qy qz qw"`` (scalar las
 
 from __future__ import annotations
 
+import csv
 import os
 import re
 from pathlib import Path
@@ -39,15 +40,24 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
                         f"{', '.join(KNOWN_COLUMNS)}")
     col = {n: k for k, n in enumerate(names) if n != "_"}
     rows = []
+    delimiter = None
     for line in path.read_text(encoding="utf-8-sig", errors="replace").splitlines():
         text = line.strip()
-        if not text or text.startswith("#") or not re.match(r"^[-+.\d]", text):
+        if not text or text.startswith("#") or not re.match(r"^\"?[-+.\d]", text):
             continue
         if re.search(r"[;\t]", text) and any(re.fullmatch(r"[-+]?\d+,\d+", f.strip())
                                              for f in re.split(r"[;\t]", text)):
             raise EndoError(f"{path}: {text[:40]!r} writes decimal commas (a European locale's export); export it "
                             "again with '.' as the decimal mark")
-        fields = [f for f in re.split(r"[,;\s]+", text) if f != ""]
+        if delimiter is None:
+            # One delimiter for the file, from its first data row: splitting on runs of any of them merged the empty
+            # fields of a CSV (a ROS export's blank frame_id) and shifted every later column.
+            delimiter = next((d for d in (",", ";", "\t") if d in text), " ")
+        if delimiter == " ":
+            fields = text.split()
+        else:
+            # csv keeps empty fields and strips quotes ("OK", "Partially Out of Volume").
+            fields = [f.strip() for f in next(csv.reader([text], delimiter=delimiter, skipinitialspace=True))]
         if len(fields) < len(names):
             continue
         rows.append(fields)

@@ -93,8 +93,9 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
     """Validate 4x4 samples given as matrices: non-finite, NDI-invalid and impossible ones (further than
     ``MAX_DISTANCE_MM``, rotation entries beyond 1.5) become missing, with one warning; reflections refused.
 
-    Rotation blocks are re-orthonormalised (files round them). A left-handed block (det < 0) means the file uses a
-    different convention: raise ``EndoError`` rather than guess.
+    Rotation blocks are re-orthonormalised (files round them). A left-handed block (det < 0), or a bottom row other
+    than ``0 0 0 1`` (a column-major file puts the translation there), means the file uses a different convention:
+    raise ``EndoError`` rather than guess.
     """
     T = np.array(T, dtype=np.float64, copy=True).reshape(-1, 4, 4)
     ok = np.asarray(ok, dtype=bool).copy()
@@ -106,6 +107,11 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
                     & np.all(np.abs(np.nan_to_num(T[:, :3, :3])) <= 1.0 + MAX_QUAT_NORM_ERROR, axis=(1, 2)))
     warn_impossible(int(np.count_nonzero(ok & ~written_missing & ~possible)), source)
     ok &= ~written_missing & possible
+    off_row = np.flatnonzero(ok & ~np.all(np.abs(T[:, 3] - [0.0, 0.0, 0.0, 1.0]) <= 1e-6, axis=1))
+    if off_row.size:
+        raise EndoError(f"{source}: sample {int(off_row[0])}'s bottom row is {np.round(T[off_row[0], 3], 4).tolist()}, "
+                        "not [0, 0, 0, 1]: the file writes its matrices column-major (transposed) or is not a pose; "
+                        "check its matrix layout")
     R = T[ok, :3, :3]
     if R.shape[0]:
         det = np.linalg.det(R)

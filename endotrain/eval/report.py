@@ -123,7 +123,8 @@ def report_summary(result: EvaluationResult) -> dict[str, Any]:
                                             "window, n of them (the paper's Table 1, All)",
                        "windows_trans_mm, windows_rot_deg": "mean and std over all scored windows, pooled",
                        "coverage_pct": "share of the tracked frames with an estimate, pooled over the frames"},
-        "scores": {"texture": "mean Sobel magnitude of the source image I_t (paper eq. 2a)",
+        "scores": {"texture": "mean Sobel magnitude of the source image I_t (paper eq. 2a) over the FOV pixels "
+                              "whose 3x3 neighbourhood is inside it (the rim's edge is not texture)",
                    "illum": "|brightness[t+w] - brightness[t]| (paper eq. 2b)"},
         "methods": [_method_summary(result, m) for m in result.methods],
         "notes": list(result.notes),
