@@ -90,7 +90,7 @@ def check_folder(folder: Path, dataset: str, extra_shift: str | None = None, ide
     import h5py
 
     from endocal.camera import CameraModel, undistort_maps
-    from endocal.clock import SMOOTH_S, check_sequence_clock, estimate_offset
+    from endocal.clock import SMOOTH_S, ClockEstimate, check_sequence_clock, estimate_offset
     from endocal.dataset.build import check_sequence, clock_disagrees, time_offset_of
     from endocal.dataset.session import load_session
     from endocal.handeye import HandEyeResult
@@ -126,8 +126,9 @@ def check_folder(folder: Path, dataset: str, extra_shift: str | None = None, ide
         else:
             clock = check_sequence_clock(shards[entry.id], stream, handeye.T_marker_camera, K, built_with, max_gap_s)
         cpu = time.process_time() - cpu
-        error, std = (np.nan, np.nan) if clock is None else (clock.offset_s - true_offset, clock.std_s)
-        warned = clock is not None and clock_disagrees(clock, built_with)
+        measured = isinstance(clock, ClockEstimate)
+        error, std = (clock.offset_s - true_offset, clock.std_s) if measured else (np.nan, np.nan)
+        warned = measured and clock_disagrees(clock, built_with)
         rows.append((entry.id, error, std, warned, cpu, frames))
     return rows
 

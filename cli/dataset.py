@@ -13,7 +13,7 @@ EXAMPLE = ("Example: endo build-dataset session/session.toml --camera camera.jso
            "dataset")
 
 if TYPE_CHECKING:
-    from endocal.clock import ClockEstimate
+    from endocal.clock import ClockEstimate, ClockUnmeasured
     from endocal.dataset.build import BuildResult
 
 
@@ -77,9 +77,15 @@ def _print_summary(result: BuildResult, out: Path) -> None:
         console.print(f"clock: {warning}", style="yellow")
 
 
-def _clock_cell(clock: ClockEstimate | None) -> str:
-    """A sequence's own clock offset (ms) with its uncertainty, or why there is none."""
-    return "-" if clock is None else f"{1e3 * clock.offset_s:.1f}±{1e3 * clock.std_s:.1f}"
+def _clock_cell(clock: ClockEstimate | ClockUnmeasured | None) -> str:
+    """A sequence's own clock offset (ms) with its uncertainty, or why there is none ("off": not checked)."""
+    from endocal.clock import ClockUnmeasured
+
+    if clock is None:
+        return "off"
+    if isinstance(clock, ClockUnmeasured):
+        return clock.reason
+    return f"{1e3 * clock.offset_s:.1f}±{1e3 * clock.std_s:.1f}"
 
 
 @handle_errors
@@ -124,7 +130,7 @@ def info_cmd(
         from endocal.realism import realism_rows
 
         figures = dataset_realism(dataset)
-        console.print(table("realism (issue 12 definitions) against real sinus endoscopy",
+        console.print(table("realism (issue 12 definitions, frames at 160 x 160) against real sinus endoscopy",
                             ["figure", *figures, "real"], realism_rows(list(figures.values()))))
     if contact_sheet is not None:
         console.print(f"contact sheet: {write_sheet(dataset, contact_sheet, force=force)}")

@@ -18,8 +18,9 @@ agree with best:
    steering the offset; camera poses come from the tracker, smoothed once more (``SMOOTH_S``), interpolated once
    on a 1 ms grid;
 3. the sum is minimised over ``d`` on a 4 ms grid over the search range (a third of the pairs, at most 40 tracks
-   each), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola through the
-   minimum and its neighbours (``sync.peak_lag``);
+   each; where its least cost lies at an end of the range, once more over ``WIDE_SEARCH_S``: a restarted capture can
+   move the clock by more), then with all tracks on a 2 ms grid within 80 ms of its best, and refined by the parabola
+   through the minimum and its neighbours (``sync.peak_lag``);
 4. its uncertainty is the standard error of the mean of 8 independent estimates, one per contiguous block of
    pairs (each the optimum of that block alone, within 0.25 s, 8 ms grid): "batch means". Where the tracker's
    noise sets the error (slow motion), the whole cost's valley is sharp around a wrong optimum, so its curvature,
@@ -45,6 +46,11 @@ HUBER_PX = 1.0
 PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
 SMOOTH_S = 0.05  # on top of the build's 30 ms: about 60 ms in all
+WIDE_SEARCH_S = 1.5
+# Why a sequence has no estimate (``ClockUnmeasured.reason``).
+FEW_PAIRS = "few pairs"  # too few frame pairs tracked, or covered by the tracker
+STILL = "still"  # the image hardly moved
+AT_EDGE = "at search edge"  # the least cost at an end of +-WIDE_SEARCH_S: far off, or the video cannot tell
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,13 @@ class ClockEstimate:
     std_s: float
     pairs: int
     residual_px: float
+
+
+@dataclass(frozen=True)
+class ClockUnmeasured:
+    """A sequence whose video gave no offset, and why: ``FEW_PAIRS``, ``STILL`` or ``AT_EDGE``."""
+
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -190,41 +203,51 @@ def _block_std(lags: np.ndarray, cost: np.ndarray) -> float:
 
 def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStream, T_marker_camera: np.ndarray,
                     K: np.ndarray, offset0_s: float, search_s: float = 0.5, max_gap_s: float = 0.05,
-                    min_motion_px: float = 0.5) -> ClockEstimate | None:
+                    min_motion_px: float = 0.5, wide_s: float = WIDE_SEARCH_S) -> ClockEstimate | ClockUnmeasured:
     """A sequence's clock offset from feature ``tracks`` between its frames (capture times ``frame_times`` (N,)),
-    searched over ``offset0_s +- search_s`` (module docstring, steps 2-4).
+    searched over ``offset0_s +- search_s``, and over ``+- wide_s`` where that search ends at its edge (module
+    docstring, steps 2-4).
 
-    None when fewer than ``MIN_PAIRS`` pairs were tracked (and covered by the tracker), the image hardly moved
-    (median track shorter than ``min_motion_px``) or the optimum lies at the end of the search range.
+    ``ClockUnmeasured`` when fewer than ``MIN_PAIRS`` pairs were tracked (and covered by the tracker; ``FEW_PAIRS``),
+    the image hardly moved (median track shorter than ``min_motion_px``; ``STILL``) or the optimum lies at the end
+    of the wide search too (``AT_EDGE``).
     """
     if tracks.first.size < MIN_PAIRS:
-        return None
+        return ClockUnmeasured(FEW_PAIRS)
     focal_px = 0.5 * float(K[0, 0] + K[1, 1])
     moved = focal_px * np.linalg.norm(tracks.x_b[..., :2] - tracks.x_a[..., :2], axis=-1)
     if np.median([np.median(m[u]) for m, u in zip(moved, tracks.used, strict=True)]) < min_motion_px:
-        return None
+        return ClockUnmeasured(STILL)
     # Epoch times carry ~0.2 us of float64 resolution; the search works on times relative to the sequence.
     t_ref = float(frame_times[0])
     times = np.asarray(frame_times, dtype=np.float64) - t_ref
-    margin = search_s + 0.1
-    poses = _pose_table(rebased(stream, t_ref), T_marker_camera, times[0] + offset0_s - margin,
-                        times[-1] + offset0_s + margin, max_gap_s)
+    stream = rebased(stream, t_ref)
     t_first, t_second = times[tracks.first], times[tracks.second]
-    coarse = offset0_s + np.arange(-search_s, search_s + 1e-9, 4 * GRID_STEP_S)
     # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
     subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
                                  first=tracks.first[::3], second=tracks.second[::3])
-    coarse_cost = epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px)
-    start = _best_lag(coarse, coarse_cost)
-    # Pairs the tracker covers at every lag: near dropouts, a search this wide can be left with a handful.
-    if start is None or np.count_nonzero(np.isfinite(coarse_cost).all(axis=0)) < MIN_PAIRS // 3:
-        return None
+    for reach in (search_s, max(wide_s, search_s)):
+        margin = reach + 0.1
+        poses = _pose_table(stream, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
+                            max_gap_s)
+        coarse = offset0_s + np.arange(-reach, reach + 1e-9, 4 * GRID_STEP_S)
+        coarse_cost = epipolar_cost(subset, t_first[::3], t_second[::3], poses, coarse, focal_px)
+        # Pairs the tracker covers at every lag: near dropouts, a search this wide can be left with a handful.
+        if np.count_nonzero(np.isfinite(coarse_cost).all(axis=0)) < MIN_PAIRS // 3:
+            return ClockUnmeasured(FEW_PAIRS if reach == search_s else AT_EDGE)
+        start = _best_lag(coarse, coarse_cost)
+        if start is not None:
+            break
+    else:
+        return ClockUnmeasured(AT_EDGE)
     near = round(start / GRID_STEP_S) * GRID_STEP_S + np.arange(-40, 41) * 2 * GRID_STEP_S
     cost = epipolar_cost(tracks, t_first, t_second, poses, near, focal_px)
     measured = np.isfinite(cost).all(axis=0)
+    if np.count_nonzero(measured) < MIN_PAIRS:
+        return ClockUnmeasured(FEW_PAIRS)
     offset = _best_lag(near, cost)
-    if offset is None or np.count_nonzero(measured) < MIN_PAIRS:
-        return None
+    if offset is None:
+        return ClockUnmeasured(AT_EDGE)
     # Blocks alone scatter further than the whole: their optima are searched within 0.25 s, on an 8 ms grid.
     wide = offset + np.arange(-0.25, 0.25 + 1e-9, 8 * GRID_STEP_S)
     std = _block_std(wide, epipolar_cost(tracks, t_first, t_second, poses, wide, focal_px))
@@ -265,9 +288,10 @@ def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 
 
 def check_sequence_clock(shard_path: str | os.PathLike, stream: PoseStream, T_marker_camera: np.ndarray,
                          K: np.ndarray, offset0_s: float, max_gap_s: float = 0.05,
-                         smooth_s: float = SMOOTH_S) -> ClockEstimate | None:
+                         smooth_s: float = SMOOTH_S) -> ClockEstimate | ClockUnmeasured:
     """A built sequence's own clock offset from its shard's images and its tracker ``stream`` (see the module
-    docstring), searched within 0.5 s of ``offset0_s``; None when its video cannot tell. The stream is smoothed
+    docstring), searched within 0.5 s of ``offset0_s`` (1.5 s where that ends at its edge); ``ClockUnmeasured``
+    when its video cannot tell. The stream is smoothed
     once more (``sync.smooth_stream``, sigma ``smooth_s``): the build's 30 ms leave the lever arm's noise, which
     sets this check's error, while the relative motion over the pairs' 0.13-0.5 s barely changes."""
 

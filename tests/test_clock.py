@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from endocal import geometry as g
-from endocal.clock import PairTracks, estimate_offset, sampson_px
+from endocal.clock import (
+    AT_EDGE,
+    FEW_PAIRS,
+    STILL,
+    ClockEstimate,
+    ClockUnmeasured,
+    PairTracks,
+    estimate_offset,
+    sampson_px,
+)
 from endocal.tracking.stream import PoseStream
 
 K = np.array([[60.0, 0, 79.5], [0, 60.0, 79.5], [0, 0, 1]])
@@ -81,11 +90,21 @@ def test_epipolar_search_recovers_a_known_offset_near_walls(true_offset_s):
     t_log = np.arange(98.0, 112.0, 1 / 60.0)
     stream = _stream(t_log, T_world_camera(t_log - true_offset_s) @ g.invert(T_marker_camera))
     est = estimate_offset(tracks, frame_times, stream, T_marker_camera, K, true_offset_s + 0.04)
-    assert est is not None and abs(est.offset_s - true_offset_s) < 1e-3, est
+    assert isinstance(est, ClockEstimate) and abs(est.offset_s - true_offset_s) < 1e-3, est
     assert 0 < est.std_s < 2e-3 and est.pairs == first.size and est.residual_px < 0.2
     # A camera that stands still cannot tell its clock.
     still = dataclasses.replace(tracks, x_b=ray + 1e-5)
-    assert estimate_offset(still, frame_times, stream, T_marker_camera, K, 0.0) is None
+    assert estimate_offset(still, frame_times, stream, T_marker_camera, K, 0.0) == ClockUnmeasured(STILL)
+    if true_offset_s == 0.0:
+        # A restarted capture moves the clock by more than the first search's 0.5 s: the wide search finds it, and
+        # an offset beyond that as well says so instead of giving nothing.
+        far = estimate_offset(tracks, frame_times, stream, T_marker_camera, K, true_offset_s + 0.7)
+        assert isinstance(far, ClockEstimate) and abs(far.offset_s - true_offset_s) < 1e-3, far
+        beyond = estimate_offset(tracks, frame_times, stream, T_marker_camera, K, true_offset_s + 2.0)
+        assert beyond == ClockUnmeasured(AT_EDGE), beyond
+        few = dataclasses.replace(tracks, first=first[:30], second=second[:30], x_a=ray[:30], x_b=x_b[:30],
+                                  used=tracks.used[:30])
+        assert estimate_offset(few, frame_times, stream, T_marker_camera, K, 0.0) == ClockUnmeasured(FEW_PAIRS)
 
 
 @pytest.mark.slow
@@ -111,7 +130,7 @@ def test_build_dataset_reports_a_shifted_sequence_clock(tmp_path):
     shards = {s["sequence"]: s for s in json.loads((tmp_path / "ds" / "manifest.json").read_text())["shards"]}
     report = {s.sequence: (s.clock, truth["sequences"][s.sequence]["time_offset_s"]) for s in result.sequences}
     for sequence, (clock, true_offset) in report.items():
-        assert clock is not None and clock.std_s < 0.06, report
+        assert isinstance(clock, ClockEstimate) and clock.std_s < 0.06, report
         assert abs(clock.offset_s - true_offset) < 3 * clock.std_s, report
         assert shards[sequence]["clock_check"]["offset_s"] == pytest.approx(clock.offset_s)
         assert shards[sequence]["time_offset_s"] == truth["time_offset_s"]
@@ -133,7 +152,6 @@ def test_simulator_refuses_a_clock_shift_for_an_unknown_sequence(tmp_path):
 
 def test_an_estimate_without_an_uncertainty_is_judged_against_the_floor():
     """max(nan, 8 ms) is nan, and no gap is larger than 3 x nan: a NaN std used to silence the warning."""
-    from endocal.clock import ClockEstimate
     from endocal.dataset.build import CLOCK_SCATTER_S, clock_disagrees
 
     assert clock_disagrees(ClockEstimate(0.300, float("nan"), 60, 0.4), 0.0)

@@ -538,6 +538,10 @@ def test_fov_scores_equal_definitions_to_float32_rounding(tmp_path):
         assert brightness == pytest.approx(ref_brightness, rel=1e-6)
         assert texture == pytest.approx(texture_score(image, mask), rel=1e-6)
         assert brightness == pytest.approx(brightness_score(image, mask), rel=1e-6)
+        # The public functions take a 0/1 mask as well as a boolean one.
+        mask01 = mask.astype(np.uint8)
+        assert brightness_score(image, mask01) == pytest.approx(brightness, rel=1e-6)
+        assert texture_score(image, mask01) == pytest.approx(texture, rel=1e-6)
 
 
 def test_stored_scores_equal_scores_of_stored_images(built):
@@ -626,3 +630,24 @@ def test_contact_sheet_is_replaced_with_force(built, tmp_path):
                                       "--force"])
     assert result.exit_code == 0, result.output
     assert cv2_image_shape(sheet)[1] == 6 * 64 and not list(tmp_path.glob(".*part*"))
+
+
+def test_a_clock_search_that_ends_at_its_edge_is_reported(built, tmp_path, monkeypatch):
+    """A sequence whose own offset search ended at its edge (clocks far off, or a video that cannot tell) was as
+    silent as one with the check turned off: '-' in the table, null in the manifest, no warning."""
+    import endocal.clock
+    from cli.dataset import _clock_cell
+    from endocal.clock import AT_EDGE, FEW_PAIRS, ClockUnmeasured
+
+    out, first, _ = built
+    session = out.parent / "session"
+    edge_on = first.sequences[0].sequence
+    monkeypatch.setattr(endocal.clock, "check_sequence_clock",
+                        lambda path, *_: ClockUnmeasured(AT_EDGE if Path(path).stem == edge_on else FEW_PAIRS))
+    result = build_dataset(session / "session.toml", session / "camera.json", session / "handeye.json",
+                           tmp_path / "ds", BuildConfig(size=64, horizon=4, smooth_s=0.0))
+    assert [w.split(":")[0] for w in result.warnings] == [edge_on] and "edge of the search" in result.warnings[0]
+    shards = {s["sequence"]: s for s in json.loads((tmp_path / "ds" / "manifest.json").read_text())["shards"]}
+    assert {k: v["clock_check"] for k, v in shards.items()} == {
+        s.sequence: {"reason": AT_EDGE if s.sequence == edge_on else FEW_PAIRS} for s in result.sequences}
+    assert [_clock_cell(s.clock) for s in result.sequences[:1]] == [AT_EDGE] and _clock_cell(None) == "off"

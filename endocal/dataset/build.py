@@ -78,7 +78,7 @@ from endocal.validation import check_build_options
 from endocal.writable import check_room
 
 if TYPE_CHECKING:
-    from endocal.clock import ClockEstimate
+    from endocal.clock import ClockEstimate, ClockUnmeasured
 
 COMPRESSIONS = (None, "lzf", "gzip")
 # A sequence's own offset further than 3 uncertainties, each at least this, from the one it is built with is
@@ -124,7 +124,8 @@ class SequenceSummary:
     windows: int
     seconds: float = 0.0
     time_offset_s: float = 0.0  # the offset it was built with
-    clock: ClockEstimate | None = None  # its own offset, from its video (None: not checked or not measurable)
+    # Its own offset, from its video; why there is none (ClockUnmeasured); None: not checked.
+    clock: ClockEstimate | ClockUnmeasured | None = None
 
 
 @dataclass
@@ -736,15 +737,16 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
     (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset contradicts the one
-    it was built with (``clock_disagrees``)."""
-    from endocal.clock import check_sequence_clock
+    it was built with (``clock_disagrees``) or whose offset search ended at its edge (far off, or a video that
+    cannot tell)."""
+    from endocal.clock import AT_EDGE, WIDE_SEARCH_S, ClockEstimate, ClockUnmeasured, check_sequence_clock
 
-    def own_clock(summary: SequenceSummary) -> ClockEstimate | None:
+    def own_clock(summary: SequenceSummary) -> ClockEstimate | ClockUnmeasured:
         entry = entries[summary.sequence]
         return check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream, handeye.T_marker_camera, K,
                                     time_offset_of(entry, handeye), config.max_gap_s)
 
-    clocks: list[ClockEstimate | None] = [None] * len(summaries)
+    clocks: list[ClockEstimate | ClockUnmeasured | None] = [None] * len(summaries)
     if config.clock_check:
         # One sequence a thread: the tracking (OpenCV, single-threaded here) and the offset search (numpy) run
         # without the GIL, so the sequences share the cores.
@@ -755,8 +757,13 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
         entry = entries[summary.sequence]
         summary.time_offset_s = time_offset_of(entry, handeye)
         summary.clock = clock
-        if summary.clock is not None and clock_disagrees(summary.clock, summary.time_offset_s):
-            source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
+        source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
+        if isinstance(clock, ClockUnmeasured) and clock.reason == AT_EDGE:
+            warnings.append(
+                f"{entry.id}: its own video's best clock offset lies at the edge of the search, "
+                f"{1e3 * WIDE_SEARCH_S:.0f} ms around {source} {1e3 * summary.time_offset_s:.1f} ms: its clocks may "
+                "be off by more than that (capture restarted?), or its video cannot tell; check the sequence")
+        if isinstance(clock, ClockEstimate) and clock_disagrees(clock, summary.time_offset_s):
             warnings.append(
                 f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} ± "
                 f"{1e3 * summary.clock.std_s:.1f} ms, {1e3 * (summary.clock.offset_s - summary.time_offset_s):+.1f} "
@@ -789,8 +796,9 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
         summary = next((s for s in summaries or [] if s.sequence == entry.id), None)
         if summary is not None:
             shards[-1]["time_offset_s"] = summary.time_offset_s
+            # null: not checked; {"reason"}: no estimate and why; else the estimate (NaN written as null).
             shards[-1]["clock_check"] = None if summary.clock is None else {
-                k: (v if np.isfinite(v) else None) for k, v in asdict(summary.clock).items()}
+                k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in asdict(summary.clock).items()}
     stats = dataset_stats(train, config.horizon)
     if stats["state"]["count"] == 0:
         raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "
