@@ -26,6 +26,10 @@ from endocal.validation import check_camera
 CAMERA_SCHEMA = "endo.camera"
 CAMERA_SCHEMA_VERSION = 1
 MODELS = ("pinhole", "fisheye")
+# The lit region's boundary is a disc's when its median distance from the fitted circle is within this share of the
+# radius (``fit_fov_circle``): a lit square's is 10 %, a capped scope's glint 14 %, a pixel disc's of radius 16 px
+# 1.6 %, a fisheye calibration video's FOV cut by the image's top and bottom 0.1 %.
+DISC_ROUNDNESS = 0.03
 
 
 @dataclass(frozen=True)
@@ -282,9 +286,10 @@ def fit_circle(points: np.ndarray) -> tuple[float, float, float]:
     return float(cx), float(cy), float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
 
 
-def _lit_region_circle(peak: np.ndarray, level: float) -> tuple[float, float, float]:
+def _lit_region_circle(peak: np.ndarray, level: float) -> tuple[float, float, float, float]:
     """First guess of the FOV circle: a circle fitted to the boundary of the largest region brighter than ``level``
-    (points on the image border belong to the frame edge and are left out)."""
+    (points on the image border belong to the frame edge and are left out), ``(cx, cy, radius, roundness)`` with
+    the boundary's median distance from that circle over its radius as ``roundness`` (0 for a disc)."""
     import cv2
 
     binary = cv2.morphologyEx((peak > level).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
@@ -296,7 +301,9 @@ def _lit_region_circle(peak: np.ndarray, level: float) -> tuple[float, float, fl
     on_border = (pts[:, 0] <= 0) | (pts[:, 1] <= 0) | (pts[:, 0] >= w - 1) | (pts[:, 1] >= h - 1)
     if np.count_nonzero(~on_border) >= 8:
         pts = pts[~on_border]
-    return fit_circle(pts)
+    cx, cy, radius = fit_circle(pts)
+    off = np.abs(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - radius)
+    return cx, cy, radius, float(np.median(off)) / max(radius, 1e-9)
 
 
 def _edge_points(peak: np.ndarray, cx: float, cy: float, r0: float, rays: int = 360) -> np.ndarray:
@@ -355,11 +362,13 @@ def detect_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 
 
 
 def fit_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0) -> tuple[FovCircle, bool]:
-    """``detect_fov_circle``'s circle and whether its rim fit held: False when the lit region's edge is not a
-    circle (a board in a dark room, a glint behind a capped lens), where the circle is only the lit region's."""
+    """``detect_fov_circle``'s circle and whether the lit region is a disc: its rim fit held, or the boundary of the
+    lit region lies on its circle within ``DISC_ROUNDNESS`` of the radius (a board's own edges can outshine the rim
+    along many rays, while the lit region is still the disc). A lit square's boundary is 10 % off its circle."""
     stack = _grey_stack(images)
     peak, level = fov_brightness(list(stack), 90.0 if len(stack) >= 10 else 100.0)
-    cx, cy, radius = _lit_region_circle(peak, level)
+    cx, cy, radius, roundness = _lit_region_circle(peak, level)
+    first_is_disc = roundness <= DISC_ROUNDNESS
     points = _edge_points(peak, cx, cy, radius)
     held = False
     if len(points) >= 8:
@@ -372,4 +381,4 @@ def fit_fov_circle(images: np.ndarray | list[np.ndarray], margin_px: float = 2.0
         held = float(np.median(off)) <= 0.01 * fit[2]
         if held:
             cx, cy, radius = fit
-    return FovCircle(cx, cy, radius - margin_px), held
+    return FovCircle(cx, cy, radius - margin_px), held or first_is_disc

@@ -632,9 +632,9 @@ def test_contact_sheet_is_replaced_with_force(built, tmp_path):
     assert cv2_image_shape(sheet)[1] == 6 * 64 and not list(tmp_path.glob(".*part*"))
 
 
-def test_a_clock_search_that_ends_at_its_edge_is_reported(built, tmp_path, monkeypatch):
-    """A sequence whose own offset search ended at its edge (clocks far off, or a video that cannot tell) was as
-    silent as one with the check turned off: '-' in the table, null in the manifest, no warning."""
+def test_why_a_sequence_has_no_clock_estimate_is_reported(built, tmp_path, monkeypatch):
+    """A sequence whose video gave no offset (its search ended at its edge: clocks far off, or a video that cannot
+    tell; too few pairs) was reported as if the check were off: '-' in the table, null in the manifest."""
     import endocal.clock
     from cli.dataset import _clock_cell
     from endocal.clock import AT_EDGE, FEW_PAIRS, ClockUnmeasured
@@ -646,7 +646,8 @@ def test_a_clock_search_that_ends_at_its_edge_is_reported(built, tmp_path, monke
                         lambda path, *_: ClockUnmeasured(AT_EDGE if Path(path).stem == edge_on else FEW_PAIRS))
     result = build_dataset(session / "session.toml", session / "camera.json", session / "handeye.json",
                            tmp_path / "ds", BuildConfig(size=64, horizon=4, smooth_s=0.0))
-    assert [w.split(":")[0] for w in result.warnings] == [edge_on] and "edge of the search" in result.warnings[0]
+    # No warning: on the demo's correct clocks a search that ends at its edge is a video that cannot tell.
+    assert not result.warnings
     shards = {s["sequence"]: s for s in json.loads((tmp_path / "ds" / "manifest.json").read_text())["shards"]}
     assert {k: v["clock_check"] for k, v in shards.items()} == {
         s.sequence: {"reason": AT_EDGE if s.sequence == edge_on else FEW_PAIRS} for s in result.sequences}

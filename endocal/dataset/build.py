@@ -737,9 +737,10 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
                   config: BuildConfig) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
     (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset contradicts the one
-    it was built with (``clock_disagrees``) or whose offset search ended at its edge (far off, or a video that
-    cannot tell)."""
-    from endocal.clock import AT_EDGE, WIDE_SEARCH_S, ClockEstimate, ClockUnmeasured, check_sequence_clock
+    it was built with (``clock_disagrees``). A sequence without an estimate keeps the reason (``ClockUnmeasured``)
+    for the manifest and the table, without a warning: a search that ends at its edge means clocks more than 1.5 s
+    off or a video that cannot tell, and on the demo's correct clocks it is the latter (docs/tuning.md)."""
+    from endocal.clock import ClockEstimate, check_sequence_clock
 
     def own_clock(summary: SequenceSummary) -> ClockEstimate | ClockUnmeasured:
         entry = entries[summary.sequence]
@@ -757,13 +758,8 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
         entry = entries[summary.sequence]
         summary.time_offset_s = time_offset_of(entry, handeye)
         summary.clock = clock
-        source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
-        if isinstance(clock, ClockUnmeasured) and clock.reason == AT_EDGE:
-            warnings.append(
-                f"{entry.id}: its own video's best clock offset lies at the edge of the search, "
-                f"{1e3 * WIDE_SEARCH_S:.0f} ms around {source} {1e3 * summary.time_offset_s:.1f} ms: its clocks may "
-                "be off by more than that (capture restarted?), or its video cannot tell; check the sequence")
         if isinstance(clock, ClockEstimate) and clock_disagrees(clock, summary.time_offset_s):
+            source = "handeye.json's" if entry.time_offset is None else "its session.toml time_offset"
             warnings.append(
                 f"{entry.id}: its own video puts the clock offset at {1e3 * summary.clock.offset_s:.1f} ± "
                 f"{1e3 * summary.clock.std_s:.1f} ms, {1e3 * (summary.clock.offset_s - summary.time_offset_s):+.1f} "
