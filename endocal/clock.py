@@ -291,9 +291,9 @@ def check_sequence_clock(shard_path: str | os.PathLike, stream: PoseStream, T_ma
                          smooth_s: float = SMOOTH_S) -> ClockEstimate | ClockUnmeasured:
     """A built sequence's own clock offset from its shard's images and its tracker ``stream`` (see the module
     docstring), searched within 0.5 s of ``offset0_s`` (1.5 s where that ends at its edge); ``ClockUnmeasured``
-    when its video cannot tell. The stream is smoothed
-    once more (``sync.smooth_stream``, sigma ``smooth_s``): the build's 30 ms leave the lever arm's noise, which
-    sets this check's error, while the relative motion over the pairs' 0.13-0.5 s barely changes."""
+    when its video cannot tell. The stream is smoothed once more (``sync.smooth_stream``, sigma ``smooth_s``): the
+    build's 30 ms leave the lever arm's noise, which sets this check's error, while the relative motion over the
+    pairs' 0.13-0.5 s barely changes."""
 
     tracks, times = shard_tracks(shard_path, K)
     return estimate_offset(tracks, times, smooth_stream(stream, smooth_s, max_gap_s), T_marker_camera, K, offset0_s,

@@ -374,7 +374,7 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
 
     A circular field of view leaves the image corners black in every frame; if any corner patch is bright in the
     per-pixel maximum, the image is full-frame and there is no circle to find. A found circle must be bright
-    (in the per-pixel maximum) over 90% of its area, and its rim must be a circle (``fit_fov_circle``): a lit
+    (in the per-pixel maximum) over 90% of its area, and the lit region must be a disc (``fit_fov_circle``): a lit
     square passes the first test (91 % of its area-equivalent circle is lit), not the second.
     """
     from endocal.camera import fit_fov_circle, fov_brightness
@@ -385,8 +385,8 @@ def estimate_fov(frames: Sequence[np.ndarray]) -> FovCircle | None:
     corners = [peak[:p, :p], peak[:p, -p:], peak[-p:, :p], peak[-p:, -p:]]
     if any(float(np.median(c)) > level for c in corners):
         return None
-    fov, rim_is_circle = fit_fov_circle(list(frames))
-    if not rim_is_circle:
+    fov, is_disc = fit_fov_circle(list(frames))
+    if not is_disc:
         return None
     # A real field of view is bright all over; a circle fitted around whatever was lit (a board moving in a dark
     # room) is not, and would wrongly reject detections.
