@@ -259,7 +259,8 @@ def list_images(folder: str | Path) -> list[Path]:
         raise EndoError(f"{folder} is not a folder of images")
 
     def natural(path: Path) -> tuple[list[tuple[int, int | str]], str]:
-        parts = [(0, int(part)) if part.isdigit() else (1, part) for part in re.split(r"(\d+)", path.name) if part]
+        parts = [(0, int(part)) if re.fullmatch(r"[0-9]+", part) else (1, part)
+                 for part in re.split(r"([0-9]+)", path.name) if part]
         return parts, path.name
 
     paths = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural)

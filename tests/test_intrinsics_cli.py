@@ -184,3 +184,5 @@ def test_image_folders_are_listed_in_natural_order(tmp_path):
     for k in (0, 1, 2, 9, 10, 11, 100):
         cv2.imwrite(str(tmp_path / f"frame_{k}.png"), np.zeros((4, 4), np.uint8))
     assert [p.stem for p in list_images(tmp_path)] == [f"frame_{k}" for k in (0, 1, 2, 9, 10, 11, 100)]
+    cv2.imwrite(str(tmp_path / "\u00b2.png"), np.zeros((4, 4), np.uint8))  # a digit int() does not read
+    assert list_images(tmp_path)[-1].name == "\u00b2.png"

@@ -240,6 +240,15 @@ def test_plus_column_major_matrix_is_refused(tmp_path: Path) -> None:
                     "ElementDataFile = LOCAL\n")
     with pytest.raises(EndoError, match="column-major"):
         read_tracker(path)
+    # An all-zero matrix is a sample written as missing, not a layout to refuse.
+    path.write_text("ObjectType = Image\nSeq_Frame0000_ProbeToTrackerTransform = " + " ".join(["0"] * 16)
+                    + "\nSeq_Frame0000_ProbeToTrackerTransformStatus = OK\nSeq_Frame0000_Timestamp = 1.0\n"
+                    "Seq_Frame0001_ProbeToTrackerTransform = " + " ".join(f"{v:.12g}" for v in T.ravel())
+                    + "\nSeq_Frame0001_ProbeToTrackerTransformStatus = OK\nSeq_Frame0001_Timestamp = 1.1\n"
+                    "ElementDataFile = LOCAL\n")
+    stream = read_tracker(path)["Probe"]
+    assert stream.ok.tolist() == [False, True]
+    np.testing.assert_allclose(stream.T_tracker_tool[1], T, atol=1e-9)
 
 
 def test_aurora_fork_zero_tools_and_truncated_row_are_missing() -> None:
@@ -379,6 +388,18 @@ def test_generic_csv_column_orders(tmp_path: Path) -> None:
     np.testing.assert_allclose(s.T_tracker_tool[1, :3, 3], [100, -50, 300])
     assert s.ok.tolist() == [False, True] and s.frame.tolist() == [0, 1]
     assert s.status.tolist() == ["Partially Out of Volume", "OK"]
+    # Each row finds its own delimiter: a Vicon export's lone sample-rate line, or a space-separated row with a stray
+    # comma, must not fix one for the file (a first version of the fix lost every row of both).
+    vicon = tmp_path / "vicon.csv"
+    vicon.write_text("Trajectories\n100\n,,Scope:RB\nFrame,Sub Frame,t,TX,TY,TZ,QX,QY,QZ,QW\n"
+                     f"1,0,0.01,1,2,3,{q[1]},{q[2]},{q[3]},{q[0]}\n2,0,0.02,1,2,3,{q[1]},{q[2]},{q[3]},{q[0]}\n")
+    s = read_tracker(vicon, fmt="csv", columns="_ _ t tx ty tz qx qy qz qw")["tool"]
+    assert s.ok.tolist() == [True, True] and s.times.tolist() == [0.01, 0.02]
+    stray = tmp_path / "stray.txt"
+    stray.write_text(f"1.0 1 2 3 {q[1]} {q[2]} {q[3]} {q[0]},\n2.0 1 2 3 {q[1]} {q[2]} {q[3]} {q[0]} # a note, ok\n")
+    s = read_tracker(stray, fmt="csv", columns="t tx ty tz qx qy qz qw")["tool"]
+    assert s.ok.tolist() == [True, True]
+    np.testing.assert_allclose(s.T_tracker_tool[:, :3, 3], [[1, 2, 3], [1, 2, 3]])
 
 
 def test_duplicates_dropped_and_nan_quaternion_missing(tmp_path: Path) -> None:

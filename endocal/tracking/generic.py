@@ -20,6 +20,20 @@ from endocal.tracking.stream import PoseStream
 KNOWN_COLUMNS = ("t", "tx", "ty", "tz", "qw", "qx", "qy", "qz", "status", "frame", "rms", "_")
 
 
+def _fields(text: str, count: int) -> list[str] | None:
+    """The fields of one row: split on the first of its delimiters (comma, semicolon, tab) that gives at least
+    ``count``, else on runs of whitespace, commas and semicolons together; None when neither gives ``count``.
+    Splitting on such runs first merged the empty fields of a CSV (a ROS export's blank frame_id) and shifted every
+    later column; csv keeps them and strips quotes ("OK", "Partially Out of Volume"). The runs stay for the rows a
+    single delimiter does not split (a space-separated row with a stray comma or a trailing comment)."""
+    for delimiter in [d for d in (",", ";", "\t") if d in text]:
+        fields = [f.strip() for f in next(csv.reader([text], delimiter=delimiter, skipinitialspace=True))]
+        if len(fields) >= count:
+            return fields
+    fields = [f for f in re.split(r"[,;\s]+", text) if f]
+    return fields if len(fields) >= count else None
+
+
 def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: str = "tool",
                      time_scale: float = 1.0, position_scale: float = 1.0) -> dict[str, PoseStream]:
     """Read a delimited trajectory whose columns are declared in ``columns`` (names from ``KNOWN_COLUMNS``).
@@ -40,7 +54,6 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
                         f"{', '.join(KNOWN_COLUMNS)}")
     col = {n: k for k, n in enumerate(names) if n != "_"}
     rows = []
-    delimiter = None
     for line in path.read_text(encoding="utf-8-sig", errors="replace").splitlines():
         text = line.strip()
         if not text or text.startswith("#") or not re.match(r"^\"?[-+.\d]", text):
@@ -49,18 +62,9 @@ def read_generic_csv(path: str | os.PathLike, columns: str | list[str], tool: st
                                              for f in re.split(r"[;\t]", text)):
             raise EndoError(f"{path}: {text[:40]!r} writes decimal commas (a European locale's export); export it "
                             "again with '.' as the decimal mark")
-        if delimiter is None:
-            # One delimiter for the file, from its first data row: splitting on runs of any of them merged the empty
-            # fields of a CSV (a ROS export's blank frame_id) and shifted every later column.
-            delimiter = next((d for d in (",", ";", "\t") if d in text), " ")
-        if delimiter == " ":
-            fields = text.split()
-        else:
-            # csv keeps empty fields and strips quotes ("OK", "Partially Out of Volume").
-            fields = [f.strip() for f in next(csv.reader([text], delimiter=delimiter, skipinitialspace=True))]
-        if len(fields) < len(names):
-            continue
-        rows.append(fields)
+        fields = _fields(text, len(names))
+        if fields is not None:
+            rows.append(fields)
     if not rows:
         raise EndoError(f"{path}: no data rows with {len(names)} columns ({' '.join(names)})")
 

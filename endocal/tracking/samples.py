@@ -107,7 +107,10 @@ def check_matrices(T: np.ndarray, ok: np.ndarray, source: str) -> tuple[np.ndarr
                     & np.all(np.abs(np.nan_to_num(T[:, :3, :3])) <= 1.0 + MAX_QUAT_NORM_ERROR, axis=(1, 2)))
     warn_impossible(int(np.count_nonzero(ok & ~written_missing & ~possible)), source)
     ok &= ~written_missing & possible
-    off_row = np.flatnonzero(ok & ~np.all(np.abs(T[:, 3] - [0.0, 0.0, 0.0, 1.0]) <= 1e-6, axis=1))
+    # An all-zero (degenerate) rotation block is a sample written as missing, not a layout.
+    solid = np.zeros(len(T), bool)
+    solid[ok] = np.abs(np.linalg.det(T[ok, :3, :3])) >= 1e-6
+    off_row = np.flatnonzero(ok & solid & ~np.all(np.abs(T[:, 3] - [0.0, 0.0, 0.0, 1.0]) <= 1e-6, axis=1))
     if off_row.size:
         raise EndoError(f"{source}: sample {int(off_row[0])}'s bottom row is {np.round(T[off_row[0], 3], 4).tolist()}, "
                         "not [0, 0, 0, 1]: the file writes its matrices column-major (transposed) or is not a pose; "
