@@ -162,8 +162,9 @@ def test_generic_csv_logs_build_with_format_keys(tmp_path):
     frames = [np.full((40, 48, 3), 60 + 10 * i, np.uint8) for i in range(12)]
     write_video(tmp_path / "v.mp4", frames, 30.0, frame_times=capture)
     sequences = [{"id": f"S0{k}", "specimen": f"S0{k}", "video": "v.mp4", "frame_times": "v.frames.csv",
-                  "tracker": "log.csv", "tool": "Endoscope", "format": "csv", "columns": "t _ tx ty tz qx qy qz qw",
-                  "position_scale": 1000.0, "time_scale": 1e-9} for k in (1, 2, 3)]
+                  "tracker": "log.csv", "tool": "Endoscope", "format": "CSV" if k == 2 else "csv",  # any case
+                  "columns": "t _ tx ty tz qx qy qz qw", "position_scale": 1000.0, "time_scale": 1e-9}
+                 for k in (1, 2, 3)]
     session = _session(tmp_path, sequences)
     camera, handeye = _camera(tmp_path / "camera.json", 48, 40), _handeye(tmp_path / "he.json", 0.0)
     build_dataset(session, camera, handeye, tmp_path / "ds", BuildConfig(size=32, horizon=2, smooth_s=0.0))
@@ -225,6 +226,19 @@ def test_session_tracker_keys_are_checked(tmp_path, keys, message):
         load_session(session)
     parsed = load_session(session, strict=False)
     assert [s.id for s in parsed.sequences] == ["b", "c"]
+
+
+def test_an_unknown_format_is_one_problem(tmp_path):
+    """Its other keys were judged against the unknown format too: "'columns' applies to generic logs only; set format
+    csv" beside "format 'CSV' is not one of", when the user had written csv in capitals."""
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    (tmp_path / "log.csv").write_text("x\n")
+    base = {"video": "v.mp4", "tracker": "log.csv", "tool": "Endoscope"}
+    session = _session(tmp_path, [dict(base, id="a", specimen="S01", format="xls", columns="t tx ty tz qw qx qy qz"),
+                                  dict(base, id="b", specimen="S02"), dict(base, id="c", specimen="S03")])
+    with pytest.raises(EndoError) as refused:
+        load_session(session)
+    assert "format 'xls' is not one of" in str(refused.value) and "applies to generic" not in str(refused.value)
 
 
 def test_the_shipped_example_session_loads(tmp_path):

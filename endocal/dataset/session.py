@@ -131,7 +131,7 @@ def _tracker_keys(entry: dict[str, Any], problems: list[str]) -> dict[str, Any]:
     """The sequence's tracker-format keys and time offset, checked (``SequenceEntry`` fields)."""
     from endocal.tracking.read import format_key_problems
 
-    fmt = _str(entry, "format", problems, required=False) or "auto"
+    fmt = (_str(entry, "format", problems, required=False) or "auto").strip().lower()
     given = {"columns": _str(entry, "columns", problems, required=False) or None,
              "position_scale": _number(entry, "position_scale", problems, None),
              "time_scale": _number(entry, "time_scale", problems, None),

@@ -22,9 +22,10 @@ def format_key_problems(fmt: str, given: dict[str, object], name: Callable[[str]
     """What is wrong with a tracker log's format keys: ``fmt`` (auto or one of ``FORMATS``) and those ``given``
     (``columns``, ``position_scale``, ``time_scale``, ``rate_hz``; None for unset). ``name(key)`` is how the
     caller's user writes a key (``'columns'`` in session.toml, ``--columns`` on the command line)."""
-    problems = []
     if fmt != "auto" and fmt not in FORMATS:
-        problems.append(f"{name('format')} {fmt!r} is not one of auto, {', '.join(FORMATS)}")
+        # The other keys' rules depend on the format: judged against an unknown one they would only add noise.
+        return [f"{name('format')} {fmt!r} is not one of auto, {', '.join(FORMATS)}"]
+    problems = []
     for key in ("columns", "position_scale", "time_scale"):
         if given.get(key) is not None and fmt not in GENERIC:
             problems.append(f"{name(key)} applies to generic logs only; set {name('format')} csv (or tum)")
