@@ -524,7 +524,9 @@ def calibrate_from_detections(frame_times: np.ndarray, image_points: np.ndarray 
     1. PnP per frame gives ``T_camera_board``. 2. Coarse offset by angular-speed cross-correlation
     (``endocal.sync.coarse_offset``). 3. ``solve_handeye`` on up to ``max_pairs`` evenly spread frames with the marker
     pose interpolated at frame time + offset. 4. Joint least-squares refinement of offset, ``T_marker_camera`` and
-    ``T_tracker_board`` over every frame (``refine_offset_handeye``, weighted by tracker noise and, with
+    ``T_tracker_board`` over every frame that the linear solution explains (those more than ``max(2.5 robust
+    sigma, 1 deg)`` off it are flagged and left out) and whose marker pose can be interpolated at
+    its time + offset +- 50 ms (``refine_offset_handeye``'s ``margin_s``; weighted by tracker noise and, with
     ``weight_by_board``, by each frame's PnP pose covariance); the board reprojection error of the result is
     reported per frame. Returns the ``HandEyeResult`` (frame indices in ``inliers`` / ``flagged`` refer to the
     detections) and the coarse correlation curve.

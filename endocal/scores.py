@@ -26,7 +26,10 @@ def _inner(mask: np.ndarray) -> np.ndarray:
     artificial edge) never counts as texture."""
     import cv2
 
-    return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((3, 3), np.uint8))
+    # Outside the image counts as outside the mask: a disc cut by the image's edge keeps no border pixel, whose
+    # Sobel would read a reflected neighbourhood.
+    return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0)
 
 
 def _sobel_magnitude(gray: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

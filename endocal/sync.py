@@ -69,12 +69,13 @@ class PoseInterpolator:
     """Pose interpolation inside the OK segments of one stream; splines are built once and evaluated many times.
 
     Each query is answered only inside one contiguous OK segment (never across a non-OK sample or a gap longer than
-    ``max_gap_s``, never extrapolated beyond the segment's first/last sample); other queries come back invalid with
-    NaN poses. ``method="spline"`` uses a C2 rotation spline (scipy ``RotationSpline``, cubic in the rotation vector,
-    Kim, Kim & Shin, SIGGRAPH 1995) and a natural cubic spline in translation; ``"linear"`` is slerp + lerp. Segments
-    of two samples fall back to slerp + lerp; a single-sample segment answers only a query at exactly its time. All
-    segments are fitted and evaluated together (``endocal.segment_splines``: scipy's splines, bit for bit), so a log
-    with thousands of dropouts costs about what one without does.
+    ``gap_threshold``: ``max_gap_s``, or 1.5 sample periods on a tracker slower than that allows; never extrapolated
+    beyond the segment's first/last sample); other queries come back invalid with NaN poses. ``method="spline"``
+    uses a C2 rotation spline (scipy ``RotationSpline``, cubic in the rotation vector, Kim, Kim & Shin, SIGGRAPH
+    1995) and a natural cubic spline in translation; ``"linear"`` is slerp + lerp. Segments of two samples fall back
+    to slerp + lerp; a single-sample segment answers only a query at exactly its time. All segments are fitted and
+    evaluated together (``endocal.segment_splines``: scipy's splines, bit for bit), so a log with thousands of
+    dropouts costs about what one without does.
     """
 
     def __init__(self, stream: PoseStream, max_gap_s: float = DEFAULT_MAX_GAP_S, method: str = "spline") -> None:

@@ -512,7 +512,8 @@ def _reference_scores(image_bgr: np.ndarray, mask: np.ndarray) -> tuple[float, f
     inner = mask.copy()
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
-            inner &= np.pad(mask, 1, constant_values=True)[1 + dy:1 + dy + mask.shape[0], 1 + dx:1 + dx + mask.shape[1]]
+            outside = np.pad(mask, 1, constant_values=False)
+            inner &= outside[1 + dy:1 + dy + mask.shape[0], 1 + dx:1 + dx + mask.shape[1]]
     return float(np.hypot(gx, gy)[inner].mean()), float(gray[mask].mean())
 
 
@@ -542,6 +543,24 @@ def test_fov_scores_equal_definitions_to_float32_rounding(tmp_path):
         mask01 = mask.astype(np.uint8)
         assert brightness_score(image, mask01) == pytest.approx(brightness, rel=1e-6)
         assert texture_score(image, mask01) == pytest.approx(texture, rel=1e-6)
+
+
+def test_texture_leaves_out_the_pixels_on_the_image_border():
+    """Outside the image is outside the mask: a mask that fills the image scores as no mask (its 1-px border
+    cropped), and a disc cut by the image's edge does not score its pixels on that edge."""
+    import cv2
+
+    from endocal.scores import FovScores, texture_score
+
+    rng = np.random.default_rng(5)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), (0, 0), 1.0)
+    full = np.ones((64, 64), bool)
+    assert texture_score(image, full) == pytest.approx(texture_score(image), rel=1e-6)
+    yy, xx = np.mgrid[:64, :64]
+    cut = np.hypot(xx - 31.5, yy - 31.5) < 36  # a disc cut by all four edges
+    assert cut[0].any() and cut[:, -1].any()
+    assert texture_score(image, cut) == pytest.approx(_reference_scores(image.astype(np.float64), cut)[0], rel=1e-5)
+    assert FovScores(cut)(image)[0] == pytest.approx(texture_score(image, cut), rel=1e-5)
 
 
 def test_stored_scores_equal_scores_of_stored_images(built):

@@ -62,8 +62,9 @@ def read_ndi_capi_csv(path: str | os.PathLike, rate_hz: float = DEFAULT_RATE_HZ)
     """Read a CAPI-style CSV (standard or the split-time fork) into one ``PoseStream`` per tool.
 
     Standard files are timed by ``Frame# / rate_hz``; the fork by its time of day (hour, minute, second, ms). Zero
-    quaternions, non-OK statuses and incomplete (truncated) rows are missing samples, counted in
-    ``meta['truncated_rows']`` with a warning.
+    quaternions and non-OK statuses are missing samples. An incomplete (truncated) row is a missing sample in the
+    fork (counted in ``meta['truncated_rows']``); in a standard file its incomplete tool block is dropped (counted
+    in ``meta['truncated_blocks']``); either way with a warning.
     """
     path = Path(path)
     if not path.is_file():

@@ -121,8 +121,9 @@ def find_tool(streams: dict[str, PoseStream], tool: str, path: str | os.PathLike
 def relative_to_reference(stream: PoseStream, reference: PoseStream) -> PoseStream:
     """Poses of ``stream`` in the reference tool's frame: ``T_ref_tool = inv(T_tracker_ref) @ T_tracker_tool``.
 
-    Samples are matched by frame number where both carry one, else by time (within 1 us); a sample is OK only where
-    both tools are OK at the same frame.
+    Samples are matched by frame number where both carry one, else by their times rounded to the microsecond
+    (the tools of one tracker frame share a time); a sample is OK only where both tools are OK at the same
+    frame.
     """
     use_frames = np.all(stream.frame >= 0) and np.all(reference.frame >= 0)
     if use_frames:
@@ -152,8 +153,9 @@ def read_tracker(path: str | os.PathLike, fmt: str = "auto", tool: str | None = 
     for NDI logs timed by their frame counter (NDI Track without a Time column, standard CAPI; None: 60 Hz, ignored by
     formats that carry times); ``options`` go to the format's reader (e.g. ``columns`` for generic CSV). With
     ``tool`` only that tool is returned; with ``reference_tool`` every other tool's poses are relative to it (and
-    the reference is dropped). Raises EndoError for an unknown tool (listing those found) or a tool without any OK
-    sample.
+    the reference is dropped). Raises EndoError for an unknown tool (listing those found), or where the tool asked
+    for (or a log's only tool) has no OK sample; a log of several tools read without ``tool`` keeps a tool that
+    never was OK, as a stream of missing samples.
     """
     path = Path(path)
     if not path.is_file():
