@@ -184,7 +184,8 @@ def evaluation_options() -> dict[str, Any]:
             "match": typer.Option("auto", help="match TUM stamps to frames by: auto | time | index"),
             "device": typer.Option("auto", "--device", help="where the policy runs: auto (cuda when available), "
                                    "cuda, cpu"),
-            "batch": typer.Option(64, help="windows per policy batch"),
+            "batch": typer.Option(64, help="windows per pass of the policy's network (a policy that averages its "
+                                  "rolls and mirrorings runs each window once per map in that pass)"),
             "challenge": typer.Option(None, help="sequence reported apart from the others in Table 1 (paper's "
                                       "breakdown)")}
 

@@ -34,7 +34,8 @@ app = typer.Typer(
     rich_markup_mode=None,  # help texts print as written: [baselines], [train, val or test] stay
 )
 
-# Each module registers its own commands; order is the order of the pipeline in --help.
+# Each module registers its own commands. --help lists the single commands in this order, then the groups
+# (calib, dataset, export).
 for _name in ("calib", "simulate", "dataset", "train", "evaluate", "export", "view", "demo"):
     importlib.import_module(f"cli.{_name}").register(app)
 

@@ -26,10 +26,12 @@ def register(app: typer.Typer) -> None:
 
 def train_cmd(
     dataset: Path = typer.Argument(..., help="dataset directory (manifest.json + shards/)"),
-    out: Path = typer.Option(..., "--out", help="run directory: config.json, metrics.csv, last.pt, best.pt"),
+    out: Path = typer.Option(..., "--out", help="run directory: config.json, metrics.csv, steps.csv, last.pt, "
+                             "best.pt, train_curves.png (and TensorBoard's events.out.tfevents.* when installed)"),
     preset: str = typer.Option("paper", "--preset", help="paper (160x160, full widths: for a GPU), mid (96x96, "
                                "minutes to tens of minutes on a CPU) or tiny (48x48, a few CPU minutes)"),
-    config: Path | None = typer.Option(None, "--config", help="TOML overrides (tables model, diffusion, train)"),
+    config: Path | None = typer.Option(None, "--config", help="TOML overrides (tables model, diffusion, train; "
+                                       "the horizon k is the dataset's)"),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu"),
     epochs: int | None = typer.Option(None, "--epochs", help="number of epochs (default: the preset's)"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN/last.pt"),

@@ -4,7 +4,8 @@ presets.
 ``paper`` is the recipe of the paper's "Experimental Setup" with the architecture of docs/design.md ("The policy");
 ``tiny`` keeps every component at narrower widths and 48x48 images so that it trains on a CPU in minutes; ``mid``
 doubles tiny's widths at 96x96 (within 30 minutes on two CPU cores for the demo session). Overrides come from a TOML
-file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below. The options for
+file with ``[model]``, ``[diffusion]`` and ``[train]`` tables whose keys are the field names below (but for
+``[model] horizon``, which is the dataset's: ``endo build-dataset --horizon``). The options for
 CPU-sized runs are off by default; docs/tuning.md holds the measurements behind the ``tiny`` and ``mid`` presets.
 """
 
@@ -37,7 +38,7 @@ class ModelConfig:
     """Architecture: pair encoder, state encoder, gated fusion, 1-D conditional U-Net (docs/design.md "The policy")."""
 
     image_size: int = 160  # images are resized to this square size before the encoder
-    horizon: int = 8  # k step actions predicted per window
+    horizon: int = 8  # k step actions predicted per window; training sets it to the dataset's horizon
     stem_widths: tuple[int, int] = (64, 128)  # per-image stem: 7x7/2 conv 3->w0, 3x3/2 conv w0->w1, 2 blocks at w1
     joint_width: int = 512  # joint stage: 2 blocks at 2*w1 (the concatenated pair), 3x3/2 conv -> this, 2 blocks
     visual_dim: int = 512  # length of the visual feature v
@@ -203,6 +204,9 @@ def load_config(preset_name: str, overrides: str | os.PathLike | None = None, se
         for section, values in data.items():
             if section not in ("model", "diffusion", "train") or not isinstance(values, dict):
                 raise EndoError(f"{path}: unknown table [{section}]; use [model], [diffusion] or [train]")
+            if section == "model" and "horizon" in values:
+                raise EndoError(f"{path}: [model] horizon is the dataset's own (training takes it from its "
+                                "manifest); remove it, or build the dataset with `endo build-dataset --horizon K`")
             _apply(getattr(cfg, section), values, section)
     if seed is not None:
         cfg.train.seed = seed

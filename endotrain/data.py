@@ -366,7 +366,7 @@ class Normaliser:
     """Per-dimension normalisation of states and actions from the manifest's train-window statistics.
 
     ``minmax`` maps [min, max] to [-1, 1] (what x0 clipping assumes); ``zscore`` maps mean/std to 0/1. A dimension
-    whose range (or std) is below 1e-6 is only centred. Saved inside every checkpoint as plain lists.
+    whose half-range (or std) is below 1e-6 is only centred. Saved inside every checkpoint as plain lists.
     """
 
     def __init__(self, stats: dict[str, dict[str, Any]], mode: str = "minmax") -> None:

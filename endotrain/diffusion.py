@@ -3,7 +3,7 @@
 Forward process (Ho et al. 2020, eq. 4): ``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` with the cosine schedule of
 Nichol & Dhariwal 2021 (eq. 17, diffusers' ``squaredcos_cap_v2``: betas capped at 0.999). Sampling is deterministic
 DDIM (eta = 0, Song et al. eq. 12): from the predicted x0 (clipped to [-1, 1]) recover eps and step to the previous
-timestep. Timestep spacing "leading" matches diffusers' ``DDIMScheduler`` default (``t = i * T // S`` for
+timestep. Timestep spacing "leading" matches diffusers' ``DDIMScheduler`` default (``t = i * (T // S)`` for
 i = S-1..0, so 10 steps visit 90, 80, ..., 0) with ``set_alpha_to_one``; "trailing" visits diffusers'
 ``round(T - i * T / S) - 1`` (99, 89, ..., 9; 3 steps: 99, 66, 32). Each step goes to the next visited timestep and the
 last one returns x0 itself, for any number of steps.

@@ -555,3 +555,32 @@ def test_real_policy_checkpoints_through_policy_load(dataset: Path, tmp_path: Pa
     pol = method(result, "Policy (k8)").windows()
     assert len(pol["start"]) > 0 and np.all(np.isfinite(pol["trans_mm"]))
     assert any("horizon k=4" in n for n in result.notes)
+
+
+def test_eval_batch_counts_windows_per_network_pass(dataset: Path, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--batch`` windows go through the network in one pass, with their mapped copies when the policy averages
+    its rolls and mirrorings (the policy's own 256-row default used to split 40 windows of 8 maps in two)."""
+    pytest.importorskip("torch")
+    from endotrain.checkpoint import save_checkpoint
+    from endotrain.config import preset
+    from endotrain.data import Normaliser
+    from endotrain.model import MotionPolicyNet
+    from endotrain.policy import Policy
+
+    cfg = preset("tiny")
+    path = save_checkpoint(tmp_path / "tiny.pt", {"config": cfg.to_dict(), "model": MotionPolicyNet(cfg.model)
+                                                  .state_dict(), "normaliser": Normaliser(
+                                                      load_manifest(dataset)["stats"]).to_dict()})
+    rows: list[int] = []
+    sample = Policy.sample_normalised
+
+    def counted(self, img_t, *args, **kwargs):
+        rows.append(len(img_t))
+        return sample(self, img_t, *args, **kwargs)
+
+    monkeypatch.setattr(Policy, "sample_normalised", counted)
+    windows = candidate_count(dataset)
+    assert windows > 40
+    evaluate(dataset, EvalConfig(steps=1, batch=40, symmetries="on"), policies=[path])
+    assert max(rows) == 40 * 8 > 256 and sum(rows) == 8 * windows

@@ -405,6 +405,8 @@ def test_10_resume_refuses_more_epochs_under_a_cosine_rate() -> None:
     ("[model]\nkernel_size = 4", "[model] kernel_size = 4 must be odd"),
     ("[model]\nstep_embed_dim = 31", "[model] step_embed_dim = 31 must be even and at least 4"),
     ("[model]\nstep_embed_dim = 2", "[model] step_embed_dim = 2 must be even and at least 4"),
+    # Training takes k from the dataset: a horizon here was replaced without a word.
+    ("[model]\nhorizon = 4", "[model] horizon is the dataset's own"),
 ])
 def test_11_config_toml_values_are_not_coerced(tmp_path: Path, line: str, text: str) -> None:
     path = tmp_path / "over.toml"

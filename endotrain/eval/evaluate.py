@@ -204,11 +204,16 @@ def undistorted_K(manifest: dict[str, Any]) -> np.ndarray:
     return undistorted_camera(CameraModel.from_dict(cam), int(manifest.get("size", 160))).K
 
 
-def _window_frames(predictor: Predictor, seq: SequenceData, starts: np.ndarray, k: int) -> dict[str, np.ndarray]:
-    """``{"frames": (B, k + 1, S, S, 3)}`` for a predictor that needs every frame of its windows, else nothing."""
-    if not getattr(predictor, "needs_window_frames", False):
-        return {}
-    return {"frames": seq.images[np.asarray(starts)[:, None] + np.arange(k + 1)]}
+def _predict_options(predictor: Predictor, seq: SequenceData, starts: np.ndarray, k: int) -> dict[str, Any]:
+    """The ``predict`` options of the windows at ``starts``: ``frames`` (B, k + 1, S, S, 3) for a predictor that
+    needs every frame of its windows, and for a policy that averages mapped copies ``batch_size`` in those copies,
+    so that all B windows go through its network in one pass."""
+    options: dict[str, Any] = {}
+    if getattr(predictor, "needs_window_frames", False):
+        options["frames"] = seq.images[np.asarray(starts)[:, None] + np.arange(k + 1)]
+    if hasattr(predictor, "maps"):
+        options["batch_size"] = len(starts) * len(predictor.maps)
+    return options
 
 
 def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray, cfg: EvalConfig) -> np.ndarray:
@@ -219,7 +224,7 @@ def predict_windows(predictor: Predictor, seq: SequenceData, starts: np.ndarray,
     for b in range(0, len(starts), cfg.batch):
         t = starts[b:b + cfg.batch]
         pred = predictor.predict(seq.images[t], seq.images[t + k], pose6d[t], steps=cfg.steps, seed=cfg.seed,
-                                 **_window_frames(predictor, seq, t, k))
+                                 **_predict_options(predictor, seq, t, k))
         out.append(np.asarray(pred, dtype=np.float64).reshape(len(t), k, 6))
     return np.concatenate(out) if out else np.zeros((0, k, 6))
 
@@ -246,7 +251,7 @@ def rollout(predictor: Predictor, seq: SequenceData, cfg: EvalConfig) -> tuple[n
             state = matrix_to_pose6d(est[t])[None].astype(np.float32)
             pred = np.asarray(predictor.predict(seq.images[t:t + 1], seq.images[t + k:t + k + 1], state,
                                                 steps=cfg.steps, seed=cfg.seed,
-                                                **_window_frames(predictor, seq, np.array([t]), k)),
+                                                **_predict_options(predictor, seq, np.array([t]), k)),
                               dtype=np.float64).reshape(k, 6)
             if not np.isfinite(pred).all():
                 diverged += 1
@@ -545,7 +550,8 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     ``predictors`` are ready window predictors (name -> object), ``policies`` checkpoint paths, ``trajectories``
     folders of external trajectories (``<sequence>.txt`` TUM or ``<sequence>/sparse/N``), ``baselines`` names of
     baselines to run (``sfm-sift``); SfM models are written under ``workdir/sfm/<sequence>``. A method that cannot
-    run (bad checkpoint, horizon < w, pycolmap missing) is reported in ``notes`` and the others still run.
+    run (horizon < w, pycolmap missing) is reported in ``notes`` and the others still run; a checkpoint that
+    cannot be loaded raises ``EndoError`` before any work.
     ``progress`` shows the split as one job, a bar per sequence and one line per finished sequence.
     """
     cfg = cfg or EvalConfig()

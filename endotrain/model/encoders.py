@@ -41,7 +41,7 @@ def _conv(c_in: int, c_out: int, kernel: int, groups: int) -> nn.Sequential:
 class PairEncoder(nn.Module):
     """Encode ``(I_t, I_{t+k})`` to a visual feature ``v`` after the layout of FoundationPose's refiner (Wen et al.,
     CVPR 2024): a shared stem per image (7x7/2 conv, 3x3/2 conv, two residual blocks), channel concatenation, a joint
-    stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a linear head.
+    stage (two blocks, 3x3/2 conv, two blocks), global average pooling and a two-layer head (linear, GELU, linear).
 
     Three options for CPU-sized runs (off by default, as in docs/design.md): ``difference`` feeds the stem each image
     together with the difference image ``I_{t+k} - I_t`` (3 more channels), so the first convolution sees the motion
