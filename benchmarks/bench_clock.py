@@ -1,12 +1,13 @@
 """Per-sequence clock check (``endocal.clock``) against the simulator's truth: error and CPU per sequence.
 
-Run: ``python benchmarks/bench_clock.py [--seeds 0-2] [--scratch /tmp/bench_clock] [--demo /tmp/demo{seed}]``.
+Run: ``python benchmarks/bench_clock.py [--seeds 0-2] [--scratch /tmp/bench_clock] [--demo /tmp/demo{seed}]
+[--frames 240]``.
 
 Two kinds of session, each over the seeds:
 
 - ``short``: the test's session (``tiny`` preset, 8-s sequences of 240 frames, 160 px, noise on) with S02's clock
   shifted by 40 ms (``clock_shifts``), simulated and built once into ``--scratch`` with the true calibration and
-  reused on later runs;
+  reused on later runs; ``--frames`` makes its sequences longer (1800: a minute);
 - ``ideal``: the ``short`` sessions' tracker logs against ideal images: feature tracks synthesised from the true
   camera poses (the pairs ``endocal.clock.shard_tracks`` would track, 50 points a pair at 2-8 mm, 0.3 px noise), so
   that what is left is the error the tracker's noise alone leaves to the estimator;
@@ -40,8 +41,9 @@ SHIFTED = "S02_L_pre"
 Row = tuple[str, float, float, bool, float, int]  # sequence, error (s), std (s), warned, CPU (s), frames
 
 
-def short_session(folder: Path, seed: int) -> Path:
-    """The test's session with S02's clock shifted, built with the true calibration (made once)."""
+def short_session(folder: Path, seed: int, frames: int = 240) -> Path:
+    """The test's session with S02's clock shifted, ``frames`` a sequence, built with the true calibration (made
+    once)."""
     from endocal.artifacts import header, write_json
     from endocal.dataset.build import BuildConfig, build_dataset
     from endocal.sim.presets import PRESETS
@@ -49,7 +51,7 @@ def short_session(folder: Path, seed: int) -> Path:
 
     if (folder / "ds" / "manifest.json").is_file():
         return folder
-    preset = dataclasses.replace(PRESETS["tiny"], frames=(240, 240), image_size=160, calib_duration_s=1.5)
+    preset = dataclasses.replace(PRESETS["tiny"], frames=(frames, frames), image_size=160, calib_duration_s=1.5)
     session = simulate_session(folder / "session", preset, seed=seed, clock_shifts={SHIFTED: SHIFT_S})
     truth = load_truth(folder / "session")
     doc = header("endo.handeye", 1)
@@ -150,6 +152,7 @@ def main() -> None:
     parser.add_argument("--scratch", default="/tmp/bench_clock")
     parser.add_argument("--demo", default="/tmp/demo{seed}")
     parser.add_argument("--kinds", default="short,ideal,demo")
+    parser.add_argument("--frames", type=int, default=240, help="frames of each short sequence (30 fps)")
     args = parser.parse_args()
     kinds = args.kinds.split(",")
     results: dict[str, list[Row]] = {k: [] for k in ("short", "short+40", "ideal", "ideal+40", "demo", "demo+40")}
@@ -157,7 +160,8 @@ def main() -> None:
         runs = []
         for kind in ("short", "ideal"):
             if kind in kinds:
-                runs.append((kind, short_session(Path(args.scratch) / f"s{seed}", seed), "ds", None))
+                name = f"s{seed}" if args.frames == 240 else f"f{args.frames}_s{seed}"
+                runs.append((kind, short_session(Path(args.scratch) / name, seed, args.frames), "ds", None))
         demo = Path(args.demo.format(seed=seed))
         if "demo" in kinds and (demo / "dataset" / "manifest.json").is_file():
             runs += [("demo", demo, "dataset", None), ("demo+40", demo, "dataset", SHIFTED)]
