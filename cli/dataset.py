@@ -39,7 +39,8 @@ def build_dataset_cmd(
     max_gap_s: float = typer.Option(0.05, "--max-gap", help="longest tracker gap (s) interpolated across (a tracker "
                                     "slower than 30 Hz gets 1.5 of its sample periods)"),
     smooth_ms: float = typer.Option(30.0, "--smooth-ms", help="sigma (ms) of the tracker-noise smoothing; 0 = off"),
-    force: bool = typer.Option(False, "--force", help="rebuild every shard, and write into a non-empty folder"),
+    force: bool = typer.Option(False, "--force", help="rebuild every shard: also into a non-empty folder, or over "
+                               "a dataset built with other settings (--size, --horizon, ...)"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
     compression: str = typer.Option("none", "--compression", help="image compression in the shards: none, lzf, gzip"),
     clock_check: bool = typer.Option(True, "--clock-check/--no-clock-check",

@@ -19,7 +19,7 @@ from endocal import geometry as g
 from endocal.artifacts import header, write_json
 from endocal.camera import CameraModel, FovCircle
 from endocal.dataset.build import BuildConfig, build_dataset
-from endocal.dataset.contract import ShardWindows
+from endocal.dataset.contract import ShardWindows, load_manifest
 from endocal.dataset.session import load_session
 from endocal.dataset.shard import read_shard, read_shard_arrays
 from endocal.dataset.stats import dataset_stats, window_samples
@@ -267,6 +267,22 @@ def test_a_specimen_moved_to_another_split_rebuilds_its_shards(tmp_path):
     for seq_id, split in (("S01_L_pre", "train"), ("S02_L_pre", "test"), ("S03_L_pre", "val")):
         assert read_shard(out / "shards" / seq_id[:3] / f"{seq_id}.h5", images=False).attrs["split"] == split
     assert validate_dataset(out).ok
+
+
+def test_a_finished_dataset_is_not_rebuilt_with_other_settings_without_force(tmp_path):
+    """A rerun at another size would have replaced every shard of a finished dataset (and an interrupt would have
+    left it without its manifest): it is refused, touching nothing, until --force."""
+    session, _ = make_session(tmp_path / "s")
+    out = tmp_path / "dataset"
+    args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
+    build_dataset(*args, BuildConfig(size=32, horizon=2))
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    refusal = r"built with size 32 \(this build: 48\), horizon 2 \(this build: 3\); pass --force"
+    with pytest.raises(EndoError, match=refusal):
+        build_dataset(*args, BuildConfig(size=48, horizon=3))
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == stamps
+    result = build_dataset(*args, BuildConfig(size=48, horizon=3, force=True))
+    assert {s.status for s in result.sequences} == {"built"} and load_manifest(out)["config"]["size"] == 48
 
 
 def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):

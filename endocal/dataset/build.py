@@ -35,7 +35,9 @@ build is refused; with ``skip_bad`` broken sequences are left out (and listed) w
 split would end up empty. Finished shards are never touched by a refused build.
 
 Resumable: a shard stores the SHA-256 of its inputs (video, frame times, tracker log, camera.json, handeye.json)
-and of the build config; a shard whose key matches is kept. manifest.json is written last.
+and of the build config; a shard whose key matches is kept. manifest.json is written last. A finished dataset is
+updated in place when its inputs change (only their shards are rebuilt), but not rebuilt with other settings
+(``REBUILD_SETTINGS``: size, horizon, ...) without ``force``.
 """
 
 from __future__ import annotations
@@ -89,6 +91,11 @@ SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the u
 
 # (sequence id, frames done, frames total); total is a hint when the video has no frame-times file.
 ProgressFn = Callable[[str, int, int], None]
+
+
+# The settings of a finished dataset that a rerun may not change without --force: every shard (or the stats) would be
+# rebuilt, and the dataset the user has would be gone.
+REBUILD_SETTINGS = ("size", "horizon", "max_gap_s", "smooth_s", "compression")
 
 
 @dataclass(frozen=True)
@@ -502,20 +509,28 @@ def _shard_is_current(path: Path, key: str) -> bool:
     return recorded_sha256(path) == sha256_file(path)
 
 
-def _prepare_out_dir(out_dir: Path, force: bool) -> None:
-    """Refuse to write into a folder that holds something other than an endo dataset (unless ``force``)."""
+def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
+    """Refuse to write into a folder that holds something other than an endo dataset, or a finished dataset built
+    with other settings (unless ``config.force``). A finished dataset of the same settings is updated in place:
+    the shards whose inputs changed are rebuilt, the others kept."""
     if not out_dir.exists():
         return
     if not out_dir.is_dir():
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     manifest = out_dir / "manifest.json"
     if manifest.is_file():
-        read_json(manifest, DATASET_SCHEMA)
+        built = read_json(manifest, DATASET_SCHEMA).get("config", {})
+        wanted = asdict(config)
+        changed = [f"{name} {built[name]} (this build: {wanted[name]})" for name in REBUILD_SETTINGS
+                   if name in built and built[name] != wanted[name]]
+        if changed and not config.force:
+            raise EndoError(f"{out_dir} holds a dataset built with {', '.join(changed)}; pass --force to rebuild it "
+                            "with this build's settings, or choose another --out")
         return
     # A build that failed after removing the old manifest leaves shards/ and the hash cache of `endo train`:
     # still this dataset's folder, so the rerun may resume it.
     others = [p.name for p in out_dir.iterdir() if p.name not in ("shards", CACHE_NAME)]
-    if others and not force:
+    if others and not config.force:
         raise EndoError(f"{out_dir} is not empty and holds no endo dataset ({', '.join(sorted(others)[:3])}...); "
                         "choose an empty folder or pass --force")
 
@@ -686,7 +701,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
             ("", f"split {name!r} has no usable sequence left") for name in empty]))
     assert camera is not None and handeye is not None
 
-    _prepare_out_dir(out_dir, config.force)
+    _prepare_out_dir(out_dir, config)
     _remove_stale_temporaries(out_dir)
     processor = FrameProcessor.from_maps(maps := undistort_maps(camera, config.size))
     jobs, kept = [], []
