@@ -57,7 +57,8 @@ def eval_command(
     plot_sequence: str = typer.Option(None, help="sequence whose trajectory is plotted (default: the longest)"),
     challenge: str = RUN["challenge"],
     device: str = RUN["device"],
-    force: bool = typer.Option(False, "--force", help="replace what --out holds (an earlier report)"),
+    force: bool = typer.Option(False, "--force", help="replace --out when it holds an earlier report: the "
+                               "whole folder, with anything else in it"),
 ) -> None:
     """Evaluate methods with the paper's window RPE (oracle state), coverage and texture/illumination bins."""
     from endotrain.eval.evaluate import evaluate

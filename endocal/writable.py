@@ -72,11 +72,13 @@ def check_out_folder(out_dir: str | os.PathLike, force: bool, earlier: tuple[str
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     if not out_dir.is_dir() or not any(out_dir.iterdir()):
         return
+    ours = any((out_dir / name).exists() for name in earlier)
+    if not ours:
+        raise EndoError(f"{out_dir} exists and is not empty, and holds no {' or '.join(earlier)} of an earlier run: "
+                        "choose another folder (or empty this one); --force replaces only an earlier run's folder")
     if not force:
-        raise EndoError(f"{out_dir} exists and is not empty; pass --force to replace it or choose another folder")
-    if not any((out_dir / name).exists() for name in earlier):
-        raise EndoError(f"{out_dir} holds files but no {' or '.join(earlier)} of an earlier run; --force replaces "
-                        "only this command's own output, so choose another folder (or empty this one)")
+        raise EndoError(f"{out_dir} exists and is not empty (an earlier run); pass --force to replace the folder "
+                        "and everything in it, or choose another folder")
 
 
 def remove_stale_parts(out_dir: str | os.PathLike) -> list[Path]:

@@ -66,7 +66,7 @@ def test_demo_refuses_a_non_empty_folder(tmp_path):
     (tmp_path / "keep.txt").write_text("user data")
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path)])
     assert result.exit_code == 2
-    assert "pass --force" in result.output
+    assert "choose another folder" in result.output and "pass --force" not in result.output  # not an old demo
     assert (tmp_path / "keep.txt").read_text() == "user data"
 
 

@@ -98,7 +98,9 @@ def test_refuses_bad_input_and_leaves_nothing(tmp_path, tiny):
     occupied = tmp_path / "occupied"
     occupied.mkdir()
     (occupied / "mine.txt").write_text("keep")
-    with pytest.raises(EndoError, match="not empty; pass --force"):
+    # Not offered --force: it would refuse this folder too, which holds no earlier session.
+    with pytest.raises(EndoError, match="not empty, and holds no session.toml or truth.json of an earlier run: "
+                       "choose another folder"):
         simulate_session(occupied, preset="tiny")
     with pytest.raises(EndoError, match="no session.toml or truth.json"):  # --force replaces only a session
         simulate_session(occupied, preset="tiny", force=True)
