@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -25,12 +26,27 @@ err_console = Console(stderr=True, highlight=False, markup=False, width=None if 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def handle_errors(fn: F | None = None, *, interrupted: str = "interrupted") -> Any:
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a cluster's scheduler, ``kill``), raised in the main thread so that a command cleans up as on
+    Ctrl-C: every ``except KeyboardInterrupt`` and ``finally`` runs."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+def stop_cleanly_on_sigterm() -> None:
+    """Let SIGTERM stop a command as Ctrl-C does (``Terminated``), instead of killing it with its temporaries."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def handle_errors(fn: F | None = None, *, interrupted: str | Callable[[dict[str, Any]], str] = "interrupted") -> Any:
     """Turn a failure the user can act on into one plain line on stderr and a non-zero exit (no traceback).
 
     ``EndoError`` exits 2; an ``OSError`` (disk full, read-only folder, permission, symlink loop), a file that is not
-    UTF-8 and a symlink loop met while resolving a path exit 1; Ctrl-C exits 130 printing ``interrupted`` (what is
-    kept and how to continue, where the command can continue). Use as ``@handle_errors`` or
+    UTF-8 and a symlink loop met while resolving a path exit 1; Ctrl-C exits 130 (SIGTERM 143) printing
+    ``interrupted`` (what is kept and how to continue, where the command can continue; a function of the command's
+    arguments where that depends on what the run got to). Use as ``@handle_errors`` or
     ``@handle_errors(interrupted="...")``.
     """
     if fn is None:
@@ -44,9 +60,9 @@ def handle_errors(fn: F | None = None, *, interrupted: str = "interrupted") -> A
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
-        except KeyboardInterrupt:
-            print_error(interrupted, label="")
-            raise typer.Exit(130) from None
+        except KeyboardInterrupt as stop:
+            print_error(interrupted if isinstance(interrupted, str) else interrupted(kwargs), label="")
+            raise typer.Exit(143 if isinstance(stop, Terminated) else 130) from None
         except (EndoError, OSError, UnicodeError, RuntimeError) as err:
             described = describe_failure(err)
             if described is None:

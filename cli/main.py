@@ -12,6 +12,8 @@ import warnings
 
 import typer
 
+from cli.common import stop_cleanly_on_sigterm
+
 # FFmpeg's own log lines ("moov atom not found", once per open attempt) would come before endo's one-line error on
 # stderr; fatal ones still show. OpenCV reads this when it first opens a video; a user's own setting wins.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
@@ -33,6 +35,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # help texts print as written: [baselines], [train, val or test] stay
 )
+
+app.callback()(stop_cleanly_on_sigterm)
 
 # Each module registers its own commands. --help lists the single commands in this order, then the groups
 # (calib, dataset, export).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -20,8 +20,14 @@ if TYPE_CHECKING:
 def register(app: typer.Typer) -> None:
     """Add ``train`` to the ``endo`` app."""
     app.command("train", epilog="Example: endo train dataset --out run --preset tiny --epochs 16")(
-        handle_errors(train_cmd, interrupted="interrupted; rerun with --resume to continue from the last finished "
-                                             "epoch"))
+        handle_errors(train_cmd, interrupted=_interrupted))
+
+
+def _interrupted(arguments: dict[str, Any]) -> str:
+    """What an interrupted run can do next: resume from its last checkpoint, or start again when it has none."""
+    if (Path(arguments["out"]) / "last.pt").is_file():
+        return "interrupted; rerun with --resume to continue from the last finished epoch"
+    return "interrupted before the first epoch finished (no last.pt to resume); rerun with --force to start again"
 
 
 def train_cmd(

@@ -241,7 +241,10 @@ def test_interrupt_exits_130_saying_what_is_kept(session, tmp_path, monkeypatch)
     assert one_line_error(result, 130) == "interrupted; finished shards are kept, rerun to continue"
 
 
-def test_ctrl_c_with_two_workers_prints_no_worker_traceback(tmp_path):
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_with_two_workers_prints_no_worker_traceback(tmp_path, signum, code):
+    """Ctrl-C, or SIGTERM as a scheduler stops a job: one line, and no shard temporary left behind (SIGTERM
+    killed the build with its temporaries before it was handled like Ctrl-C)."""
     specs = [{"id": f"S0{k}_L_pre", "specimen": f"S0{min(k, 3)}", "n": 240, "phase": float(k), "dropout": None}
              for k in (1, 2, 3, 4)]
     session, _ = make_session(tmp_path / "src", specs)
@@ -255,12 +258,12 @@ def test_ctrl_c_with_two_workers_prints_no_worker_traceback(tmp_path):
         time.sleep(0.05)
     if proc.poll() is not None:
         pytest.skip("the build finished before a worker was seen running")
-    os.killpg(proc.pid, signal.SIGINT)  # what a terminal does on Ctrl-C: the whole process group
+    os.killpg(proc.pid, signum)  # what a terminal does on Ctrl-C: the whole process group
     _, stderr = proc.communicate(timeout=120)
     text = stderr.decode()
-    assert proc.returncode == 130, text
+    assert proc.returncode == code, text
     assert text.strip() == "interrupted; finished shards are kept, rerun to continue"
-    assert not (out / "manifest.json").exists()
+    assert not (out / "manifest.json").exists() and not list(out.glob("shards/*/.*.part"))
 
 
 # ---- 9 and 14: tracker rows ----------------------------------------------------------------------------------------
@@ -479,3 +482,16 @@ def test_several_existing_outputs_are_named_in_one_plural_line(tmp_path):
     out.with_suffix(".png").write_bytes(b"png")
     line = one_line_error(run(["calib", "handeye", "--marker-poses", poses, "--board-poses", poses, "--out", out]), 2)
     assert line.endswith(f"{out}, {out.with_suffix('.png')} exist; pass --force to overwrite them")
+
+
+def test_an_interrupted_train_says_resume_only_when_it_has_a_checkpoint(tmp_path):
+    """Interrupted before its first epoch ended, a run has no last.pt: --resume would refuse it, so the advice
+    is --force; after an epoch, --resume."""
+    from cli.train import _interrupted
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    assert "rerun with --force" in _interrupted({"out": run_dir}) and "--resume " not in _interrupted({"out": run_dir})
+    (run_dir / "last.pt").write_bytes(b"")
+    assert "rerun with --resume" in _interrupted({"out": run_dir})

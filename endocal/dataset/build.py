@@ -536,7 +536,7 @@ def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
 
 
 def _remove_stale_temporaries(out_dir: Path) -> None:
-    """Delete shard temporaries (``.<name>.h5.*.part``) a killed build left behind."""
+    """Delete shard temporaries (``.<name>.h5.*.part``) a killed or interrupted build left behind."""
     shards = out_dir / "shards"
     if shards.is_dir():
         for tmp in shards.glob("*/.*.h5.*.part"):
@@ -633,13 +633,15 @@ def _run_in_pool(jobs: list[_Job], workers: int, progress: ProgressFn | None
                     done.append(summary)
                     cpu_s += seconds
         except BaseException:
-            # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries).
-            # The workers ignore Ctrl-C: stop them here, leaving temporaries that the next build removes (the
+            # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries,
+            # which build_dataset removes once the workers are gone). The workers ignore Ctrl-C: stop them here (the
             # executor has no public call for this before Python 3.14).
             workers_running = list((getattr(pool, "_processes", None) or {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
             for process in workers_running:
                 process.terminate()
+            for process in workers_running:
+                process.join(5.0)
             raise
         drain()
     return done, failed, cpu_s
@@ -723,7 +725,11 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
         # The old manifest would describe shards about to change; the new one is written when all are done.
         (out_dir / "manifest.json").unlink()
     frames = _check_room_and_announce(jobs, out_dir, config, progress)
-    summaries, failed, worker_cpu_s = _run_jobs(jobs, frames, config.workers, progress)
+    try:
+        summaries, failed, worker_cpu_s = _run_jobs(jobs, frames, config.workers, progress)
+    except BaseException:
+        _remove_stale_temporaries(out_dir)  # the shards being written when Ctrl-C or SIGTERM came
+        raise
     if failed:
         raise EndoError(format_problems(session.path, failed, what="build of session"))
     for entry, split, shard in kept:
