@@ -147,7 +147,9 @@ def handeye(
     config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
               "method": method, "tracker_rate_hz": tracker_rate,
               "tracker_format": {k: v for k, v in tracker_options.items() if k != "rate_hz"}}
-    result.save(out, config=config, inputs=inputs, force=True)
+    # The picture first: interrupted while plotting, the command leaves neither (handeye.json is what a rerun
+    # without --force would be refused by).
     plot_handeye(png, result, coarse)
+    result.save(out, config=config, inputs=inputs, force=True)
     _summary(result)
     console.print(f"wrote {out} and {png}")

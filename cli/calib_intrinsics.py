@@ -62,12 +62,14 @@ def intrinsics(
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = ({"input": input_path} if input_path.is_file() else {}) | (
         {"frame_times": frame_times} if frame_times is not None else {})
-    result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
+    # camera.json last: interrupted while plotting (seconds), the command leaves no camera.json without its report,
+    # which a rerun without --force would be refused by.
     plot_intrinsics(png, result, spec.object_points())
     if opencv_yaml is not None:
         from endocal.export.camera import write_opencv_yaml
 
         write_opencv_yaml(result.camera, opencv_yaml, force=True)
+    result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     console.print(_summary(result))
     for warning in result.report.warnings:
         console.print(Text("warning: ", style="bold yellow") + Text(plain(warning)))
