@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from endocal.errors import EndoError
+from endocal.errors import EndoError, no_file
 from endocal.textfile import read_text
 
 
@@ -95,7 +95,7 @@ def read_toml(path: str | os.PathLike, what: str, hint: str) -> dict[str, Any]:
 
     path = Path(path)
     if not path.is_file():
-        raise EndoError(f"{what} {path} does not exist; {hint}")
+        raise no_file(path, f"{what} {path} does not exist; {hint}", f"{what} file", ".toml")
     try:
         return tomllib.loads(read_text(path, what))
     except tomllib.TOMLDecodeError as err:
@@ -106,7 +106,7 @@ def read_json(path: str | os.PathLike, schema: str | None = None, max_version: i
     """Read a JSON artifact, checking its schema name and that its version is one this code understands."""
     path = Path(path)
     if not path.is_file():
-        raise EndoError(f"{path} does not exist")
+        raise no_file(path, f"{path} does not exist", "JSON file", ".json")
     try:
         data = json.loads(read_text(path))
     except json.JSONDecodeError as err:

@@ -17,3 +17,18 @@ class SettingError(EndoError):
     def __reduce__(self) -> tuple[type, tuple[str, str, object, str]]:
         # pickled by its four fields, so it crosses from a worker process intact (Exception pickles ``args`` only)
         return type(self), (self.setting, self.what, self.value, self.problem)
+
+
+
+def no_file(path: object, missing: str, what: str, suffix: str) -> EndoError:
+    """The error for a ``what`` file that is not at ``path``: ``missing`` where nothing is there, and for a folder
+    (``run`` given for ``run/best.pt``, a session folder for its session.toml) a message that says so and names the
+    files inside it that end in ``suffix``."""
+    from pathlib import Path
+
+    path = Path(str(path))
+    if not path.is_dir():
+        return EndoError(missing)
+    inside = sorted(p.name for p in path.iterdir() if p.is_file() and p.name.endswith(suffix))
+    found = f" (it holds {', '.join(inside[:3])}{', ...' if len(inside) > 3 else ''})" if inside else ""
+    return EndoError(f"{path} is a folder{found}; give the {what} itself")

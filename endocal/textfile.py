@@ -10,11 +10,15 @@ from endocal.errors import EndoError
 
 def read_text(path: str | os.PathLike, what: str = "file") -> str:
     """The text of ``path`` decoded as UTF-8 (a leading BOM dropped); EndoError naming the file, the first byte that
-    is not UTF-8 and its offset (Latin-1 or Windows-1252 exports are the usual cause)."""
+    is not UTF-8 and its offset (Latin-1 or Windows-1252 exports are the usual cause), or saying that it is a binary
+    file (NUL bytes: a checkpoint or a video given for a text file)."""
     data = Path(path).read_bytes()
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
+        if b"\x00" in data[:4096]:  # no text export holds NUL bytes: another kind of file (a checkpoint, a video)
+            kind = "" if what == "file" else f" ({what})"
+            raise EndoError(f"{path} is a binary file, not text{kind}; check that it is the file meant here") from None
         start = err.start + (3 if data.startswith(b"\xef\xbb\xbf") else 0)
         raise EndoError(f"{what} {path} is not UTF-8 text: byte 0x{data[start]:02x} at offset {start}; save it as "
                         "UTF-8 (it looks like Latin-1 / Windows-1252)") from None

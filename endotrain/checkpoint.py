@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from endocal.artifacts import atomic_path
-from endocal.errors import EndoError
+from endocal.errors import EndoError, no_file
 
 CHECKPOINT_FORMAT = "endo.policy"
 CHECKPOINT_VERSION = 1
@@ -35,7 +35,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     """Load a checkpoint with ``weights_only=True`` and check its format tag."""
     path = Path(path)
     if not path.is_file():
-        raise EndoError(f"checkpoint {path} does not exist")
+        raise no_file(path, f"checkpoint {path} does not exist", "checkpoint file", ".pt")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback

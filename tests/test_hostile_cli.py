@@ -495,3 +495,30 @@ def test_an_interrupted_train_says_resume_only_when_it_has_a_checkpoint(tmp_path
     assert "rerun with --force" in _interrupted({"out": run_dir}) and "--resume " not in _interrupted({"out": run_dir})
     (run_dir / "last.pt").write_bytes(b"")
     assert "rerun with --resume" in _interrupted({"out": run_dir})
+
+
+def test_a_folder_or_a_binary_file_for_a_file_says_what_it_is(session, tmp_path):
+    """The usual slips: the run folder for its best.pt, the session folder for its session.toml, a checkpoint for
+    camera.json. They read as 'does not exist' or as a text file in the wrong encoding."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "best.pt").write_bytes(b"\x80\x02\x00\x00")
+    result = run(["eval", str(tmp_path / "ds"), "--policy", str(run_dir), "--out", str(tmp_path / "e")])
+    assert one_line_error(result, 2) == (f"error: {run_dir} is a folder (it holds best.pt); give the checkpoint "
+                                         "file itself")
+    result = run(build_args(session.parent, tmp_path / "out"))
+    assert one_line_error(result, 2) == (f"error: {session.parent} is a folder (it holds session.toml); give the "
+                                         "session manifest file itself")
+    args = build_args(session, tmp_path / "out")
+    args[args.index("--camera") + 1] = str(run_dir / "best.pt")
+    assert f"{run_dir / 'best.pt'} is a binary file, not text" in run(args).output
+
+
+def test_trajectories_that_name_no_sequence_are_refused(tmp_path):
+    """A dataset given as --trajectories scored nothing and still wrote a report, exit 0."""
+    from test_eval import synth
+
+    dataset = synth.make_eval_dataset(tmp_path / "ds", frames=30, size=64)
+    result = run(["eval", dataset, "--trajectories", dataset, "--out", tmp_path / "e"])
+    assert "none names a sequence of split 'test'" in one_line_error(result, 2)
+    assert not (tmp_path / "e").exists()

@@ -27,7 +27,7 @@ import numpy as np
 
 from endocal.dataset.contract import load_manifest, off_centre_camera, window_starts, window_targets
 from endocal.dataset.shard import SequenceData, read_shard
-from endocal.errors import EndoError, SettingError
+from endocal.errors import EndoError, SettingError, no_file
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
 from endotrain.eval import metrics, sfm_jobs
 from endotrain.eval.baselines import sanity
@@ -361,7 +361,7 @@ def load_policy(path: str | os.PathLike, device: str = "cpu", symmetries: str = 
     except ImportError as err:
         raise EndoError(f"cannot load policies: endotrain.policy is unavailable ({err})") from None
     if not Path(path).is_file():
-        raise EndoError(f"checkpoint {path} does not exist")
+        raise no_file(path, f"checkpoint {path} does not exist", "checkpoint file", ".pt")
     policy = Policy.load(path, resolve_device(device))
     if symmetries != "auto":
         policy.average_symmetries = symmetries == "on"
@@ -430,8 +430,9 @@ def _sanity_rows(manifest: dict[str, Any], dataset: Path, k: int) -> list[tuple[
 
 
 def _external(trajectories: Sequence[str | os.PathLike], manifest: dict[str, Any], shards: dict[str, Path],
-              split: str, notes: list[str]) -> list[tuple[MethodResult, dict[str, Path]]]:
-    """One method per folder of external trajectories, with the files it holds for each sequence."""
+              split: str) -> list[tuple[MethodResult, dict[str, Path]]]:
+    """One method per folder of external trajectories, with the files it holds for each sequence; EndoError for a
+    folder that names no sequence of the split."""
     external: list[tuple[MethodResult, dict[str, Path]]] = []
     for folder in trajectories:
         found = discover(folder)
@@ -448,9 +449,9 @@ def _external(trajectories: Sequence[str | os.PathLike], manifest: dict[str, Any
             where = "in another split" if any(seq_id in v for v in manifest.get("splits", {}).values()) else \
                 "not in the dataset"
             res.notes.append(f"trajectory {found[seq_id]}: sequence {seq_id!r} is {where}; ignored")
-        if not set(found) & set(shards):
-            notes.append(f"trajectories {folder}: none names a sequence of split {split!r} "
-                         f"({', '.join(shards)}); name files <sequence id>.txt or folders <sequence id>/sparse/N")
+        if not set(found) & set(shards):  # a method with nothing to score: a wrong folder, not a result
+            raise EndoError(f"--trajectories {folder}: none names a sequence of split {split!r} "
+                            f"({', '.join(shards)}); name files <sequence id>.txt or folders <sequence id>/sparse/N")
         external.append((res, found))
     return external
 
@@ -559,7 +560,8 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
         raise EndoError(f"the window w ({cfg.w}) and the stride ({cfg.stride}) must be at least 1")
     missing = [str(p) for p in policies if not Path(p).is_file()]
     if missing:  # a mistyped path must not give a report without the policy
-        raise EndoError(f"policy checkpoint {missing[0]} does not exist; check its path")
+        raise no_file(missing[0], f"policy checkpoint {missing[0]} does not exist; check its path", "checkpoint file",
+                      ".pt")
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     shards = split_shards(manifest, dataset, cfg.split)
@@ -575,7 +577,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     for res, pred in window_predictors:
         check_symmetries(res.name, pred, manifest)
     sanity_rows = _sanity_rows(manifest, dataset, K_windows)
-    external = _external(trajectories, manifest, shards, cfg.split, notes)
+    external = _external(trajectories, manifest, shards, cfg.split)
     sfm_res, K_sfm = _sfm_method(baselines, manifest, notes)
     # First pass: candidate windows and their scores over the whole split (the global bin distribution).
     candidates, scores, bins = _candidates(shards, K_windows, cfg)

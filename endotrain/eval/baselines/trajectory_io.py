@@ -226,6 +226,9 @@ def match_times(stamps: np.ndarray, frame_times: np.ndarray, how: str = "auto") 
 def discover(root: str | os.PathLike) -> dict[str, Path]:
     """Trajectories in a folder: ``<sequence>.txt`` (TUM) and ``<sequence>/`` (COLMAP/GLOMAP model), by sequence id."""
     root = Path(root)
+    if root.is_file():
+        raise EndoError(f"--trajectories {root} is a file; give the folder that holds its <sequence>.txt (TUM) files "
+                        "or <sequence>/sparse models")
     if not root.is_dir():
         raise EndoError(f"trajectory folder {root} does not exist")
     found: dict[str, Path] = {}
