@@ -522,3 +522,12 @@ def test_trajectories_that_name_no_sequence_are_refused(tmp_path):
     result = run(["eval", dataset, "--trajectories", dataset, "--out", tmp_path / "e"])
     assert "none names a sequence of split 'test'" in one_line_error(result, 2)
     assert not (tmp_path / "e").exists()
+
+
+def test_permission_denied_is_said_once_and_fits_reading_too():
+    """A manifest that may not be read said 'Permission denied; permission denied; choose a folder you may write'."""
+    from cli.failures import describe_failure
+
+    message, code = describe_failure(PermissionError(errno.EACCES, "Permission denied", "ds/manifest.json"))
+    assert message == ("ds/manifest.json: Permission denied; fix its permissions (to read a file, or to write in a "
+                       "folder), or choose another path") and code == 1

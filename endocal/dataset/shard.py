@@ -188,6 +188,8 @@ def open_shard(path: Path) -> Any:
 
     if not path.is_file():
         raise EndoError(f"shard {path} does not exist; rebuild the dataset with endo build-dataset")
+    if not os.access(path, os.R_OK):  # h5py reports this as a file it cannot open: not a reason to rebuild
+        raise EndoError(f"shard {path} may not be read (permission denied); fix its permissions")
     try:
         f = h5py.File(path, "r")
     except OSError as err:
