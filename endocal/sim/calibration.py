@@ -29,6 +29,11 @@ CHARUCO_SQUARE_PX = 24.0
 ProgressFn = Callable[[str, int, int], None]
 
 
+def frame_count(duration_s: float, fps: float) -> int:
+    """Frames of a calibration video of ``duration_s`` at ``fps``: one at 0 and every full frame period after."""
+    return int(np.floor(duration_s * fps)) + 1
+
+
 def board_distance_range(camera: CameraModel, board: BoardSpec | CharucoSpec,
                          min_square_px: float = 9.0) -> tuple[float, float]:
     """Distances (mm): a checkerboard fits well inside the FOV and a square spans ``min_square_px``; a ChArUco
@@ -105,7 +110,7 @@ def simulate_calibration(out_dir: str | os.PathLike, camera: CameraModel, T_mark
         capture_start_s = CAPTURE_EPOCH_S + float(rng_place.uniform(0, 1e7))
     centre = board.object_points().mean(0)
     motion = _wiggle(rng_motion, camera, board, duration_s, sweep)
-    n = int(np.floor(duration_s * fps)) + 1
+    n = frame_count(duration_s, fps)
     rel = np.arange(n) / fps
     if noise:
         rel = rel + rng_render.normal(0.0, 5e-4, n)

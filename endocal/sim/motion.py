@@ -26,7 +26,8 @@ GAZE_STEP_RAD = {"heading": 0.04, "tilt": 0.02, "roll": 0.015, "burst": 0.25, "b
 AXIS_SPAN_MM = 10.0
 # Range of the gaze offset from the passage axis (tan of the angle): 45-68 deg, toward the walls.
 GAZE_TILT = (1.0, 2.5)
-# Per-knot wobble of the scope around its offset toward a wall (share of the passage radius).
+# Per-knot wobble of the scope around its offset toward a wall, added to the offset's unit direction before it is
+# scaled by HUG_SHARE of the radius: 0.125 of the radius at most.
 WALL_WOBBLE = 0.25
 # How far toward the wall the scope keeps, as a share of the passage's narrowest radius.
 HUG_SHARE = 0.5

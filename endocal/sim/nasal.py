@@ -230,7 +230,8 @@ def voxelise_shape(rng: np.random.Generator, shape: NasalShape, side: str, voxel
         lo[1] = -(lo[1] + (ny - 1) * voxel_mm)
     z, y, x = (lo[::-1][a] + voxel_mm * np.arange(n, dtype=np.float32) for a, n in enumerate((nz, ny, nx)))
     field = nasal_field(shape, x[None, None, :], mirror * y[None, :, None], z[:, None, None]).astype(np.float32)
-    # Mucosal folds and swellings: a smooth 3-D relief of a few mm added to the wall (kept mirror-symmetric).
+    # Mucosal folds and swellings: a smooth 3-D relief (FOLD_MM = 0.2 mm std, correlated over FOLD_SCALE_MM) added to
+    # the wall (kept mirror-symmetric).
     folds = band_noise(rng, (nz, ny, nx), [(FOLD_SCALE_MM / voxel_mm, 1.0)])
     field = np.clip(field + FOLD_MM * (folds if mirror > 0 else folds[:, ::-1]), -3.0, None)
     gz, gy, gx = np.gradient(gaussian_filter(field, 0.8), voxel_mm)

@@ -2,11 +2,11 @@
 
 Speed comes from three choices: (1) the lens rays are unprojected once per camera (``CameraModel.unproject``, the
 exact inverse of OpenCV's model); (2) geometry is smooth, so rays are traced on a grid ``geometry_stride`` times
-coarser and the hit distance is upsampled, then refined with two full-resolution field steps (which also fixes
-silhouettes); (3) colour is a triplanar look-up into precomputed atlases with ``cv2.remap``.
+coarser and the hit distance is upsampled, then refined with ``refine_steps`` full-resolution field steps (one by
+default; they also fix silhouettes); (3) colour is a triplanar look-up into precomputed atlases with ``cv2.remap``.
 
 Image formation: a point light at the camera (irradiance ~ cos(incidence) / depth^2), Blinn-Phong specular
-highlights (with the light at the eye the half vector is the view ray), vignetting (cos^4 of the ray angle), a
+highlights (with the light at the eye the half vector is the view ray), vignetting (cos^3 of the ray angle), a
 partial auto-exposure, optical blur, optional motion blur along the image-centre flow, shot and read noise, the
 BT.709 camera gamma (linear near black), 8-bit quantisation, and black outside the circular field of view.
 """
@@ -46,7 +46,8 @@ NOISE_READ = 0.00001
 
 @dataclass
 class Frame:
-    """One rendered frame: BGR uint8 image, per-pixel richness in [0, 1] (0 outside the FOV), depth (mm, 0 outside)."""
+    """One rendered frame: BGR uint8 image, per-pixel richness in [0, 1] (0 outside the FOV), depth (mm, 0 outside):
+    the distance along each pixel's unit ray, not z-depth (at the rim z is about 0.78 of it)."""
 
     image: np.ndarray
     richness: np.ndarray
@@ -78,7 +79,8 @@ class EndoscopeRenderer:
         self._lo_u = np.arange(0, w + s - 1, s).clip(max=w - 1)
         self._lo_v = np.arange(0, h + s - 1, s).clip(max=h - 1)
         self.rays_lo = self.rays[np.ix_(self._lo_v, self._lo_u)].reshape(-1, 3)
-        # Remap tables from full-resolution pixels into the coarse grid (exact: coarse sample j sits at pixel j*s).
+        # Remap tables from full-resolution pixels into the coarse grid (exact: coarse sample j sits at pixel j*s, but
+        # for the last row and column, clipped to the image and outside the FOV).
         self._map_x = np.broadcast_to((np.arange(w, dtype=np.float32) / s)[None, :], (h, w)).copy()
         self._map_y = np.broadcast_to((np.arange(h, dtype=np.float32) / s)[:, None], (h, w)).copy()
         self._cv2 = cv2

@@ -23,6 +23,7 @@ from endocal.camera import CameraModel
 from endocal.errors import EndoError
 from endocal.pools import usable_cores
 from endocal.sim.calibration import CAPTURE_EPOCH_S, random_hand_eye, random_placement, simulate_calibration
+from endocal.sim.calibration import frame_count as calibration_frame_count
 from endocal.sim.lens import lens_schedule
 from endocal.sim.motion import bspline_curve, image_motion_px, sinus_motion
 from endocal.sim.nasal import operated, sample_shape, voxelise_shape
@@ -293,7 +294,7 @@ def _plan_session(root: Path, config: Preset, seed: int, noise: bool, clock_shif
                          tuple(clock_shifts.get(_sequence_id(specimen, *seq), 0.0) for seq in config.sequences),
                          tuple(bool(c) for c in challenge[k]))
             for k, (specimen, spec_seed) in enumerate(zip(specimens, specimen_seeds, strict=True))]
-    n_calib = int(round(config.calib_duration_s * config.fps)) + 1
+    n_calib = calibration_frame_count(config.calib_duration_s, config.fps)
     return _SessionPlan(camera, T_marker_camera, time_offset_s, T_tracker_board, calib_start, calib_seed, specimens,
                         jobs, n_calib + int(frame_counts.sum()), clock_shifts)
 

@@ -1,6 +1,6 @@
 """A simulated optical tracker (NDI Polaris-like) observing the marker on the endoscope.
 
-Clock model (DESIGN.md): tracker time = capture time + ``time_offset_s``. The tracker samples at ``rate_hz`` on its
+Clock model (docs/design.md): tracker time = capture time + ``time_offset_s``. The tracker samples at ``rate_hz`` on its
 own clock; each sample's marker pose is the true camera pose at the corresponding capture time composed with the
 hand-eye transform, ``T_tracker_marker = T_tracker_camera @ inv(T_marker_camera)``. With noise: a random sampling
 phase, 0.3 ms timestamp jitter (a quiet host: docs/formats.md, "Noise to expect", quotes 0.5-3 ms), 0.25 mm RMS
