@@ -20,7 +20,7 @@ import numpy as np
 
 from endocal.camera import undistort_maps
 from endocal.intrinsics import estimate_fov
-from endocal.realism import LABELS, REAL, TARGETS, RealismFigures, format_value, realism_figures
+from endocal.realism import LABELS, REAL, TARGETS, RealismFigures, format_value, meets_targets, realism_figures
 from endocal.sim.session import load_truth, simulate_session
 from endocal.video import VideoReader
 
@@ -100,7 +100,7 @@ def main() -> None:
         cells = [label, format_value(name, getattr(REAL, name)), *(format_value(name, v) for v in values),
                  format_value(name, float(np.median(values))), format_value(name, worst), target]
         print("| " + " | ".join(cells) + " |")
-    met = {name: all(lo <= getattr(f, name) <= hi for f in per_seed) for name, (lo, hi) in TARGETS.items()}
+    met = {name: all(meets_targets(f)[name] for f in per_seed) for name in TARGETS}
     print("targets met on every seed: " + ", ".join(f"{LABELS[n]}: {'yes' if ok else 'NO'}" for n, ok in met.items()))
 
 

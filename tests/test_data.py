@@ -57,7 +57,9 @@ def test_no_window_crosses_the_dropout(dataset_dir):
         assert not (t <= 32 and t + 8 >= 30)
 
 
-def test_manifest_stats_are_train_windows_only(dataset_dir):
+def test_the_loaders_train_windows_are_those_of_the_manifests_stats(dataset_dir):
+    """The loader reads the train split's windows only, with the actions the stats were computed from (the
+    builder's stats are checked against their definition in test_dataset.py)."""
     manifest = json.loads((dataset_dir / "manifest.json").read_text())
     ds = WindowDataset(dataset_dir, "train", 8, 64)
     assert np.allclose(manifest["stats"]["action"]["mean"], ds.actions.reshape(-1, 6).mean(0), atol=1e-5)

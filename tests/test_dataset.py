@@ -174,6 +174,19 @@ def test_manifest_stats_are_train_only_and_validate(built):
     assert doc["stats"] == json.loads(json.dumps(train))
     assert doc["stats"]["state"]["count"] != leaked["state"]["count"]
     assert doc["stats"]["action"]["count"] == 4 * doc["stats"]["state"]["count"]
+    # The same figures written out from their definition: windows of 5 valid frames of the train shards, the state
+    # at their start, the four steps inv(T_i) @ T_(i+1) as [rotvec, t].
+    states, actions = [], []
+    for seq_id in ("S01_L_pre", "S01_R_post"):
+        pose, pose6d, valid = tuples[seq_id]
+        for t in range(len(valid) - 4):
+            if valid[t:t + 5].all():
+                states.append(np.float64(pose6d[t]))
+                actions += [g.matrix_to_pose6d(g.invert(pose[i]) @ pose[i + 1]) for i in range(t, t + 4)]
+    for group, samples in (("state", np.array(states)), ("action", np.array(actions))):
+        for name, value in (("min", samples.min(0)), ("max", samples.max(0)), ("mean", samples.mean(0)),
+                            ("std", samples.std(0))):
+            np.testing.assert_allclose(doc["stats"][group][name], value, rtol=1e-9, atol=1e-12, err_msg=group + name)
     report = validate_dataset(out)
     assert report.ok, report.problems
     assert report.checks["anchor"] == 4 and report.checks["stats"] == 1

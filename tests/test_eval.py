@@ -192,7 +192,13 @@ def test_rollout_of_the_oracle_has_no_drift(dataset: Path) -> None:
     noisy = method(result, "Noisy").rollout
     assert all(s["drift_per_100mm"] > 1.0 for s in noisy.values())
     conf = summarize(result)["methods"][1]["confidence"]
-    assert conf["frames"] > 50 and np.isfinite(conf["spearman_disagreement_vs_error"])
+    # The report's rank correlation is scipy's over the windows' pooled disagreements and errors.
+    from scipy.stats import spearmanr
+
+    dis, err = (np.concatenate([c[i] for c in method(result, "Noisy").confidence.values()]) for i in (0, 1))
+    keep = np.isfinite(dis) & np.isfinite(err)
+    assert conf["frames"] == np.count_nonzero(keep) > 50
+    assert conf["spearman_disagreement_vs_error"] == pytest.approx(spearmanr(dis[keep], err[keep])[0], abs=1e-9)
 
 
 class Diverging(Oracle):
@@ -584,3 +590,23 @@ def test_eval_batch_counts_windows_per_network_pass(dataset: Path, tmp_path: Pat
     assert windows > 40
     evaluate(dataset, EvalConfig(steps=1, batch=40, symmetries="on"), policies=[path])
     assert max(rows) == 40 * 8 > 256 and sum(rows) == 8 * windows
+
+
+def test_the_viewer_puts_each_windows_error_on_the_frame_it_ends_at(dataset: Path, tmp_path: Path) -> None:
+    """``endo view``'s per-frame errors without the rerun SDK (tests/test_view.py needs it): a trajectory that is the
+    truth but for one frame moved by 1 mm scores 1 mm on the windows that start or end there, drawn at their last
+    frames j and j + w, and nothing elsewhere."""
+    from endotrain.view import ViewConfig, _frame_errors, estimates
+
+    paths = split_shards(load_manifest(dataset), dataset, "test")
+    seq_id = next(iter(paths))
+    seq = read_shard(paths[seq_id], images=False)
+    w = 8
+    j = next(j for j in range(w, len(seq.valid) - w) if seq.valid[j - w:j + w + 1].all())
+    pose = seq.pose.copy()
+    pose[j, :3, 3] += pose[j, :3, :3] @ np.array([1.0, 0.0, 0.0])
+    write_tum(tmp_path / "moved" / f"{seq_id}.txt", seq.time[seq.valid], pose[seq.valid], unit="mm")
+    (res,) = estimates(dataset, seq, ViewConfig(seq_id, w=w, trajectories=str(tmp_path / "moved"), device="cpu"))
+    errors = _frame_errors(res, w)
+    assert errors[j][0] == pytest.approx(1.0, abs=0.05) and errors[j + w][0] == pytest.approx(1.0, abs=0.05)
+    assert max(t for frame, (t, _) in errors.items() if frame not in (j, j + w)) < 0.05

@@ -35,6 +35,22 @@ def test_recovers_parameters_within_their_uncertainty(camera):
     assert max(t_err) < 0.2
 
 
+@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
+def test_reported_uncertainties_match_the_spread_over_noise_draws(camera):
+    """The 1-sigma figures are the spread of the estimates: over 8 draws of the corner noise (same views) the errors
+    of fx, fy, cx and cy divided by their reported sigma have an RMS near 1. A sigma five times too large, or three
+    times too small, fails."""
+    poses, _ = noisy_views(camera)
+    z = []
+    for seed in range(8):
+        rng = np.random.default_rng(100 + seed)
+        corners = [truth(camera, T) + rng.normal(0, 0.1, (len(OBJ), 2)) for T in poses]
+        got, report = calibrate_intrinsics([OBJ] * len(corners), corners, (640, 480), camera.model)
+        z += [(getattr(got, name) - getattr(camera, name)) / report.uncertainties[name]
+              for name in ("fx", "fy", "cx", "cy")]
+    assert 0.6 < np.sqrt(np.mean(np.square(z))) < 1.7
+
+
 # A wide fisheye (150-degree field) seen up to 77 degrees off axis, where no pinhole polynomial can follow it.
 WIDE = CameraModel("fisheye", 640, 480, [[165, 0, 321], [0, 165, 239], [0, 0, 1]], [0.02, -0.006, 0.001, 0],
                    FovCircle(321, 239, 236))

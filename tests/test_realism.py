@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -57,6 +59,11 @@ def test_textured_frames_match_under_a_shift(mask):
 
 def test_real_figures_meet_their_own_targets():
     assert all(meets_targets(REAL).values())
+    # A band's edges are in it, a figure just past them is not, and only that figure fails.
+    for name, (lo, hi) in TARGETS.items():
+        for value, inside in ((lo, True), (hi, True), (lo - 0.01, False), (hi + 0.01, False)):
+            met = meets_targets(dataclasses.replace(REAL, **{name: value}))
+            assert met[name] is inside and all(ok for other, ok in met.items() if other != name), (name, value)
     assert set(TARGETS) <= set(REAL.as_dict())
     rows = realism_rows([REAL, REAL])
     assert len(rows) == len(REAL.as_dict()) and all(len(r) == 4 for r in rows)
