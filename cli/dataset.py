@@ -40,7 +40,7 @@ def build_dataset_cmd(
                                     "slower than 30 Hz gets 1.5 of its sample periods)"),
     smooth_ms: float = typer.Option(30.0, "--smooth-ms", help="sigma (ms) of the tracker-noise smoothing; 0 = off"),
     force: bool = typer.Option(False, "--force", help="rebuild every shard: also into a non-empty folder, or over "
-                               "a dataset built with other settings (--size, --horizon, ...)"),
+                               "a dataset built with other settings (--size, --max-gap, --smooth-ms, --compression)"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="leave broken sequences out instead of refusing"),
     compression: str = typer.Option("none", "--compression", help="image compression in the shards: none, lzf, gzip"),
     clock_check: bool = typer.Option(True, "--clock-check/--no-clock-check",

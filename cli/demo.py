@@ -72,8 +72,8 @@ def _endo(args: list[str], timings: list[tuple[str, float]]) -> None:
         code = get_command(app).main(args, prog_name="endo", standalone_mode=False)
     except SystemExit as err:
         code = err.code
-    if code == 130:  # Ctrl-C: the command has said what it kept; the demo stops as interrupted, not as failed
-        raise typer.Exit(130)
+    if code in (130, 143):  # Ctrl-C or SIGTERM: the command has said what it kept; the demo stops as interrupted
+        raise typer.Exit(code)
     if code not in (None, 0):
         raise EndoError(f"the demo stopped: `endo {shlex.join(args)}` failed (exit {code}); see the message above")
     timings.append((" ".join(args[:2]) if args[0] == "calib" else args[0], time.perf_counter() - started))

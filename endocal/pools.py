@@ -7,6 +7,7 @@ import contextlib
 import multiprocessing as mp
 import os
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from multiprocessing.context import BaseContext
 
 
@@ -22,6 +23,18 @@ def worker_context(preload: list[str]) -> BaseContext:
         ctx.set_forkserver_preload(preload)
         return ctx
     return mp.get_context("spawn")
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a process pool now (Ctrl-C, SIGTERM, a failure elsewhere): cancel the tasks not yet started and terminate
+    the workers running one, then wait for them to exit. Leaving the pool's ``with`` block would instead wait for
+    every queued task (the executor has no public call for this before Python 3.14)."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        process.terminate()
+    for process in workers:
+        process.join(5.0)
 
 
 def usable_cores() -> int:

@@ -8,14 +8,26 @@ from pathlib import Path
 from endocal.errors import EndoError
 
 
+def _looks_utf16(data: bytes) -> bool:
+    """UTF-16 (or UTF-32) text: a byte-order mark, or mostly NUL bytes at every other position (ASCII in UTF-16)."""
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff") or data[:4] == b"\x00\x00\xfe\xff":
+        return True
+    head = data[:4096]
+    half = len(head) // 2
+    return half >= 8 and max(head[0::2].count(0), head[1::2].count(0)) >= 0.9 * half
+
+
 def read_text(path: str | os.PathLike, what: str = "file") -> str:
     """The text of ``path`` decoded as UTF-8 (a leading BOM dropped); EndoError naming the file, the first byte that
-    is not UTF-8 and its offset (Latin-1 or Windows-1252 exports are the usual cause), or saying that it is a binary
-    file (NUL bytes: a checkpoint or a video given for a text file)."""
+    is not UTF-8 and its offset (Latin-1 or Windows-1252 exports are the usual cause), or saying that it is UTF-16
+    text or a binary file (NUL bytes: a checkpoint or a video given for a text file)."""
     data = Path(path).read_bytes()
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
+        if _looks_utf16(data):
+            raise EndoError(f"{what} {path} is UTF-16 text (as PowerShell and Excel's Unicode text write it); save it "
+                            "as UTF-8") from None
         if b"\x00" in data[:4096]:  # no text export holds NUL bytes: another kind of file (a checkpoint, a video)
             kind = "" if what == "file" else f" ({what})"
             raise EndoError(f"{path} is a binary file, not text{kind}; check that it is the file meant here") from None

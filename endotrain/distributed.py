@@ -64,8 +64,20 @@ def _entry(rank: int, world: int, port: int, fn: Callable[..., Any], args: tuple
 
 
 def spawn(nproc: int, fn: Callable[..., Any], *args: Any) -> None:
-    """Run ``fn(*args)`` in ``nproc`` fresh processes that form one group (what ``torchrun`` would do locally)."""
-    torch.multiprocessing.spawn(_entry, args=(nproc, _free_port(), fn, args), nprocs=nproc, join=True)
+    """Run ``fn(*args)`` in ``nproc`` fresh processes that form one group (what ``torchrun`` would do locally).
+    Stopped by Ctrl-C or SIGTERM (``KeyboardInterrupt`` here), it terminates them: left alone they would train on,
+    and the interpreter's exit would wait for them."""
+    context = torch.multiprocessing.start_processes(_entry, args=(nproc, _free_port(), fn, args), nprocs=nproc,
+                                                    join=False, start_method="spawn")
+    try:
+        while not context.join():
+            pass
+    except KeyboardInterrupt:
+        for process in context.processes:
+            process.terminate()
+        for process in context.processes:
+            process.join(10.0)
+        raise
 
 
 def all_mean(total: float, count: int, device: torch.device) -> float:

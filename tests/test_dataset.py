@@ -290,10 +290,13 @@ def test_a_finished_dataset_is_not_rebuilt_with_other_settings_without_force(tmp
     args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
     build_dataset(*args, BuildConfig(size=32, horizon=2))
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    refusal = r"built with size 32 \(this build: 48\), horizon 2 \(this build: 3\); pass --force"
+    refusal = r"built with size 32 \(this build: 48\), smooth_s 0.03 \(this build: 0.0\); pass --force"
     with pytest.raises(EndoError, match=refusal):
-        build_dataset(*args, BuildConfig(size=48, horizon=3))
+        build_dataset(*args, BuildConfig(size=48, horizon=2, smooth_s=0.0))
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == stamps
+    # Another horizon keeps every shard (they do not depend on it) and recomputes the stats.
+    result = build_dataset(*args, BuildConfig(size=32, horizon=3))
+    assert {s.status for s in result.sequences} == {"kept"} and load_manifest(out)["horizon"] == 3
     result = build_dataset(*args, BuildConfig(size=48, horizon=3, force=True))
     assert {s.status for s in result.sequences} == {"built"} and load_manifest(out)["config"]["size"] == 48
 

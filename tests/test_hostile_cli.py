@@ -531,3 +531,11 @@ def test_permission_denied_is_said_once_and_fits_reading_too():
     message, code = describe_failure(PermissionError(errno.EACCES, "Permission denied", "ds/manifest.json"))
     assert message == ("ds/manifest.json: Permission denied; fix its permissions (to read a file, or to write in a "
                        "folder), or choose another path") and code == 1
+
+
+def test_a_utf16_session_toml_says_utf16_not_binary(session, tmp_path):
+    """PowerShell's `>` and Excel's "Unicode text" write UTF-16 with a byte-order mark: full of NUL bytes, but text."""
+    utf16 = tmp_path / "session16.toml"
+    utf16.write_bytes(session.read_text().encode("utf-16"))
+    message = one_line_error(run(build_args(utf16, tmp_path / "out")), 2)
+    assert "is UTF-16 text" in message and "save it as UTF-8" in message

@@ -37,7 +37,7 @@ split would end up empty. Finished shards are never touched by a refused build.
 Resumable: a shard stores the SHA-256 of its inputs (video, frame times, tracker log, camera.json, handeye.json)
 and of the build config; a shard whose key matches is kept. manifest.json is written last. A finished dataset is
 updated in place when its inputs change (only their shards are rebuilt), but not rebuilt with other settings
-(``REBUILD_SETTINGS``: size, horizon, ...) without ``force``.
+(``REBUILD_SETTINGS``: size, max gap, smoothing, compression) without ``force``.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ from endocal.dataset.stats import dataset_stats
 from endocal.errors import EndoError
 from endocal.geometry import anchor
 from endocal.handeye import HandEyeResult
-from endocal.pools import opencv_single_threaded, usable_cores, worker_context
+from endocal.pools import opencv_single_threaded, stop_pool, usable_cores, worker_context
 from endocal.scores import FovScores
 from endocal.tracking.stream import PoseStream
 from endocal.validation import check_build_options
@@ -93,9 +93,9 @@ SCORES_NOTE = "texture and brightness: endocal.scores over the FOV mask of the u
 ProgressFn = Callable[[str, int, int], None]
 
 
-# The settings of a finished dataset that a rerun may not change without --force: every shard (or the stats) would be
-# rebuilt, and the dataset the user has would be gone.
-REBUILD_SETTINGS = ("size", "horizon", "max_gap_s", "smooth_s", "compression")
+# The settings of a finished dataset that a rerun may not change without --force: every shard would be rebuilt, and
+# the dataset the user has would be gone. (Another horizon keeps the shards and only recomputes the stats.)
+REBUILD_SETTINGS = ("size", "max_gap_s", "smooth_s", "compression")
 
 
 @dataclass(frozen=True)
@@ -634,14 +634,8 @@ def _run_in_pool(jobs: list[_Job], workers: int, progress: ProgressFn | None
                     cpu_s += seconds
         except BaseException:
             # Interrupted: start no further sequence (finished shards stay; the running ones leave only temporaries,
-            # which build_dataset removes once the workers are gone). The workers ignore Ctrl-C: stop them here (the
-            # executor has no public call for this before Python 3.14).
-            workers_running = list((getattr(pool, "_processes", None) or {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for process in workers_running:
-                process.terminate()
-            for process in workers_running:
-                process.join(5.0)
+            # which build_dataset removes once the workers are gone). The workers ignore Ctrl-C: stop them here.
+            stop_pool(pool)
             raise
         drain()
     return done, failed, cpu_s

@@ -305,7 +305,7 @@ def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progres
     specimen, ``(manifest entry, truth, thumbnails)`` per sequence."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from endocal.pools import worker_context
+    from endocal.pools import stop_pool, worker_context
 
     done = {"calibration": 0}
 
@@ -327,13 +327,17 @@ def _render(root: Path, config: Preset, plan: _SessionPlan, noise: bool, progres
     # Specimens render in worker processes while this one renders the calibration video.
     context = worker_context(["endocal.sim.session", "cv2"])
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [pool.submit(_simulate_specimen, job) for job in plan.jobs]
-        calib = calibrate()
-        per_specimen = []
-        for future in futures:
-            per_specimen.append(future.result())
-            for entry, truth, _ in per_specimen[-1]:
-                report(entry["id"], len(truth["frame_times_s"]))
+        try:
+            futures = [pool.submit(_simulate_specimen, job) for job in plan.jobs]
+            calib = calibrate()
+            per_specimen = []
+            for future in futures:
+                per_specimen.append(future.result())
+                for entry, truth, _ in per_specimen[-1]:
+                    report(entry["id"], len(truth["frame_times_s"]))
+        except BaseException:
+            stop_pool(pool)  # Ctrl-C or SIGTERM: not the rest of the specimens first
+            raise
     return calib, per_specimen
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from endocal.dataset.shard import SequenceData, read_shard
 from endocal.errors import EndoError
-from endocal.pools import usable_cores, worker_context
+from endocal.pools import stop_pool, usable_cores, worker_context
 from endotrain.eval.baselines.source_frames import SOURCE_FRAMES, SfMImages, undistorted_source
 
 if TYPE_CHECKING:
@@ -135,10 +135,7 @@ class SfMRunner:
     def _stop(self) -> None:
         """Shut the pool down without waiting for reconstructions still running: their results are not wanted."""
         assert self.pool is not None
-        # ProcessPoolExecutor has no public way to stop running tasks before Python 3.14 (terminate_workers)
-        for process in list(getattr(self.pool, "_processes", {}).values()):
-            process.terminate()
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        stop_pool(self.pool)
 
     def __enter__(self) -> SfMRunner:
         return self
