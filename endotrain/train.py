@@ -160,7 +160,10 @@ def check_run_dir(run_dir: Path, resume: bool, force: bool) -> None:
             raise EndoError(f"--resume: {run_dir}/last.pt does not exist; start the run without --resume")
         return
     if run_dir.exists() and any(run_dir.iterdir()) and not force:
-        raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
+        if (run_dir / "last.pt").is_file():
+            raise EndoError(f"run directory {run_dir} exists; pass --resume to continue it or --force to overwrite")
+        raise EndoError(f"run directory {run_dir} exists and holds no last.pt to resume; pass --force to start a run "
+                        "there (only a run's own files are replaced) or choose another --out")
 
 
 def _is_run_file(path: Path) -> bool:

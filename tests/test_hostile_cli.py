@@ -539,3 +539,16 @@ def test_a_utf16_session_toml_says_utf16_not_binary(session, tmp_path):
     utf16.write_bytes(session.read_text().encode("utf-16"))
     message = one_line_error(run(build_args(utf16, tmp_path / "out")), 2)
     assert "is UTF-16 text" in message and "save it as UTF-8" in message
+
+
+def test_an_occupied_run_folder_offers_resume_only_with_a_checkpoint(tmp_path):
+    """A folder with no last.pt was told to pass --resume, which then refused it."""
+    from endotrain.train import check_run_dir
+
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(EndoError, match="holds no last.pt to resume; pass --force") as err:
+        check_run_dir(tmp_path, resume=False, force=False)
+    assert "--resume" not in str(err.value)
+    (tmp_path / "last.pt").write_bytes(b"")
+    with pytest.raises(EndoError, match="pass --resume to continue it or --force"):
+        check_run_dir(tmp_path, resume=False, force=False)
