@@ -1,12 +1,15 @@
 """DDIM for x0-predicting denoisers (Song, Meng, Ermon, "Denoising Diffusion Implicit Models", ICLR 2021).
 
 Forward process (Ho et al. 2020, eq. 4): ``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` with the cosine schedule of
-Nichol & Dhariwal 2021 (eq. 17, diffusers' ``squaredcos_cap_v2``: betas capped at 0.999). Sampling is deterministic
-DDIM (eta = 0, Song et al. eq. 12): from the predicted x0 (clipped to [-1, 1]) recover eps and step to the previous
-timestep. Timestep spacing "leading" matches diffusers' ``DDIMScheduler`` default (``t = i * (T // S)`` for
-i = S-1..0, so 10 steps visit 90, 80, ..., 0) with ``set_alpha_to_one``; "trailing" visits diffusers'
-``round(T - i * T / S) - 1`` (99, 89, ..., 9; 3 steps: 99, 66, 32). Each step goes to the next visited timestep and the
-last one returns x0 itself, for any number of steps.
+Nichol & Dhariwal 2021 (eq. 17, diffusers' ``squaredcos_cap_v2``: betas capped at 0.999). Sampling is deterministic DDIM
+(eta = 0, Song et al. eq. 12): recover eps from the predicted x0, clip x0 to [-1, 1] and step to the previous timestep,
+as diffusers' ``DDIMScheduler.step`` does by default (``use_clipped_model_output=False``, the scheduler of Diffusion
+Policy): where the network's x0 leaves [-1, 1] at an intermediate step, its eps is kept as predicted. Timestep spacing
+"leading" matches diffusers' ``DDIMScheduler`` default (``t = i * (T // S)`` for i = S-1..0, so 10 steps visit 90, 80,
+..., 0) with ``set_alpha_to_one``; "trailing" visits diffusers' ``round(T - i * T / S) - 1`` (99, 89, ..., 9; 3 steps:
+99, 66, 32), computed exactly: diffusers' ``np.arange`` accumulates rounding error and lands on the other side of a .5
+tie for some S (24, 48, 96: one timestep lower). Each step goes to the next visited timestep and the last one returns x0
+itself, for any number of steps.
 """
 
 from __future__ import annotations
@@ -59,8 +62,8 @@ class DDIM:
             abar_t = float(self.alphas_cumprod[t])
             abar_prev = float(self.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
             x0 = denoise(x, torch.full((x.shape[0],), t, device=x.device, dtype=torch.long))
+            eps = (x - math.sqrt(abar_t) * x0) / math.sqrt(1 - abar_t)
             if self.clip_sample:
                 x0 = x0.clamp(-1.0, 1.0)
-            eps = (x - math.sqrt(abar_t) * x0) / math.sqrt(1 - abar_t)
             x = math.sqrt(abar_prev) * x0 + math.sqrt(1 - abar_prev) * eps
         return x

@@ -65,18 +65,25 @@ def test_x0_is_clipped():
     assert torch.allclose(out, torch.ones(2, 8, 6))
 
 
+def _tanh_denoiser(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:  # any deterministic, t-dependent model
+    return torch.tanh(2 * x) * (1 - t.view(-1, 1, 1) / 100) + 0.3
+
+
+def _overshooting_denoiser(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    # Outside [-1, 1] at the early steps only: eps recovered from the clipped x0 instead of the predicted one moved
+    # the final sample by up to 0.05 (the first denoiser clips at the last step too, which hid it).
+    return torch.tanh(x) * torch.where(t.view(-1, 1, 1) >= 50, 1.6, 0.5)
+
+
 @pytest.mark.parametrize("spacing", ["leading", "trailing"])
-def test_matches_diffusers_ddim(spacing):
+@pytest.mark.parametrize(("denoise", "key"), [(_tanh_denoiser, "sample"), (_overshooting_denoiser, "overshoot_sample")])
+def test_matches_diffusers_ddim(spacing, denoise, key):
     # diffusers' DDIMScheduler output, recorded by tests/data/diffusers_ddim/record.py (PROVENANCE.md there).
     ref = np.load(DIFFUSERS_DDIM)
     ours = DDIM(100, spacing, clip_sample=True)
     assert ref[f"{spacing}_timesteps"].tolist() == ours.timesteps(10)
     assert np.allclose(ref[f"{spacing}_alphas_cumprod"], ours.alphas_cumprod.numpy(), rtol=1e-5)
-
-    def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:  # any deterministic, t-dependent model
-        return torch.tanh(2 * x) * (1 - t.view(-1, 1, 1) / 100) + 0.3
-
     noise = torch.randn(3, 8, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     assert np.array_equal(noise.numpy(), ref["noise"])
-    x = torch.from_numpy(ref[f"{spacing}_sample"])
+    x = torch.from_numpy(ref[f"{spacing}_{key}"])
     assert torch.allclose(ours.sample(denoise, noise, 10), x, atol=1e-5)

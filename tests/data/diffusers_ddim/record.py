@@ -14,6 +14,11 @@ def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:  # any determinis
     return torch.tanh(2 * x) * (1 - t.view(-1, 1, 1) / 100) + 0.3
 
 
+def overshoot(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Leaves [-1, 1] at the early steps only, so that whether eps comes from the clipped x0 shows in the sample."""
+    return torch.tanh(x) * torch.where(t.view(-1, 1, 1) >= 50, 1.6, 0.5)
+
+
 def main() -> None:
     out = {"diffusers_version": np.array(diffusers.__version__)}
     noise = torch.randn(3, 8, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
@@ -23,12 +28,13 @@ def main() -> None:
                                       set_alpha_to_one=True, steps_offset=0, prediction_type="sample",
                                       timestep_spacing=spacing)
         ref.set_timesteps(10)
-        x = noise.clone()
-        for t in ref.timesteps:
-            x = ref.step(denoise(x, torch.full((3,), int(t))), t, x, eta=0.0).prev_sample
         out[f"{spacing}_timesteps"] = ref.timesteps.numpy()
         out[f"{spacing}_alphas_cumprod"] = ref.alphas_cumprod.numpy()
-        out[f"{spacing}_sample"] = x.numpy()
+        for name, model in (("sample", denoise), ("overshoot_sample", overshoot)):
+            x = noise.clone()
+            for t in ref.timesteps:
+                x = ref.step(model(x, torch.full((3,), int(t))), t, x, eta=0.0).prev_sample
+            out[f"{spacing}_{name}"] = x.numpy()
     np.savez(Path(__file__).with_name("ddim.npz"), **out)
 
 
