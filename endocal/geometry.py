@@ -151,7 +151,8 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def geodesic_angle(R_a: np.ndarray, R_b: np.ndarray | None = None) -> np.ndarray:
-    """Geodesic angle (rad) of ``R_a^T R_b`` (or of ``R_a`` alone): ``arccos((trace - 1) / 2)``, clipped.
+    """Geodesic angle (rad) of ``R_a^T R_b`` (or of ``R_a`` alone): ``arccos((trace - 1) / 2)``, computed as
+    ``atan2(|R - R^T| / 2, (trace - 1) / 2)``.
 
     Accepts 3x3 rotations or 4x4 transforms (the rotation block is used).
     """

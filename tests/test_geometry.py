@@ -45,6 +45,26 @@ def test_quaternion_round_trip_is_scalar_first(rotvec):
     assert np.allclose(g.quat_to_matrix(3.0 * q), R, atol=1e-9)  # renormalised on load
 
 
+def test_rotations_match_closed_forms():
+    # Independent of scipy, which the conversions wrap: Rodrigues' formula for rotation vectors and the Hamilton
+    # product q (0, v) q* for scalar-first quaternions, near identity and near pi too.
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(64, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[1e-9, 1e-4, np.pi - 1e-6, np.pi], rng.uniform(0, np.pi, 60)])
+    for axis, angle in zip(axes, angles, strict=True):
+        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rodrigues = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+        assert np.allclose(g.rotvec_to_matrix(axis * angle), rodrigues, atol=1e-12)
+        assert np.isclose(g.geodesic_angle(rodrigues), angle, atol=1e-9)
+        q = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+        v = rng.normal(size=3)
+        u = q[1:]
+        hamilton = v + 2 * q[0] * np.cross(u, v) + 2 * np.cross(u, np.cross(u, v))  # q (0, v) q*, expanded
+        assert np.allclose(g.quat_to_matrix(q) @ v, hamilton, atol=1e-12)
+        assert np.allclose(g.quat_to_matrix(-q), g.quat_to_matrix(q), atol=1e-12)
+
+
 def test_quaternion_zero_or_nan_is_refused():
     for bad in ([0, 0, 0, 0], [np.nan, 0, 0, 1]):
         try:
