@@ -55,14 +55,14 @@ def _session(work: Path, preset: str, seed: int) -> tuple[Path, tuple[float, flo
 def _figures(session: Path, size: int) -> tuple[RealismFigures, int]:
     truth = load_truth(session)
     videos = [session / "sequences" / part["specimen"] / f"{seq_id}.mp4" for seq_id, part in truth["sequences"].items()]
-    frames = [np.stack([frame for _, _, frame in VideoReader(video)]) for video in videos]
+    sequences = [np.stack([frame for _, _, frame in VideoReader(video)]) for video in videos]
     # The FOV circle as `endo calib intrinsics` finds it (its rim less the blurred edge), not the renderer's: with
     # the true rim the crop keeps a ring of half-black pixels that adds texture and SIFT keypoints.
-    fov = estimate_fov(np.concatenate([f[:: max(1, len(f) // 8)] for f in frames]))
+    fov = estimate_fov(np.concatenate([f[:: max(1, len(f) // 8)] for f in sequences]))
     maps = undistort_maps(truth["camera"].with_fov(fov) if fov is not None else truth["camera"], size)
-    stacks = [np.stack([maps.apply(frame) for frame in f]) for f in frames]
-    frames = sum(len(s) for s in stacks) + len(truth["calibration"]["frame_times_s"])
-    return realism_figures(stacks, maps.mask, rgb=False), frames
+    stacks = [np.stack([maps.apply(frame) for frame in f]) for f in sequences]
+    rendered = sum(len(s) for s in stacks) + len(truth["calibration"]["frame_times_s"])
+    return realism_figures(stacks, maps.mask, rgb=False), rendered
 
 
 def _distance(name: str, value: float) -> tuple[float, float]:

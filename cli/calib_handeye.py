@@ -80,8 +80,7 @@ def _solve(video: Path | None, tracker: Path | None, camera: Path | None, marker
         raise EndoError("give a video with --tracker and --camera, or --marker-poses and --board-poses")
     run = _video_mode(video, tracker, camera, tool, reference_tool, board, square, frame_times, offset_range, method,
                       use_cache, tracker_options)
-    inputs = _inputs(video=video if video.is_file() else None, tracker=tracker, camera=camera,
-                     frame_times=frame_times)
+    inputs = _inputs(video=video, tracker=tracker, camera=camera, frame_times=frame_times)
     return run.result, run.coarse, inputs, {"board": run.board.text, "square_mm": run.board.square_mm}
 
 

@@ -60,16 +60,15 @@ def intrinsics(
         result = calibrate_recording(input_path, spec, model, max_views=max_views, frame_times=frame_times, every=every,
                                      fov=fov_circle, progress=stage_progress(bar), cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
-    inputs = ({"input": input_path} if input_path.is_file() else {}) | (
-        {"frame_times": frame_times} if frame_times is not None else {})
+    inputs = {"input": input_path} | ({"frame_times": frame_times} if frame_times is not None else {})
     # camera.json last: interrupted while plotting (seconds), the command leaves no camera.json without its report,
     # which a rerun without --force would be refused by.
     plot_intrinsics(png, result, spec.object_points())
-    if opencv_yaml is not None:
-        from endocal.export.camera import write_opencv_yaml
-
-        write_opencv_yaml(result.camera, opencv_yaml, force=True)
     result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
+    if opencv_yaml is not None:  # from the camera.json just written: the same file as endo export camera --to opencv
+        from endocal.export.camera import export_camera
+
+        export_camera(out, opencv_yaml, "opencv", force=True)
     console.print(_summary(result))
     for warning in result.report.warnings:
         console.print(Text("warning: ", style="bold yellow") + Text(plain(warning)))

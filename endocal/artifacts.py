@@ -11,7 +11,7 @@ import platform
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -26,10 +26,30 @@ def sha256_file(path: str | os.PathLike) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+class Hashed(NamedTuple):
+    """An input whose SHA-256 was taken from the bytes a command read, for ``header``: hashing the path again when
+    the artifact is written would name a file replaced in between (a checkpoint ``endo train`` rewrote)."""
+
+    path: str | os.PathLike
+    sha256: str
+
+
+def input_sha256(path: str | os.PathLike | Hashed) -> str:
+    """SHA-256 of an input as ``header`` records it: a file's bytes, or for an image folder each image's name and
+    SHA-256 in name order (``endocal.detections.source_sha256``, the key of the corner cache)."""
+    if isinstance(path, Hashed):
+        return path.sha256
+    if Path(path).is_dir():
+        from endocal.detections import source_sha256
+
+        return source_sha256(path)
+    return sha256_file(path)
+
+
 def header(schema: str, version: int, config: Mapping[str, Any] | None = None,
-           inputs: Mapping[str, str | os.PathLike] | None = None) -> dict[str, Any]:
+           inputs: Mapping[str, str | os.PathLike | Hashed] | None = None) -> dict[str, Any]:
     """Common artifact header: schema name and version, tool version, config, and each input's absolute path and
-    SHA-256."""
+    SHA-256 (``input_sha256``)."""
     from endocal import __version__
 
     return {
@@ -40,8 +60,8 @@ def header(schema: str, version: int, config: Mapping[str, Any] | None = None,
         "python": platform.python_version(),
         "config": dict(config or {}),
         # Absolute: the artifact is read from other working folders than the one it was made in.
-        "inputs": {name: {"path": str(Path(p).absolute()), "sha256": sha256_file(p)}
-                   for name, p in (inputs or {}).items()},
+        "inputs": {name: {"path": str(Path(p.path if isinstance(p, Hashed) else p).absolute()),
+                          "sha256": input_sha256(p)} for name, p in (inputs or {}).items()},
     }
 
 
@@ -115,6 +135,8 @@ def read_json(path: str | os.PathLike, schema: str | None = None, max_version: i
         raise EndoError(f"{path} holds a JSON {type(data).__name__}, not an endo artifact; regenerate it")
     if schema is not None and data.get("schema") != schema:
         raise EndoError(f"{path} is a {data.get('schema')!r} file, expected {schema!r}")
+    if schema is not None and "schema_version" not in data:
+        raise EndoError(f"{path} has no schema_version; regenerate it")
     version = data.get("schema_version", 0)
     if isinstance(version, bool) or not isinstance(version, int):
         raise EndoError(f"{path}: schema_version {version!r} is not an integer; regenerate it")

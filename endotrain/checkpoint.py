@@ -11,6 +11,8 @@ renamed.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 from pathlib import Path
 from typing import Any
@@ -33,11 +35,18 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True`` and check its format tag."""
+    return read_checkpoint(path, map_location)[0]
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> tuple[dict[str, Any], str]:
+    """``load_checkpoint`` and the SHA-256 of the bytes it loaded: an artifact that names the checkpoint records
+    these, not a later hash of the path, which ``endo train`` may have replaced in between (a new best.pt)."""
     path = Path(path)
     if not path.is_file():
         raise no_file(path, f"checkpoint {path} does not exist", "checkpoint file", ".pt")
+    data = path.read_bytes()
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback
         raise EndoError(f"{path} is not a readable endo checkpoint ({type(err).__name__}); retrain or copy it again"
                         ) from None
@@ -45,4 +54,4 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise EndoError(f"{path} is not an endo policy checkpoint")
     if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
         raise EndoError(f"{path} has checkpoint version {ckpt['version']}; this endo reads up to {CHECKPOINT_VERSION}")
-    return ckpt
+    return ckpt, hashlib.sha256(data).hexdigest()

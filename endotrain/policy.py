@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from endocal.artifacts import Hashed
 from endocal.validation import check_checkpoint, check_inference_steps, check_weights
 from endotrain.config import Config, validate
 from endotrain.data import Normaliser, WindowMap, images_to_tensor, resize_images, window_maps
@@ -33,6 +34,7 @@ class Policy:
         self.ddim = DDIM(config.diffusion.train_steps, config.diffusion.spacing, config.diffusion.clip_sample)
         self.average_symmetries = bool(config.diffusion.average_symmetries)
         self.noise_draws = config.diffusion.noise_draws
+        self.checkpoint: Hashed | None = None  # the file and the SHA-256 of the bytes ``load`` read
 
     @property
     def horizon(self) -> int:
@@ -42,9 +44,9 @@ class Policy:
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> Policy:
         """Load ``best.pt`` / ``last.pt`` written by ``endo train`` (``torch.load(weights_only=True)``)."""
-        from endotrain.checkpoint import load_checkpoint
+        from endotrain.checkpoint import read_checkpoint
 
-        ckpt = load_checkpoint(path)
+        ckpt, sha256 = read_checkpoint(path)
         check_checkpoint(ckpt, path)
         config = Config.from_dict(ckpt["config"])
         validate(config)
@@ -52,7 +54,9 @@ class Policy:
             model = MotionPolicyNet(config.model)
         check_weights(model.state_dict(), ckpt["model"], path)
         model.load_state_dict(ckpt["model"], assign=True)  # the checkpoint's tensors become the weights
-        return cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
+        policy = cls(model, Normaliser.from_dict(ckpt["normaliser"]), config, device)
+        policy.checkpoint = Hashed(path, sha256)
+        return policy
 
     @property
     def needs_window_frames(self) -> bool:

@@ -336,8 +336,11 @@ def _setup(dataset_dir: str | os.PathLike, run_dir: Path, cfg: Config, device: s
     if resume:
         _resume(run)
     if info.is_main:
-        write_json(run_dir / "config.json", header("endo.train", 1, cfg.to_dict(),
-                                                   {"manifest": Path(dataset_dir) / "manifest.json"}))
+        doc = header("endo.train", 1, cfg.to_dict(), {"manifest": Path(dataset_dir) / "manifest.json"})
+        # What else a run's weights depend on: the float sums differ with the thread count, device and torch build.
+        doc["runtime"] = {"torch": torch.__version__, "device": str(dev), "threads": torch.get_num_threads(),
+                          "world_size": info.world}
+        write_json(run_dir / "config.json", doc)
     run.total_steps = run.start_epoch * steps_per_epoch
     return run
 

@@ -403,7 +403,11 @@ def test_skip_bad_builds_the_rest_and_refuses_an_emptied_split(tmp_path):
     result = build_dataset(*args, BuildConfig(size=32, skip_bad=True))
     assert [s.sequence for s in result.sequences] == ["a", "c", "e"]
     assert [seq for seq, _ in result.skipped] == ["b_bad"]
-    assert json.loads((tmp_path / "d2" / "manifest.json").read_text())["splits"]["train"] == ["a"]
+    manifest = json.loads((tmp_path / "d2" / "manifest.json").read_text())
+    assert manifest["splits"]["train"] == ["a"]
+    # The manifest says what was left out and that --skip-bad did it.
+    assert [s["sequence"] for s in manifest["skipped"]] == ["b_bad"] and "Pointer" in manifest["skipped"][0]["problem"]
+    assert manifest["config"]["skip_bad"] is True
 
 
 def test_load_session_collects_entry_problems(tmp_path):

@@ -6,7 +6,9 @@ EndoError line with a non-zero exit, nothing written outside ``--out``, nothing 
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -186,6 +188,28 @@ CAMERA_EDITS = {
 }
 
 
+def test_4_an_artifact_without_schema_version_is_refused(tmp_path: Path) -> None:
+    # It used to be read as version 0, so a file of unknown origin passed every version check.
+    path = write_camera(tmp_path / "camera.json")
+    doc = json.loads(path.read_text())
+    del doc["schema_version"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(EndoError, match="has no schema_version; regenerate it"):
+        CameraModel.load(path)
+
+
+def test_4_build_refuses_to_overwrite_a_newer_endos_dataset(session: Path, built: Path, tmp_path: Path) -> None:
+    newer = tmp_path / "d"
+    shutil.copytree(built, newer)
+    doc = json.loads((newer / "manifest.json").read_text())
+    doc["schema_version"] += 1
+    (newer / "manifest.json").write_text(json.dumps(doc))
+    before = files_under(newer)
+    fails(build_cli(session, newer), "a newer endo")
+    assert files_under(newer) == before
+    assert build_cli(session, newer, "--force").exit_code == 0
+
+
 @pytest.mark.parametrize("edit", CAMERA_EDITS)
 def test_4_insane_camera_json_is_refused(tmp_path: Path, edit: str) -> None:
     path = write_camera(tmp_path / "camera.json")
@@ -312,10 +336,10 @@ def test_8_hash_cache_skips_unchanged_shards_and_catches_changed_ones(dataset: P
     assert validate_dataset(copy, cache_hashes=True).ok
     cache = json.loads((copy / CACHE_NAME).read_text())
     doc = json.loads((copy / "manifest.json").read_text())
-    assert {k: v[2] for k, v in cache.items()} == {s["path"]: s["sha256"] for s in doc["shards"]}
+    assert {k: v[-1] for k, v in cache.items()} == {s["path"]: s["sha256"] for s in doc["shards"]}
     # A cached hash is what is compared while the shard is unchanged: a forged entry shows it is used ...
     first = doc["shards"][0]["path"]
-    cache[first][2] = "0" * 64
+    cache[first][-1] = "0" * 64
     (copy / CACHE_NAME).write_text(json.dumps(cache))
     assert any("SHA-256" in p for p in validate_dataset(copy, cache_hashes=True).problems)
     assert validate_dataset(copy).ok  # ... and never by endo dataset validate itself
@@ -324,6 +348,46 @@ def test_8_hash_cache_skips_unchanged_shards_and_catches_changed_ones(dataset: P
     assert validate_dataset(copy, cache_hashes=True).ok
     _flip_image_bytes(copy / first)
     assert any("SHA-256" in p for p in validate_dataset(copy, cache_hashes=True).problems)
+    # ... also when the edit restored the shard's size and mtime (touch -r, rsync -t): its ctime still moved.
+    shutil.copy2(dataset / first, copy / first)
+    assert validate_dataset(copy, cache_hashes=True).ok
+    stat = (copy / first).stat()
+    _flip_image_bytes(copy / first)
+    os.utime(copy / first, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert (copy / first).stat().st_mtime_ns == stat.st_mtime_ns
+    assert any("SHA-256" in p for p in validate_dataset(copy, cache_hashes=True).problems)
+
+
+def test_8_eval_and_export_refuse_a_shard_changed_after_the_build(dataset: Path, tmp_path: Path) -> None:
+    # The report names the manifest's SHA-256 only: scoring a changed shard would report data it does not name
+    # (one flipped byte moved a texture bin's mean, exit 0). Also with the shard's mtime restored.
+    copy = tmp_path / "d"
+    shutil.copytree(dataset, copy)
+    doc = json.loads((copy / "manifest.json").read_text())
+    test_shard = next(s for s in doc["shards"] if s["sequence"] in doc["splits"]["test"])
+    assert cli("eval", copy, "--out", tmp_path / "ok").exit_code == 0
+    stat = (copy / test_shard["path"]).stat()
+    _flip_image_bytes(copy / test_shard["path"])
+    os.utime(copy / test_shard["path"], ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    out = tmp_path / "report"
+    fails(cli("eval", copy, "--out", out), "no longer matches manifest.json's SHA-256")
+    assert not out.exists()
+    fails(cli("export", "colmap", copy, test_shard["sequence"], "--out", tmp_path / "colmap"),
+          "no longer matches manifest.json's SHA-256")
+
+
+def test_8_report_names_the_checkpoint_bytes_it_evaluated(dataset: Path, tmp_path: Path) -> None:
+    # endo train may replace best.pt while endo eval runs: the report must name what was evaluated, not the file
+    # that is there when the report is written.
+    from endotrain.eval.evaluate import EvalConfig, evaluate
+    from endotrain.eval.report import report_summary
+
+    policy = micro_checkpoint(tmp_path / "best.pt", dataset)
+    evaluated = hashlib.sha256(policy.read_bytes()).hexdigest()
+    result = evaluate(dataset, EvalConfig(), policies=[policy])
+    micro_checkpoint(policy, dataset, epoch=2)
+    assert hashlib.sha256(policy.read_bytes()).hexdigest() != evaluated
+    assert report_summary(result)["inputs"]["policy0"] == {"path": str(policy.absolute()), "sha256": evaluated}
 
 
 # ---- 10: --resume checks what changed -----------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """``endo calib intrinsics`` end to end on rendered videos with known lenses, and its refusals of bad input."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -8,6 +9,7 @@ from test_intrinsics_board import BOARD, FISHEYE, PINHOLE, pose, truth
 from typer.testing import CliRunner
 
 from cli.main import app
+from endocal.artifacts import sha256_file
 from endocal.camera import CameraModel
 from endocal.geometry import from_rt
 from endocal.sim.board_render import BoardRenderer
@@ -71,6 +73,12 @@ def test_recovers_known_lens_from_rendered_video(tmp_path, camera):
     fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_READ)
     np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), got.K)
     fs.release()
+    # The same file as endo export camera --to opencv of the camera.json, provenance comment included.
+    exported = runner.invoke(app, ["export", "camera", str(out), "--to", "opencv", "--out",
+                                   str(tmp_path / "exported.yaml")])
+    assert exported.exit_code == 0, exported.output
+    assert (tmp_path / "camera.yaml").read_text() == (tmp_path / "exported.yaml").read_text()
+    assert f"sha256 {sha256_file(out)}" in (tmp_path / "camera.yaml").read_text()
     # No overwrite without --force.
     again = run(video, "--square", 2.5, "--out", out)
     assert again.exit_code != 0 and "--force" in again.output
@@ -160,6 +168,10 @@ def test_image_folder_input(tmp_path, monkeypatch):
     assert abs(got.fx / PINHOLE.fx - 1) < 0.01 and abs(got.cx - PINHOLE.cx) < 3
     report = json.loads(out.read_text())["report"]
     assert all(v.startswith("view_") and v.endswith(".png") for v in report["views"])
+    # The images are hashed as the input, each name with its bytes' SHA-256 in name order (the corner cache's key).
+    recorded = json.loads(out.read_text())["inputs"]["input"]
+    listing = "".join(f"{p.name}\0{sha256_file(p)}\n" for p in sorted(folder.glob("*.png")))
+    assert recorded == {"path": str(folder.absolute()), "sha256": hashlib.sha256(listing.encode()).hexdigest()}
     # Outputs among the images would be read as images on the next run: refused, --force or not.
     inside = folder / "camera.json"
     assert_refused(run(folder, "--square", 2.5, "--out", inside, "--fov", "none", "--force"), inside,

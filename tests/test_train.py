@@ -56,6 +56,8 @@ def test_run_dir_checkpoints_and_policy_api(dataset_dir, tmp_path):
     run = tmp_path / "run"
     assert {"config.json", "metrics.csv", "steps.csv", "last.pt", "best.pt"} <= {p.name for p in run.iterdir()}
     assert json.loads((run / "config.json").read_text())["config"]["model"]["image_size"] == 32
+    runtime = json.loads((run / "config.json").read_text())["runtime"]
+    assert runtime == {"torch": torch.__version__, "device": "cpu", "threads": torch.get_num_threads(), "world_size": 1}
     ckpt = torch.load(run / "best.pt", weights_only=True)  # plain types only
     assert ckpt["epoch"] == 1 and ckpt["dataset_image_size"] == 64
     assert result.train_windows == 82 and math.isfinite(result.best_trans_mm)

@@ -57,10 +57,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from endocal.artifacts import header, read_json, sha256_file, write_json
+from endocal.artifacts import Hashed, header, read_json, sha256_file, write_json
 from endocal.camera import CameraModel, UndistortMaps, undistort_maps, undistorted_camera
 from endocal.dataset.contract import DATASET_SCHEMA, DATASET_SCHEMA_VERSION, window_starts
-from endocal.dataset.hashcache import CACHE_NAME
+from endocal.dataset.hashcache import CACHE_NAME, HashCache
 from endocal.dataset.session import SPLITS, SequenceEntry, Session, format_problems, load_session
 from endocal.dataset.shard import (
     SHARD_SCHEMA_VERSION,
@@ -480,11 +480,11 @@ def _shard_path(out_dir: Path, entry: SequenceEntry) -> Path:
     return out_dir / "shards" / entry.specimen / f"{entry.id}.h5"
 
 
-def _input_hashes(entry: SequenceEntry, camera_path: Path, handeye_path: Path) -> dict[str, str]:
-    hashes = {"video": sha256_file(entry.video), "tracker": sha256_file(entry.tracker),
-              "camera": sha256_file(camera_path), "handeye": sha256_file(handeye_path)}
+def _input_hashes(entry: SequenceEntry, camera: Hashed, handeye: Hashed, cache: HashCache) -> dict[str, str]:
+    hashes = {"video": cache.sha256(entry.video), "tracker": cache.sha256(entry.tracker),
+              "camera": camera.sha256, "handeye": handeye.sha256}
     if entry.frame_times is not None:
-        hashes["frame_times"] = sha256_file(entry.frame_times)
+        hashes["frame_times"] = cache.sha256(entry.frame_times)
     return hashes
 
 
@@ -496,7 +496,7 @@ def _build_key(hashes: dict[str, str], entry: SequenceEntry, split: str, config:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _shard_is_current(path: Path, key: str) -> bool:
+def _shard_is_current(path: Path, key: str, cache: HashCache) -> bool:
     """The shard was built from these inputs and its bytes are those its writer recorded (a shard changed after
     the build, e.g. corrupted on disk, is rebuilt rather than kept with its new hash)."""
     if not path.is_file():
@@ -506,7 +506,7 @@ def _shard_is_current(path: Path, key: str) -> bool:
             return False
     except EndoError:
         return False
-    return recorded_sha256(path) == sha256_file(path)
+    return recorded_sha256(path) == cache.sha256(path)
 
 
 def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
@@ -519,7 +519,12 @@ def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     manifest = out_dir / "manifest.json"
     if manifest.is_file():
-        built = read_json(manifest, DATASET_SCHEMA).get("config", {})
+        doc = read_json(manifest, DATASET_SCHEMA)
+        if doc["schema_version"] > DATASET_SCHEMA_VERSION and not config.force:
+            raise EndoError(f"{out_dir} holds a dataset of schema version {doc['schema_version']} (a newer endo; "
+                            f"this one writes {DATASET_SCHEMA_VERSION}); pass --force to rebuild it with this endo, "
+                            "or choose another --out")
+        built = doc.get("config", {})
         wanted = asdict(config)
         changed = [f"{name} {built[name]} (this build: {wanted[name]})" for name in REBUILD_SETTINGS
                    if name in built and built[name] != wanted[name]]
@@ -696,17 +701,23 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
         raise EndoError(format_problems(session.path, entry_problems + [
             ("", f"split {name!r} has no usable sequence left") for name in empty]))
     assert camera is not None and handeye is not None
+    # Hashed once: the shards' attributes and the manifest's header name the same bytes, also when a file is
+    # replaced while the build runs.
+    camera_file, handeye_file = Hashed(camera_path, sha256_file(camera_path)), Hashed(handeye_path,
+                                                                                     sha256_file(handeye_path))
 
     _prepare_out_dir(out_dir, config)
     _remove_stale_temporaries(out_dir)
     processor = FrameProcessor.from_maps(maps := undistort_maps(camera, config.size))
+    # A rerun re-reads only the inputs and shards that changed (size, times, inode) since it last hashed them.
+    cache = HashCache(out_dir)
     jobs, kept = [], []
     for entry in good:
         shard = _shard_path(out_dir, entry)
-        hashes = _input_hashes(entry, camera_path, handeye_path)
+        hashes = _input_hashes(entry, camera_file, handeye_file, cache)
         split = usable.split_of(entry.specimen) or ""
         key = _build_key(hashes, entry, split, config)
-        if not config.force and _shard_is_current(shard, key):
+        if not config.force and _shard_is_current(shard, key, cache):
             kept.append((entry, split, shard))
             continue
         attrs = {"sequence": entry.id, "specimen": entry.specimen, "split": split, "side": entry.side,
@@ -734,8 +745,9 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
             progress(entry.id, len(valid), len(valid))
     summaries.sort(key=lambda s: [e.id for e in good].index(s.sequence))
     warnings = _check_clocks(summaries, {e.id: e for e in good}, checked, out_dir, maps.K_out, handeye, config)
-    manifest = write_manifest(out_dir, usable, camera_path, handeye_path, camera, handeye, config, session_path,
-                              summaries)
+    cache.save()
+    manifest = write_manifest(out_dir, usable, camera_file, handeye_file, camera, handeye, config, session_path,
+                              summaries, entry_problems)
     return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings,
                        time_mod.process_time() - cpu_start + worker_cpu_s)
 
@@ -783,11 +795,20 @@ def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceE
     return warnings
 
 
-def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_path: Path, camera: CameraModel,
+def _first_problems(problems: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    first: dict[str, str] = {}
+    for seq_id, problem in problems:
+        first.setdefault(seq_id, problem)
+    return list(first.items())
+
+
+def write_manifest(out_dir: Path, session: Session, camera_file: Hashed, handeye_file: Hashed, camera: CameraModel,
                    handeye: HandEyeResult, config: BuildConfig, session_path: str | os.PathLike,
-                   summaries: list[SequenceSummary] | None = None) -> Path:
+                   summaries: list[SequenceSummary] | None = None,
+                   skipped: list[tuple[str, str]] | None = None) -> Path:
     """Write manifest.json (atomically, last): header, splits, horizon, train-only stats, shards (with each one's
-    clock offset and clock check from ``summaries``), camera, hand-eye.
+    clock offset and clock check from ``summaries``), camera, hand-eye, and the sequences ``--skip-bad`` left out
+    (``skipped``: the first of each one's problems).
 
     Stats are computed from the shards as written (read back), exactly as ``validate_dataset`` recomputes them.
     """
@@ -814,9 +835,9 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
     if stats["state"]["count"] == 0:
         raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "
                         "lower the horizon or check the tracking of the train sequences")
-    cfg = {k: v for k, v in asdict(config).items() if k not in ("workers", "force", "skip_bad")}
+    cfg = {k: v for k, v in asdict(config).items() if k not in ("workers", "force")}
     doc = header(DATASET_SCHEMA, DATASET_SCHEMA_VERSION, cfg,
-                 {"session": session_path, "camera": camera_path, "handeye": handeye_path})
+                 {"session": session_path, "camera": camera_file, "handeye": handeye_file})
     doc.update({
         "name": session.name,
         "splits": {name: [e.id for e in session.sequences_in(name)] for name in SPLITS},
@@ -828,7 +849,8 @@ def write_manifest(out_dir: Path, session: Session, camera_path: Path, handeye_p
         "camera": camera.to_dict(),
         "camera_undistorted": undistorted_camera(camera, config.size).to_dict(),
         "handeye": {"T_marker_camera": handeye.T_marker_camera.tolist(), "time_offset_s": handeye.time_offset_s,
-                    "path": str(handeye_path.absolute()), "sha256": sha256_file(handeye_path)},
+                    "path": str(Path(handeye_file.path).absolute()), "sha256": handeye_file.sha256},
         "scores": SCORES_NOTE,
+        "skipped": [{"sequence": seq_id, "problem": problem} for seq_id, problem in _first_problems(skipped or [])],
     })
     return write_json(out_dir / "manifest.json", doc)

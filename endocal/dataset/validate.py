@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,7 +97,7 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
     frame (anchoring), pose6d == 6D(pose), every sequence in exactly one split (the manifest's split contract, a
     problem of the report when broken), and the stats recomputed from the TRAIN shards equal to the manifest's.
 
-    With ``cache_hashes`` a shard is re-hashed only when its size or mtime changed since the last check
+    With ``cache_hashes`` a shard is re-hashed only when its size, times or inode changed since the last check
     (``endocal.dataset.hashcache``); a shard that cannot be read is a problem of the report, not an exception."""
     root = Path(dataset_dir)
     cache = HashCache(root) if cache_hashes else None
@@ -138,6 +138,30 @@ def validate_dataset(dataset_dir: str | os.PathLike, cache_hashes: bool = False)
         report.problems.append("stats recomputed from the train shards differ from manifest.json "
                                "(a non-train sequence leaked in, or a shard changed); rebuild it with force")
     return report
+
+
+def require_shards_match(dataset_dir: str | os.PathLike, manifest: Mapping[str, Any], sequences: Iterable[str]) -> None:
+    """Raise one EndoError unless the shards of ``sequences`` still hash to the manifest's SHA-256 (cached as for
+    ``require_valid``): what ``endo eval`` and ``endo export`` check first, so a report whose header names the
+    manifest never scores a shard that changed after the build."""
+    root = Path(dataset_dir)
+    cache = HashCache(root)
+    wanted = set(sequences)
+    try:
+        for item in manifest.get("shards", []):
+            if item.get("sequence") not in wanted:
+                continue
+            try:
+                digest = cache.sha256(root / item["path"])
+            except OSError as err:
+                raise EndoError(f"shard {root / item['path']} cannot be read ({err.strerror or err}); rebuild the "
+                                "dataset") from None
+            if digest != item.get("sha256"):
+                raise EndoError(f"shard {root / item['path']} no longer matches manifest.json's SHA-256 (changed "
+                                f"after the build); rebuild the dataset (endo dataset validate {dataset_dir} lists "
+                                "what else changed)")
+    finally:
+        cache.save()
 
 
 def require_valid(dataset_dir: str | os.PathLike) -> None:

@@ -25,8 +25,10 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
+from endocal.artifacts import Hashed, sha256_file
 from endocal.dataset.contract import load_manifest, off_centre_camera, window_starts, window_targets
 from endocal.dataset.shard import SequenceData, read_shard
+from endocal.dataset.validate import require_shards_match
 from endocal.errors import EndoError, SettingError, no_file
 from endocal.geometry import matrix_to_pose6d, pose6d_to_matrix
 from endotrain.eval import metrics, sfm_jobs
@@ -158,6 +160,12 @@ class EvaluationResult:
     notes: list[str] = field(default_factory=list)
     sources: dict[str, list[str]] = field(default_factory=dict)  # policies, trajectories, baselines as asked for
     trajectory_files: dict[str, Path] = field(default_factory=dict)  # what external trajectories were read from
+    checkpoints: list[Hashed] = field(default_factory=list)  # the policies' files and the hashes of the bytes loaded
+
+    def inputs(self) -> dict[str, Any]:
+        """What a report or an export names as its inputs (``endocal.artifacts.header``)."""
+        policies = {f"policy{i}": checkpoint for i, checkpoint in enumerate(self.checkpoints)}
+        return {"manifest": Path(self.dataset) / "manifest.json"} | policies | self.trajectory_files
 
     def window_scores(self, method: MethodResult) -> dict[str, np.ndarray]:
         """Texture and illumination score of each of a method's scored windows, and their global ranks (the keys
@@ -381,10 +389,11 @@ def check_symmetries(name: str, predictor: Predictor, manifest: dict[str, Any]) 
 
 def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[str | os.PathLike], w: int,
                        notes: list[str], device: str = "cpu", symmetries: str = "auto",
-                       noise_draws: int | None = None) -> list[tuple[MethodResult, Predictor]]:
+                       noise_draws: int | None = None,
+                       checkpoints: list[Hashed] | None = None) -> list[tuple[MethodResult, Predictor]]:
     """Ready predictors and loaded checkpoints with a horizon of at least ``w``; the others are noted and skipped.
     A checkpoint that cannot be loaded is an EndoError before any work: a report without the policy the user named
-    would read as complete."""
+    would read as complete. ``checkpoints`` receives each checkpoint's path and the SHA-256 of the bytes loaded."""
     window_predictors: list[tuple[MethodResult, Predictor]] = []
     for name, pred in predictors.items():
         window_predictors.append((MethodResult(name, "policy", "policy-" + name.lower().replace(" ", "-")), pred))
@@ -396,6 +405,8 @@ def _window_predictors(predictors: Mapping[str, Predictor], policies: Sequence[s
         except Exception as err:
             raise EndoError(f"policy {path} could not be loaded ({type(err).__name__}: {err}); pass a run's "
                             "best.pt or last.pt") from None
+        if checkpoints is not None:
+            checkpoints.append(pred.checkpoint or Hashed(path, sha256_file(path)))
         name, key = f"Policy ({Path(path).stem})", f"policy-{Path(path).stem}"
         if any(r.name == name for r, _ in window_predictors):  # run1/best.pt and run2/best.pt
             name = f"Policy ({Path(path).parent.name}/{Path(path).stem})"
@@ -565,12 +576,14 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
     dataset = Path(dataset)
     manifest = load_manifest(dataset)
     shards = split_shards(manifest, dataset, cfg.split)
+    require_shards_match(dataset, manifest, shards)
     if cfg.challenge is not None and cfg.challenge not in shards:
         raise SettingError("challenge", "challenge sequence", cfg.challenge,
                            f"is not a sequence of split {cfg.split!r}; choose one of {', '.join(shards)}")
     notes: list[str] = []
+    checkpoints: list[Hashed] = []
     window_predictors = _window_predictors(predictors or {}, policies, cfg.w, notes, cfg.device, cfg.symmetries,
-                                           cfg.noise_draws)
+                                           cfg.noise_draws, checkpoints)
     # A policy reads I_{t+k}: with a k beyond the dataset's horizon (a checkpoint of another build) the candidates
     # must reach that far too, or it would be scored on fewer windows than the other methods.
     K_windows = max(int(manifest.get("horizon", cfg.w)), cfg.w, *(int(p.horizon) for _, p in window_predictors))
@@ -613,4 +626,5 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
                "baselines": list(baselines)}
     read = {f"trajectory {res.name}/{seq_id}/{name}": file for res, found in external
             for seq_id, path in found.items() if seq_id in shards for name, file in trajectory_files(path).items()}
-    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes, sources, read)
+    return EvaluationResult(cfg, str(dataset), list(shards), methods, scores, bins, truth, notes, sources, read,
+                            checkpoints)

@@ -30,6 +30,7 @@ from endocal.artifacts import header, sha256_file, write_json
 from endocal.camera import CameraModel
 from endocal.dataset.contract import load_manifest
 from endocal.dataset.shard import read_shard
+from endocal.dataset.validate import require_shards_match
 from endocal.errors import EndoError, SettingError
 from endocal.export.trajectory import FORMATS, unit_factor, write_kitti
 from endocal.geometry import relative
@@ -191,20 +192,17 @@ def export_trajectories(dataset: str | os.PathLike, out: str | os.PathLike, cfg:
         shards = split_shards(load_manifest(dataset), Path(dataset), cfg.split)
         times = {seq: read_shard(shards[seq], images=False).time for seq in result.sequences}
         records = write_trajectory_files(result, times, part, formats, unit)
-        doc = _trajectories_doc(result, cfg, dataset, policies, formats, unit, records)
+        doc = _trajectories_doc(result, cfg, dataset, formats, unit, records)
         write_json(part / "export.json", doc)
     return ExportResult(out / "export.json", records, doc["notes"], result)
 
 
 def _trajectories_doc(result: EvaluationResult, cfg: EvalConfig, dataset: str | os.PathLike,
-                      policies: Sequence[str | os.PathLike], formats: Sequence[str], unit: str,
-                      records: list[dict[str, Any]]) -> dict[str, Any]:
+                      formats: Sequence[str], unit: str, records: list[dict[str, Any]]) -> dict[str, Any]:
     """export.json of a trajectory export: the files, the methods' own figures and what made them."""
     notes = list(result.notes) + [f"{m.name}: {n}" for m in result.methods for n in m.notes]
     config = {"eval": vars(cfg), "formats": list(formats), "unit": unit}
-    inputs = {"manifest": Path(dataset) / "manifest.json"} | {f"policy{i}": p for i, p in enumerate(policies)}
-    inputs |= result.trajectory_files
-    doc = header(EXPORT_SCHEMA, EXPORT_SCHEMA_VERSION, config, inputs)
+    doc = header(EXPORT_SCHEMA, EXPORT_SCHEMA_VERSION, config, result.inputs())
     doc.update({"what": "trajectories", "dataset": str(dataset), "split": cfg.split, "w": cfg.w, "unit": unit,
                 "frame": "anchor (the camera at each sequence's first tracked frame)",
                 "methods": [{"id": m.key, "name": m.name, "kind": m.kind,
@@ -237,6 +235,7 @@ def export_colmap(dataset: str | os.PathLike, sequence: str, out: str | os.PathL
     by_seq = {s["sequence"]: dataset / s["path"] for s in manifest.get("shards", [])}
     if sequence not in by_seq:
         raise EndoError(f"the dataset has no sequence {sequence!r}; choose one of {', '.join(by_seq)}")
+    require_shards_match(dataset, manifest, [sequence])
     seq = read_shard(by_seq[sequence])
     frames = np.flatnonzero(seq.valid)
     if len(frames) == 0:

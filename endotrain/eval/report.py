@@ -107,10 +107,7 @@ def _method_summary(result: EvaluationResult, m: MethodResult) -> dict[str, Any]
 def report_summary(result: EvaluationResult) -> dict[str, Any]:
     """All numbers of the report as plain JSON-able values (the content of report.json)."""
     cfg = result.config
-    inputs = {"manifest": Path(result.dataset) / "manifest.json"}
-    inputs |= {f"policy{i}": path for i, path in enumerate(result.sources.get("policies", []))}
-    inputs |= result.trajectory_files
-    doc = header(REPORT_SCHEMA, REPORT_SCHEMA_VERSION, config={**vars(cfg), **result.sources}, inputs=inputs)
+    doc = header(REPORT_SCHEMA, REPORT_SCHEMA_VERSION, config={**vars(cfg), **result.sources}, inputs=result.inputs())
     doc.update({
         "dataset": result.dataset, "split": cfg.split, "w": cfg.w, "stride": cfg.stride,
         "sequences": result.sequences,
