@@ -21,7 +21,7 @@ from endocal.camera import CameraModel, FovCircle
 from endocal.dataset.build import BuildConfig, build_dataset
 from endocal.dataset.contract import ShardWindows, load_manifest
 from endocal.dataset.session import load_session
-from endocal.dataset.shard import read_shard, read_shard_arrays
+from endocal.dataset.shard import ShardImages, read_shard, read_shard_arrays
 from endocal.dataset.stats import dataset_stats, window_samples
 from endocal.dataset.validate import validate_dataset
 from endocal.errors import EndoError
@@ -243,6 +243,26 @@ def test_validate_catches_edited_counts_times_and_a_split_leak(built, tmp_path):
     assert any("frame times must be finite" in p for p in problems_after(times_reversed))
     # A split leak is a failed check of the report (endo dataset validate exits 1), not an unreadable dataset.
     assert any("belongs to val" in p for p in problems_after(val_in_train))
+
+
+def test_lazy_shard_images_index_like_the_array(built):
+    # What endo eval reads a sequence through, a batch of frames at a time: ints, slices, negative and repeated
+    # indices, window grids (starts x k + 1), dense and sparse blocks.
+    out, _, _ = built
+    doc = json.loads((out / "manifest.json").read_text())
+    path = out / doc["shards"][0]["path"]
+    full, lazy = read_shard(path), read_shard(path, images="lazy")
+    assert isinstance(lazy.images, ShardImages) and lazy.images.shape == full.images.shape
+    np.testing.assert_array_equal(lazy.pose, full.pose)
+    n = len(full)
+    rng = np.random.default_rng(1)
+    for index in (3, -1, slice(2, 9), np.arange(5)[:, None] + np.arange(3), rng.integers(0, n, (4, 6)),
+                  np.array([n - 1, 0, 0]), np.array([-2, 1]), np.zeros((0, 3), np.int64)):
+        got, want = lazy.images[index], full.images[index]
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(IndexError):
+        lazy.images[np.array([n])]
 
 
 def test_shard_windows_match_stats_windows(built):

@@ -131,3 +131,28 @@ def test_sfm_without_a_workdir_leaves_no_decoded_frames_behind(sim, tmp_path, mo
     assert run.error is None and run.result == "models"
     assert seen["files"] == ["source_frames.npy"] and seen["shape"][1] > 160  # the source resolution, decoded
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_sfm_leaves_only_what_a_report_keeps(sim, tmp_path, monkeypatch):
+    """A mapper that fails on a sequence loses that sequence, not the disk: the decoded source frames (a memmap)
+    and the PNGs, several copies of the video on HD input, are removed as after a success."""
+    pytest.importorskip("pycolmap")
+    import endotrain.eval.baselines.sfm as sfm
+    from endocal.dataset.contract import load_manifest
+    from endotrain.eval.evaluate import EvalConfig, undistorted_K
+    from endotrain.eval.sfm_jobs import run_sequence
+
+    out, _, _ = sim
+    manifest = load_manifest(out)
+    item = manifest["shards"][0]
+
+    def failing(root, image_dir, *args):
+        assert len(list(image_dir.iterdir())) > 0 and (root / "source_frames.npy").is_file()
+        raise RuntimeError("mapper crashed")
+
+    monkeypatch.setattr(sfm, "_reconstruct", failing)
+    run = run_sequence(manifest, out, item["sequence"], out / item["path"], undistorted_K(manifest), EvalConfig(),
+                       tmp_path)
+    assert run.error == "RuntimeError: mapper crashed"
+    assert sorted(p.name for p in (tmp_path / "sfm" / item["sequence"]).iterdir()) == []
+

@@ -10,9 +10,9 @@ import contextlib
 import functools
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -37,7 +37,7 @@ def pose6d_of(pose: np.ndarray, valid: np.ndarray) -> np.ndarray:
 class SequenceData:
     """All frames of one sequence as stored in a shard (see docs/artifacts.md for units and frames)."""
 
-    images: np.ndarray  # (N, S, S, 3) uint8 RGB, undistorted, FOV-masked
+    images: np.ndarray | ShardImages  # (N, S, S, 3) uint8 RGB, undistorted, FOV-masked
     mask: np.ndarray  # (S, S) bool
     time: np.ndarray  # (N,) float64 s, capture clock
     pose: np.ndarray  # (N, 4, 4) float64 T_anchor_camera, mm (NaN where not valid)
@@ -217,9 +217,48 @@ def read_shard_arrays(path: str | os.PathLike, names: tuple[str, ...] = ("pose",
         return {n: f[n][()] for n in names}
 
 
-def read_shard(path: str | os.PathLike, images: bool = True) -> SequenceData:
-    """Read a whole shard into memory (``images=False`` skips the pixels, for metadata-only passes)."""
+class ShardImages:
+    """A shard's images ``(N, S, S, 3)`` uint8, read from the file when indexed, so that a pass over a long sequence
+    holds one batch of frames, not all of them (a 60-minute shard at 160 px is 8 GB).
+
+    Indexes like an array along the first axis: an int, a slice, or an integer array of any shape (the result has
+    that shape followed by ``(S, S, 3)``). An array index reads the block its frames span, or only its frames when
+    they are sparse in it.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        with open_shard(self.path) as f:
+            self.shape: tuple[int, ...] = tuple(f["images"].shape)
+        self.dtype = np.dtype(np.uint8)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        with open_shard(self.path) as f:
+            images = f["images"]
+            if isinstance(index, int | np.integer | slice):
+                return images[index]
+            index = np.asarray(index, dtype=np.int64)
+            index = np.where(index < 0, index + self.shape[0], index)
+            if index.size == 0:
+                return np.zeros((*index.shape, *self.shape[1:]), self.dtype)
+            if index.min() < 0 or index.max() >= self.shape[0]:
+                raise IndexError(f"frame index out of range for a shard of {self.shape[0]} frames")
+            frames, inverse = np.unique(index, return_inverse=True)
+            lo, hi = int(frames[0]), int(frames[-1]) + 1
+            read = images[lo:hi][frames - lo] if hi - lo <= 2 * len(frames) + 64 else images[frames]
+            return read[inverse.reshape(index.shape)]
+
+
+def read_shard(path: str | os.PathLike, images: bool | Literal["lazy"] = True) -> SequenceData:
+    """Read a shard: all of it into memory, without the pixels (``images=False``, for metadata-only passes), or
+    with ``images="lazy"`` its images as a ``ShardImages`` that reads the frames it is indexed with."""
     path = Path(path)
+    if images == "lazy":
+        lazy = ShardImages(path)
+        return replace(read_shard(path, images=False), images=lazy)
     with open_shard(path) as f:
         n = int(f["time"].shape[0])
         s = int(f["mask"].shape[0])

@@ -603,7 +603,7 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
             sfm_jobs.SfMRunner(manifest, dataset, shards, K_sfm, cfg, workdir))
         for seq_id, path in shards.items():
             shown.sequence(seq_id)
-            seq = read_shard(path)
+            seq = read_shard(path, images="lazy")  # a batch of frames at a time, not the sequence
             truth[seq_id] = seq.pose
             _score_sequence(seq_id, seq, candidates[seq_id], window_predictors + sanity_rows, external, shown, cfg)
             if sfm is not None:

@@ -65,19 +65,20 @@ def run_sequence(manifest: dict[str, Any], dataset: Path, seq_id: str, seq: Sequ
     run = SfMRun(None, None)
     try:
         if isinstance(seq, Path):
-            seq = read_shard(seq)
+            seq = read_shard(seq, images="lazy")
         # Without a workdir the decoded source frames (a memmap of up to several GB) and the models go to a
         # temporary folder that is removed with them.
         with (tempfile.TemporaryDirectory(prefix=f"endo-sfm-{seq_id}-") if workdir is None
               else contextlib.nullcontext(Path(workdir) / "sfm" / seq_id)) as where:
             work = Path(where)
-            sfm_in = sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, run.notes)
-            run.source = sfm_in.source
-            run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
-                                 workdir=work, mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
-            del sfm_in
-            # The decoded source video's memmap is scratch too: a report keeps only the models.
-            (work / SOURCE_FRAMES).unlink(missing_ok=True)
+            try:
+                sfm_in = sfm_images(manifest, dataset, seq_id, seq, K_sfm, cfg, work, run.notes)
+                run.source = sfm_in.source
+                run.result = run_sfm(sfm_in.images, sfm_in.mask, sfm_in.K, seq_id, frames=np.flatnonzero(seq.valid),
+                                     workdir=work, mapper=cfg.sfm_mapper, num_threads=cfg.sfm_threads, stage=stage)
+            finally:
+                sfm_in = None  # closes the memmap of the decoded source video, scratch too, also when SfM failed:
+                (work / SOURCE_FRAMES).unlink(missing_ok=True)  # a report keeps only the models
     except Exception as err:  # a mapper crash on one sequence loses that sequence, not the report
         run.error = f"{type(err).__name__}: {err}"
     return run

@@ -73,40 +73,41 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
     database.unlink(missing_ok=True)
     for stale in (image_dir, root / "sparse", root / "models"):
         shutil.rmtree(stale, ignore_errors=True)
-    image_dir.mkdir(parents=True, exist_ok=True)
-    stage = stage or (lambda _name: None)
-    stage("writing images")
-    for i in frames:
-        cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
     mask_path = root / "mask.png"
-    cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
+    stage = stage or (lambda _name: None)
     # COLMAP logs every image at INFO level; keep only errors while it runs.
     loglevel = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 2
     try:
+        image_dir.mkdir(parents=True, exist_ok=True)
+        stage("writing images")
+        for i in frames:
+            cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
+        pycolmap.logging.minloglevel = 2
         models, used, runtime = _reconstruct(root, image_dir, mask_path, database, K, mapper, overlap, num_threads,
                                               stage)
+        pycolmap.logging.minloglevel = loglevel
+        # Rewrite every model as binary in models/N in a fixed order (largest first), whatever the mapper wrote.
+        ordered = sorted((r for r in models.values() if r.num_reg_images() > 0), key=lambda r: -r.num_reg_images())
+        out = root / "models"
+        for n, rec in enumerate(ordered):
+            (out / str(n)).mkdir(parents=True, exist_ok=True)
+            rec.write_binary(str(out / str(n)))
+        if ordered:
+            traj = read_colmap_trajectory(out, sequence, len(images))
+        else:
+            traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
     finally:
         pycolmap.logging.minloglevel = loglevel
-    # Rewrite every model as binary in models/N in a fixed order (largest first), whatever the mapper wrote.
-    ordered = sorted((r for r in models.values() if r.num_reg_images() > 0), key=lambda r: -r.num_reg_images())
-    out = root / "models"
-    for n, rec in enumerate(ordered):
-        (out / str(n)).mkdir(parents=True, exist_ok=True)
-        rec.write_binary(str(out / str(n)))
-    if ordered:
-        traj = read_colmap_trajectory(out, sequence, len(images))
-    else:
-        traj = Trajectory(sequence, np.zeros(0, np.int64), np.zeros((0, 4, 4)), np.zeros(0, np.int64), str(root))
-    if own_tmp:
-        shutil.rmtree(root, ignore_errors=True)
-    else:
-        # What stays in a workdir (a report's sfm/<seq>/) is the gated models: the PNGs, the database and the
-        # mapper's own output are a copy of the video several times over.
-        for scratch in (image_dir, root / "sparse"):
-            shutil.rmtree(scratch, ignore_errors=True)
-        database.unlink(missing_ok=True)
-        mask_path.unlink(missing_ok=True)
+        if own_tmp:
+            shutil.rmtree(root, ignore_errors=True)
+        else:
+            # What stays in a workdir (a report's sfm/<seq>/) is the gated models, also after a failure: the PNGs,
+            # the database and the mapper's own output are a copy of the video several times over.
+            for scratch in (image_dir, root / "sparse"):
+                shutil.rmtree(scratch, ignore_errors=True)
+            database.unlink(missing_ok=True)
+            mask_path.unlink(missing_ok=True)
     return SfMResult(traj, used, runtime, len(ordered))
 
 
