@@ -118,6 +118,7 @@ def handeye(
     files."""
     import math
 
+    from endocal.artifacts import atomic_paths
     from endocal.errors import EndoError, SettingError
     from endocal.handeye import check_method
     from endocal.handeye_plots import plot_handeye
@@ -146,9 +147,10 @@ def handeye(
     config = {"tool": tool, "reference_tool": reference_tool, **board_used, "offset_range_s": offset_range,
               "method": method, "tracker_rate_hz": tracker_rate,
               "tracker_format": {k: v for k, v in tracker_options.items() if k != "rate_hz"}}
-    # The picture first: interrupted while plotting, the command leaves neither (handeye.json is what a rerun
-    # without --force would be refused by).
-    plot_handeye(png, result, coarse)
-    result.save(out, config=config, inputs=inputs, force=True)
+    # Both or neither: a failure in either write (interrupted while plotting, a full disk) replaces neither, so the
+    # new picture never stands beside an earlier handeye.json.
+    with atomic_paths(png, out) as (png_part, out_part):
+        plot_handeye(png_part, result, coarse)
+        result.save(out_part, config=config, inputs=inputs, force=True)
     _summary(result)
     console.print(f"wrote {out} and {png}")

@@ -41,6 +41,7 @@ def intrinsics(
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
 ) -> None:
     """Calibrate the endoscope's intrinsics from a board recording; writes camera.json and a report PNG."""
+    from endocal.artifacts import atomic_paths
     from endocal.boards import board_dict, parse_board
     from endocal.errors import SettingError
     from endocal.intrinsics import calibrate_recording, parse_fov
@@ -61,10 +62,11 @@ def intrinsics(
                                      fov=fov_circle, progress=stage_progress(bar), cache_beside=out)
     config = {"board": board_dict(spec), "model": model, "max_views": max_views, "fov": fov, "every": every}
     inputs = {"input": input_path} | ({"frame_times": frame_times} if frame_times is not None else {})
-    # camera.json last: interrupted while plotting (seconds), the command leaves no camera.json without its report,
-    # which a rerun without --force would be refused by.
-    plot_intrinsics(png, result, spec.object_points())
-    result.camera.save(out, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
+    # Both or neither: a failure in either write (interrupted while plotting, a full disk) replaces neither, so no
+    # camera.json is left beside another run's picture, or alone for a rerun without --force to be refused by.
+    with atomic_paths(png, out) as (png_part, out_part):
+        plot_intrinsics(png_part, result, spec.object_points())
+        result.camera.save(out_part, report=result.report.to_dict(), config=config, inputs=inputs, force=True)
     if opencv_yaml is not None:  # from the camera.json just written: the same file as endo export camera --to opencv
         from endocal.export.camera import export_camera
 

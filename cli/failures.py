@@ -9,6 +9,7 @@ from endocal.errors import EndoError, SettingError
 _OS_HINTS = {
     errno.ENOSPC: "the disk is full; free space (or choose another --out) and rerun",
     errno.EDQUOT: "the disk quota is exceeded; free space (or choose another --out) and rerun",
+    errno.EFBIG: "the file is larger than this shell's file-size limit (ulimit -f); raise the limit and rerun",
     errno.EROFS: "the file system is read-only; choose a writable --out",
     errno.EACCES: "fix its permissions (to read a file, or to write in a folder), or choose another path",
     errno.EPERM: "fix its permissions (to read a file, or to write in a folder), or choose another path",
@@ -25,7 +26,8 @@ def describe_failure(err: BaseException) -> tuple[str, int] | None:
 
     An ``EndoError`` is its own message (exit 2; a ``SettingError`` names the setting by its flag); an ``OSError``
     names its file and says what to do (exit 1); a file that is not UTF-8 gives the byte and its offset;
-    ``RuntimeError`` only counts for a symbolic-link loop (``Path.resolve`` raises it).
+    ``RuntimeError`` only counts for a symbolic-link loop (``Path.resolve`` raises it) and for torch's allocator
+    running out of memory, which is one line like numpy's ``MemoryError``.
     """
     if isinstance(err, SettingError):  # named by its flag, as the user typed it (plot_sequence -> --plot-sequence)
         return f"--{err.setting.replace('_', '-')} {err.value!r} {err.problem}", 2
@@ -43,4 +45,7 @@ def describe_failure(err: BaseException) -> tuple[str, int] | None:
         return f"{err}; use UTF-8 file names and text", 1
     if isinstance(err, RuntimeError) and "symlink loop" in str(err).lower():
         return f"{err}; fix or remove the looping symbolic link", 1
+    if isinstance(err, MemoryError) or (isinstance(err, RuntimeError) and "can't allocate memory" in str(err)):
+        return (f"out of memory ({' '.join(str(err).split()) or type(err).__name__}); free memory, or use a smaller "
+                "--batch, preset or --size, or fewer --workers", 1)
     return None

@@ -17,6 +17,7 @@ from cli.common import stop_cleanly_on_sigterm
 # FFmpeg's own log lines ("moov atom not found", once per open attempt) would come before endo's one-line error on
 # stderr; fatal ones still show. OpenCV reads this when it first opens a video; a user's own setting wins.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # "Failed to write frame" once per frame on a full disk
 
 
 def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,

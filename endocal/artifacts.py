@@ -85,12 +85,19 @@ def atomic_path(path: str | os.PathLike, force: bool = True, suffix: str = ".par
     path = Path(path)
     if path.exists() and not force:
         raise EndoError(f"{path} exists; pass --force to overwrite it")
+    if path.is_symlink():  # written through: replacing the link itself would leave its target as it was
+        path = path.resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
+        try:
+            yield tmp_path
+        except OSError as err:  # a write's error names no file (Path.write_text, a failed close): name the output
+            if err.filename is None or str(err.filename) == str(tmp_path):
+                raise OSError(err.errno, err.strerror or str(err), str(path)) from None
+            raise
         # mkstemp makes the file private (0600); give the result a normal file's permissions.
         umask = os.umask(0)
         os.umask(umask)
@@ -100,6 +107,14 @@ def atomic_path(path: str | os.PathLike, force: bool = True, suffix: str = ".par
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+@contextlib.contextmanager
+def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
+    """``atomic_path`` for outputs that belong together (a JSON and its picture): a temporary for each, all renamed
+    onto their paths only when the block finishes, so a failure in any write replaces none of them."""
+    with contextlib.ExitStack() as stack:
+        yield [stack.enter_context(atomic_path(path, suffix=f".part{Path(path).suffix}")) for path in paths]
 
 
 def write_json(path: str | os.PathLike, data: Mapping[str, Any], force: bool = True) -> Path:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 from pathlib import Path
+from typing import Any
 
 from endocal.errors import EndoError
 
@@ -47,3 +50,14 @@ def cv_path(path: str | os.PathLike, what: str = "file") -> str:
         raise EndoError(f"{what} {shown}: the path holds bytes that are not UTF-8, which OpenCV cannot open; rename "
                         "the file or folder") from None
     return text
+
+
+def write_image(path: str | os.PathLike, image: Any, shown: str | os.PathLike | None = None) -> None:
+    """``cv2.imwrite`` that raises instead of returning False: an ``OSError`` naming ``shown`` (default ``path``;
+    the final name where ``path`` is its temporary), ENOSPC when the disk is (nearly) full, else EIO."""
+    import cv2
+
+    if not cv2.imwrite(cv_path(path, "image"), image):
+        full = shutil.disk_usage(Path(path).parent).free < (1 << 20)
+        reason = "No space left on device" if full else "OpenCV could not write the image"
+        raise OSError(errno.ENOSPC if full else errno.EIO, reason, os.fspath(shown or path))

@@ -7,7 +7,9 @@ variable-frame-rate files). ``CAP_PROP_FRAME_COUNT`` over-reports on real files,
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -215,6 +217,16 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
         finally:
             if writer is not None:
                 writer.release()
+        # OpenCV's writer drops a failed write (a full disk, a file-size limit) without a word: count what the
+        # container holds (exact for mp4v, whose header lists every frame).
+        check = cv2.VideoCapture(cv_path(tmp_path, "video"))
+        written = int(check.get(cv2.CAP_PROP_FRAME_COUNT)) if check.isOpened() else 0
+        check.release()
+        if written != count:
+            full = shutil.disk_usage(tmp_path.parent).free < (1 << 20)
+            raise OSError(errno.ENOSPC if full else errno.EIO,
+                          "No space left on device" if full else f"only {written} of {count} frames were written",
+                          str(path))
         if frame_times is not None:
             times = np.asarray(frame_times, dtype=np.float64).ravel()
             if len(times) != count:

@@ -111,8 +111,13 @@ def replacing_folder(out_dir: str | os.PathLike, force: bool, earlier: tuple[str
     ``out_dir`` (an old ``out_dir``, allowed by ``force``, is removed only then), and when the block raises it is
     deleted and ``out_dir`` stays as it was. Checks ``out_dir`` first (``check_out_folder`` with ``earlier``) and
     removes what killed runs left (``remove_stale_parts``)."""
-    out_dir = Path(out_dir).absolute()  # "." has no name to put a hidden folder beside
+    # Resolved: "." has no name to put a hidden folder beside, and a symbolic link is written through (replacing
+    # the link itself would leave its target as it was).
+    out_dir = Path(out_dir).resolve()
     check_out_folder(out_dir, force, earlier)
+    if os.path.ismount(out_dir):
+        raise EndoError(f"{out_dir} is a mount point, which the finished output cannot be renamed onto; give a "
+                        f"folder inside it, e.g. {out_dir / 'out'}")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_parts(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}.", suffix=".part", dir=out_dir.parent))

@@ -28,8 +28,10 @@ CHECKPOINT_VERSION = 1
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     """Write ``payload`` (plain dicts/lists/numbers/tensors) atomically with the format tag added."""
-    with atomic_path(path) as tmp:
-        torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, tmp)
+    buffer = io.BytesIO()  # torch's zip writer reports a failed write as a RuntimeError without errno or file
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buffer)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(buffer.getbuffer())
     return Path(path)
 
 

@@ -355,11 +355,28 @@ def test_interrupted_build_resumes_without_redoing_finished_shards(tmp_path):
         if done > 0:
             raise KeyboardInterrupt
 
+    manifest = (out / "manifest.json").read_bytes()
     with pytest.raises(KeyboardInterrupt):
         build_dataset(*args, config, progress=interrupt_any)
-    assert not (out / "manifest.json").exists()
+    # Stopped before it replaced a shard: the dataset is as it was, manifest included (it was deleted first).
+    assert (out / "manifest.json").read_bytes() == manifest and validate_dataset(out).ok
+    assert sorted(p.name for p in out.iterdir()) == [".sha256-cache.json", "manifest.json", "shards"]
     result = build_dataset(*args, config)
     assert [s.status for s in result.sequences] == ["kept", "built", "kept", "kept"]
+    # Stopped after it replaced one: the set-aside manifest describes a shard that is gone, so it is not put back.
+    other = tmp_path / "s" / "S02_L_pre_tracker.csv"
+    for changed in (log, other):
+        changed.write_text(changed.read_text() + "\n")
+
+    def interrupt_second(sequence, done, total):
+        if sequence == "S02_L_pre" and done > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(*args, config, progress=interrupt_second)
+    assert sorted(p.name for p in out.iterdir()) == [".sha256-cache.json", "shards"]
+    result = build_dataset(*args, config)
+    assert [s.status for s in result.sequences] == ["kept", "kept", "built", "kept"]
     result = build_dataset(*args, BuildConfig(size=32, horizon=2, force=True))
     assert {s.status for s in result.sequences} == {"built"}
     # A refused build (a video went missing) touches nothing that is already there.

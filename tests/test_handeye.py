@@ -64,6 +64,30 @@ def test_viking_cli_matches_the_peers_saved_handeye(tmp_path: Path) -> None:
     assert refused.exit_code == 2 and "--force" in refused.output
 
 
+def test_a_failed_write_replaces_neither_the_json_nor_its_picture(tmp_path: Path, monkeypatch) -> None:
+    # The picture was renamed into place first: a full disk while writing handeye.json left the new picture
+    # beside the earlier handeye.json.
+    import errno
+
+    from cli.main import app
+
+    A, B, C, _ = _write_viking(tmp_path)
+    out = tmp_path / "handeye.json"
+    args = ["calib", "handeye", "--marker-poses", str(A), "--board-poses", str(B), "--board-marker-poses", str(C),
+            "--out", str(out), "--force"]
+    assert CliRunner().invoke(app, args).exit_code == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+
+    def disk_full(self, path, **kwargs):
+        Path(path).write_text("{")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(HandEyeResult, "save", disk_full)
+    run = CliRunner().invoke(app, args)
+    assert run.exit_code == 1 and f"{out}: No space left on device; the disk is full" in run.output
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("severity", [((10, 30), (20, 60)), ((2, 5), (2, 5))], ids=["gross", "2-5deg"])
 def test_viking_with_ten_percent_corrupted_pairs_barely_moves(seed: int, severity: tuple) -> None:

@@ -533,6 +533,26 @@ def test_permission_denied_is_said_once_and_fits_reading_too():
                        "folder), or choose another path") and code == 1
 
 
+def test_resource_failures_are_one_line_naming_what_to_do():
+    """Out of memory was a numpy or torch traceback; a file-size limit had no hint (seen with ulimit -v / -f)."""
+    import numpy as np
+
+    from cli.failures import describe_failure
+
+    try:
+        np.empty(1 << 62, np.uint8)
+    except MemoryError as err:
+        message, code = describe_failure(err)
+    assert message.startswith("out of memory (Unable to allocate") and "smaller --batch" in message and code == 1
+    torch_oom = RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: can't allocate memory:\n"
+                             " you tried to allocate 1 bytes. Error code 12 (Cannot allocate memory)")
+    message, code = describe_failure(torch_oom)
+    assert message.startswith("out of memory ([enforce fail") and "\n" not in message and code == 1
+    assert describe_failure(RuntimeError("a bug")) is None
+    message, _ = describe_failure(OSError(errno.EFBIG, "File too large", "run/best.pt"))
+    assert message.startswith("run/best.pt: File too large;") and "ulimit -f" in message
+
+
 def test_a_utf16_session_toml_says_utf16_not_binary(session, tmp_path):
     """PowerShell's `>` and Excel's "Unicode text" write UTF-16 with a byte-order mark: full of NUL bytes, but text."""
     utf16 = tmp_path / "session16.toml"

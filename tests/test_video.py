@@ -93,6 +93,34 @@ def test_write_refuses_mismatched_times_and_overwrite(tmp_path):
         write_video(tmp_path / "b.mp4", _frames(2), fps=30.0, force=False)
 
 
+def test_a_write_the_writer_dropped_is_an_error_not_a_short_video(tmp_path, monkeypatch):
+    # OpenCV's VideoWriter loses frames on a full disk or past a file-size limit without a word: simulate wrote
+    # mp4s cut off without their index and said it had. A writer that drops every frame after the third:
+    import cv2
+
+    class Dropping:
+        def __init__(self, *args):
+            self.writer, self.count = real(*args), 0
+
+        def isOpened(self):
+            return self.writer.isOpened()
+
+        def write(self, frame):
+            self.count += 1
+            if self.count <= 3:
+                self.writer.write(frame)
+
+        def release(self):
+            self.writer.release()
+
+    real = cv2.VideoWriter
+    monkeypatch.setattr(cv2, "VideoWriter", Dropping)
+    with pytest.raises(OSError, match="only 3 of 8 frames were written") as err:
+        write_video(tmp_path / "clip.mp4", _frames(8), fps=30.0, frame_times=np.arange(8.0))
+    assert err.value.filename == str(tmp_path / "clip.mp4")
+    assert not list(tmp_path.iterdir())
+
+
 def test_first_pass_reuses_the_opening_capture_and_equals_later_passes(tmp_path):
     # The capture opened (and first frame decoded) to check the file serves the first iteration; passes after it
     # reopen the file. Every pass, and a reader with one decoder thread, yields the same frames and times.

@@ -96,6 +96,7 @@ ProgressFn = Callable[[str, int, int], None]
 # The settings of a finished dataset that a rerun may not change without --force: every shard would be rebuilt, and
 # the dataset the user has would be gone. (Another horizon keeps the shards and only recomputes the stats.)
 REBUILD_SETTINGS = ("size", "max_gap_s", "smooth_s", "compression")
+MANIFEST_ASIDE = ".manifest.json.replaced"  # the finished dataset's manifest while a rebuild replaces shards
 
 
 @dataclass(frozen=True)
@@ -532,12 +533,31 @@ def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
             raise EndoError(f"{out_dir} holds a dataset built with {', '.join(changed)}; pass --force to rebuild it "
                             "with this build's settings, or choose another --out")
         return
-    # A build that failed after removing the old manifest leaves shards/ and the hash cache of `endo train`:
-    # still this dataset's folder, so the rerun may resume it.
-    others = [p.name for p in out_dir.iterdir() if p.name not in ("shards", CACHE_NAME)]
+    # A build that failed after replacing shards leaves shards/ and the hash cache: still this dataset's folder, so
+    # the rerun may resume it (and one killed before it could put its manifest back, that manifest).
+    others = [p.name for p in out_dir.iterdir() if p.name not in ("shards", CACHE_NAME, MANIFEST_ASIDE)]
     if others and not config.force:
         raise EndoError(f"{out_dir} is not empty and holds no endo dataset ({', '.join(sorted(others)[:3])}...); "
                         "choose an empty folder or pass --force")
+
+
+def _restore_manifest(out_dir: Path) -> None:
+    """Put back the manifest a build set aside (``MANIFEST_ASIDE``) when every shard it lists is still the one it
+    lists (by the SHA-256 each shard's writer recorded): the dataset is as it was before the build started.
+    Otherwise the set-aside manifest describes shards that are gone, and is removed."""
+    aside = out_dir / MANIFEST_ASIDE
+    if not aside.is_file() or (out_dir / "manifest.json").exists():
+        aside.unlink(missing_ok=True)
+        return
+    try:
+        shards = json.loads(aside.read_text())["shards"]
+        unchanged = all(recorded_sha256(out_dir / item["path"]) == item["sha256"] for item in shards)
+    except (OSError, ValueError, KeyError, TypeError):
+        unchanged = False
+    if unchanged:
+        os.replace(aside, out_dir / "manifest.json")
+    else:
+        aside.unlink()
 
 
 def _remove_stale_temporaries(out_dir: Path) -> None:
@@ -706,6 +726,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     camera_file, handeye_file = Hashed(camera_path, sha256_file(camera_path)), Hashed(handeye_path,
                                                                                      sha256_file(handeye_path))
 
+    if out_dir.is_dir():
+        _restore_manifest(out_dir)  # set aside by a build that was killed before it could put it back
     _prepare_out_dir(out_dir, config)
     _remove_stale_temporaries(out_dir)
     processor = FrameProcessor.from_maps(maps := undistort_maps(camera, config.size))
@@ -726,17 +748,19 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
                  "smooth_s": config.smooth_s,
                  "inputs_sha256": json.dumps(hashes, sort_keys=True), "build_key": key, "scores": SCORES_NOTE}
         jobs.append(_Job(entry, split, shard, processor, checked[entry.id], handeye, config, attrs))
-    if jobs and (out_dir / "manifest.json").is_file():
-        # The old manifest would describe shards about to change; the new one is written when all are done.
-        (out_dir / "manifest.json").unlink()
     frames = _check_room_and_announce(jobs, out_dir, config, progress)
+    if jobs and (out_dir / "manifest.json").is_file():
+        # The old manifest would describe shards about to change: set aside, and put back if the build stops
+        # before it has replaced any of them; the new one is written when all are done.
+        os.replace(out_dir / "manifest.json", out_dir / MANIFEST_ASIDE)
     try:
         summaries, failed, worker_cpu_s = _run_jobs(jobs, frames, config.workers, progress)
+        if failed:
+            raise EndoError(format_problems(session.path, failed, what="build of session"))
     except BaseException:
         _remove_stale_temporaries(out_dir)  # the shards being written when Ctrl-C or SIGTERM came
+        _restore_manifest(out_dir)
         raise
-    if failed:
-        raise EndoError(format_problems(session.path, failed, what="build of session"))
     for entry, split, shard in kept:
         valid = read_shard_arrays(shard, ("valid",))["valid"]
         summaries.append(SequenceSummary(entry.id, entry.specimen, split, "kept", len(valid), int(valid.sum()),
@@ -748,6 +772,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
     cache.save()
     manifest = write_manifest(out_dir, usable, camera_file, handeye_file, camera, handeye, config, session_path,
                               summaries, entry_problems)
+    (out_dir / MANIFEST_ASIDE).unlink(missing_ok=True)
     return BuildResult(manifest, summaries, list(entry_problems), time_mod.perf_counter() - start, warnings,
                        time_mod.process_time() - cpu_start + worker_cpu_s)
 

@@ -170,7 +170,14 @@ class ShardWriter:
             exc_type, exc = RuntimeError, RuntimeError("ShardWriter closed without finish(); the shard is discarded")
             self._stack.__exit__(exc_type, exc, None)
             raise exc
-        return bool(self._stack.__exit__(exc_type, exc, tb))
+        try:
+            return bool(self._stack.__exit__(exc_type, exc, tb))
+        except RuntimeError:
+            # Past a failed write (a full disk, a file-size limit) HDF5's close fails too ("can't decrement id
+            # ref count"); the write's own error is the one to report.
+            if isinstance(exc, OSError):
+                raise exc from None
+            raise
 
 
 def write_shard(path: str | os.PathLike, seq: SequenceData, compression: str | None = "lzf") -> Path:

@@ -22,7 +22,7 @@ from endocal.camera import CameraModel
 from endocal.errors import EndoError
 from endocal.export.trajectory import unit_factor
 from endocal.geometry import invert, matrix_to_quat
-from endocal.textfile import cv_path
+from endocal.textfile import write_image
 
 # OpenCV pixel centres are integers, COLMAP's sit at +0.5.
 COLMAP_PIXEL_OFFSET = 0.5
@@ -82,5 +82,4 @@ def write_images(image_dir: str | os.PathLike, names: Sequence[str], images_rgb:
 
     for name, rgb in zip(names, images_rgb, strict=True):
         with atomic_path(Path(image_dir) / name, force=force, suffix=".png") as tmp:
-            if not cv2.imwrite(cv_path(tmp, "image"), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
-                raise EndoError(f"could not write {Path(image_dir) / name}; check the disk and permissions")
+            write_image(tmp, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), Path(image_dir) / name)

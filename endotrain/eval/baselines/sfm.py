@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from endocal.textfile import write_image
 from endotrain.eval.baselines.trajectory_io import Trajectory, read_colmap_trajectory
 
 MISSING_NOTE = ("pycolmap is not installed, so the SfM baseline is skipped; to run it: pip install -e '.[baselines]' "
@@ -81,8 +82,8 @@ def run_sfm(images: np.ndarray, mask: np.ndarray, K: np.ndarray, sequence: str, 
         image_dir.mkdir(parents=True, exist_ok=True)
         stage("writing images")
         for i in frames:
-            cv2.imwrite(str(image_dir / f"{int(i):06d}.png"), cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(mask_path), np.asarray(mask, dtype=np.uint8) * 255)
+            write_image(image_dir / f"{int(i):06d}.png", cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR))
+        write_image(mask_path, np.asarray(mask, dtype=np.uint8) * 255)
         pycolmap.logging.minloglevel = 2
         models, used, runtime = _reconstruct(root, image_dir, mask_path, database, K, mapper, overlap, num_threads,
                                               stage)
