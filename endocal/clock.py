@@ -155,12 +155,18 @@ class _PoseTable:
         return out
 
 
-def _pose_table(stream: PoseStream, T_marker_camera: np.ndarray, start: float, end: float,
-                max_gap_s: float) -> _PoseTable:
+def _pose_table(stream: PoseStream, T_marker_camera: np.ndarray, start: float, end: float, max_gap_s: float,
+                chunk: int = 65536) -> _PoseTable:
+    # In chunks of the grid: the interpolator's temporaries over a whole hour-long sequence (3.6 M entries) took
+    # 1 GB beside the table's 440 MB.
     grid = np.arange(start, end + GRID_STEP_S, GRID_STEP_S)
-    T_tracker_marker, ok = PoseInterpolator(stream, max_gap_s)(grid)
-    T_tracker_camera = T_tracker_marker @ T_marker_camera
-    T_tracker_camera[~ok] = np.nan
+    interpolate = PoseInterpolator(stream, max_gap_s)
+    T_tracker_camera = np.empty((grid.size, 4, 4))
+    for first in range(0, grid.size, chunk):
+        T_tracker_marker, ok = interpolate(grid[first:first + chunk])
+        block = T_tracker_camera[first:first + chunk]
+        np.matmul(T_tracker_marker, T_marker_camera, out=block)
+        block[~ok] = np.nan
     return _PoseTable(float(grid[0]), GRID_STEP_S, T_tracker_camera)
 
 
@@ -226,8 +232,10 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
     subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
                                  first=tracks.first[::3], second=tracks.second[::3])
+    poses = None
     for reach in (search_s, max(wide_s, search_s)):
         margin = reach + 0.1
+        poses = None  # the narrow search's table, before the wide one is built
         poses = _pose_table(stream, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
                             max_gap_s)
         coarse = offset0_s + np.arange(-reach, reach + 1e-9, 4 * GRID_STEP_S)
@@ -275,11 +283,15 @@ def shard_tracks(shard_path: str | os.PathLike, K: np.ndarray, max_pairs: int = 
         firsts = np.arange(0, times.size, every)
         needed = set(np.concatenate([firsts + s for s in (0, *steps)]).tolist())
         grey: dict[int, np.ndarray] = {}
-        # Contiguous blocks: h5py reads a slice ~10x faster than a list of frame indices.
+        # Contiguous blocks where the needed frames are dense (h5py reads a slice ~10x faster than a list of frame
+        # indices), the frames alone where they are sparse (long sequences: 3-12 % of the frames).
         for start in range(0, times.size, 256):
-            block = f["images"][start:start + 256]
-            grey.update({start + k: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for k, im in enumerate(block)
-                         if start + k in needed})
+            wanted = sorted(i for i in range(start, min(start + 256, times.size)) if i in needed)
+            if 8 * len(wanted) >= min(256, times.size - start):
+                block = f["images"][start:start + 256]
+                grey.update({i: cv2.cvtColor(block[i - start], cv2.COLOR_RGB2GRAY) for i in wanted})
+            else:
+                grey.update({i: cv2.cvtColor(f["images"][i], cv2.COLOR_RGB2GRAY) for i in wanted})
     inner = cv2.erode(mask.astype(np.uint8), np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8)) > 0
     frames = [grey.get(i) for i in range(times.size)]
     with opencv_single_threaded():

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from endocal.dataset.contract import load_manifest, window_starts, window_targets
-from endocal.dataset.shard import read_shard
+from endocal.dataset.shard import ShardImages, read_shard
 from endocal.errors import EndoError
 from endocal.geometry import invert, matrix_to_pose6d, pose6d_to_matrix, poses_from_steps
 from endotrain.model.flow import chained_flow, compose_flows, estimators, scaled_flow, step_flows
@@ -32,6 +32,39 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
     flat = images.reshape((-1,) + images.shape[-3:])
     out = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in flat])
     return out.reshape(images.shape[:-3] + (size, size, 3))
+
+
+def _resized_images(shard: Path, size: int) -> np.ndarray:
+    """A shard's images resized to ``size``, read a block at a time (the whole shard at its own size, 1.3 GB for
+    10 minutes at 160 px, is never in memory beside the result)."""
+    images = ShardImages(shard)
+    out = np.empty((len(images), size, size, 3), np.uint8)
+    for start in range(0, len(images), ShardImages.BLOCK):
+        out[start:start + ShardImages.BLOCK] = resize_images(images[start:start + ShardImages.BLOCK], size)
+    return out
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the system can give without swapping (Linux ``MemAvailable``), or None where it is not known."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_cache_memory(split: str, frames: int, size: int, flow_maps: int) -> None:
+    """Refuse, before any work, an image cache (``[train] cache_images``) the machine's free memory cannot hold:
+    ``frames`` images at ``size`` px and, with the chained flow, ``flow_maps`` float32 flow fields per frame."""
+    needed = frames * size * size * (3 + 8 * flow_maps)
+    available = available_memory_bytes()
+    if available is not None and needed > 0.9 * available:
+        raise EndoError(f"the {split} split's image cache needs {needed / 2**30:.1f} GiB ({frames} frames at {size} px"
+                        f"{' with their flows' if flow_maps else ''}), more than the {available / 2**30:.1f} GiB of "
+                        "free memory; set cache_images = false under [train] in a --config file (frames are then "
+                        "read from the shards at each step, slower), or train on fewer sequences")
 
 
 def images_to_tensor(images: torch.Tensor) -> torch.Tensor:
@@ -241,7 +274,9 @@ class WindowDataset(torch.utils.data.Dataset):
         self._cache: list[np.ndarray] | None = None
         self._steps: list[list[np.ndarray]] | None = None  # per sequence, per estimator
         if cache:
-            self._cache = [resize_images(read_shard(p).images, image_size) for p in self.shard_paths]
+            frames = sum(int(entry["frames"]) for entry in manifest["shards"] if entry["sequence"] in self.sequences)
+            check_cache_memory(split, frames, image_size, len(estimators(flow_estimator)) if chained_flow else 0)
+            self._cache = [_resized_images(p, image_size) for p in self.shard_paths]
             if chained_flow:  # every window's chained flow composes these neighbour flows
                 self._steps = [[step_flows(images, name) for name in estimators(flow_estimator)]
                                for images in self._cache]

@@ -78,6 +78,24 @@ def test_cache_resize_and_workers_give_the_same_items(dataset_dir):
     assert a["img_t"].dtype == torch.uint8 and a["img_t"].shape == (6, 48, 48, 3)
 
 
+def test_the_cache_is_read_in_blocks_and_refused_beyond_free_memory(dataset_dir, monkeypatch):
+    import endotrain.data as data
+    from endocal.dataset.shard import ShardImages
+
+    monkeypatch.setattr(ShardImages, "BLOCK", 7)  # several blocks per shard, the last one short
+    cached = WindowDataset(dataset_dir, "val", 8, 48, cache=True)
+    for seq, path in enumerate(cached.shard_paths):
+        np.testing.assert_array_equal(cached._cache[seq], resize_images(read_shard(path).images, 48))
+    # The val frames at 48 px with one flow field each: 48^2 x (3 + 8) bytes a frame, more than is free.
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    frames = sum(e["frames"] for e in manifest["shards"] if e["sequence"] in manifest["splits"]["val"])
+    monkeypatch.setattr(data, "available_memory_bytes", lambda: frames * 48 * 48 * 8)
+    with pytest.raises(EndoError, match=rf"val split's image cache needs 0.0 GiB \({frames} frames at 48 px with "
+                                        r"their flows\).*cache_images = false"):
+        WindowDataset(dataset_dir, "val", 8, 48, cache=True, chained_flow=True)
+    WindowDataset(dataset_dir, "val", 8, 48, cache=True)  # without the flows it fits
+
+
 def test_per_sample_noise_depends_on_epoch_and_index_only(dataset_dir):
     ds = WindowDataset(dataset_dir, "val", 8, 64, noise=TrainingNoise(0.02, 1.0, 100, seed=0))
     first = ds[4]

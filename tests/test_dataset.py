@@ -245,7 +245,7 @@ def test_validate_catches_edited_counts_times_and_a_split_leak(built, tmp_path):
     assert any("belongs to val" in p for p in problems_after(val_in_train))
 
 
-def test_lazy_shard_images_index_like_the_array(built):
+def test_lazy_shard_images_index_like_the_array(built, monkeypatch):
     # What endo eval reads a sequence through, a batch of frames at a time: ints, slices, negative and repeated
     # indices, window grids (starts x k + 1), dense and sparse blocks.
     out, _, _ = built
@@ -263,6 +263,8 @@ def test_lazy_shard_images_index_like_the_array(built):
         np.testing.assert_array_equal(got, want)
     with pytest.raises(IndexError):
         lazy.images[np.array([n])]
+    monkeypatch.setattr(ShardImages, "BLOCK", 7)  # iteration reads blocks: several, the last one short
+    np.testing.assert_array_equal(np.stack(list(lazy.images)), full.images)
 
 
 def test_shard_windows_match_stats_windows(built):

@@ -11,7 +11,7 @@ import numpy as np
 
 from endocal.dataset.contract import load_manifest, window_starts
 from endocal.dataset.session import SPLITS
-from endocal.dataset.shard import read_shard_arrays
+from endocal.dataset.shard import ShardImages, read_shard_arrays
 from endocal.errors import EndoError
 from endocal.realism import RealismFigures
 
@@ -145,5 +145,5 @@ def dataset_realism(dataset_dir: str | os.PathLike) -> dict[str, RealismFigures]
         if not paths:
             continue
         mask = read_shard_arrays(paths[0], ("mask",))["mask"]
-        out[name] = realism_figures((read_shard_arrays(p, ("images",))["images"] for p in paths), mask)
+        out[name] = realism_figures((ShardImages(p) for p in paths), mask)  # a block of frames at a time
     return out

@@ -10,6 +10,7 @@ import contextlib
 import functools
 import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -233,6 +234,8 @@ class ShardImages:
     they are sparse in it.
     """
 
+    BLOCK = 256
+
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         with open_shard(self.path) as f:
@@ -241,6 +244,12 @@ class ShardImages:
 
     def __len__(self) -> int:
         return self.shape[0]
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        """Every frame in order, read ``BLOCK`` frames at a time."""
+        with open_shard(self.path) as f:
+            for start in range(0, self.shape[0], self.BLOCK):
+                yield from f["images"][start:start + self.BLOCK]
 
     def __getitem__(self, index: Any) -> np.ndarray:
         with open_shard(self.path) as f:
