@@ -746,3 +746,33 @@ def test_why_a_sequence_has_no_clock_estimate_is_reported(built, tmp_path, monke
     assert {k: v["clock_check"] for k, v in shards.items()} == {
         s.sequence: {"reason": AT_EDGE if s.sequence == edge_on else FEW_PAIRS} for s in result.sequences}
     assert [_clock_cell(s.clock) for s in result.sequences[:1]] == [AT_EDGE] and _clock_cell(None) == "off"
+
+
+def test_a_rerun_checks_the_clocks_of_the_shards_it_rebuilds_only(tmp_path, monkeypatch):
+    """A rerun that kept every shard checked every sequence's clock again (33 s of a 44 s no-op rerun of 3 x 10
+    minutes); it reuses a kept shard's check from the manifest, and checks a rebuilt one."""
+    import endocal.clock
+    from endocal.clock import ClockEstimate, ClockUnmeasured
+
+    session, _ = make_session(tmp_path / "s")
+    out = tmp_path / "dataset"
+    args = (session, tmp_path / "s" / "camera.json", tmp_path / "s" / "handeye.json", out)
+    checked = []
+
+    def clock(path, *_):
+        checked.append(Path(path).stem)
+        return ClockUnmeasured("still") if Path(path).stem == "S01_L_pre" else ClockEstimate(0.0125, 0.004, 55, 0.7)
+
+    monkeypatch.setattr(endocal.clock, "check_sequence_clock", clock)
+    build_dataset(*args, BuildConfig(size=32, horizon=2))
+    first = {s["sequence"]: s["clock_check"] for s in load_manifest(out)["shards"]}
+    assert len(checked) == 4 and first["S01_L_pre"] == {"reason": "still"}
+    checked.clear()
+    result = build_dataset(*args, BuildConfig(size=32, horizon=2))
+    assert checked == [] and {s.status for s in result.sequences} == {"kept"}
+    assert {s["sequence"]: s["clock_check"] for s in load_manifest(out)["shards"]} == first
+    assert result.sequences[1].clock == ClockEstimate(0.0125, 0.004, 55, 0.7)
+    log = tmp_path / "s" / "S01_R_post_tracker.csv"
+    log.write_text(log.read_text() + "\n")
+    build_dataset(*args, BuildConfig(size=32, horizon=2))
+    assert checked == ["S01_R_post"]

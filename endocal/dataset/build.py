@@ -730,6 +730,7 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
         _restore_manifest(out_dir)  # set aside by a build that was killed before it could put it back
     _prepare_out_dir(out_dir, config)
     _remove_stale_temporaries(out_dir)
+    previous_clocks = _previous_clocks(out_dir)
     processor = FrameProcessor.from_maps(maps := undistort_maps(camera, config.size))
     # A rerun re-reads only the inputs and shards that changed (size, times, inode) since it last hashed them.
     cache = HashCache(out_dir)
@@ -768,7 +769,8 @@ def build_dataset(session_path: str | os.PathLike, camera_path: str | os.PathLik
         if progress:
             progress(entry.id, len(valid), len(valid))
     summaries.sort(key=lambda s: [e.id for e in good].index(s.sequence))
-    warnings = _check_clocks(summaries, {e.id: e for e in good}, checked, out_dir, maps.K_out, handeye, config)
+    warnings = _check_clocks(summaries, {e.id: e for e in good}, checked, out_dir, maps.K_out, handeye, config,
+                             previous_clocks)
     cache.save()
     manifest = write_manifest(out_dir, usable, camera_file, handeye_file, camera, handeye, config, session_path,
                               summaries, entry_problems)
@@ -784,18 +786,56 @@ def clock_disagrees(clock: Any, time_offset_s: float) -> bool:
     return abs(clock.offset_s - time_offset_s) > 3.0 * max(std, CLOCK_SCATTER_S)
 
 
+def _previous_clocks(out_dir: Path) -> dict[str, dict[str, Any]]:
+    """The manifest entries (by sequence) of the finished dataset in ``out_dir`` that hold a clock check, for a
+    rerun to reuse on the shards it keeps; empty without a manifest or for one of another endo version."""
+    from endocal import __version__
+
+    try:
+        doc = json.loads((out_dir / "manifest.json").read_text())
+        if doc.get("created_by") != f"endo {__version__}":
+            return {}
+        return {item["sequence"]: item for item in doc["shards"] if item.get("clock_check") is not None}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _reused_clock(item: dict[str, Any] | None, summary: SequenceSummary, shard: Path,
+                  time_offset_s: float) -> ClockEstimate | ClockUnmeasured | None:
+    """A kept shard's clock check from the earlier manifest ``item``, when it was made on these bytes (the SHA-256
+    its writer recorded) with this offset: the shard's key already holds everything else the check reads (video,
+    tracker log, camera, hand-eye, max gap, smoothing)."""
+    from endocal.clock import ClockEstimate, ClockUnmeasured
+
+    if item is None or summary.status != "kept" or item.get("time_offset_s") != time_offset_s:
+        return None
+    if item.get("sha256") != recorded_sha256(shard):
+        return None
+    check = item["clock_check"]
+    if "reason" in check:
+        return ClockUnmeasured(str(check["reason"]))
+    values = [float("nan") if check.get(k) is None else check[k] for k in ("offset_s", "std_s", "residual_px")]
+    return ClockEstimate(values[0], values[1], int(check["pairs"]), values[2])
+
+
 def _check_clocks(summaries: list[SequenceSummary], entries: dict[str, SequenceEntry],
                   checked: dict[str, _Checked], out_dir: Path, K: np.ndarray, handeye: HandEyeResult,
-                  config: BuildConfig) -> list[str]:
+                  config: BuildConfig, previous: dict[str, dict[str, Any]] | None = None) -> list[str]:
     """Fill each summary's offset and, with ``config.clock_check``, its own offset from its video
     (``endocal.clock.check_sequence_clock``); returns a warning per sequence whose own offset contradicts the one
     it was built with (``clock_disagrees``). A sequence without an estimate keeps the reason (``ClockUnmeasured``)
     for the manifest and the table, without a warning: a search that ends at its edge means clocks more than 1.5 s
-    off or a video that cannot tell, and on the demo's correct clocks it is the latter (docs/tuning.md)."""
+    off or a video that cannot tell, and on the demo's correct clocks it is the latter (docs/tuning.md). A kept
+    shard reuses its check from the ``previous`` manifest (``_reused_clock``): a rerun that adds one sequence
+    checks that one."""
     from endocal.clock import ClockEstimate, check_sequence_clock
 
     def own_clock(summary: SequenceSummary) -> ClockEstimate | ClockUnmeasured:
         entry = entries[summary.sequence]
+        reused = _reused_clock((previous or {}).get(summary.sequence), summary, _shard_path(out_dir, entry),
+                               time_offset_of(entry, handeye))
+        if reused is not None:
+            return reused
         return check_sequence_clock(_shard_path(out_dir, entry), checked[entry.id].stream, handeye.T_marker_camera, K,
                                     time_offset_of(entry, handeye), config.max_gap_s)
 
