@@ -26,8 +26,8 @@ def describe_failure(err: BaseException) -> tuple[str, int] | None:
 
     An ``EndoError`` is its own message (exit 2; a ``SettingError`` names the setting by its flag); an ``OSError``
     names its file and says what to do (exit 1); a file that is not UTF-8 gives the byte and its offset;
-    ``RuntimeError`` only counts for a symbolic-link loop (``Path.resolve`` raises it) and for torch's allocator
-    running out of memory, which is one line like numpy's ``MemoryError``.
+    ``RuntimeError`` only counts for a symbolic-link loop (``Path.resolve`` raises it) and for torch's allocators
+    running out of memory (CPU, and CUDA's ``torch.OutOfMemoryError``), one line like numpy's ``MemoryError``.
     """
     if isinstance(err, SettingError):  # named by its flag, as the user typed it (plot_sequence -> --plot-sequence)
         return f"--{err.setting.replace('_', '-')} {err.value!r} {err.problem}", 2
@@ -45,7 +45,9 @@ def describe_failure(err: BaseException) -> tuple[str, int] | None:
         return f"{err}; use UTF-8 file names and text", 1
     if isinstance(err, RuntimeError) and "symlink loop" in str(err).lower():
         return f"{err}; fix or remove the looping symbolic link", 1
-    if isinstance(err, MemoryError) or (isinstance(err, RuntimeError) and "can't allocate memory" in str(err)):
+    text = str(err).lower()
+    if isinstance(err, MemoryError) or (isinstance(err, RuntimeError) and ("can't allocate memory" in text
+                                                                           or "out of memory" in text)):
         return (f"out of memory ({' '.join(str(err).split()) or type(err).__name__}); free memory, or use a smaller "
                 "--batch, preset or --size, or fewer --workers", 1)
     return None

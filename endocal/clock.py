@@ -47,6 +47,9 @@ PAIR_STEPS_S = (0.13, 0.27, 0.5)
 GRID_STEP_S = 0.001
 SMOOTH_S = 0.05  # on top of the build's 30 ms: about 60 ms in all
 WIDE_SEARCH_S = 1.5
+# Raised with every change to what the check returns for the same inputs: a rerun of build-dataset reuses a kept
+# shard's check only when it was made by this version of it.
+CHECK_VERSION = 1
 # Why a sequence has no estimate (``ClockUnmeasured.reason``).
 FEW_PAIRS = "few pairs"  # too few frame pairs tracked, or covered by the tracker
 STILL = "still"  # the image hardly moved

@@ -41,6 +41,7 @@ def _resized_images(shard: Path, size: int) -> np.ndarray:
     out = np.empty((len(images), size, size, 3), np.uint8)
     for start in range(0, len(images), ShardImages.BLOCK):
         out[start:start + ShardImages.BLOCK] = resize_images(images[start:start + ShardImages.BLOCK], size)
+    images.close()
     return out
 
 

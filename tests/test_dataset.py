@@ -744,7 +744,8 @@ def test_why_a_sequence_has_no_clock_estimate_is_reported(built, tmp_path, monke
     assert not result.warnings
     shards = {s["sequence"]: s for s in json.loads((tmp_path / "ds" / "manifest.json").read_text())["shards"]}
     assert {k: v["clock_check"] for k, v in shards.items()} == {
-        s.sequence: {"reason": AT_EDGE if s.sequence == edge_on else FEW_PAIRS} for s in result.sequences}
+        s.sequence: {"reason": AT_EDGE if s.sequence == edge_on else FEW_PAIRS, "version": endocal.clock.CHECK_VERSION}
+        for s in result.sequences}
     assert [_clock_cell(s.clock) for s in result.sequences[:1]] == [AT_EDGE] and _clock_cell(None) == "off"
 
 
@@ -766,7 +767,7 @@ def test_a_rerun_checks_the_clocks_of_the_shards_it_rebuilds_only(tmp_path, monk
     monkeypatch.setattr(endocal.clock, "check_sequence_clock", clock)
     build_dataset(*args, BuildConfig(size=32, horizon=2))
     first = {s["sequence"]: s["clock_check"] for s in load_manifest(out)["shards"]}
-    assert len(checked) == 4 and first["S01_L_pre"] == {"reason": "still"}
+    assert len(checked) == 4 and first["S01_L_pre"] == {"reason": "still", "version": endocal.clock.CHECK_VERSION}
     checked.clear()
     result = build_dataset(*args, BuildConfig(size=32, horizon=2))
     assert checked == [] and {s.status for s in result.sequences} == {"kept"}
@@ -776,3 +777,8 @@ def test_a_rerun_checks_the_clocks_of_the_shards_it_rebuilds_only(tmp_path, monk
     log.write_text(log.read_text() + "\n")
     build_dataset(*args, BuildConfig(size=32, horizon=2))
     assert checked == ["S01_R_post"]
+    # A check made by another version of it (its results changed since) is made again.
+    checked.clear()
+    monkeypatch.setattr(endocal.clock, "CHECK_VERSION", endocal.clock.CHECK_VERSION + 1)
+    build_dataset(*args, BuildConfig(size=32, horizon=2))
+    assert len(checked) == 4 and "S01_R_post" in checked

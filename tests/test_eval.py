@@ -78,6 +78,22 @@ def test_oracle_scores_zero_error_and_full_coverage(dataset: Path) -> None:
     assert [x["name"] for x in s["methods"]] == ["Oracle", "Identity (no motion)", "Constant mean motion"]
 
 
+def test_a_long_sequence_read_a_batch_at_a_time_scores_as_one_read_whole(dataset: Path, monkeypatch) -> None:
+    # Sequences above IN_MEMORY_BYTES are read lazily (a 60-minute one is 8.3 GB): the oracle finds each window by
+    # its image bytes, so a wrong frame read would be a KeyError, a shifted one a wrong error.
+    import endotrain.eval.evaluate as ev
+
+    cfg = EvalConfig(w=5, rollout=True, stride=2)
+    whole = evaluate(dataset, cfg, predictors={"Noisy": Oracle(dataset, offset_mm=np.array([0.3, 0.0, 0.4]))})
+    monkeypatch.setattr(ev, "IN_MEMORY_BYTES", 0)
+    lazy = evaluate(dataset, cfg, predictors={"Noisy": Oracle(dataset, offset_mm=np.array([0.3, 0.0, 0.4]))})
+    for a, b in zip(whole.methods, lazy.methods, strict=True):
+        wa, wb = a.windows(), b.windows()
+        assert wa.keys() == wb.keys() and all(np.array_equal(wa[k], wb[k]) for k in wa)
+        assert a.rollout == b.rollout and a.covered == b.covered
+    assert np.allclose(method(lazy, "Noisy").windows()["trans_mm"], 0.5)
+
+
 def test_noisy_oracle_error_is_the_known_offset(dataset: Path) -> None:
     offset = np.array([0.3, 0.0, -0.4])  # |offset| = 0.5 mm
     result = evaluate(dataset, EvalConfig(w=5), predictors={"Noisy": Oracle(dataset, offset_mm=offset)})

@@ -208,6 +208,12 @@ def test_4_build_refuses_to_overwrite_a_newer_endos_dataset(session: Path, built
     fails(build_cli(session, newer), "a newer endo")
     assert files_under(newer) == before
     assert build_cli(session, newer, "--force").exit_code == 0
+    # A manifest without schema_version is refused, and --force (what the message asks for) rebuilds it.
+    doc = json.loads((newer / "manifest.json").read_text())
+    del doc["schema_version"]
+    (newer / "manifest.json").write_text(json.dumps(doc))
+    fails(build_cli(session, newer), "has no schema_version")
+    assert build_cli(session, newer, "--force").exit_code == 0
 
 
 @pytest.mark.parametrize("edit", CAMERA_EDITS)

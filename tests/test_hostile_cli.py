@@ -548,6 +548,8 @@ def test_resource_failures_are_one_line_naming_what_to_do():
                              " you tried to allocate 1 bytes. Error code 12 (Cannot allocate memory)")
     message, code = describe_failure(torch_oom)
     assert message.startswith("out of memory ([enforce fail") and "\n" not in message and code == 1
+    cuda_oom = RuntimeError("CUDA out of memory. Tried to allocate 20.00 GiB (GPU 0; 79.1 GiB total capacity)")
+    assert describe_failure(cuda_oom)[0].startswith("out of memory (CUDA out of memory.")  # torch.OutOfMemoryError's
     assert describe_failure(RuntimeError("a bug")) is None
     message, _ = describe_failure(OSError(errno.EFBIG, "File too large", "run/best.pt"))
     assert message.startswith("run/best.pt: File too large;") and "ulimit -f" in message

@@ -519,9 +519,11 @@ def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
     if not out_dir.is_dir():
         raise EndoError(f"{out_dir} exists and is not a folder; choose another output folder")
     manifest = out_dir / "manifest.json"
+    if manifest.is_file() and config.force:
+        return  # whatever the manifest says (another size, a newer endo, no schema_version): --force rebuilds
     if manifest.is_file():
         doc = read_json(manifest, DATASET_SCHEMA)
-        if doc["schema_version"] > DATASET_SCHEMA_VERSION and not config.force:
+        if doc["schema_version"] > DATASET_SCHEMA_VERSION:
             raise EndoError(f"{out_dir} holds a dataset of schema version {doc['schema_version']} (a newer endo; "
                             f"this one writes {DATASET_SCHEMA_VERSION}); pass --force to rebuild it with this endo, "
                             "or choose another --out")
@@ -529,7 +531,7 @@ def _prepare_out_dir(out_dir: Path, config: BuildConfig) -> None:
         wanted = asdict(config)
         changed = [f"{name} {built[name]} (this build: {wanted[name]})" for name in REBUILD_SETTINGS
                    if name in built and built[name] != wanted[name]]
-        if changed and not config.force:
+        if changed:
             raise EndoError(f"{out_dir} holds a dataset built with {', '.join(changed)}; pass --force to rebuild it "
                             "with this build's settings, or choose another --out")
         return
@@ -787,15 +789,14 @@ def clock_disagrees(clock: Any, time_offset_s: float) -> bool:
 
 
 def _previous_clocks(out_dir: Path) -> dict[str, dict[str, Any]]:
-    """The manifest entries (by sequence) of the finished dataset in ``out_dir`` that hold a clock check, for a
-    rerun to reuse on the shards it keeps; empty without a manifest or for one of another endo version."""
-    from endocal import __version__
+    """The manifest entries (by sequence) of the finished dataset in ``out_dir`` whose clock check this version of
+    it made (``endocal.clock.CHECK_VERSION``), for a rerun to reuse on the shards it keeps; empty without one."""
+    from endocal.clock import CHECK_VERSION
 
     try:
         doc = json.loads((out_dir / "manifest.json").read_text())
-        if doc.get("created_by") != f"endo {__version__}":
-            return {}
-        return {item["sequence"]: item for item in doc["shards"] if item.get("clock_check") is not None}
+        return {item["sequence"]: item for item in doc["shards"]
+                if isinstance(item.get("clock_check"), dict) and item["clock_check"].get("version") == CHECK_VERSION}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {}
 
@@ -877,6 +878,8 @@ def write_manifest(out_dir: Path, session: Session, camera_file: Hashed, handeye
 
     Stats are computed from the shards as written (read back), exactly as ``validate_dataset`` recomputes them.
     """
+    from endocal.clock import CHECK_VERSION
+
     shards, train = [], []
     for entry in session.sequences:
         path = _shard_path(out_dir, entry)
@@ -895,7 +898,8 @@ def write_manifest(out_dir: Path, session: Session, camera_file: Hashed, handeye
             shards[-1]["time_offset_s"] = summary.time_offset_s
             # null: not checked; {"reason"}: no estimate and why; else the estimate (NaN written as null).
             shards[-1]["clock_check"] = None if summary.clock is None else {
-                k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in asdict(summary.clock).items()}
+                k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in asdict(summary.clock).items()
+            } | {"version": CHECK_VERSION}
     stats = dataset_stats(train, config.horizon)
     if stats["state"]["count"] == 0:
         raise EndoError(f"the train split has no window of {config.horizon + 1} consecutive tracked frames; "

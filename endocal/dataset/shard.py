@@ -229,43 +229,58 @@ class ShardImages:
     """A shard's images ``(N, S, S, 3)`` uint8, read from the file when indexed, so that a pass over a long sequence
     holds one batch of frames, not all of them (a 60-minute shard at 160 px is 8 GB).
 
-    Indexes like an array along the first axis: an int, a slice, or an integer array of any shape (the result has
-    that shape followed by ``(S, S, 3)``). An array index reads the block its frames span, or only its frames when
-    they are sparse in it.
+    Indexes like an array along the first axis: an int, a slice, an integer array of any shape (the result has
+    that shape followed by ``(S, S, 3)``) or a boolean mask. An array index reads the block its frames span, or only
+    its frames when they are sparse in it. The file stays open in the process that reads it (a pickled copy reopens
+    it).
     """
 
     BLOCK = 256
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        with open_shard(self.path) as f:
-            self.shape: tuple[int, ...] = tuple(f["images"].shape)
+        self._file: Any = None
+        self._pid = -1
+        self.shape: tuple[int, ...] = tuple(self._images().shape)
         self.dtype = np.dtype(np.uint8)
+
+    def _images(self) -> Any:
+        if self._file is None or self._pid != os.getpid():
+            self._file, self._pid = open_shard(self.path), os.getpid()
+        return self._file["images"]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_file": None, "_pid": -1}
+
+    def close(self) -> None:
+        """Close the file (reading again reopens it)."""
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = None
 
     def __len__(self) -> int:
         return self.shape[0]
 
     def __iter__(self) -> Iterator[np.ndarray]:
         """Every frame in order, read ``BLOCK`` frames at a time."""
-        with open_shard(self.path) as f:
-            for start in range(0, self.shape[0], self.BLOCK):
-                yield from f["images"][start:start + self.BLOCK]
+        for start in range(0, self.shape[0], self.BLOCK):
+            yield from self._images()[start:start + self.BLOCK]
 
     def __getitem__(self, index: Any) -> np.ndarray:
-        with open_shard(self.path) as f:
-            images = f["images"]
-            if isinstance(index, int | np.integer | slice):
-                return images[index]
-            index = np.asarray(index, dtype=np.int64)
-            index = np.where(index < 0, index + self.shape[0], index)
-            if index.size == 0:
-                return np.zeros((*index.shape, *self.shape[1:]), self.dtype)
-            if index.min() < 0 or index.max() >= self.shape[0]:
-                raise IndexError(f"frame index out of range for a shard of {self.shape[0]} frames")
-            frames, inverse = np.unique(index, return_inverse=True)
-            lo, hi = int(frames[0]), int(frames[-1]) + 1
-            read = images[lo:hi][frames - lo] if hi - lo <= 2 * len(frames) + 64 else images[frames]
-            return read[inverse.reshape(index.shape)]
+        images = self._images()
+        if isinstance(index, int | np.integer | slice):
+            return images[index]
+        index = np.asarray(index)
+        index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64)
+        index = np.where(index < 0, index + self.shape[0], index)
+        if index.size == 0:
+            return np.zeros((*index.shape, *self.shape[1:]), self.dtype)
+        if index.min() < 0 or index.max() >= self.shape[0]:
+            raise IndexError(f"frame index out of range for a shard of {self.shape[0]} frames")
+        frames, inverse = np.unique(index, return_inverse=True)
+        lo, hi = int(frames[0]), int(frames[-1]) + 1
+        read = images[lo:hi][frames - lo] if hi - lo <= 2 * len(frames) + 64 else images[frames]
+        return read[inverse.reshape(index.shape)]
 
 
 def read_shard(path: str | os.PathLike, images: bool | Literal["lazy"] = True) -> SequenceData:

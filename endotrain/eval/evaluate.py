@@ -38,6 +38,10 @@ from endotrain.eval.baselines.trajectory_io import Trajectory, discover, load_tr
 from endotrain.eval.progress import EvalProgress
 from endotrain.eval.sfm_jobs import SfMRun
 
+# A test sequence whose frames fit in this is read whole, so that its reads stay out of the methods' timings; a
+# longer one is read a batch of windows at a time (a 60-minute sequence at 160 px is 8.3 GB).
+IN_MEMORY_BYTES = 1 << 30
+
 if TYPE_CHECKING:
     from endocal.progress import JobProgress
     from endotrain.policy import Policy
@@ -603,7 +607,9 @@ def evaluate(dataset: str | os.PathLike, cfg: EvalConfig | None = None,
             sfm_jobs.SfMRunner(manifest, dataset, shards, K_sfm, cfg, workdir))
         for seq_id, path in shards.items():
             shown.sequence(seq_id)
-            seq = read_shard(path, images="lazy")  # a batch of frames at a time, not the sequence
+            seq = read_shard(path, images="lazy")
+            if int(np.prod(seq.images.shape)) <= IN_MEMORY_BYTES:
+                seq.images = seq.images[:]
             truth[seq_id] = seq.pose
             _score_sequence(seq_id, seq, candidates[seq_id], window_predictors + sanity_rows, external, shown, cfg)
             if sfm is not None:
