@@ -6,8 +6,8 @@ figure is the peak resident memory (VmHWM) of a fresh child process less its res
 * ``clock pose table``: ``endocal.clock._pose_table``, the 1 ms table of camera poses that build-dataset's clock
   check searches, over a synthetic 60 Hz tracker stream of ``--minutes``;
 * ``eval, one sequence``: what ``endo eval`` holds of a shard of ``--frames`` frames at 160 px while it scores a
-  policy-sized batch of windows, read lazily (``ShardImages``, as eval does) and read whole (``read_shard``, as it
-  did before);
+  policy-sized batch of windows, read lazily (``ShardImages``, as eval reads a sequence of over 1 GiB of frames)
+  and read whole (``read_shard``, as it reads a shorter one);
 * ``training cache``: ``endotrain.data._resized_images`` to 96 px (the ``mid`` size), against reading the shard whole
   and resizing it.
 
