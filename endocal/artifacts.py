@@ -80,7 +80,9 @@ def atomic_path(path: str | os.PathLike, force: bool = True, suffix: str = ".par
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block finishes without error.
 
     With ``force=False`` an existing ``path`` is refused (nothing a user has is overwritten silently). ``suffix`` ends
-    the temporary name (writers that pick the container from the extension, like OpenCV's, need the real one).
+    the temporary name (writers that pick the container from the extension, like OpenCV's, need the real one). A
+    symbolic link at ``path`` is written through to its target. An ``OSError`` of the block that names no file, or
+    the temporary, is raised again naming ``path``.
     """
     path = Path(path)
     if path.exists() and not force:
