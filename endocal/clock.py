@@ -235,10 +235,9 @@ def estimate_offset(tracks: PairTracks, frame_times: np.ndarray, stream: PoseStr
     # The coarse search only has to land within 80 ms of the optimum: every third pair and 40 tracks a pair do.
     subset = dataclasses.replace(tracks, **{k: getattr(tracks, k)[::3, :40] for k in ("x_a", "x_b", "used")},
                                  first=tracks.first[::3], second=tracks.second[::3])
-    poses = None
     for reach in (search_s, max(wide_s, search_s)):
         margin = reach + 0.1
-        poses = None  # the narrow search's table, before the wide one is built
+        poses = None  # frees the narrow search's table before the wide one is built
         poses = _pose_table(stream, T_marker_camera, times[0] + offset0_s - margin, times[-1] + offset0_s + margin,
                             max_gap_s)
         coarse = offset0_s + np.arange(-reach, reach + 1e-9, 4 * GRID_STEP_S)
