@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import re
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -140,8 +141,19 @@ def cv_dictionary(name: str) -> Any:
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
-@functools.lru_cache(maxsize=8)
+_PER_THREAD = threading.local()
+
+
 def _detector(spec: CharucoSpec) -> tuple[Any, Any]:
+    """The OpenCV board and ``CharucoDetector`` of ``spec``, one per thread: detection runs on several threads
+    (``endocal.checkerboard._detect_frames``) and OpenCV does not promise that one detector object may be shared."""
+    detectors = _PER_THREAD.__dict__.setdefault("detectors", {})
+    if spec not in detectors:
+        detectors[spec] = _new_detector(spec)
+    return detectors[spec]
+
+
+def _new_detector(spec: CharucoSpec) -> tuple[Any, Any]:
     import cv2
 
     board = cv2.aruco.CharucoBoard((spec.squares_x, spec.squares_y), spec.square_mm, spec.marker_mm,

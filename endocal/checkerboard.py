@@ -11,7 +11,8 @@ otherwise the board is symmetric under a half turn and the order is only known u
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -234,21 +235,52 @@ def corner_sharpness(image: np.ndarray, corners: np.ndarray) -> float:
     return float(cv2.Laplacian(roi, cv2.CV_64F).var())
 
 
-def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Board, fov: FovCircle | None,
-                    progress_callback: Callable[[int], None] | None = None, every: int = 1) -> list[Detection]:
-    """Detect the board in every ``every``-th frame of a ``VideoReader``; ``progress_callback(index)`` per frame."""
-    if every < 1:
-        raise EndoError(f"the frame step must be at least 1, got {every}")
-    detections = []
-    for index, time_s, frame in reader:
-        if index % every == 0:
-            found = board.detect(frame, fov)
-            if found is not None:
-                ids, corners = found
-                detections.append(Detection(index, float(time_s), corners, corner_sharpness(frame, corners), "", ids))
+def _detect_frames(frames: Iterable[tuple[int, float, np.ndarray | None, str]], board: Board, fov: FovCircle | None,
+                   progress_callback: Callable[[int], None] | None, threads: int | None) -> list[Detection]:
+    """The detections of ``frames``, ``(index, time, image or None to skip, name)`` in order, searched on
+    ``threads`` threads (default: the usable cores) while the next frames are read: OpenCV's detectors release the
+    GIL. At most two frames a thread wait in memory; ``progress_callback(index)`` as each frame's search ends."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from endocal.pools import opencv_single_threaded, usable_cores
+
+    def search(index: int, time_s: float, image: np.ndarray | None, name: str) -> Detection | None:
+        found = None if image is None else board.detect(image, fov)
+        if found is None:
+            return None
+        ids, corners = found
+        return Detection(index, float(time_s), corners, corner_sharpness(image, corners), name, ids)
+
+    workers = threads or usable_cores()
+    detections: list[Detection] = []
+    pending: deque = deque()
+
+    def collect() -> None:
+        index, future = pending.popleft()
+        if (found := future.result()) is not None:
+            detections.append(found)
         if progress_callback is not None:
             progress_callback(index)
+
+    with opencv_single_threaded(), ThreadPoolExecutor(workers) as pool:
+        for index, time_s, image, name in frames:
+            pending.append((index, pool.submit(search, index, time_s, image, name)))
+            while len(pending) > 2 * workers:
+                collect()
+        while pending:
+            collect()
     return detections
+
+
+def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Board, fov: FovCircle | None,
+                    progress_callback: Callable[[int], None] | None = None, every: int = 1,
+                    threads: int | None = None) -> list[Detection]:
+    """Detect the board in every ``every``-th frame of a ``VideoReader`` on ``threads`` threads (``_detect_frames``;
+    the same detections as one at a time); ``progress_callback(index)`` per frame."""
+    if every < 1:
+        raise EndoError(f"the frame step must be at least 1, got {every}")
+    frames = ((index, time_s, frame if index % every == 0 else None, "") for index, time_s, frame in reader)
+    return _detect_frames(frames, board, fov, progress_callback, threads)
 
 
 def list_images(folder: str | Path) -> list[Path]:
@@ -287,30 +319,27 @@ def check_same_size(path: Path, image: np.ndarray, first_path: Path, first: np.n
 
 
 def detect_in_images(paths: Sequence[Path], board: Board, fov: FovCircle | None,
-                     progress_callback: Callable[[int], None] | None = None,
-                     every: int = 1) -> tuple[list[Detection], tuple[int, int]]:
+                     progress_callback: Callable[[int], None] | None = None, every: int = 1,
+                     threads: int | None = None) -> tuple[list[Detection], tuple[int, int]]:
     """Detect the board in every ``every``-th of the image files (all the same size; a detection's index is its
-    position in ``paths``); returns the detections and the image size (w, h)."""
+    position in ``paths``) on ``threads`` threads (``_detect_frames``); returns the detections and the image size
+    (w, h)."""
     if every < 1:
         raise EndoError(f"the frame step must be at least 1, got {every}")
-    detections = []
-    size = first = None
-    for index in range(0, len(paths), every):
-        path = paths[index]
-        image = read_image(path)
-        if first is None:
-            first, size = image, (image.shape[1], image.shape[0])
-        check_same_size(path, image, paths[0], first)
-        found = board.detect(image, fov)
-        if found is not None:
-            ids, corners = found
-            detections.append(Detection(index, float("nan"), corners, corner_sharpness(image, corners), path.name,
-                                        ids))
-        if progress_callback is not None:  # the images stepped over count as done
-            progress_callback(min(index + every, len(paths)) - 1)
-    if size is None:
+    if not paths:
         raise EndoError("no images given")
-    return detections, size
+    first = read_image(paths[0])
+
+    def images() -> Iterator[tuple[int, float, np.ndarray, str]]:
+        for index in range(0, len(paths), every):
+            image = first if index == 0 else read_image(paths[index])
+            check_same_size(paths[index], image, paths[0], first)
+            yield index, float("nan"), image, paths[index].name
+
+    # The images stepped over count as done.
+    report = None if progress_callback is None else (
+        lambda index: progress_callback(min(index + every, len(paths)) - 1))
+    return _detect_frames(images(), board, fov, report, threads), (first.shape[1], first.shape[0])
 
 
 def board_normal_from_corners(board: Board, corners: np.ndarray, image_size: tuple[int, int],

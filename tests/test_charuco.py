@@ -146,3 +146,36 @@ def test_hand_eye_takes_the_board_from_camera_json(tmp_path):
     assert resolve_board(path, None, None) == BoardSpec(9, 6, 2.5) == resolve_board(path, "9x6", None)
     with pytest.raises(EndoError, match="calibrated with"):
         resolve_board(path, None, 3.0)
+
+
+@pytest.mark.parametrize("board", ["checkerboard", "charuco"])
+def test_threaded_detection_finds_what_one_thread_finds(board, tmp_path):
+    """Frames are searched on several threads while the next ones are read: the same detections, in frame order,
+    for a video (with a frame step) and for an image folder (each thread its own ChArUco detector)."""
+    from test_intrinsics_board import BOARD
+
+    from endocal.checkerboard import detect_in_images, detect_in_video
+
+    spec = BOARD if board == "checkerboard" else CHARUCO
+    renderer = BoardRenderer(PINHOLE, supersample=1)
+    rng = np.random.default_rng(5)
+    poses = [pose(tilt_x, tilt_y, roll, 30.0 if board == "checkerboard" else 16.0, board=spec)
+             for tilt_x, tilt_y, roll in ((20, -10, 10), (-25, 15, 190), (5, 30, 100), (0, 0, 0), (35, 5, 60))]
+    frames = [renderer.render(spec, T, noise_std=1.0, rng=rng) for T in poses] * 3
+    frames[4] = np.zeros_like(frames[4])  # one frame without a board
+    reader = [(i, i / 30.0, frame) for i, frame in enumerate(frames)]
+    one = detect_in_video(reader, spec, None, every=2, threads=1)
+    seen = []
+    many = detect_in_video(reader, spec, None, seen.append, every=2, threads=3)
+    assert seen == list(range(len(frames)))
+    assert [d.index for d in one] == [d.index for d in many] == [i for i in range(0, 15, 2) if i != 4]
+    for a, b in zip(one, many, strict=True):
+        assert np.array_equal(a.corners, b.corners) and np.array_equal(a.ids, b.ids) and a.time_s == b.time_s
+    for i, frame in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"view_{i:02d}.png"), frame)
+    paths = sorted(tmp_path.glob("*.png"))
+    folder_one, size = detect_in_images(paths, spec, None, threads=1)
+    folder_many, _ = detect_in_images(paths, spec, None, threads=3)
+    assert size == (PINHOLE.width, PINHOLE.height) and len(folder_one) == 14
+    assert [(d.index, d.name) for d in folder_one] == [(d.index, d.name) for d in folder_many]
+    assert all(np.array_equal(a.corners, b.corners) for a, b in zip(folder_one, folder_many, strict=True))
