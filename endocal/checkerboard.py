@@ -279,7 +279,9 @@ def detect_in_video(reader: Iterable[tuple[int, float, np.ndarray]], board: Boar
     the same detections as one at a time); ``progress_callback(index)`` per frame."""
     if every < 1:
         raise EndoError(f"the frame step must be at least 1, got {every}")
-    frames = ((index, time_s, frame if index % every == 0 else None, "") for index, time_s, frame in reader)
+    # A reader that decodes every frame into one buffer would overwrite frames still being searched.
+    fresh = (lambda frame: frame.copy()) if getattr(reader, "reuse_buffer", False) else (lambda frame: frame)
+    frames = ((index, time_s, fresh(frame) if index % every == 0 else None, "") for index, time_s, frame in reader)
     return _detect_frames(frames, board, fov, progress_callback, threads)
 
 

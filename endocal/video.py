@@ -130,6 +130,11 @@ class VideoReader:
         """The sidecar's capture times, one per frame (None: the container's times are used)."""
         return self._times
 
+    @property
+    def reuse_buffer(self) -> bool:
+        """Whether every frame is decoded into the same array (a consumer that keeps frames must copy them)."""
+        return self._reuse_buffer
+
     def _open(self) -> Any:
         import cv2
 

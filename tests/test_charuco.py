@@ -171,6 +171,19 @@ def test_threaded_detection_finds_what_one_thread_finds(board, tmp_path):
     assert [d.index for d in one] == [d.index for d in many] == [i for i in range(0, 15, 2) if i != 4]
     for a, b in zip(one, many, strict=True):
         assert np.array_equal(a.corners, b.corners) and np.array_equal(a.ids, b.ids) and a.time_s == b.time_s
+
+    class OneBuffer:  # a reader that decodes every frame into the same array, as VideoReader(reuse_buffer=True)
+        reuse_buffer = True
+
+        def __iter__(self):
+            buffer = np.empty_like(frames[0])
+            for i, frame in enumerate(frames):
+                buffer[...] = frame
+                yield i, i / 30.0, buffer
+
+    reused = detect_in_video(OneBuffer(), spec, None, every=2, threads=3)
+    assert [d.index for d in reused] == [d.index for d in one]
+    assert all(np.array_equal(a.corners, b.corners) for a, b in zip(one, reused, strict=True))
     for i, frame in enumerate(frames):
         cv2.imwrite(str(tmp_path / f"view_{i:02d}.png"), frame)
     paths = sorted(tmp_path.glob("*.png"))
